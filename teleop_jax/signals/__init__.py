@@ -1,0 +1,8 @@
+"""Operator forces, delay profiles and noise for the simulator."""
+
+from . import forces, profiles
+from .forces import parse_force_spec, random_mixture, random_spline
+from .profiles import band_limited_noise, constant_delay, delay_from_array, jitter_delay, no_noise
+
+__all__ = ["forces", "profiles", "parse_force_spec", "random_mixture", "random_spline",
+           "band_limited_noise", "constant_delay", "delay_from_array", "jitter_delay", "no_noise"]

@@ -1,0 +1,45 @@
+"""Delay and noise profiles as `Held` tables (pure JAX, vmappable over keys)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from ..sim.rollout import Held
+
+
+def constant_delay(delay: float, n_steps: int) -> Held:
+    """The same one-way delay T (s) at every step."""
+    return Held(jnp.full((1,), delay), hold_steps=n_steps)
+
+
+def _hold_steps(sample_time: float, dt: float) -> int:
+    steps = int(round(sample_time / dt))
+    if steps < 1:
+        raise ValueError(f"sample time {sample_time} s is shorter than dt = {dt} s")
+    return steps
+
+
+def jitter_delay(key, nominal: float, variance: float, sample_time: float, dt: float, n_steps: int) -> Held:
+    """The paper's variable delay: T = max(T0 + T_d, dt), T_d ~ N(0, variance) drawn every sample_time."""
+    hold = _hold_steps(sample_time, dt)
+    draws = jax.random.normal(key, (math.ceil(n_steps / hold),))
+    return Held(jnp.maximum(nominal + math.sqrt(variance) * draws, dt), hold_steps=hold)
+
+
+def delay_from_array(values) -> Held:
+    """A user delay profile: the one-way delay (s) at every step, shape (n_steps,)."""
+    return Held(jnp.asarray(values), hold_steps=1)
+
+
+def band_limited_noise(key, power: float, sample_time: float, dt: float, n_steps: int) -> Held:
+    """Simulink's band-limited white noise on (M1, N2): N(0, power / sample_time) held for sample_time."""
+    hold = _hold_steps(sample_time, dt)
+    draws = jax.random.normal(key, (math.ceil(n_steps / hold), 2))
+    return Held(math.sqrt(power / sample_time) * draws, hold_steps=hold)
+
+
+def no_noise(n_steps: int) -> Held:
+    return Held(jnp.zeros((1, 2)), hold_steps=n_steps)

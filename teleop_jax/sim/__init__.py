@@ -1,0 +1,9 @@
+"""The batched, differentiable four-channel teleoperation simulator (pure JAX)."""
+
+from .channels import BUILTIN_CHANNELS, CHANNEL_NAMES, LearnedChannel
+from .params import PARAM_NAMES, Params, load_preset, paper_params, params_from_dict, params_to_toml
+from .rollout import SIGNALS, Drive, Held, SimConfig, describe_status, rollout, simulate, step
+
+__all__ = ["BUILTIN_CHANNELS", "CHANNEL_NAMES", "LearnedChannel", "PARAM_NAMES", "Params", "load_preset",
+           "paper_params", "params_from_dict", "params_to_toml", "SIGNALS", "Drive", "Held", "SimConfig",
+           "describe_status", "rollout", "simulate", "step"]

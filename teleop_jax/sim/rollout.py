@@ -1,0 +1,262 @@
+"""One step of the discretised four-channel loop and the batched, jit-compiled rollout.
+
+Discretisation: backward Euler on positions and velocities of both devices, x_k = x_{k-1} + dt·v_k,
+with everything else (operator and environment forces, the channel inputs and outputs) evaluated
+at step k. The channel feeds the master's own velocity back through b·M1 (b ≈ 62), a pole of a few
+milliseconds, so the velocities are solved implicitly: the two residual equations of master and
+slave are linearised in (v_m, v_s) at the previous velocities and solved exactly (2×2). For the
+built-in channels the residuals are affine in the velocities, so the one linear solve is the exact
+implicit step; for a learned channel it is a linearly implicit (Rosenbrock–Euler) step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from . import delay as delay_line
+from .channels import BUILTIN_CHANNELS, CHANNEL_NAMES, LearnedChannel
+from .params import Params
+
+SIGNALS: tuple[str, ...] = (
+    "t", "x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "M1", "M2", "N1", "N2", "T_f", "T_b", "E",
+)
+NOISE_MODES = ("in_loop", "measurement")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static settings: changing any of these compiles a new program; everything else is a value."""
+
+    n_steps: int
+    dt: float = 1e-3
+    max_delay: float = 2.0
+    channel: str = "modified-wave"
+    noise_mode: str = "in_loop"
+    record: tuple[str, ...] = SIGNALS
+    decimate: int = 1
+    divergence_threshold: float = 1e6
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        if not (self.dt > 0):
+            raise ValueError(f"dt must be > 0 s, got {self.dt}")
+        if self.n_steps < 1:
+            raise ValueError(f"n_steps must be >= 1, got {self.n_steps}")
+        if self.max_delay < 0:
+            raise ValueError(f"max_delay must be >= 0 s, got {self.max_delay}")
+        if self.channel not in CHANNEL_NAMES:
+            raise ValueError(f"unknown channel {self.channel!r}; choose from {', '.join(CHANNEL_NAMES)}")
+        if self.noise_mode not in NOISE_MODES:
+            raise ValueError(f"unknown noise_mode {self.noise_mode!r}; choose from {', '.join(NOISE_MODES)}")
+        unknown = [s for s in self.record if s not in SIGNALS]
+        if unknown:
+            raise ValueError(f"unknown signal(s) {unknown} to record; known: {', '.join(SIGNALS)}")
+        if self.decimate < 1 or self.n_steps % self.decimate:
+            raise ValueError(f"decimate must be >= 1 and divide n_steps={self.n_steps}, got {self.decimate}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
+        if self.dtype == "float64" and not jax.config.jax_enable_x64:
+            raise ValueError("dtype float64 needs x64: call jax.config.update('jax_enable_x64', True) first")
+
+    @property
+    def buffer_length(self) -> int:
+        return delay_line.buffer_length(self.max_delay, self.dt)
+
+    @property
+    def n_records(self) -> int:
+        return self.n_steps // self.decimate
+
+    def times(self):
+        return jnp.arange(self.n_records, dtype=self.dtype) * (self.dt * self.decimate)
+
+
+@struct.dataclass
+class Held:
+    """A piecewise-constant signal: `values[..., j]` holds for steps [j·hold_steps, (j+1)·hold_steps).
+
+    The last value holds to the end. Delay profiles are Held tables of seconds, shape (H,); noise is
+    a Held table of shape (H, 2) (on M1 and N2). A per-step user array is a table with hold_steps 1.
+    """
+
+    values: Any
+    hold_steps: int = struct.field(pytree_node=False, default=1)
+
+    def at(self, step):
+        index = jnp.minimum(step // self.hold_steps, self.values.shape[0] - 1)
+        return self.values[index]
+
+
+@struct.dataclass
+class Drive:
+    """What drives one rollout: the operator force at every step, the two delay profiles, the noise."""
+
+    force: Any        # (n_steps,) operator force F_h* in N
+    delay_forward: Held   # master → slave, seconds
+    delay_backward: Held  # slave → master, seconds
+    noise: Held       # (H, 2) additive noise on (M1, N2)
+
+
+@struct.dataclass
+class LoopState:
+    x_m: Any
+    v_m: Any
+    x_s: Any
+    v_s: Any
+    energy: Any
+    forward_line: Any
+    backward_line: Any
+    history: Any          # learned channel input history (window − 1, 4), or () for built-in channels
+    channel_state: Any    # learned channel's own state, or ()
+    diverged_at: Any      # int32, −1 while the rollout is fine
+
+
+def init_state(config: SimConfig, channel: LearnedChannel | None = None) -> LoopState:
+    zero = jnp.zeros((), config.dtype)
+    line = jnp.zeros((config.buffer_length,), config.dtype)
+    if config.channel == "learned":
+        history = jnp.zeros((channel.window - 1, 4), config.dtype)
+        channel_state = channel.init_state
+    else:
+        history, channel_state = (), ()
+    return LoopState(zero, zero, zero, zero, zero, line, line, history, channel_state, jnp.int32(-1))
+
+
+def _channel_outputs(config, params, channel, state, step, m1, n2, t_f, t_b):
+    """(N1, M2, forward value, backward value, new channel state) for the current inputs."""
+    if config.channel == "learned":
+        current = jnp.stack([m1, n2, t_f, t_b])[None]
+        window = jnp.concatenate([state.history, current], axis=0)
+        n1, m2, new_channel_state = channel.apply(channel.params, window, state.channel_state)
+        return n1, m2, m1, n2, new_channel_state
+    read_forward = lambda current: delay_line.read(state.forward_line, step, t_f, config.dt, current)
+    read_backward = lambda current: delay_line.read(state.backward_line, step, t_b, config.dt, current)
+    n1, m2, forward, backward = BUILTIN_CHANNELS[config.channel](params.b, m1, n2, read_forward, read_backward)
+    return n1, m2, forward, backward, state.channel_state
+
+
+def _loop_equations(config, params: Params, channel, state: LoopState, step, f_star, t_f, t_b, noise, velocities):
+    """All signals at step k for trial velocities (v_m, v_s), and the two dynamics residuals."""
+    p = params
+    dt = config.dt
+    v_m, v_s = velocities
+    x_m = state.x_m + dt * v_m
+    x_s = state.x_s + dt * v_s
+    f_h = f_star - p.operator_damping * v_m - p.operator_stiffness * x_m
+    f_e = p.env_damping * v_s + p.env_stiffness * x_s
+    m1_clean = p.c3 * f_h + p.c1_p * v_m + p.c1_i * x_m
+    n2_clean = p.c2 * f_e + p.c4_p * v_s + p.c4_i * x_s
+    m1_noisy, n2_noisy = m1_clean + noise[0], n2_clean + noise[1]
+    if config.noise_mode == "in_loop":
+        m1_port, n2_port = m1_noisy, n2_noisy
+    else:
+        m1_port, n2_port = m1_clean, n2_clean
+    n1, m2, forward, backward, channel_state = _channel_outputs(
+        config, params, channel, state, step, m1_port, n2_port, t_f, t_b)
+    master = (p.master_mass * (v_m - state.v_m) / dt + p.master_damping * v_m
+              - (1.0 + p.c6) * f_h + p.cm_p * v_m + p.cm_i * x_m + n1)
+    slave = (p.slave_mass * (v_s - state.v_s) / dt + p.slave_damping * v_s
+             - m2 + (1.0 + p.c5) * f_e + p.cs_p * v_s + p.cs_i * x_s)
+    signals = dict(x_m=x_m, v_m=v_m, x_s=x_s, v_s=v_s, F_h=f_h, F_e=f_e,
+                   M1=m1_noisy, N2=n2_noisy, M1_port=m1_port, N2_port=n2_port, N1=n1, M2=m2,
+                   forward=forward, backward=backward, channel_state=channel_state)
+    return (master, slave), signals
+
+
+def step(config: SimConfig, params: Params, channel, drive: Drive, state: LoopState, k):
+    """Advance one step to t_k = k·dt. Returns the new state and the signals at t_k."""
+    f_star = drive.force[k]
+    t_f = drive.delay_forward.at(k)
+    t_b = drive.delay_backward.at(k)
+    noise = drive.noise.at(k)
+    equations = lambda v: _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, v)[0]
+    v0 = (state.v_m, state.v_s)
+    one, zero = jnp.ones_like(state.v_m), jnp.zeros_like(state.v_m)
+    (r_m, r_s), (a_mm, a_sm) = jax.jvp(equations, (v0,), ((one, zero),))
+    _, (a_ms, a_ss) = jax.jvp(equations, (v0,), ((zero, one),))
+    det = a_mm * a_ss - a_ms * a_sm
+    v_m = state.v_m - (r_m * a_ss - r_s * a_ms) / det
+    v_s = state.v_s - (a_mm * r_s - a_sm * r_m) / det
+    _, sig = _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, (v_m, v_s))
+
+    power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
+    energy = state.energy + config.dt * power
+    watched = jnp.stack([sig["x_m"], sig["v_m"], sig["x_s"], sig["v_s"], sig["N1"], sig["M2"], energy])
+    healthy = jnp.all(jnp.isfinite(watched) & (jnp.abs(watched) < config.divergence_threshold))
+    ok = (state.diverged_at < 0) & healthy
+    diverged_at = jnp.where((state.diverged_at < 0) & ~healthy, k, state.diverged_at).astype(jnp.int32)
+
+    # After divergence the state is frozen (so nothing overflows into NaN gradients) and records are NaN.
+    keep = lambda new, old: jnp.where(ok, new, old)
+    if config.channel == "learned":
+        current = jnp.stack([sig["M1_port"], sig["N2_port"], t_f, t_b])[None]
+        history = jnp.concatenate([state.history[1:], current], axis=0) if state.history.shape[0] else state.history
+        channel_state = jax.tree.map(keep, sig["channel_state"], state.channel_state)
+        forward_line, backward_line = state.forward_line, state.backward_line
+    else:
+        history, channel_state = state.history, state.channel_state
+        forward_line = delay_line.write(state.forward_line, k, keep(sig["forward"], 0.0))
+        backward_line = delay_line.write(state.backward_line, k, keep(sig["backward"], 0.0))
+    new_state = LoopState(
+        x_m=keep(sig["x_m"], state.x_m), v_m=keep(v_m, state.v_m),
+        x_s=keep(sig["x_s"], state.x_s), v_s=keep(v_s, state.v_s),
+        energy=keep(energy, state.energy), forward_line=forward_line, backward_line=backward_line,
+        history=history, channel_state=channel_state, diverged_at=diverged_at)
+    nan = jnp.asarray(jnp.nan, state.v_m.dtype)
+    values = dict(sig, T_f=t_f, T_b=t_b, E=energy)
+    record = {name: jnp.where(ok, values[name], nan) for name in config.record if name != "t"}
+    return new_state, record
+
+
+def rollout(params: Params, drive: Drive, config: SimConfig, channel: LearnedChannel | None = None):
+    """One trajectory, un-jitted: (record dict of (n_records,) arrays, diverged_at step or −1)."""
+    if (config.channel == "learned") != (channel is not None):
+        raise ValueError("pass a LearnedChannel exactly when config.channel == 'learned'")
+    dtype = config.dtype
+    params = params.astype(dtype)
+    drive = jax.tree.map(lambda a: jnp.asarray(a, dtype), drive)
+    state = init_state(config, channel)
+    r = config.decimate
+
+    def block(state, first):
+        state, record = step(config, params, channel, drive, state, first)
+        if r > 1:
+            state = jax.lax.fori_loop(1, r, lambda j, s: step(config, params, channel, drive, s, first + j)[0], state)
+        return state, record
+
+    firsts = jnp.arange(config.n_records, dtype=jnp.int32) * r
+    final, records = jax.lax.scan(block, state, firsts)
+    if "t" in config.record:
+        records["t"] = config.times()
+    return records, final.diverged_at
+
+
+def _simulate(params, drive, config, channel):
+    records, status = jax.vmap(lambda d: rollout(params, d, config, channel))(drive)
+    if "t" in records:
+        records["t"] = records["t"][0]
+    return records, status
+
+
+_simulate_jit = jax.jit(_simulate, static_argnames=("config",))
+
+
+def simulate(params: Params, drive: Drive, config: SimConfig, channel: LearnedChannel | None = None):
+    """The public jit boundary: a batch of drives (leading axis B on every leaf) → records, status.
+
+    Returns ``(records, status)``: `records[name]` has shape (B, n_records) (`t` is (n_records,)),
+    `status` (B,) int32 is −1 for a healthy rollout and the first diverged step otherwise.
+    Only `config` is static: new parameter, force, delay or noise values reuse the compiled program.
+    """
+    if (config.channel == "learned") != (channel is not None):
+        raise ValueError("pass a LearnedChannel exactly when config.channel == 'learned'")
+    return _simulate_jit(params, drive, config, channel)
+
+
+def describe_status(status) -> list[str]:
+    """Human-readable status per trajectory: 'ok' or 'diverged at step k'."""
+    return ["ok" if int(k) < 0 else f"diverged at step {int(k)}" for k in jnp.atleast_1d(status)]
