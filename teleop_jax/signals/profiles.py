@@ -43,3 +43,29 @@ def band_limited_noise(key, power: float, sample_time: float, dt: float, n_steps
 
 def no_noise(n_steps: int) -> Held:
     return Held(jnp.zeros((1, 2)), hold_steps=n_steps)
+
+
+def make_drive(key, force, dt: float, *, delay: float = 0.1, jitter_variance: float = 0.0,
+               jitter_sample_time: float = 2.0, noise_power: float = 0.0, noise_sample_time: float = 0.1,
+               independent_directions: bool = False):
+    """A batch of drives for forces (B, N): nominal delay with optional held Gaussian jitter, and
+    optional band-limited noise, each trajectory with its own draws from `key`.
+
+    Both directions share one delay profile unless `independent_directions`.
+    """
+    from ..sim.rollout import Drive
+
+    force = jnp.asarray(force)
+    batch, n_steps = force.shape
+    delay_keys, backward_keys, noise_keys = jax.random.split(key, 3 * batch).reshape(3, batch, -1)
+    if jitter_variance > 0:
+        draw = lambda k: jitter_delay(k, delay, jitter_variance, jitter_sample_time, dt, n_steps)
+        forward = jax.vmap(draw)(delay_keys)
+        backward = jax.vmap(draw)(backward_keys) if independent_directions else forward
+    else:
+        forward = backward = Held(jnp.full((batch, 1), delay), hold_steps=n_steps)
+    if noise_power > 0:
+        noise = jax.vmap(lambda k: band_limited_noise(k, noise_power, noise_sample_time, dt, n_steps))(noise_keys)
+    else:
+        noise = Held(jnp.zeros((batch, 1, 2)), hold_steps=n_steps)
+    return Drive(force, forward, backward, noise)

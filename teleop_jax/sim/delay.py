@@ -10,25 +10,35 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 
 
 def buffer_length(max_delay: float, dt: float) -> int:
-    """Slots needed to read any delay in [0, max_delay] at time step dt."""
-    return int(math.ceil(max_delay / dt - 1e-9)) + 2
+    """Slots to read any delay in [0, max_delay] at time step dt, rounded up to a power of two so
+    that the ring index is a bit mask rather than an integer division (which is slow per lane)."""
+    needed = int(math.ceil(max_delay / dt - 1e-9)) + 2
+    return 1 << (needed - 1).bit_length()
 
 
 def read(buffer, step, delay, dt, current):
-    """Value at t_step − delay. `buffer[j % L]` holds sample j for j in [step − L, step − 1]."""
+    """Values at t_step − delay for a batch of lines.
+
+    `buffer` is (L, B): row `j % L` holds sample j of every line, for j in [step − L, step − 1].
+    `delay` and `current` (the sample at `step`, not yet written) are (B,).
+    """
     length = buffer.shape[0]
+    lanes = jnp.arange(buffer.shape[1])
     lag = jnp.clip(delay / dt, 0.0, length - 1.0)
     whole = jnp.floor(lag)
     frac = lag - whole
     whole = whole.astype(jnp.int32)
-    newer = jnp.where(whole == 0, current, buffer[(step - whole) % length])
-    older = buffer[(step - whole - 1) % length]
+    mask = length - 1
+    newer = jnp.where(whole == 0, current, buffer[(step - whole) & mask, lanes])
+    older = buffer[(step - whole - 1) & mask, lanes]
     return (1.0 - frac) * newer + frac * older
 
 
 def write(buffer, step, value):
-    return buffer.at[step % buffer.shape[0]].set(value)
+    """Store the (B,) samples of `step` in their row."""
+    return jax.lax.dynamic_update_slice_in_dim(buffer, value[None], step & (buffer.shape[0] - 1), axis=0)

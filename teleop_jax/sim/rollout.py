@@ -115,23 +115,26 @@ class LoopState:
     diverged_at: Any      # int32, −1 while the rollout is fine
 
 
-def init_state(config: SimConfig, channel: LearnedChannel | None = None) -> LoopState:
-    zero = jnp.zeros((), config.dtype)
-    line = jnp.zeros((config.buffer_length,), config.dtype)
+def init_state(config: SimConfig, batch: int, channel: LearnedChannel | None = None) -> LoopState:
+    """The loop at rest with empty delay lines, for `batch` trajectories (batched layout)."""
+    zero = jnp.zeros((batch,), config.dtype)
+    line = jnp.zeros((config.buffer_length, batch), config.dtype)
     if config.channel == "learned":
-        history = jnp.zeros((channel.window - 1, 4), config.dtype)
-        channel_state = channel.init_state
+        history = jnp.zeros((batch, channel.window - 1, 4), config.dtype)
+        channel_state = jax.tree.map(lambda a: jnp.broadcast_to(a, (batch, *jnp.shape(a))), channel.init_state)
     else:
         history, channel_state = (), ()
-    return LoopState(zero, zero, zero, zero, zero, line, line, history, channel_state, jnp.int32(-1))
+    return LoopState(zero, zero, zero, zero, zero, line, line, history, channel_state,
+                     jnp.full((batch,), -1, jnp.int32))
 
 
 def _channel_outputs(config, params, channel, state, step, m1, n2, t_f, t_b):
     """(N1, M2, forward value, backward value, new channel state) for the current inputs."""
     if config.channel == "learned":
-        current = jnp.stack([m1, n2, t_f, t_b])[None]
-        window = jnp.concatenate([state.history, current], axis=0)
-        n1, m2, new_channel_state = channel.apply(channel.params, window, state.channel_state)
+        current = jnp.stack([m1, n2, t_f, t_b], axis=-1)[:, None]
+        window = jnp.concatenate([state.history, current], axis=1)
+        apply = jax.vmap(channel.apply, in_axes=(None, 0, 0))
+        n1, m2, new_channel_state = apply(channel.params, window, state.channel_state)
         return n1, m2, m1, n2, new_channel_state
     read_forward = lambda current: delay_line.read(state.forward_line, step, t_f, config.dt, current)
     read_backward = lambda current: delay_line.read(state.backward_line, step, t_b, config.dt, current)
@@ -150,7 +153,7 @@ def _loop_equations(config, params: Params, channel, state: LoopState, step, f_s
     f_e = p.env_damping * v_s + p.env_stiffness * x_s
     m1_clean = p.c3 * f_h + p.c1_p * v_m + p.c1_i * x_m
     n2_clean = p.c2 * f_e + p.c4_p * v_s + p.c4_i * x_s
-    m1_noisy, n2_noisy = m1_clean + noise[0], n2_clean + noise[1]
+    m1_noisy, n2_noisy = m1_clean + noise[..., 0], n2_clean + noise[..., 1]
     if config.noise_mode == "in_loop":
         m1_port, n2_port = m1_noisy, n2_noisy
     else:
@@ -167,12 +170,12 @@ def _loop_equations(config, params: Params, channel, state: LoopState, step, f_s
     return (master, slave), signals
 
 
-def step(config: SimConfig, params: Params, channel, drive: Drive, state: LoopState, k):
-    """Advance one step to t_k = k·dt. Returns the new state and the signals at t_k."""
-    f_star = drive.force[k]
-    t_f = drive.delay_forward.at(k)
-    t_b = drive.delay_backward.at(k)
-    noise = drive.noise.at(k)
+def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star, t_f, t_b, noise):
+    """Advance a batch of trajectories one step to t_k = k·dt.
+
+    Every per-trajectory quantity is a (B,) array (`noise` is (B, 2)); all of the loop is
+    elementwise except the delay-line reads. Returns the new state and the signals at t_k.
+    """
     equations = lambda v: _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, v)[0]
     v0 = (state.v_m, state.v_s)
     one, zero = jnp.ones_like(state.v_m), jnp.zeros_like(state.v_m)
@@ -186,16 +189,17 @@ def step(config: SimConfig, params: Params, channel, drive: Drive, state: LoopSt
     power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
     energy = state.energy + config.dt * power
     watched = jnp.stack([sig["x_m"], sig["v_m"], sig["x_s"], sig["v_s"], sig["N1"], sig["M2"], energy])
-    healthy = jnp.all(jnp.isfinite(watched) & (jnp.abs(watched) < config.divergence_threshold))
+    healthy = jnp.all(jnp.isfinite(watched) & (jnp.abs(watched) < config.divergence_threshold), axis=0)
     ok = (state.diverged_at < 0) & healthy
     diverged_at = jnp.where((state.diverged_at < 0) & ~healthy, k, state.diverged_at).astype(jnp.int32)
 
     # After divergence the state is frozen (so nothing overflows into NaN gradients) and records are NaN.
     keep = lambda new, old: jnp.where(ok, new, old)
     if config.channel == "learned":
-        current = jnp.stack([sig["M1_port"], sig["N2_port"], t_f, t_b])[None]
-        history = jnp.concatenate([state.history[1:], current], axis=0) if state.history.shape[0] else state.history
-        channel_state = jax.tree.map(keep, sig["channel_state"], state.channel_state)
+        current = jnp.stack([sig["M1_port"], sig["N2_port"], t_f, t_b], axis=-1)[:, None]
+        history = jnp.concatenate([state.history, current], axis=1)[:, 1:]
+        channel_state = jax.tree.map(lambda new, old: jnp.where(ok.reshape(ok.shape + (1,) * (new.ndim - 1)), new, old),
+                                     sig["channel_state"], state.channel_state)
         forward_line, backward_line = state.forward_line, state.backward_line
     else:
         history, channel_state = state.history, state.channel_state
@@ -213,48 +217,51 @@ def step(config: SimConfig, params: Params, channel, drive: Drive, state: LoopSt
 
 
 def rollout(params: Params, drive: Drive, config: SimConfig, channel: LearnedChannel | None = None):
-    """One trajectory, un-jitted: (record dict of (n_records,) arrays, diverged_at step or −1)."""
+    """A batch of trajectories, un-jitted (jit, vmap over parameters or grad on top of it).
+
+    `drive` has a leading batch axis B on every leaf. Returns ``(records, status)``: `records[name]`
+    of shape (B, n_records) (`t` is (n_records,)) and `status` (B,) int32, −1 for a healthy rollout
+    and the first diverged step otherwise.
+    """
     if (config.channel == "learned") != (channel is not None):
         raise ValueError("pass a LearnedChannel exactly when config.channel == 'learned'")
     dtype = config.dtype
     params = params.astype(dtype)
     drive = jax.tree.map(lambda a: jnp.asarray(a, dtype), drive)
-    state = init_state(config, channel)
+    batch = drive.force.shape[0]
+    force = drive.force.T                                   # (N, B): one row per step
+    tables = [(h.values.swapaxes(0, 1), h.hold_steps) for h in (drive.delay_forward, drive.delay_backward, drive.noise)]
+    state = init_state(config, batch, channel)
+
+    def advance(state, k):
+        held = [values[jnp.minimum(k // hold, values.shape[0] - 1)] for values, hold in tables]
+        return step(config, params, channel, state, k, force[k], *held)
+
     r = config.decimate
 
     def block(state, first):
-        state, record = step(config, params, channel, drive, state, first)
+        state, record = advance(state, first)
         if r > 1:
-            state = jax.lax.fori_loop(1, r, lambda j, s: step(config, params, channel, drive, s, first + j)[0], state)
+            state = jax.lax.fori_loop(1, r, lambda j, s: advance(s, first + j)[0], state)
         return state, record
 
     firsts = jnp.arange(config.n_records, dtype=jnp.int32) * r
     final, records = jax.lax.scan(block, state, firsts)
+    records = {name: value.T for name, value in records.items()}
     if "t" in config.record:
         records["t"] = config.times()
     return records, final.diverged_at
 
 
-def _simulate(params, drive, config, channel):
-    records, status = jax.vmap(lambda d: rollout(params, d, config, channel))(drive)
-    if "t" in records:
-        records["t"] = records["t"][0]
-    return records, status
-
-
-_simulate_jit = jax.jit(_simulate, static_argnames=("config",))
+_rollout_jit = jax.jit(rollout, static_argnames=("config",))
 
 
 def simulate(params: Params, drive: Drive, config: SimConfig, channel: LearnedChannel | None = None):
-    """The public jit boundary: a batch of drives (leading axis B on every leaf) → records, status.
-
-    Returns ``(records, status)``: `records[name]` has shape (B, n_records) (`t` is (n_records,)),
-    `status` (B,) int32 is −1 for a healthy rollout and the first diverged step otherwise.
-    Only `config` is static: new parameter, force, delay or noise values reuse the compiled program.
-    """
+    """The public jit boundary over `rollout`: only `config` is static, so new parameter, force,
+    delay, noise or learned-channel parameter values reuse the compiled program."""
     if (config.channel == "learned") != (channel is not None):
         raise ValueError("pass a LearnedChannel exactly when config.channel == 'learned'")
-    return _simulate_jit(params, drive, config, channel)
+    return _rollout_jit(params, drive, config, channel)
 
 
 def describe_status(status) -> list[str]:

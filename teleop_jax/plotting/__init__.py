@@ -1,0 +1,1 @@
+"""matplotlib only: arrays in, figures out (Agg backend, no screen needed)."""

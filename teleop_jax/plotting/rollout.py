@@ -1,0 +1,54 @@
+"""Figures of rollouts: positions, forces, port signals, delay, channel energy."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _panel(ax, t, curves, ylabel):
+    for label, values, style in curves:
+        ax.plot(t, values, style, label=label, linewidth=1.0)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=7, ncol=len(curves))
+
+
+def plot_rollout(records: dict, index: int = 0, title: str = "", path=None, compare: dict | None = None,
+                 compare_label: str = "ideal"):
+    """Five stacked panels for trajectory `index`; `compare` overlays a second rollout (dashed)."""
+    t = np.asarray(records["t"])
+    get = lambda rec, name: np.asarray(rec[name])[index] if np.ndim(rec[name]) > 1 else np.asarray(rec[name])
+    fig, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
+    panels = [
+        (("x_m", "master x_m"), ("x_s", "slave x_s"), "position [m]"),
+        (("F_h", "operator F_h"), ("F_e", "environment F_e"), "force [N]"),
+        (("M1", "M1"), ("M2", "M2"), "M port [N]"),
+        (("N1", "N1"), ("N2", "N2"), "N port [N]"),
+    ]
+    for ax, (first, second, ylabel) in zip(axes, panels):
+        curves = [(label, get(records, name), "-") for name, label in (first, second) if name in records]
+        if compare is not None:
+            curves += [(f"{label} ({compare_label})", get(compare, name), "--")
+                       for name, label in (first, second) if name in compare]
+        _panel(ax, t, curves, ylabel)
+    ax = axes[4]
+    if "E" in records:
+        ax.plot(t, get(records, "E"), label="channel energy E", color="tab:green", linewidth=1.0)
+        ax.axhline(0.0, color="k", linewidth=0.5)
+        ax.set_ylabel("energy [J]")
+    if "T_f" in records:
+        twin = ax.twinx()
+        twin.plot(t, 1e3 * get(records, "T_f"), color="tab:purple", linewidth=0.8, label="T_f")
+        twin.set_ylabel("delay T_f [ms]", color="tab:purple")
+    ax.set_xlabel("time [s]")
+    ax.grid(alpha=0.3)
+    fig.suptitle(title or f"trajectory {index}")
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig

@@ -1,0 +1,189 @@
+"""Differentiability, compilation reuse, the learned-channel interface and recording options."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import teleop_jax.sim as sim
+from teleop_jax.signals import band_limited_noise, forces, jitter_delay, make_drive
+from teleop_jax.sim import Drive, Held, LearnedChannel, SimConfig, paper_params, rollout, simulate
+from teleop_jax.sim.rollout import _rollout_jit
+
+DT = 1e-3
+N = 1_500
+
+
+def sine_drive(delay=0.1, n=N, batch=1):
+    t = jnp.arange(n) * DT
+    force = jnp.stack([forces.sine(t, 10.0, 0.5 + 0.2 * i) for i in range(batch)])
+    return make_drive(jax.random.PRNGKey(0), force, DT, delay=delay)
+
+
+GRAD_NAMES = ["c1_p", "c1_i", "c2", "c3", "c4_p", "c4_i", "c5", "c6", "b",
+              "operator_damping", "operator_stiffness", "env_damping", "env_stiffness"]
+
+
+def tracking_loss(params, delay, config):
+    drive = sine_drive(delay)
+    r, _ = rollout(params, drive, config)
+    return jnp.mean((r["x_m"] - r["x_s"]) ** 2) + 1e-3 * jnp.mean((r["F_h"] - r["F_e"]) ** 2)
+
+
+def test_gradients_agree_with_finite_differences():
+    config = SimConfig(n_steps=N, dtype="float64", record=("x_m", "x_s", "F_h", "F_e"), max_delay=0.5)
+    params = paper_params().replace(env_stiffness=0.05, env_damping=0.05, operator_damping=0.1, operator_stiffness=0.1)
+    loss = jax.jit(tracking_loss, static_argnames="config")
+    grad_params, grad_delay = jax.jit(jax.grad(tracking_loss, argnums=(0, 1)), static_argnames="config")(params, 0.1037, config)
+    for name in GRAD_NAMES:
+        value = float(getattr(params, name))
+        h = 1e-6 * max(abs(value), 1e-2)
+        up = loss(params.replace(**{name: value + h}), 0.1037, config)
+        down = loss(params.replace(**{name: value - h}), 0.1037, config)
+        fd = float(up - down) / (2 * h)
+        ad = float(getattr(grad_params, name))
+        assert ad == pytest.approx(fd, rel=1e-4, abs=1e-9), name
+    h = 1e-7  # inside one interpolation segment, so the loss is smooth in the delay
+    fd = float(loss(params, 0.1037 + h, config) - loss(params, 0.1037 - h, config)) / (2 * h)
+    assert float(grad_delay) != 0.0
+    assert float(grad_delay) == pytest.approx(fd, rel=1e-4)
+
+
+def test_no_recompilation_when_only_values_change():
+    config = SimConfig(n_steps=300, record=("x_m", "E"), max_delay=0.5)
+    simulate(paper_params(), sine_drive(0.1, 300, batch=2), config)
+    before = _rollout_jit._cache_size()
+    for i in range(3):
+        params = paper_params().replace(c2=0.5 + 0.1 * i, b=60.0 + i, env_stiffness=0.01 * i)
+        drive = sine_drive(0.05 + 0.1 * i, 300, batch=2)
+        drive = drive.replace(force=drive.force * (i + 1))
+        simulate(params, drive, config)
+    assert _rollout_jit._cache_size() == before
+
+
+def test_decimated_record_is_the_full_record_subsampled():
+    drive = make_drive(jax.random.PRNGKey(2), sine_drive(0.1, 1_000, batch=2).force, DT,
+                       jitter_variance=0.001, jitter_sample_time=0.2, noise_power=1.0)
+    full, _ = simulate(paper_params(), drive, SimConfig(n_steps=1_000, max_delay=0.5))
+    dec, _ = simulate(paper_params(), drive, SimConfig(n_steps=1_000, max_delay=0.5, decimate=10, record=("t", "x_s", "E")))
+    assert set(dec) == {"t", "x_s", "E"} and dec["x_s"].shape == (2, 100)
+    np.testing.assert_allclose(dec["x_s"], full["x_s"][:, ::10], rtol=1e-6)
+    np.testing.assert_allclose(dec["t"], full["t"][::10], rtol=1e-6)
+    assert full["T_f"].shape == (2, 1_000) and full["t"].shape == (1_000,)
+
+
+def test_measurement_noise_leaves_the_loop_clean():
+    clean = sine_drive(0.1, 1_000)
+    noisy = make_drive(jax.random.PRNGKey(5), clean.force, DT, noise_power=1.0)
+    config = SimConfig(n_steps=1_000, noise_mode="measurement", max_delay=0.5)
+    r_clean, _ = simulate(paper_params(), clean, config)
+    r_meas, _ = simulate(paper_params(), noisy, config)
+    r_loop, _ = simulate(paper_params(), noisy, SimConfig(n_steps=1_000, max_delay=0.5))
+    np.testing.assert_allclose(r_meas["x_s"], r_clean["x_s"], rtol=1e-6)
+    assert float(jnp.abs(r_meas["M1"] - r_clean["M1"]).max()) > 0.5       # recorded M1 is noisy
+    assert float(jnp.abs(r_loop["x_s"] - r_clean["x_s"]).max()) > 1e-3    # in-loop noise moves the slave
+
+
+def _modified_wave_at_zero_delay(params, history, state):
+    """A hand-written learned channel: the modified wave channel at T = 0, from the current row."""
+    m1, n2 = history[-1, 0], history[-1, 1]
+    n1 = params["b"] * m1 + n2
+    return n1, (n1 - n2) / params["b"], state + 1
+
+
+def _pure_delay_from_history(params, history, state):
+    """N1 = N2 and M2 = M1 ten steps ago, read from the input history (oldest row first)."""
+    return history[-11, 1], history[-11, 0], state
+
+
+def _active(params, history, state):
+    """A non-passive channel: it feeds M1 back with a negative wave impedance, P = −b·M1²/2."""
+    m1, n2 = history[-1, 0], history[-1, 1]
+    return -0.5 * params["b"] * m1 + n2, m1, state
+
+
+def test_learned_channel_interface_reproduces_a_builtin_channel():
+    drive = sine_drive(0.0, 800, batch=2)
+    channel = LearnedChannel(params={"b": jnp.float32(62.1208)}, init_state=jnp.int32(0),
+                             apply=_modified_wave_at_zero_delay, window=4)
+    learned, status = simulate(paper_params(), drive, SimConfig(n_steps=800, channel="learned", max_delay=0.5), channel)
+    builtin, _ = simulate(paper_params(), drive, SimConfig(n_steps=800, max_delay=0.5))
+    assert (np.asarray(status) == -1).all()
+    for name in ("x_m", "x_s", "N1", "M2", "E"):
+        np.testing.assert_allclose(learned[name], builtin[name], rtol=2e-4, atol=1e-5, err_msg=name)
+
+
+def test_learned_channel_history_is_ordered_oldest_first():
+    drive = sine_drive(10 * DT, 600)
+    channel = LearnedChannel(params=(), init_state=(), apply=_pure_delay_from_history, window=12)
+    config = dict(n_steps=600, max_delay=0.5, dtype="float64")
+    learned, _ = simulate(paper_params(), drive, SimConfig(channel="learned", **config), channel)
+    builtin, _ = simulate(paper_params(), drive, SimConfig(channel="pure-delay", **config))
+    for name in ("x_m", "x_s", "N1", "M2"):
+        np.testing.assert_allclose(learned[name], builtin[name], rtol=1e-9, atol=1e-12, err_msg=name)
+
+
+def test_energy_flags_a_non_passive_learned_channel():
+    drive = sine_drive(0.0, 1_000)
+    config = SimConfig(n_steps=1_000, channel="learned", max_delay=0.5, dtype="float64")
+    r, status = simulate(paper_params(), drive, config, LearnedChannel({"b": 62.1208}, (), _active, window=1))
+    assert float(np.nanmin(np.asarray(r["E"]))) < 0.0
+    assert int(status[0]) > 0  # negative damping: the master runs away, and it is reported
+
+
+def test_learned_channel_must_match_the_config():
+    with pytest.raises(ValueError, match="LearnedChannel"):
+        simulate(paper_params(), sine_drive(0.1, 100), SimConfig(n_steps=100, channel="learned"))
+
+
+def test_delay_and_noise_profiles():
+    key = jax.random.PRNGKey(0)
+    delay = jitter_delay(key, 0.1, 0.001, 2.0, DT, 10_000)
+    assert delay.hold_steps == 2_000 and delay.values.shape == (5,)
+    assert float(delay.values.min()) >= DT
+    many = jax.vmap(lambda k: jitter_delay(k, 0.1, 0.001, 2.0, DT, 10_000))(jax.random.split(key, 400))
+    assert float(jnp.std(many.values)) == pytest.approx(np.sqrt(0.001), rel=0.1)
+    noise = jax.vmap(lambda k: band_limited_noise(k, 1.0, 0.1, DT, 10_000))(jax.random.split(key, 20))
+    assert noise.hold_steps == 100 and noise.values.shape == (20, 100, 2)
+    assert float(jnp.std(noise.values)) == pytest.approx(np.sqrt(10.0), rel=0.1)
+    with pytest.raises(ValueError, match="shorter than dt"):
+        band_limited_noise(key, 1.0, 1e-4, DT, 100)
+
+
+def test_force_generators_are_finite_and_bounded():
+    t = jnp.arange(5_000) * DT
+    key = jax.random.PRNGKey(1)
+    for kind, fn in forces.RANDOM_KINDS.items():
+        f = fn(key, t, 10.0)
+        assert f.shape == t.shape and bool(jnp.isfinite(f).all()), kind
+        assert float(jnp.abs(f).max()) <= 10.0 * 1.3, kind
+    knots = jnp.array([0.0, 1.0, -1.0, 2.0])
+    spline = forces.spline_through(jnp.array([0.0, 1.0, 2.0, 3.0]), jnp.arange(4.0), knots)
+    np.testing.assert_allclose(spline, knots, atol=1e-5)  # passes through its knots
+    with pytest.raises(ValueError, match="unknown force kind"):
+        forces.parse_force_spec("square:amplitude=1")
+    with pytest.raises(ValueError, match="unknown argument"):
+        forces.parse_force_spec("step:height=1")
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="dt must be"):
+        SimConfig(n_steps=10, dt=0.0)
+    with pytest.raises(ValueError, match="unknown channel"):
+        SimConfig(n_steps=10, channel="telepathy")
+    with pytest.raises(ValueError, match="divide n_steps"):
+        SimConfig(n_steps=10, decimate=3)
+    with pytest.raises(ValueError, match="unknown signal"):
+        SimConfig(n_steps=10, record=("x_m", "speed"))
+    with pytest.raises(ValueError, match="unknown parameter"):
+        sim.params_from_dict({"gain": 1.0})
+    with pytest.raises(ValueError, match="finite"):
+        sim.params_from_dict({"b": float("nan")})
+
+
+def test_public_api():
+    for name in sim.__all__:
+        assert hasattr(sim, name), name
+    assert set(sim.SIGNALS) == {"t", "x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "M1", "M2", "N1", "N2", "T_f", "T_b", "E"}
+    assert sim.load_preset("paper") == paper_params()
+    assert isinstance(sim.Held(jnp.zeros(3), 2), Held) and Drive is sim.Drive
