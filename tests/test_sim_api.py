@@ -8,7 +8,7 @@ import pytest
 import teleop_jax.sim as sim
 from teleop_jax.signals import band_limited_noise, forces, jitter_delay, make_drive
 from teleop_jax.sim import Drive, Held, LearnedChannel, SimConfig, paper_params, rollout, simulate
-from teleop_jax.sim.rollout import _rollout_jit
+from teleop_jax.sim.loop import _rollout_jit
 
 DT = 1e-3
 N = 1_500

@@ -7,7 +7,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ..sim.rollout import Held
+from ..sim.loop import Held
 
 
 def constant_delay(delay: float, n_steps: int) -> Held:
@@ -53,7 +53,7 @@ def make_drive(key, force, dt: float, *, delay: float = 0.1, jitter_variance: fl
 
     Both directions share one delay profile unless `independent_directions`.
     """
-    from ..sim.rollout import Drive
+    from ..sim.loop import Drive
 
     force = jnp.asarray(force)
     batch, n_steps = force.shape
