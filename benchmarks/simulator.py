@@ -18,6 +18,7 @@ import os
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
@@ -68,12 +69,12 @@ def step_flops(batch, config):
     return float(cost.get("flops", float("nan"))) / batch
 
 
-def bytes_per_step(n_recorded: int, itemsize: int = 4) -> int:
+def bytes_per_step(n_recorded: int, itemsize: int = 4, transpose: bool = True) -> int:
     """Bytes that must move per trajectory-step (XLA's 'bytes accessed' counts whole delay buffers
     for an in-place row update, so it is no guide): the force read, the two delay-line writes and
     four interpolated reads, the recorded signals written, and the one transpose of the record to
     batch-first (read + write)."""
-    return itemsize * (1 + 2 + 4 + n_recorded + 2 * n_recorded)
+    return itemsize * (1 + 2 + 4 + n_recorded + (2 * n_recorded if transpose else 0))
 
 
 def matmul_flops():
@@ -117,18 +118,22 @@ def main():
                         cpu_count=os.cpu_count(), jax=jax.__version__, devices=[str(d) for d in jax.devices()]),
         "scenario": "modified-wave, delay 0.1 s + N(0, 0.001 s^2) held 2 s, in-loop noise P=1 Ts=0.1 s, "
                     f"all {len(SIGNALS)} signals recorded, float32, dt=1 ms, {n_steps} steps",
-        "jax": {}, "jax_sharded_2_devices": {}, "numpy": {},
+        "jax": {}, "jax_time_major": {}, "jax_sharded_2_devices": {}, "numpy": {},
     }
     for batch in batches:
         drive = drive_for(batch, n_steps)
         first, best = timed(lambda: simulate(params, drive, config))
         results["jax"][batch] = dict(compile_and_first_run_s=first, run_s=best, steps_per_s=batch * n_steps / best)
+        tm_config = dataclasses.replace(config, time_major=True)
+        first, best = timed(lambda: simulate(params, drive, tm_config))
+        results["jax_time_major"][batch] = dict(compile_and_first_run_s=first, run_s=best, steps_per_s=batch * n_steps / best)
         if batch % len(jax.devices()) == 0 and len(jax.devices()) > 1:
             first, best = timed(lambda: simulate_sharded(params, drive, config))
             results["jax_sharded_2_devices"][batch] = dict(compile_and_first_run_s=first, run_s=best,
                                                            steps_per_s=batch * n_steps / best)
         print(f"jax    batch {batch:>5}: {results['jax'][batch]['steps_per_s']:.3g} trajectory-steps/s "
               f"(compile+first {results['jax'][batch]['compile_and_first_run_s']:.2f} s)"
+              + f", time-major records {results['jax_time_major'][batch]['steps_per_s']:.3g}/s"
               + (f", sharded over {len(jax.devices())} devices {results['jax_sharded_2_devices'][batch]['steps_per_s']:.3g}/s"
                  if batch in results["jax_sharded_2_devices"] else ""), flush=True)
 
@@ -152,9 +157,11 @@ def main():
     bandwidth = copy_bandwidth()
     peak = matmul_flops()
     memory_ceiling, compute_ceiling = bandwidth / bytes_, peak / flops
-    achieved = max(results["jax"][top]["steps_per_s"], results["jax_sharded_2_devices"].get(top, {}).get("steps_per_s", 0))
+    achieved = max(results[kind].get(top, {}).get("steps_per_s", 0)
+                   for kind in ("jax", "jax_time_major", "jax_sharded_2_devices"))
     results["limits"] = dict(
         flops_per_trajectory_step=flops, bytes_per_trajectory_step=bytes_,
+        bytes_per_trajectory_step_time_major=bytes_per_step(len(SIGNALS) - 1, transpose=False),
         copy_bandwidth_bytes_per_s=bandwidth, matmul_flops_per_s=peak,
         memory_ceiling_steps_per_s=memory_ceiling, compute_ceiling_steps_per_s=compute_ceiling,
         achieved_steps_per_s=achieved, achieved_fraction_of_ceiling=achieved / min(memory_ceiling, compute_ceiling),

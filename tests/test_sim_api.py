@@ -1,5 +1,7 @@
 """Differentiability, compilation reuse, the learned-channel interface and recording options."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -187,3 +189,16 @@ def test_public_api():
     assert set(sim.SIGNALS) == {"t", "x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "M1", "M2", "N1", "N2", "T_f", "T_b", "E"}
     assert sim.load_preset("paper") == paper_params()
     assert isinstance(sim.Held(jnp.zeros(3), 2), Held) and Drive is sim.Drive
+
+
+def test_time_major_records_and_sharding_agree_with_the_default():
+    drive = make_drive(jax.random.PRNGKey(3), sine_drive(0.1, 400, batch=3).force, DT, jitter_variance=0.001,
+                       jitter_sample_time=0.1, noise_power=1.0)
+    config = SimConfig(n_steps=400, max_delay=0.5, record=("t", "x_s", "E"))
+    base, status = simulate(paper_params(), drive, config)
+    tm, _ = simulate(paper_params(), drive, dataclasses.replace(config, time_major=True))
+    np.testing.assert_array_equal(tm["x_s"], base["x_s"].T)
+    sharded, sharded_status = sim.simulate_sharded(paper_params(), drive, config)  # batch 3 on 1 device, padded elsewhere
+    np.testing.assert_allclose(sharded["x_s"], base["x_s"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(sharded_status, status)
+    np.testing.assert_allclose(sharded["t"], base["t"])

@@ -41,6 +41,7 @@ class SimConfig:
     decimate: int = 1
     divergence_threshold: float = 1e6
     dtype: str = "float32"
+    time_major: bool = False  # records (n_records, B) instead of (B, n_records): skips a transpose
 
     def __post_init__(self):
         if not (self.dt > 0):
@@ -176,15 +177,22 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
     Every per-trajectory quantity is a (B,) array (`noise` is (B, 2)); all of the loop is
     elementwise except the delay-line reads. Returns the new state and the signals at t_k.
     """
-    equations = lambda v: _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, v)[0]
+    def equations(v):
+        residuals, signals = _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, v)
+        return residuals, {name: value for name, value in signals.items() if name != "channel_state"}
+
     v0 = (state.v_m, state.v_s)
     one, zero = jnp.ones_like(state.v_m), jnp.zeros_like(state.v_m)
-    (r_m, r_s), (a_mm, a_sm) = jax.jvp(equations, (v0,), ((one, zero),))
-    _, (a_ms, a_ss) = jax.jvp(equations, (v0,), ((zero, one),))
+    ((r_m, r_s), sig0), ((a_mm, a_sm), dsig_m) = jax.jvp(equations, (v0,), ((one, zero),))
+    _, ((a_ms, a_ss), dsig_s) = jax.jvp(equations, (v0,), ((zero, one),))
     det = a_mm * a_ss - a_ms * a_sm
-    v_m = state.v_m - (r_m * a_ss - r_s * a_ms) / det
-    v_s = state.v_s - (a_mm * r_s - a_sm * r_m) / det
-    _, sig = _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, (v_m, v_s))
+    dv_m = -(r_m * a_ss - r_s * a_ms) / det
+    dv_s = -(a_mm * r_s - a_sm * r_m) / det
+    v_m, v_s = state.v_m + dv_m, state.v_s + dv_s
+    if config.channel == "learned":  # nonlinear: evaluate at the new velocities
+        _, sig = _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, (v_m, v_s))
+    else:  # affine in the velocities: the linearisation is exact, no second evaluation needed
+        sig = {name: sig0[name] + dsig_m[name] * dv_m + dsig_s[name] * dv_s for name in sig0}
 
     power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
     energy = state.energy + config.dt * power
@@ -220,7 +228,7 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel: LearnedCha
     """A batch of trajectories, un-jitted (jit, vmap over parameters or grad on top of it).
 
     `drive` has a leading batch axis B on every leaf. Returns ``(records, status)``: `records[name]`
-    of shape (B, n_records) (`t` is (n_records,)) and `status` (B,) int32, −1 for a healthy rollout
+    of shape (B, n_records), or (n_records, B) with `config.time_major` (`t` is (n_records,)), and `status` (B,) int32, −1 for a healthy rollout
     and the first diverged step otherwise.
     """
     if (config.channel == "learned") != (channel is not None):
@@ -247,7 +255,8 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel: LearnedCha
 
     firsts = jnp.arange(config.n_records, dtype=jnp.int32) * r
     final, records = jax.lax.scan(block, state, firsts)
-    records = {name: value.T for name, value in records.items()}
+    if not config.time_major:
+        records = {name: value.T for name, value in records.items()}
     if "t" in config.record:
         records["t"] = config.times()
     return records, final.diverged_at

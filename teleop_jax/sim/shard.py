@@ -7,6 +7,7 @@ independent, so no communication is needed. On a CPU, expose the cores as device
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -23,12 +24,12 @@ def _sharded_program(config, devices: tuple):
     batch = PartitionSpec("batch")
 
     def local(params, drive, channel):
-        records, status = rollout(params, drive, config.__class__(**{**config.__dict__, "record": tuple(
-            name for name in config.record if name != "t")}), channel)
-        return records, status
+        local_config = dataclasses.replace(config, record=tuple(name for name in config.record if name != "t"))
+        return rollout(params, drive, local_config, channel)
 
+    records_spec = PartitionSpec(None, "batch") if config.time_major else batch
     program = jax.shard_map(local, mesh=mesh, in_specs=(PartitionSpec(), batch, PartitionSpec()),
-                            out_specs=(batch, batch), check_vma=False)
+                            out_specs=(records_spec, batch), check_vma=False)
     return jax.jit(program)
 
 
@@ -45,7 +46,7 @@ def simulate_sharded(params, drive, config, channel=None, devices=None):
         drive = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), drive)
     records, status = _sharded_program(config, devices)(params, drive, channel)
     if pad:
-        records = {name: value[:batch] for name, value in records.items()}
+        records = {name: value[:, :batch] if config.time_major else value[:batch] for name, value in records.items()}
         status = status[:batch]
     if "t" in config.record:
         records["t"] = config.times()
