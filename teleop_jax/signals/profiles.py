@@ -57,7 +57,7 @@ def make_drive(key, force, dt: float, *, delay: float = 0.1, jitter_variance: fl
 
     force = jnp.asarray(force)
     batch, n_steps = force.shape
-    delay_keys, backward_keys, noise_keys = jax.random.split(key, 3 * batch).reshape(3, batch, -1)
+    delay_keys, backward_keys, noise_keys = (jax.random.split(k, batch) for k in jax.random.split(key, 3))
     if jitter_variance > 0:
         draw = lambda k: jitter_delay(k, delay, jitter_variance, jitter_sample_time, dt, n_steps)
         forward = jax.vmap(draw)(delay_keys)

@@ -78,32 +78,32 @@ class SimConfig:
 
 @struct.dataclass
 class Held:
-    """A piecewise-constant signal: `values[..., j]` holds for steps [j·hold_steps, (j+1)·hold_steps).
+    """A piecewise-constant signal: entry j of the table holds for steps [j·hold_steps, (j+1)·hold_steps),
+    and the last entry to the end.
 
-    The last value holds to the end. Delay profiles are Held tables of seconds, shape (H,); noise is
-    a Held table of shape (H, 2) (on M1 and N2). A per-step user array is a table with hold_steps 1.
+    Delay profiles are tables of seconds, shape (B, H); noise is a table of shape (B, H, 2) (on M1
+    and N2). A per-step user array is a table with hold_steps 1. The profile generators in
+    `teleop_jax.signals` make one trajectory's table (no batch axis); `jax.vmap` them over keys.
     """
 
     values: Any
     hold_steps: int = struct.field(pytree_node=False, default=1)
 
-    def at(self, step):
-        index = jnp.minimum(step // self.hold_steps, self.values.shape[0] - 1)
-        return self.values[index]
-
 
 @struct.dataclass
 class Drive:
-    """What drives one rollout: the operator force at every step, the two delay profiles, the noise."""
+    """What drives a batch of rollouts: the operator force at every step, the delays, the noise."""
 
-    force: Any        # (n_steps,) operator force F_h* in N
-    delay_forward: Held   # master → slave, seconds
-    delay_backward: Held  # slave → master, seconds
-    noise: Held       # (H, 2) additive noise on (M1, N2)
+    force: Any            # (B, n_steps) operator force F_h* in N
+    delay_forward: Held   # (B, H) master → slave delay, seconds
+    delay_backward: Held  # (B, H) slave → master delay, seconds
+    noise: Held           # (B, H, 2) additive noise on (M1, N2)
 
 
 @struct.dataclass
 class LoopState:
+    """The loop's state for a batch: scalars per trajectory are (B,), delay lines (L, B)."""
+
     x_m: Any
     v_m: Any
     x_s: Any
@@ -111,7 +111,7 @@ class LoopState:
     energy: Any
     forward_line: Any
     backward_line: Any
-    history: Any          # learned channel input history (window − 1, 4), or () for built-in channels
+    history: Any          # learned channel input history (B, window − 1, 4), or () for built-in channels
     channel_state: Any    # learned channel's own state, or ()
     diverged_at: Any      # int32, −1 while the rollout is fine
 
