@@ -34,9 +34,11 @@ def read(buffer, step, delay, dt, current):
     frac = lag - whole
     whole = whole.astype(jnp.int32)
     mask = length - 1
-    newer = jnp.where(whole == 0, current, buffer[(step - whole) & mask, lanes])
+    now = whole == 0
+    newer = buffer[(step - whole) & mask, lanes]
     older = buffer[(step - whole - 1) & mask, lanes]
-    return (1.0 - frac) * newer + frac * older
+    past = jnp.where(now, 0.0, (1.0 - frac) * newer) + frac * older
+    return current * jnp.where(now, 1.0 - frac, 0.0) + past
 
 
 def write(buffer, step, value):

@@ -3,15 +3,17 @@
 Discretisation: backward Euler on positions and velocities of both devices, x_k = x_{k-1} + dt·v_k,
 with everything else (operator and environment forces, the channel inputs and outputs) evaluated
 at step k. The channel feeds the master's own velocity back through b·M1 (b ≈ 62), a pole of a few
-milliseconds, so the velocities are solved implicitly: the two residual equations of master and
-slave are linearised in (v_m, v_s) at the previous velocities and solved exactly (2×2). For the
-built-in channels the residuals are affine in the velocities, so the one linear solve is the exact
-implicit step; for a learned channel it is a linearly implicit (Rosenbrock–Euler) step.
+milliseconds, so the velocities are solved implicitly from the two residual equations of master
+and slave (a 2×2 linear solve per trajectory). For the built-in channels the residuals are affine
+in the velocities and are built symbolically (`affine.py`), so the solve is the exact implicit
+step; for a learned channel they are linearised at the previous velocities by `jax.jvp`, a
+linearly implicit (Rosenbrock–Euler) step.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -19,6 +21,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from . import delay as delay_line
+from .affine import Affine
+from .affine import solve as solve_affine
+from .affine import value as affine_value
 from .channels import BUILTIN_CHANNELS, CHANNEL_NAMES, LearnedChannel
 from .params import Params
 
@@ -102,7 +107,7 @@ class Drive:
 
 @struct.dataclass
 class LoopState:
-    """The loop's state for a batch: scalars per trajectory are (B,), delay lines (L, B)."""
+    """The loop's state for a batch: scalars per trajectory are (B,), delay lines (B, L)."""
 
     x_m: Any
     v_m: Any
@@ -177,28 +182,34 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
     Every per-trajectory quantity is a (B,) array (`noise` is (B, 2)); all of the loop is
     elementwise except the delay-line reads. Returns the new state and the signals at t_k.
     """
-    def equations(v):
-        residuals, signals = _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, v)
-        return residuals, {name: value for name, value in signals.items() if name != "channel_state"}
-
-    v0 = (state.v_m, state.v_s)
-    one, zero = jnp.ones_like(state.v_m), jnp.zeros_like(state.v_m)
-    ((r_m, r_s), sig0), ((a_mm, a_sm), dsig_m) = jax.jvp(equations, (v0,), ((one, zero),))
-    _, ((a_ms, a_ss), dsig_s) = jax.jvp(equations, (v0,), ((zero, one),))
-    det = a_mm * a_ss - a_ms * a_sm
-    dv_m = -(r_m * a_ss - r_s * a_ms) / det
-    dv_s = -(a_mm * r_s - a_sm * r_m) / det
-    v_m, v_s = state.v_m + dv_m, state.v_s + dv_s
-    if config.channel == "learned":  # nonlinear: evaluate at the new velocities
+    if config.channel == "learned":
+        # A learned channel is nonlinear: linearise the residuals at the previous velocities
+        # (a Rosenbrock–Euler step), solve, and evaluate everything at the new velocities.
+        residuals = lambda v: _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, v)[0]
+        v0 = (state.v_m, state.v_s)
+        one, zero = jnp.ones_like(state.v_m), jnp.zeros_like(state.v_m)
+        (master, slave), (d_master_m, d_slave_m) = jax.jvp(residuals, (v0,), ((one, zero),))
+        _, (d_master_s, d_slave_s) = jax.jvp(residuals, (v0,), ((zero, one),))
+        dv_m, dv_s = solve_affine(Affine(master, d_master_m, d_master_s), Affine(slave, d_slave_m, d_slave_s))
+        v_m, v_s = state.v_m + dv_m, state.v_s + dv_s
         _, sig = _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, (v_m, v_s))
-    else:  # affine in the velocities: the linearisation is exact, no second evaluation needed
-        sig = {name: sig0[name] + dsig_m[name] * dv_m + dsig_s[name] * dv_s for name in sig0}
+    else:
+        # Built-in channels are affine in the unknown velocities: one symbolic pass, one exact solve.
+        unknowns = (Affine(0.0, 1.0, 0.0), Affine(0.0, 0.0, 1.0))
+        (master, slave), symbolic = _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, unknowns)
+        v_m, v_s = solve_affine(master, slave)
+        sig = {name: affine_value(expr, v_m, v_s) for name, expr in symbolic.items()}
 
     power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
     energy = state.energy + config.dt * power
-    watched = jnp.stack([sig["x_m"], sig["v_m"], sig["x_s"], sig["v_s"], sig["N1"], sig["M2"], energy])
-    healthy = jnp.all(jnp.isfinite(watched) & (jnp.abs(watched) < config.divergence_threshold), axis=0)
+    # |x| < threshold is False for NaN too, so this one comparison per signal also catches NaN/inf.
+    healthy = functools.reduce(jnp.logical_and, [
+        jnp.abs(sig[name]) < config.divergence_threshold for name in ("x_m", "v_m", "x_s", "v_s", "N1", "M2")])
+    healthy = healthy & jnp.isfinite(energy)  # energy dissipated may grow large; only non-finite is bad
     ok = (state.diverged_at < 0) & healthy
+    # Materialise the step's signals once: otherwise XLA re-fuses (recomputes) the health check,
+    # and with it both delay-line reads, into every consumer of `ok`.
+    sig, energy, ok = jax.lax.optimization_barrier((sig, energy, ok))
     diverged_at = jnp.where((state.diverged_at < 0) & ~healthy, k, state.diverged_at).astype(jnp.int32)
 
     # After divergence the state is frozen (so nothing overflows into NaN gradients) and records are NaN.
