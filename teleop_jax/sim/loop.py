@@ -207,9 +207,6 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
         jnp.abs(sig[name]) < config.divergence_threshold for name in ("x_m", "v_m", "x_s", "v_s", "N1", "M2")])
     healthy = healthy & jnp.isfinite(energy)  # energy dissipated may grow large; only non-finite is bad
     ok = (state.diverged_at < 0) & healthy
-    # Materialise the step's signals once: otherwise XLA re-fuses (recomputes) the health check,
-    # and with it both delay-line reads, into every consumer of `ok`.
-    sig, energy, ok = jax.lax.optimization_barrier((sig, energy, ok))
     diverged_at = jnp.where((state.diverged_at < 0) & ~healthy, k, state.diverged_at).astype(jnp.int32)
 
     # After divergence the state is frozen (so nothing overflows into NaN gradients) and records are NaN.
