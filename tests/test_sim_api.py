@@ -202,3 +202,27 @@ def test_time_major_records_and_sharding_agree_with_the_default():
     np.testing.assert_allclose(sharded["x_s"], base["x_s"], rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(sharded_status, status)
     np.testing.assert_allclose(sharded["t"], base["t"])
+
+
+def test_passivity_controller_keeps_the_channel_energy_non_negative():
+    drive = sine_drive(0.0, 2_000)
+    channel = LearnedChannel({"b": 62.1208}, (), _active, window=1)
+    config = SimConfig(n_steps=2_000, channel="learned", max_delay=0.5, dtype="float64", passivity_control=True,
+                       divergence_threshold=1e12)
+    r, _ = simulate(paper_params(), drive, config, channel)
+    energy = np.asarray(r["E"])
+    scale = float(np.max(np.abs(np.asarray(r["M1"] * r["N1"])))) * DT  # energy of one step at the peak power
+    assert energy.min() >= -1e-6 * scale
+    x = np.abs(np.asarray(r["x_m"][0]))
+    assert x[-500:].max() > 10 * x[:500].max()  # passive at the channel ports, yet the loop still grows
+    uncontrolled, _ = simulate(paper_params(), drive, dataclasses.replace(config, passivity_control=False), channel)
+    assert float(np.nanmin(np.asarray(uncontrolled["E"]))) < -1e3 * abs(energy.min()) - 1e-6
+
+
+def test_passivity_controller_leaves_a_passive_channel_alone():
+    drive = sine_drive(0.1, 1_000, batch=2)
+    config = SimConfig(n_steps=1_000, max_delay=0.5, dtype="float64")
+    plain, _ = simulate(paper_params(), drive, config)
+    controlled, _ = simulate(paper_params(), drive, dataclasses.replace(config, passivity_control=True))
+    for name in ("x_m", "x_s", "N1", "E"):
+        np.testing.assert_array_equal(np.asarray(controlled[name]), np.asarray(plain[name]), err_msg=name)

@@ -36,6 +36,7 @@ def _scenarios(duration: float, seed: int):
     from .simulate import build_scenario
 
     base = dict(preset="paper", set=[], channel="modified-wave", dt=1e-3, delay="0.1", max_delay=None,
+                passivity_control=False,
                 seed=seed, x64=False, duration=duration, batch=None, record=None, decimate=1)
     for label, spec in DEMO_INPUTS:
         ideal = build_scenario(argparse.Namespace(**base, force=spec, delay_jitter=None, noise=None))

@@ -28,6 +28,8 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
                    help="Gaussian delay jitter: variance [s^2] drawn every SAMPLE_TIME s (default 2), e.g. 0.001,2")
     p.add_argument("--noise", default=None, metavar="POWER[,SAMPLE_TIME[,MODE]]",
                    help="band-limited white noise on M1 and N2, e.g. 1,0.1,in_loop (mode in_loop or measurement)")
+    p.add_argument("--passivity-control", action="store_true",
+                   help="wrap the channel in a time-domain passivity observer / controller (Hannaford & Ryu)")
     p.add_argument("--seed", type=int, default=0, help="random seed for forces, jitter and noise")
     p.add_argument("--x64", action="store_true", help="simulate in float64")
 
@@ -120,6 +122,7 @@ def build_scenario(args) -> Scenario:
     try:
         config = SimConfig(n_steps=n_steps, dt=args.dt, max_delay=max_delay, channel=args.channel,
                            noise_mode=mode, decimate=args.decimate, dtype="float64" if args.x64 else "float32",
+                           passivity_control=args.passivity_control,
                            **({"record": record} if record else {}))
     except ValueError as err:
         raise UserError(str(err)) from None

@@ -47,6 +47,8 @@ class SimConfig:
     divergence_threshold: float = 1e6
     dtype: str = "float32"
     time_major: bool = False  # records (n_records, B) instead of (B, n_records): skips a transpose
+    passivity_control: bool = False  # time-domain passivity observer / controller on the channel
+    max_pc_damping: float = 1e4      # cap on the controller's damping [N·s/m]
 
     def __post_init__(self):
         if not (self.dt > 0):
@@ -148,8 +150,12 @@ def _channel_outputs(config, params, channel, state, step, m1, n2, t_f, t_b):
     return n1, m2, forward, backward, state.channel_state
 
 
-def _loop_equations(config, params: Params, channel, state: LoopState, step, f_star, t_f, t_b, noise, velocities):
-    """All signals at step k for trial velocities (v_m, v_s), and the two dynamics residuals."""
+def _loop_equations(config, params: Params, channel, state: LoopState, step, f_star, t_f, t_b, noise, velocities,
+                    damping=0.0):
+    """All signals at step k for trial velocities (v_m, v_s), and the two dynamics residuals.
+
+    `damping` (per trajectory) is the passivity controller's series damping on the master port.
+    """
     p = params
     dt = config.dt
     v_m, v_s = velocities
@@ -166,6 +172,7 @@ def _loop_equations(config, params: Params, channel, state: LoopState, step, f_s
         m1_port, n2_port = m1_clean, n2_clean
     n1, m2, forward, backward, channel_state = _channel_outputs(
         config, params, channel, state, step, m1_port, n2_port, t_f, t_b)
+    n1 = n1 + damping * m1_port
     master = (p.master_mass * (v_m - state.v_m) / dt + p.master_damping * v_m
               - (1.0 + p.c6) * f_h + p.cm_p * v_m + p.cm_i * x_m + n1)
     slave = (p.slave_mass * (v_s - state.v_s) / dt + p.slave_damping * v_s
@@ -176,29 +183,41 @@ def _loop_equations(config, params: Params, channel, state: LoopState, step, f_s
     return (master, slave), signals
 
 
+def _implicit_solve(config, params, channel, state, inputs, damping):
+    """All signals at step k, the velocities solved from the implicit step (see the module doc)."""
+    equations = lambda v: _loop_equations(config, params, channel, state, *inputs, v, damping)
+    if config.channel == "learned":
+        # A learned channel is nonlinear: linearise the residuals at the previous velocities
+        # (a Rosenbrock–Euler step), solve, and evaluate everything at the new velocities.
+        residuals = lambda v: equations(v)[0]
+        v0 = (state.v_m, state.v_s)
+        one, zero = jnp.ones_like(state.v_m), jnp.zeros_like(state.v_m)
+        (master, slave), (d_master_m, d_slave_m) = jax.jvp(residuals, (v0,), ((one, zero),))
+        _, (d_master_s, d_slave_s) = jax.jvp(residuals, (v0,), ((zero, one),))
+        dv_m, dv_s = solve_affine(Affine(master, d_master_m, d_master_s), Affine(slave, d_slave_m, d_slave_s))
+        return equations((state.v_m + dv_m, state.v_s + dv_s))[1]
+    # Built-in channels are affine in the unknown velocities: one symbolic pass, one exact solve.
+    (master, slave), symbolic = equations((Affine(0.0, 1.0, 0.0), Affine(0.0, 0.0, 1.0)))
+    v_m, v_s = solve_affine(master, slave)
+    return {name: affine_value(expr, v_m, v_s) for name, expr in symbolic.items()}
+
+
 def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star, t_f, t_b, noise):
     """Advance a batch of trajectories one step to t_k = k·dt.
 
     Every per-trajectory quantity is a (B,) array (`noise` is (B, 2)); all of the loop is
     elementwise except the delay-line reads. Returns the new state and the signals at t_k.
     """
-    if config.channel == "learned":
-        # A learned channel is nonlinear: linearise the residuals at the previous velocities
-        # (a Rosenbrock–Euler step), solve, and evaluate everything at the new velocities.
-        residuals = lambda v: _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, v)[0]
-        v0 = (state.v_m, state.v_s)
-        one, zero = jnp.ones_like(state.v_m), jnp.zeros_like(state.v_m)
-        (master, slave), (d_master_m, d_slave_m) = jax.jvp(residuals, (v0,), ((one, zero),))
-        _, (d_master_s, d_slave_s) = jax.jvp(residuals, (v0,), ((zero, one),))
-        dv_m, dv_s = solve_affine(Affine(master, d_master_m, d_master_s), Affine(slave, d_slave_m, d_slave_s))
-        v_m, v_s = state.v_m + dv_m, state.v_s + dv_s
-        _, sig = _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, (v_m, v_s))
-    else:
-        # Built-in channels are affine in the unknown velocities: one symbolic pass, one exact solve.
-        unknowns = (Affine(0.0, 1.0, 0.0), Affine(0.0, 0.0, 1.0))
-        (master, slave), symbolic = _loop_equations(config, params, channel, state, k, f_star, t_f, t_b, noise, unknowns)
-        v_m, v_s = solve_affine(master, slave)
-        sig = {name: affine_value(expr, v_m, v_s) for name, expr in symbolic.items()}
+    inputs = (k, f_star, t_f, t_b, noise)
+    sig = _implicit_solve(config, params, channel, state, inputs, damping=0.0)
+    if config.passivity_control:
+        # Time-domain passivity observer / controller (Hannaford & Ryu 2002; Ryu, Kwon & Hannaford
+        # 2004): if this step would leave the observed channel energy negative, add just enough
+        # series damping alpha·M1 to N1 at the master port to dissipate the deficit, and re-solve.
+        trial = state.energy + config.dt * (sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"])
+        alpha = -trial / (config.dt * sig["M1_port"] ** 2 + 1e-12)
+        alpha = jnp.clip(jnp.where(trial < 0, alpha, 0.0), 0.0, config.max_pc_damping)
+        sig = _implicit_solve(config, params, channel, state, inputs, damping=alpha)
 
     power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
     energy = state.energy + config.dt * power
@@ -222,8 +241,8 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
         forward_line = delay_line.write(state.forward_line, k, keep(sig["forward"], 0.0))
         backward_line = delay_line.write(state.backward_line, k, keep(sig["backward"], 0.0))
     new_state = LoopState(
-        x_m=keep(sig["x_m"], state.x_m), v_m=keep(v_m, state.v_m),
-        x_s=keep(sig["x_s"], state.x_s), v_s=keep(v_s, state.v_s),
+        x_m=keep(sig["x_m"], state.x_m), v_m=keep(sig["v_m"], state.v_m),
+        x_s=keep(sig["x_s"], state.x_s), v_s=keep(sig["v_s"], state.v_s),
         energy=keep(energy, state.energy), forward_line=forward_line, backward_line=backward_line,
         history=history, channel_state=channel_state, diverged_at=diverged_at)
     nan = jnp.asarray(jnp.nan, state.v_m.dtype)
