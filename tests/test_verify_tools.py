@@ -1,0 +1,80 @@
+"""Lipschitz estimates and passivity checks against explicit references."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from teleop_jax.signals import forces, make_drive
+from teleop_jax.sim import LearnedChannel, SimConfig, paper_params, simulate
+from teleop_jax.verify import (integral_passivity, jacobian_spectral_norm, jacobian_spectral_norms,
+                               modulus_of_continuity_lower_bound, non_expansive_share,
+                               product_of_norms_upper_bound, sampled_lipschitz_lower_bound)
+
+
+def small_network(key):
+    k1, k2, k3 = jax.random.split(key, 3)
+    w1 = jax.random.normal(k1, (16, 6)) / 3
+    w2 = jax.random.normal(k2, (8, 16)) / 4
+    w3 = jax.random.normal(k3, (2, 8)) / 3
+    return [w1, w2, w3], lambda x: w3 @ jnp.tanh(w2 @ jnp.tanh(w1 @ x))
+
+
+def test_power_iteration_matches_svd_of_the_explicit_jacobian():
+    weights, f = small_network(jax.random.PRNGKey(0))
+    points = jax.random.normal(jax.random.PRNGKey(1), (20, 6))
+    norms = jacobian_spectral_norms(f, points, jax.random.PRNGKey(2), n_iter=100)
+    exact = jnp.stack([jnp.linalg.svd(jax.jacobian(f)(x), compute_uv=False)[0] for x in points])
+    np.testing.assert_allclose(norms, exact, rtol=1e-6)
+    upper = product_of_norms_upper_bound(weights)
+    lower, _ = sampled_lipschitz_lower_bound(jax.vmap(f), points, jax.random.PRNGKey(3), n_pairs=2_000)
+    assert float(norms.max()) <= float(upper) and float(lower) <= float(upper)
+
+
+def test_sampled_lipschitz_of_a_linear_map_is_its_norm_from_below():
+    a = jnp.array([[3.0, 0.0], [0.0, 1.0]])
+    points = jax.random.normal(jax.random.PRNGKey(0), (500, 2))
+    overall, per_output = sampled_lipschitz_lower_bound(lambda x: x @ a.T, points, jax.random.PRNGKey(1), 5_000)
+    assert 2.9 < float(overall) <= 3.0 + 1e-9
+    assert float(per_output[0]) <= 3.0 + 1e-9 and float(per_output[1]) <= 1.0 + 1e-9
+    assert float(jacobian_spectral_norm(lambda x: a @ x, points[0], jax.random.PRNGKey(2))) == pytest.approx(3.0)
+
+
+def test_modulus_of_continuity_of_a_step_function():
+    step = lambda x: jnp.where(x[:, :1] > 0, 1.0, 0.0)  # piecewise constant: zero Jacobian a.e.
+    points = jnp.linspace(-1, 1, 101)[:, None]
+    omega = modulus_of_continuity_lower_bound(step, points, [1e-3, 0.5], jax.random.PRNGKey(0), n_directions=4)
+    assert float(omega[0]) == 1.0 and float(omega[1]) == 1.0  # a jump of 1 within any radius
+    smooth = modulus_of_continuity_lower_bound(lambda x: 2 * x, points, [0.1], jax.random.PRNGKey(0))
+    assert float(smooth[0]) == pytest.approx(0.2, rel=1e-5)
+
+
+def test_non_expansive_share_is_a_ratio_of_rows():
+    u = jnp.ones((4, 3))
+    y = jnp.array([[0.5] * 3, [1.0] * 3, [2.0] * 3, [0.0] * 3])
+    assert float(non_expansive_share(u, y)) == 0.75
+
+
+def _gain(params, history, state):
+    """The modified channel at T = 0 with the wave-impedance term scaled by (1 − g):
+    P = M1·N1 − M2·N2 = (1 − g)·b·M1², passive for g ≤ 1 and active for g > 1."""
+    m1, n2 = history[-1, 0], history[-1, 1]
+    return (1 - params["g"]) * params["b"] * m1 + n2, m1, state
+
+
+def test_integral_passivity_says_passive_for_modified_wave_and_not_for_gain_above_one():
+    n = 4_000
+    t = jnp.arange(n) * 1e-3
+    force = jax.vmap(lambda k: forces.random_mixture(k, t, 50.0))(jax.random.split(jax.random.PRNGKey(0), 4))
+    drive = make_drive(jax.random.PRNGKey(1), force, 1e-3, delay=0.2)
+    records, status = simulate(paper_params(), drive, SimConfig(n_steps=n, max_delay=0.5, dtype="float64"))
+    report = integral_passivity(records["E"], status, tolerance=1e-9)
+    assert float(report["share_passive"]) == 1.0
+    drive0 = make_drive(jax.random.PRNGKey(1), force, 1e-3, delay=0.0)
+    config = SimConfig(n_steps=n, max_delay=0.5, dtype="float64", channel="learned")
+    run = lambda g: simulate(paper_params(), drive0, config, LearnedChannel({"b": 62.1208, "g": g}, (), _gain, 1))
+    passive = integral_passivity(run(0.5)[0]["E"], tolerance=1e-9)
+    active_records, active_status = run(1.5)
+    active = integral_passivity(active_records["E"], active_status, tolerance=1e-9)
+    assert float(passive["share_passive"]) == 1.0
+    assert float(active["share_passive"]) < 1.0 and float(active["min_energy"].min()) < 0
