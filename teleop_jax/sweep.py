@@ -1,0 +1,135 @@
+"""Delay / jitter / noise / stiffness sweeps of the built-in channels, side by side.
+
+Pure numerics: a grid of conditions becomes one batched rollout per (channel, stiffness) group —
+conditions × operator inputs along the batch axis — and each condition is summarised by tracking
+errors, the channel's integral passivity and divergence. `teleop_jax.commands.sweep` adds the
+files, resume and plots.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import UserError
+from .signals import band_limited_noise, parse_force_spec
+from .sim import BUILTIN_CHANNELS, Drive, Held, SimConfig, load_preset, params_from_dict, simulate
+
+PC_SUFFIX = "+pc"  # "modified-wave+pc": the channel inside the passivity observer / controller
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    channels: tuple[str, ...] = ("pure-delay", "wave", "modified-wave", "modified-wave+pc")
+    delays: tuple[float, ...] = (0.05, 0.1, 0.2, 0.5)
+    jitter_variances: tuple[float, ...] = (0.0, 0.001)
+    noise_powers: tuple[float, ...] = (0.0, 1.0)
+    env_stiffness: tuple[float, ...] = (0.0,)
+    n_inputs: int = 8
+    force: str = "random-mixture:amplitude=100"
+    duration: float = 20.0
+    dt: float = 1e-3
+    jitter_sample_time: float = 2.0
+    noise_sample_time: float = 0.1
+    noise_mode: str = "in_loop"
+    preset: str = "paper"
+    decimate: int = 1  # the energy minimum is taken over recorded samples only
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in self.channels:
+            if name.removesuffix(PC_SUFFIX) not in BUILTIN_CHANNELS:
+                raise UserError(f"sweep: unknown channel {name!r}; use {', '.join(BUILTIN_CHANNELS)} "
+                                f"(append {PC_SUFFIX!r} for the passivity controller)")
+        for field, low in (("delays", 0.0), ("jitter_variances", 0.0), ("noise_powers", 0.0)):
+            values = getattr(self, field)
+            if not values or any(not math.isfinite(v) or v < low for v in values):
+                raise UserError(f"sweep: {field} must be a non-empty list of finite values >= {low}, got {list(values)}")
+        if self.n_inputs < 1 or not (self.duration > 0) or not (self.dt > 0):
+            raise UserError("sweep: n_inputs >= 1, duration > 0 and dt > 0 are required")
+        if round(self.duration / self.dt) % self.decimate:
+            raise UserError(f"sweep: decimate={self.decimate} must divide the {round(self.duration / self.dt)} steps")
+        parse_force_spec(self.force)  # fails early on a bad spec
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    def conditions(self) -> list[dict]:
+        return [dict(delay=d, jitter_variance=j, noise_power=p)
+                for d, j, p in itertools.product(self.delays, self.jitter_variances, self.noise_powers)]
+
+
+def load_sweep_config(path) -> SweepConfig:
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"sweep config {path} does not exist")
+    try:
+        table = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise UserError(f"sweep config {path} is not valid TOML: {err}") from None
+    table = table.get("sweep", table)
+    known = {f.name for f in dataclasses.fields(SweepConfig)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise UserError(f"sweep config {path}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+    return SweepConfig(**values)
+
+
+def group_drive(config: SweepConfig, conditions: list[dict]) -> Drive:
+    """Conditions × inputs on the batch axis (condition-major); the same inputs and noise draws
+    for every condition and channel, so channels are compared on identical disturbances."""
+    n = config.n_steps
+    t = jnp.arange(n) * config.dt
+    force_keys = jax.random.split(jax.random.PRNGKey(config.seed), config.n_inputs)
+    forces = jax.vmap(lambda k: parse_force_spec(config.force)(k, t))(force_keys)
+    hold = max(1, int(round(config.jitter_sample_time / config.dt)))
+    standard = jax.random.normal(jax.random.PRNGKey(config.seed + 1), (config.n_inputs, math.ceil(n / hold)))
+    noise_keys = jax.random.split(jax.random.PRNGKey(config.seed + 2), config.n_inputs)
+    unit_noise = jax.vmap(lambda k: band_limited_noise(k, 1.0, config.noise_sample_time, config.dt, n))(noise_keys)
+    # The paper's variable delay, T = max(T0 + T_d, dt) with T_d ~ N(0, variance) held `hold` steps.
+    delay = Held(jnp.concatenate([jnp.maximum(c["delay"] + math.sqrt(c["jitter_variance"]) * standard, config.dt)
+                                  if c["jitter_variance"] > 0 else jnp.full(standard.shape, c["delay"])
+                                  for c in conditions]), hold)
+    noise = Held(jnp.concatenate([math.sqrt(c["noise_power"]) * unit_noise.values for c in conditions]),
+                 unit_noise.hold_steps)
+    return Drive(jnp.tile(forces, (len(conditions), 1)), delay, delay, noise)
+
+
+def summarise(records, status, n_conditions: int, n_inputs: int) -> list[dict]:
+    """Per condition: RMS position and force tracking, worst min-energy, passive and diverged shares."""
+    status = np.asarray(status).reshape(n_conditions, n_inputs)
+    get = lambda name: np.asarray(records[name], dtype=np.float64).reshape(n_conditions, n_inputs, -1)
+    position, force, energy = get("x_m") - get("x_s"), get("F_h") - get("F_e"), get("E")
+    rows = []
+    for i in range(n_conditions):
+        ok = status[i] < 0
+        rms = lambda e: float(np.sqrt(np.mean(e[i][ok] ** 2))) if ok.any() else float("nan")
+        min_energy = np.nanmin(np.where(np.isfinite(energy[i]), energy[i], np.nan), axis=1)
+        rows.append(dict(position_rms_m=rms(position), force_rms_N=rms(force),
+                         min_energy_J=float(np.nanmin(min_energy)),
+                         share_passive=float(np.mean((min_energy >= 0) & ok)),
+                         share_diverged=float(np.mean(~ok))))
+    return rows
+
+
+def run_group(config: SweepConfig, channel: str, stiffness: float) -> list[dict]:
+    """One compiled, batched rollout for every condition of the grid with one channel and stiffness."""
+    conditions = config.conditions()
+    params = params_from_dict({"env_stiffness": stiffness}, base=load_preset(config.preset))
+    max_delay = max(config.delays) + 5 * math.sqrt(max(config.jitter_variances)) + 2 * config.dt
+    sim_config = SimConfig(n_steps=config.n_steps, dt=config.dt, max_delay=max_delay,
+                           channel=channel.removesuffix(PC_SUFFIX), noise_mode=config.noise_mode,
+                           record=("x_m", "x_s", "F_h", "F_e", "E"), decimate=config.decimate,
+                           passivity_control=channel.endswith(PC_SUFFIX))
+    records, status = simulate(params, group_drive(config, conditions), sim_config)
+    rows = summarise(records, status, len(conditions), config.n_inputs)
+    return [dict(channel=channel, env_stiffness=stiffness, **c, **r) for c, r in zip(conditions, rows)]

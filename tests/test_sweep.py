@@ -1,0 +1,59 @@
+"""`teleop-jax sweep` on a tiny grid: files, numbers consistent with the JSON, resume, bad configs."""
+
+import json
+
+import pytest
+
+from teleop_jax.cli import main
+
+TINY = """
+[sweep]
+channels = ["modified-wave", "wave+pc"]
+delays = [0.0, 0.1]
+jitter_variances = [0.001]
+noise_powers = [0.0, 1.0]
+n_inputs = 2
+force = "random-mixture:amplitude=50"
+duration = 0.4
+dt = 0.001
+jitter_sample_time = 0.1
+"""
+
+
+def test_sweep_writes_consistent_results_and_resumes(tmp_path, capsys):
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY)
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(config), "--out", str(out)]) == 0
+    result = json.loads((out / "sweep.json").read_text())
+    rows = result["rows"]
+    assert len(rows) == 2 * 2 * 1 * 2
+    modified = [r for r in rows if r["channel"] == "modified-wave" and r["jitter_variance"] == 0.001]
+    assert all(r["share_diverged"] == 0.0 for r in rows)
+    assert all(r["position_rms_m"] > 0 for r in modified)
+    table = (out / "sweep.md").read_text()
+    for r in rows:
+        assert f"| {r['channel']} | 0 | {r['delay']:g} |" in table and f"{r['position_rms_m']:.4g}" in table
+    assert (out / "sweep.png").stat().st_size > 10_000
+    capsys.readouterr()
+
+    # A killed run: one group finished, the other's file is corrupt. The rerun keeps the first.
+    (out / "groups" / "wave+pc__Ke0.json").write_text("{ half a fi")
+    (out / "sweep.json").unlink()
+    assert main(["sweep", str(config), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "modified-wave, K_e=0: done earlier, kept" in printed and "wave+pc, K_e=0: 8 rollouts" in printed
+    assert json.loads((out / "sweep.json").read_text())["rows"] == rows
+
+
+@pytest.mark.parametrize("line, message", [
+    ('channels = ["telepathy"]', "unknown channel"),
+    ("noise_powers = [-1.0]", "noise_powers must be"),
+    ("colour = 3", "unknown key"),
+])
+def test_bad_sweep_config_is_rejected_before_work(tmp_path, capsys, line, message):
+    config = tmp_path / "bad.toml"
+    config.write_text("[sweep]\n" + line + "\n")
+    assert main(["sweep", str(config), "--out", str(tmp_path / "out")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
