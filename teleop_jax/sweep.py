@@ -11,14 +11,13 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import tomllib
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .errors import UserError
+from .io.toml import read_toml
 from .signals import band_limited_noise, parse_force_spec
 from .sim import BUILTIN_CHANNELS, Drive, Held, SimConfig, load_preset, params_from_dict, simulate
 
@@ -68,13 +67,7 @@ class SweepConfig:
 
 
 def load_sweep_config(path) -> SweepConfig:
-    path = Path(path)
-    if not path.exists():
-        raise UserError(f"sweep config {path} does not exist")
-    try:
-        table = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise UserError(f"sweep config {path} is not valid TOML: {err}") from None
+    table = read_toml(path, "sweep config")
     table = table.get("sweep", table)
     known = {f.name for f in dataclasses.fields(SweepConfig)}
     unknown = sorted(set(table) - known)

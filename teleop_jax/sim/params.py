@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -92,13 +91,11 @@ def load_preset(name_or_path: str) -> Params:
     """A named preset (`paper`) or a TOML file whose `[params]` table (or top level) overrides the paper values."""
     if name_or_path in PRESETS:
         return PRESETS[name_or_path]()
-    path = Path(name_or_path)
-    if not path.exists():
+    from ..io.toml import read_toml
+
+    if not Path(name_or_path).exists():
         raise ValueError(f"unknown preset {name_or_path!r}: not one of {sorted(PRESETS)} and no such file")
-    try:
-        table = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"preset file {path} is not valid TOML: {err}") from None
+    table = read_toml(name_or_path, "preset file")
     return params_from_dict(table.get("params", table))
 
 

@@ -1,0 +1,21 @@
+"""Reading TOML configuration files with one-line errors."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from ..errors import UserError
+
+
+def read_toml(path, what: str = "config file") -> dict:
+    """The parsed table of `path`; a missing or malformed file is a `UserError` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{what} {path} does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise UserError(f"{what} {path} is not valid TOML: {err}") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{what} {path} is not a text file") from None
