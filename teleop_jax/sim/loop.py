@@ -254,9 +254,10 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
 def rollout(params: Params, drive: Drive, config: SimConfig, channel: LearnedChannel | None = None):
     """A batch of trajectories, un-jitted (jit, vmap over parameters or grad on top of it).
 
-    `drive` has a leading batch axis B on every leaf. Returns ``(records, status)``: `records[name]`
-    of shape (B, n_records), or (n_records, B) with `config.time_major` (`t` is (n_records,)), and `status` (B,) int32, −1 for a healthy rollout
-    and the first diverged step otherwise.
+    `drive` has a leading batch axis B on every leaf. Returns ``(records, status)``:
+    `records[name]` of shape (B, n_records), or (n_records, B) with `config.time_major` (`t` is
+    (n_records,)), and `status` (B,) int32, −1 for a healthy rollout and the first diverged step
+    otherwise.
     """
     if (config.channel == "learned") != (channel is not None):
         raise ValueError("pass a LearnedChannel exactly when config.channel == 'learned'")
