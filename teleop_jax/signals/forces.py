@@ -96,11 +96,19 @@ RANDOM_KINDS: dict[str, Callable] = {
 
 
 def random_mixture(key, t, amplitude=1.0, kinds=("step", "sine", "spline")):
-    """A random positive combination of one signal of each kind, scaled to peak `amplitude`."""
+    """A random convex combination of one signal of each kind, scaled to peak `amplitude`.
+
+    The Dirichlet(1, …, 1) weights are drawn as normalised exponentials (the same law; the gamma
+    sampler behind `jax.random.dirichlet` takes seconds to compile), and the weighted sum is
+    elementwise, so a force's bits do not depend on the batch it is drawn in (a matmul's rounding
+    would).
+    """
     keys = jax.random.split(key, len(kinds) + 1)
-    weights = jax.random.dirichlet(keys[0], jnp.ones(len(kinds)))
-    parts = jnp.stack([RANDOM_KINDS[kind](k, t, 1.0) for kind, k in zip(kinds, keys[1:])])
-    mix = weights @ parts
+    exponentials = jax.random.exponential(keys[0], (len(kinds),))
+    weights = exponentials / jnp.sum(exponentials)
+    mix = jnp.zeros_like(jnp.asarray(t))
+    for weight, kind, k in zip(weights, kinds, keys[1:]):
+        mix = mix + weight * RANDOM_KINDS[kind](k, t, 1.0)
     return amplitude * mix / jnp.maximum(jnp.max(jnp.abs(mix)), 1e-9)
 
 
