@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 
-from ..errors import UserError
 
 PREPARE_LIMIT = 50_000_000  # samples: above this, info skips the outlier pass (it needs the arrays in memory)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -62,7 +61,7 @@ def _overrides(items: list[str]) -> dict:
 
 
 def build_configs(args) -> list:
-    from ..data.config import config_from_dict, load_config, preset, PRESETS
+    from ..data.config import config_from_dict, load_config, preset
 
     overrides = _overrides(args.set)
     if args.seed is not None:

@@ -8,7 +8,6 @@ import json
 import time
 from pathlib import Path
 
-from ..errors import UserError
 
 
 def add_parser(sub) -> None:

@@ -13,8 +13,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import tomllib
-from pathlib import Path
 from typing import Any
 
 from ..errors import UserError
@@ -287,14 +285,9 @@ def load_config(path, overrides: dict | None = None) -> DataConfig:
     """A TOML dataset config. ``preset = "small"`` (or "paper") picks the base; every other key
     (top level or inside any table, e.g. ``[simulation]``, ``[disturbance]``, ``[forces]``,
     ``[preprocessing]``) overrides one field; ``[params]`` overrides plant parameters."""
-    path = Path(path)
-    if not path.exists():
-        raise UserError(f"config file {path} does not exist")
-    try:
-        table = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise UserError(f"config file {path} is not valid TOML: {err}") from None
-    flat = _flatten_toml(table)
+    from ..io.toml import read_toml
+
+    flat = _flatten_toml(read_toml(path))
     base_name = flat.pop("preset", None)
     values = dict(PRESETS[base_name]) if base_name is not None and base_name in PRESETS else {}
     if base_name is not None and base_name not in PRESETS:
