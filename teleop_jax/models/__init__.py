@@ -1,0 +1,1 @@
+"""Learned channel: networks, base learners, metrics (plain arrays in, arrays out)."""

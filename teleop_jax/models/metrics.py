@@ -1,0 +1,68 @@
+"""Regression metrics per output (the paper's Tables 2 and 3): RMSE, MAE, MSE, R².
+
+`evaluate` reports them in physical units and on standardised targets (z-scored with the
+training scaler's mean and standard deviation). The paper's percentages read as
+100 × the standardised RMSE / MAE / MSE, and 100 × R² (R² is the same in both units: it is
+invariant to a per-output affine map).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from teleop_jax.errors import UserError
+
+DEFAULT_NAMES = ("N1", "M2")
+
+
+def _pair(y_true, y_pred):
+    y_true = np.asarray(y_true, np.float64)
+    y_pred = np.asarray(y_pred, np.float64)
+    if y_true.ndim == 1:
+        y_true = y_true[:, None]
+    if y_pred.ndim == 1:
+        y_pred = y_pred[:, None]
+    if y_true.shape != y_pred.shape or y_true.ndim != 2:
+        raise UserError(f"y_true {y_true.shape} and y_pred {y_pred.shape} must both be (n, outputs)")
+    if y_true.shape[0] == 0:
+        raise UserError("no rows to score")
+    for name, a in (("y_true", y_true), ("y_pred", y_pred)):
+        if not np.isfinite(a).all():
+            raise UserError(f"{name} holds non-finite values")
+    return y_true, y_pred
+
+
+def per_output(y_true, y_pred, names=DEFAULT_NAMES) -> dict:
+    """{name: {"rmse", "mae", "mse", "r2"}} per output column. R² = 1 − SS_res / SS_tot (NaN for
+    a constant target)."""
+    y_true, y_pred = _pair(y_true, y_pred)
+    names = list(names)[: y_true.shape[1]] + [f"y{i}" for i in range(len(names), y_true.shape[1])]
+    err = y_pred - y_true
+    mse = np.mean(err ** 2, axis=0)
+    ss_tot = np.sum((y_true - y_true.mean(axis=0)) ** 2, axis=0)
+    ss_res = np.sum(err ** 2, axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r2 = np.where(ss_tot > 0, 1.0 - ss_res / np.where(ss_tot > 0, ss_tot, 1.0), np.nan)
+    return {name: {"rmse": float(np.sqrt(mse[i])), "mae": float(np.mean(np.abs(err[:, i]))), "mse": float(mse[i]),
+                   "r2": float(r2[i])} for i, name in enumerate(names)}
+
+
+def evaluate(y_true, y_pred, *, mean, scale, names=DEFAULT_NAMES, standardised_input: bool = False) -> dict:
+    """Metrics in physical units and on standardised targets.
+
+    `mean` and `scale` are the target scaler's per-output mean and standard deviation. By default
+    y_true / y_pred are physical; with `standardised_input` they are z-scores (the learners'
+    units when the pipeline scaled the targets)."""
+    y_true, y_pred = _pair(y_true, y_pred)
+    mean = np.asarray(mean, np.float64).reshape(-1)
+    scale = np.asarray(scale, np.float64).reshape(-1)
+    if mean.shape != (y_true.shape[1],) or scale.shape != (y_true.shape[1],):
+        raise UserError(f"mean and scale need one value per output ({y_true.shape[1]})")
+    if not (scale > 0).all():
+        raise UserError("scale must be positive")
+    if standardised_input:
+        z_true, z_pred = y_true, y_pred
+        y_true, y_pred = y_true * scale + mean, y_pred * scale + mean
+    else:
+        z_true, z_pred = (y_true - mean) / scale, (y_pred - mean) / scale
+    return {"physical": per_output(y_true, y_pred, names), "standardised": per_output(z_true, z_pred, names)}

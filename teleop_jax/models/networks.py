@@ -1,0 +1,114 @@
+"""Flax (linen) networks of the learned channel: windows (batch, window, channels) → (batch, n_out).
+
+Linen's functional `init` / `apply` keep the parameters a plain pytree, which is what lets the K
+fold models train as one program: the trainer stacks K parameter trees on a leading fold axis and
+`jax.vmap`s one member's training over it (see `train.py`).
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from .config import CNNLSTMConfig, LSTMConfig
+
+_ACT = {"tanh": jnp.tanh, "relu": jax.nn.relu, "sigmoid": jax.nn.sigmoid, "gelu": jax.nn.gelu,
+        "linear": lambda x: x}
+
+
+class LSTM(nn.Module):
+    """An LSTM layer over (batch, time, features) → hidden state at the last step (batch, units).
+
+    Keras-style: gates i, f, g, o; sigmoid gates, `activation` on the cell input and output;
+    Glorot-uniform input kernel, orthogonal recurrent kernel, forget-gate bias 1. The input
+    projection of all time steps is one matmul; only the recurrence runs in a `lax.scan` (this
+    compiles about twice as fast as `nn.RNN(nn.OptimizedLSTMCell)` and runs faster on CPU).
+    """
+
+    units: int
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, x):
+        u = self.units
+        act = _ACT[self.activation]
+        w_in = self.param("kernel", nn.initializers.glorot_uniform(), (x.shape[-1], 4 * u), jnp.float32)
+        w_rec = self.param("recurrent_kernel", _orthogonal_blocks, (u, 4 * u), jnp.float32)
+        bias = self.param("bias", _forget_bias_one, (4 * u,), jnp.float32)
+        z_in = jnp.einsum("btf,fg->tbg", x, w_in) + bias[None, None]   # (time, batch, 4u)
+
+        def cell(carry, z_t):
+            h, c = carry
+            z = z_t + h @ w_rec
+            i, f, g, o = jnp.split(z, 4, axis=-1)
+            c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * act(g)
+            h = jax.nn.sigmoid(o) * act(c)
+            return (h, c), None
+
+        zeros = jnp.zeros((x.shape[0], u), z_in.dtype)
+        (h, _), _ = jax.lax.scan(cell, (zeros, zeros), z_in)
+        return h
+
+
+def _orthogonal_blocks(key, shape, dtype):
+    u = shape[0]
+    keys = jax.random.split(key, 4)
+    return jnp.concatenate([nn.initializers.orthogonal()(k, (u, u), dtype) for k in keys], axis=-1)
+
+
+def _forget_bias_one(key, shape, dtype):
+    u = shape[0] // 4
+    return jnp.zeros(shape, dtype).at[u:2 * u].set(1.0)
+
+
+class LSTMRegressor(nn.Module):
+    """LSTM(units, activation) over the window → hidden state at the last step → dropout → Dense(n_out)."""
+
+    units: int = 64
+    dropout: float = 0.3
+    activation: str = "tanh"
+    n_out: int = 2
+
+    @nn.compact
+    def __call__(self, x, *, train: bool = False):
+        h = LSTM(self.units, self.activation)(x)
+        h = nn.Dropout(self.dropout, deterministic=not train)(h)
+        return nn.Dense(self.n_out)(h)
+
+
+class CNNLSTM(nn.Module):
+    """Conv1D(filters, kernel, 'valid', ReLU) → max-pool → LSTM(units) → dropout → Dense(dense, ReLU)
+    → Dense(n_out)."""
+
+    filters: int = 64
+    kernel_size: int = 5
+    pool_size: int = 2
+    units: int = 100
+    dropout: float = 0.3
+    dense_units: int = 50
+    n_out: int = 2
+
+    @nn.compact
+    def __call__(self, x, *, train: bool = False):
+        h = nn.Conv(self.filters, (self.kernel_size,), padding="VALID")(x)
+        h = jax.nn.relu(h)
+        h = nn.max_pool(h, (self.pool_size,), strides=(self.pool_size,))
+        h = LSTM(self.units)(h)
+        h = nn.Dropout(self.dropout, deterministic=not train)(h)
+        h = jax.nn.relu(nn.Dense(self.dense_units)(h))
+        return nn.Dense(self.n_out)(h)
+
+
+def build(net_config, n_out: int) -> nn.Module:
+    """The linen module for a network config."""
+    if isinstance(net_config, LSTMConfig):
+        return LSTMRegressor(net_config.units, net_config.dropout, net_config.activation, n_out)
+    if isinstance(net_config, CNNLSTMConfig):
+        c = net_config
+        return CNNLSTM(c.filters, c.kernel_size, c.pool_size, c.units, c.dropout, c.dense_units, n_out)
+    raise TypeError(f"no network for config {type(net_config).__name__}")
+
+
+def min_window(net_config) -> int:
+    return net_config.min_window() if isinstance(net_config, CNNLSTMConfig) else 1
