@@ -95,7 +95,10 @@ def test_contact_and_pure_delay_are_reported_as_diverged():
                                                                                 divergence_threshold=1e3, dtype="float64"))
     k = int(status[0])
     assert 0 < k < n
-    assert np.isfinite(np.asarray(r["x_m"][0, :k])).all() and np.isnan(np.asarray(r["x_m"][0, k:])).all()
+    x = np.asarray(r["x_m"][0])
+    # step k is the first whose state crossed the threshold: its record shows it, later ones are NaN
+    assert np.isfinite(x[:k + 1]).all() and np.isnan(x[k + 1:]).all()
+    assert np.abs(x[k]) >= 1e3 and np.abs(x[:k]).max() < 1e3
     _, status = simulate(paper_params(), drive, config)  # the modified channel with the same threshold is fine
     assert status.tolist() == [-1]
 

@@ -183,6 +183,13 @@ def _loop_equations(config, params: Params, channel, state: LoopState, step, f_s
     return (master, slave), signals
 
 
+def _healthy(config: SimConfig, state: LoopState):
+    """Per trajectory: every state variable finite and inside the divergence threshold (NaN fails
+    the comparison too); the energy only finite, since dissipated energy may grow large."""
+    within = [jnp.abs(x) < config.divergence_threshold for x in (state.x_m, state.v_m, state.x_s, state.v_s)]
+    return functools.reduce(jnp.logical_and, within) & jnp.isfinite(state.energy)
+
+
 def _implicit_solve(config, params, channel, state, inputs, damping):
     """All signals at step k, the velocities solved from the implicit step (see the module doc)."""
     equations = lambda v: _loop_equations(config, params, channel, state, *inputs, v, damping)
@@ -221,12 +228,11 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
 
     power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
     energy = state.energy + config.dt * power
-    # |x| < threshold is False for NaN too, so this one comparison per signal also catches NaN/inf.
-    healthy = functools.reduce(jnp.logical_and, [
-        jnp.abs(sig[name]) < config.divergence_threshold for name in ("x_m", "v_m", "x_s", "v_s", "N1", "M2")])
-    healthy = healthy & jnp.isfinite(energy)  # energy dissipated may grow large; only non-finite is bad
-    ok = (state.diverged_at < 0) & healthy
-    diverged_at = jnp.where((state.diverged_at < 0) & ~healthy, k, state.diverged_at).astype(jnp.int32)
+    # Divergence is judged on the state this step starts from (already in memory), not on the
+    # values just computed: checking those would have XLA recompute the whole step inside every
+    # consumer of the verdict. So a state that crossed the threshold at step k is caught at k + 1.
+    ok = (state.diverged_at < 0) & _healthy(config, state)
+    diverged_at = jnp.where((state.diverged_at < 0) & ~ok, k - 1, state.diverged_at).astype(jnp.int32)
 
     # After divergence the state is frozen (so nothing overflows into NaN gradients) and records are NaN.
     keep = lambda new, old: jnp.where(ok, new, old)
@@ -283,11 +289,14 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel: LearnedCha
 
     firsts = jnp.arange(config.n_records, dtype=jnp.int32) * r
     final, records = jax.lax.scan(block, state, firsts)
+    # The last step's state has no next step to judge it.
+    last_bad = (final.diverged_at < 0) & ~_healthy(config, final)
+    status = jnp.where(last_bad, config.n_steps - 1, final.diverged_at).astype(jnp.int32)
     if not config.time_major:
         records = {name: value.T for name, value in records.items()}
     if "t" in config.record:
         records["t"] = config.times()
-    return records, final.diverged_at
+    return records, status
 
 
 _rollout_jit = jax.jit(rollout, static_argnames=("config",))
