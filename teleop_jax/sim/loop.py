@@ -121,6 +121,7 @@ class LoopState:
     history: Any          # learned channel input history (B, window − 1, 4), or () for built-in channels
     channel_state: Any    # learned channel's own state, or ()
     diverged_at: Any      # int32, −1 while the rollout is fine
+    healthy: Any          # bool: this state is finite and inside the divergence threshold
 
 
 def init_state(config: SimConfig, batch: int, channel: LearnedChannel | None = None) -> LoopState:
@@ -133,7 +134,7 @@ def init_state(config: SimConfig, batch: int, channel: LearnedChannel | None = N
     else:
         history, channel_state = (), ()
     return LoopState(zero, zero, zero, zero, zero, line, line, history, channel_state,
-                     jnp.full((batch,), -1, jnp.int32))
+                     jnp.full((batch,), -1, jnp.int32), jnp.ones((batch,), bool))
 
 
 def _channel_outputs(config, params, channel, state, step, m1, n2, t_f, t_b):
@@ -228,10 +229,10 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
 
     power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
     energy = state.energy + config.dt * power
-    # Divergence is judged on the state this step starts from (already in memory), not on the
-    # values just computed: checking those would have XLA recompute the whole step inside every
+    # Divergence is judged on the state this step starts from (its verdict is in memory), not on
+    # the values just computed: checking those would have XLA recompute the whole step inside every
     # consumer of the verdict. So a state that crossed the threshold at step k is caught at k + 1.
-    ok = (state.diverged_at < 0) & _healthy(config, state)
+    ok = (state.diverged_at < 0) & state.healthy
     diverged_at = jnp.where((state.diverged_at < 0) & ~ok, k - 1, state.diverged_at).astype(jnp.int32)
 
     # After divergence the state is frozen (so nothing overflows into NaN gradients) and records are NaN.
@@ -250,7 +251,8 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
         x_m=keep(sig["x_m"], state.x_m), v_m=keep(sig["v_m"], state.v_m),
         x_s=keep(sig["x_s"], state.x_s), v_s=keep(sig["v_s"], state.v_s),
         energy=keep(energy, state.energy), forward_line=forward_line, backward_line=backward_line,
-        history=history, channel_state=channel_state, diverged_at=diverged_at)
+        history=history, channel_state=channel_state, diverged_at=diverged_at, healthy=state.healthy)
+    new_state = new_state.replace(healthy=_healthy(config, new_state))
     nan = jnp.asarray(jnp.nan, state.v_m.dtype)
     values = dict(sig, T_f=t_f, T_b=t_b, E=energy)
     record = {name: jnp.where(ok, values[name], nan) for name in config.record if name != "t"}
@@ -290,7 +292,7 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel: LearnedCha
     firsts = jnp.arange(config.n_records, dtype=jnp.int32) * r
     final, records = jax.lax.scan(block, state, firsts)
     # The last step's state has no next step to judge it.
-    last_bad = (final.diverged_at < 0) & ~_healthy(config, final)
+    last_bad = (final.diverged_at < 0) & ~final.healthy
     status = jnp.where(last_bad, config.n_steps - 1, final.diverged_at).astype(jnp.int32)
     if not config.time_major:
         records = {name: value.T for name, value in records.items()}
