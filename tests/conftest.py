@@ -5,6 +5,19 @@ references ask for it explicitly.
 """
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+@pytest.fixture(scope="session")
+def learn_dataset(tmp_path_factory):
+    """A small generated dataset for the train / predict / tune CLI tests (windows of 20, stride 10)."""
+    from teleop_jax.cli import main
+
+    path = tmp_path_factory.mktemp("learn") / "small.h5"
+    rc = main(["generate", "--preset", "small", "--set", "duration=1.0", "--set", "window=20", "--set", "stride=10",
+               "--out", str(path), "--no-progress"])
+    assert rc == 0
+    return path

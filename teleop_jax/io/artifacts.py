@@ -5,8 +5,8 @@ No pickle anywhere:
 * Flax parameters: `flax.serialization.msgpack_serialize` of the parameter tree (``*.msgpack``).
 * Prophet: `prophet.serialize.model_to_json` (``*.json``).
 * XGBoost meta-learner: the booster's UBJSON (``meta.ubj``), loaded into a fresh `XGBRegressor`.
-* scikit-learn K-Means and random forest: skops is not installed in this environment, so they are
-  written as plain arrays (``*.npz``, read with ``allow_pickle=False``) — the cluster centres; each
+* scikit-learn K-Means and random forest: written as plain arrays rather than through skops (an
+  array file cannot carry code, and these arrays are what a JAX evaluation of the trees needs) (``*.npz``, read with ``allow_pickle=False``) — the cluster centres; each
   tree's children, split feature, threshold and leaf values — and loaded into `KMeansArrays` /
   `ForestArrays`, small numpy predictors that reproduce scikit-learn's `predict` (same float32
   split tests, same tree-order float64 mean; nearest centre as Lloyd's labelling computes it).

@@ -24,6 +24,7 @@ MSE, the parameters at that epoch, and its epochs without improvement; once that
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -57,6 +58,29 @@ class TrainResult:
 def member_keys(seed: int, n_members: int, offset: int = 0):
     base = jax.random.PRNGKey(seed)
     return jnp.stack([jax.random.fold_in(base, offset + m) for m in range(n_members)])
+
+
+_EPOCH_HOOK = None   # set by `epoch_progress`: hook(epoch, active, val_mse) per member per epoch
+
+
+def _tick(epoch, active, value):
+    hook = _EPOCH_HOOK
+    if hook is not None:
+        hook(int(epoch), bool(active), float(value))
+
+
+@contextlib.contextmanager
+def epoch_progress(hook):
+    """Call ``hook(epoch, active, val_mse)`` on the host, once per member and epoch (members in
+    order, epoch counted from 0), while training programs run: progress bars, Optuna's
+    intermediate values. The compiled programs always carry this (cheap) host callback; without a
+    hook it does nothing. The hook must not raise (it runs inside the XLA program)."""
+    global _EPOCH_HOOK
+    previous, _EPOCH_HOOK = _EPOCH_HOOK, hook
+    try:
+        yield
+    finally:
+        _EPOCH_HOOK = previous
 
 
 def _select(flag, new, old):
@@ -121,6 +145,7 @@ def _program(net_config, tc: TrainConfig, n_out: int, n_batches: int):
 
             (p, o), _ = jax.lax.scan(step, (s["params"], s["opt"]), jnp.arange(n_batches, dtype=jnp.int32))
             vl = val_mse(p, xv, yv, vw)
+            jax.debug.callback(_tick, s["epoch"], active, vl)
             improved = active & (vl < s["best_val"] - tc.min_delta)
             slot = jnp.minimum(s["epoch"], tc.max_epochs - 1)
             return dict(

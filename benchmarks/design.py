@@ -1,0 +1,115 @@
+"""Benchmark: gradient design vs the paper's gains vs a gradient-free Optuna search at equal rollouts.
+
+    .venv/bin/python benchmarks/design.py                      # the issue's size: 1024 conditions × 20 s
+    .venv/bin/python benchmarks/design.py --per-env 16 --duration 6 --iterations 10   # a quick run
+
+Prints a summary and writes benchmarks/results/design.json: the objective of the paper's gains,
+the best feasible objective of each method, and the objective against rollouts and wall time, and
+the rollouts the gradient method needed to reach the baseline's best objective.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--per-env", type=int, default=256, help="conditions per environment (4 environments)")
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--iterations", type=int, default=20, help="gradient iterations; the baseline gets as many trials")
+    ap.add_argument("--chunk", type=int, default=64, help="conditions per environment per gradient chunk")
+    ap.add_argument("--decimate", type=int, default=10)
+    ap.add_argument("--sampler", default="cmaes", choices=["cmaes", "tpe"])
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "design.json"))
+    args = ap.parse_args(argv)
+
+    from teleop_jax.design import DesignProblem, config_from_dict, config_to_dict
+    from teleop_jax.design.baseline import run_baseline
+    from teleop_jax.design.optimise import GradientDesign
+    from teleop_jax.design.report import evaluate_params
+    from teleop_jax.sim import paper_params
+
+    table = {
+        "problem": {"duration": args.duration, "decimate": args.decimate,
+                    "environments": [[0.0, 0.0], [0.0, 0.5], [0.0, 1.0], [0.5, 10.0]],
+                    "conditions_per_environment": args.per_env, "chunk": min(args.chunk, args.per_env),
+                    "delays": [0.1], "jitter_variances": [0.0, 0.001], "noise_powers": [0.0, 1e-6],
+                    "quiet_fraction": 0.3, "seed": 0},
+        "optimiser": {"iterations": args.iterations, "checkpoint_every": 1000},
+    }
+    config = config_from_dict(table)
+    t0 = time.perf_counter()
+    problem = DesignProblem(config)
+    setup = time.perf_counter() - t0
+    say = lambda line: print(line, flush=True)
+    say(f"{problem.n_conditions} conditions x {args.duration:g} s, dt {config.problem.dt:g} s; setup {setup:.1f} s")
+
+    t0 = time.perf_counter()
+    paper = evaluate_params(problem, paper_params())
+    paper_wall = time.perf_counter() - t0
+    say(f"paper gains: loss {paper['loss']:.5g}, objective {paper['objective']:.5g}, "
+        + ("feasible" if paper["feasible"] else "infeasible: " + "; ".join(paper["infeasible_reasons"]))
+        + f" ({paper_wall:.1f} s incl. compile)")
+
+    t0 = time.perf_counter()
+    problem.value_and_grad(problem.start())        # compile the gradient program (not counted below)
+    grad_compile = time.perf_counter() - t0
+    say(f"gradient program compiled and run once in {grad_compile:.1f} s (not counted)")
+    grad = GradientDesign(problem, progress=say).run()
+    base = run_baseline(problem, args.iterations, args.sampler, 0, progress=say)
+
+    def best_curve(rows):
+        best, out = float("inf"), []
+        for r in rows:
+            if r["feasible"] and r["objective"] < best:
+                best = r["objective"]
+            out.append(dict(rollouts=r["rollouts"], wall_time=r["wall_time"], loss=r["loss"],
+                            objective=r["objective"], feasible=r["feasible"], best_feasible=best))
+        return out
+
+    g_curve, b_curve = best_curve(grad["history"]), best_curve(base["history"])
+    target = base["best"]["objective"] if base["best"] else None
+    reach = None
+    if target is not None:
+        reach = next((r["rollouts"] for r in g_curve if r["best_feasible"] <= target), None)
+    result = dict(
+        machine=dict(platform=platform.platform(), cpus=os.cpu_count(), python=platform.python_version()),
+        size=dict(conditions=problem.n_conditions, duration_s=args.duration, dt=config.problem.dt,
+                  decimate=args.decimate, iterations=args.iterations, sampler=args.sampler),
+        config=config_to_dict(config),
+        paper=dict(loss=paper["loss"], objective=paper["objective"], feasible=paper["feasible"],
+                   infeasible_reasons=paper["infeasible_reasons"]),
+        compile_s=dict(forward_and_paper=paper_wall, gradient=grad_compile),
+        gradient=dict(best=grad["best"], rollouts=grad["rollouts"], wall_time=grad["wall_time"], curve=g_curve),
+        baseline=dict(best=base["best"], rollouts=base["rollouts"], wall_time=base["wall_time"], curve=b_curve),
+        gradient_rollouts_to_reach_baseline_best=reach,
+        fraction_of_baseline_rollouts=None if reach is None else reach / base["rollouts"],
+    )
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1, default=float))
+    gb, bb = grad["best"], base["best"]
+    say("")
+    say(f"paper gains      objective {paper['objective']:.5g}  {'feasible' if paper['feasible'] else 'INFEASIBLE'}")
+    say(f"gradient design  best feasible {gb['objective'] if gb else float('nan'):.5g}  "
+        f"{grad['rollouts']} rollouts  {grad['wall_time']:.1f} s")
+    say(f"{args.sampler:16s} best feasible {bb['objective'] if bb else float('nan'):.5g}  "
+        f"{base['rollouts']} rollouts  {base['wall_time']:.1f} s")
+    say(f"gradient reaches the baseline's best after {reach} rollouts"
+        + ("" if reach is None else f" ({reach / base['rollouts']:.0%} of the baseline's)"))
+    say(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

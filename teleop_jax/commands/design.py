@@ -1,0 +1,141 @@
+"""`teleop-jax design`: gradient-based controller design through the differentiable simulator."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "design", help="design the four-channel gains by gradient descent through the simulator",
+        description="Optimise the controller gains (C1..C6 with their PI parts, b, optionally the local "
+                    "controllers) for transparency over a batch of delay / noise / environment conditions, "
+                    "subject to passivity, stability and gain bounds. Writes DIR/params.toml (a preset for "
+                    "`simulate --preset`) only when the design is feasible, plus a report.")
+    parser.add_argument("--config", help="design configuration (TOML); default: built-in defaults")
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--iterations", type=int, help="override optimiser.iterations")
+    parser.add_argument("--baseline", action="store_true",
+                        help="also run the gradient-free Optuna baseline at the same rollout budget")
+    parser.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start over")
+    parser.add_argument("--no-plots", action="store_true", help="skip the figures")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.set_defaults(func=run)
+
+
+def _write_json(path: Path, data) -> None:
+    from ..design.optimise import _json_default, atomic_write_text
+
+    atomic_write_text(path, json.dumps(data, indent=1, default=_json_default))
+
+
+def run(args) -> int:
+    import dataclasses
+
+    from ..design import DesignProblem, config_to_dict, load_config
+    from ..design.baseline import run_baseline
+    from ..design.optimise import GradientDesign
+    from ..design.report import evaluate_params, responses
+    from ..errors import UserError
+    from ..sim import params_to_toml
+
+    config = load_config(args.config)
+    if args.iterations is not None:
+        if args.iterations < 0:
+            raise UserError("--iterations must be >= 0")
+        config = dataclasses.replace(config, optimiser=dataclasses.replace(config.optimiser, iterations=args.iterations))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    say = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+
+    problem = DesignProblem(config)
+    say(f"design: {problem.n_conditions} conditions x {config.problem.duration:g} s, "
+        f"{len(problem.chunks)} chunk(s); designing {', '.join(problem.space.names)}")
+    start_summary = evaluate_params(problem, problem.base)
+    say(f"start ({config.problem.preset}): loss {start_summary['loss']:.5g}, "
+        + ("feasible" if start_summary["feasible"] else "infeasible: " + "; ".join(start_summary["infeasible_reasons"])))
+
+    design = GradientDesign(problem, checkpoint=out / "checkpoint.json", progress=say)
+    if design.load_or_init(fresh=args.fresh):
+        say(f"resuming from {out / 'checkpoint.json'} at iteration {design.state['iteration']}")
+    state = design.run()
+
+    baseline = None
+    if args.baseline:
+        trials = config.baseline.trials or max(1, state["rollouts"] // problem.n_conditions)
+        baseline = run_baseline(problem, trials, config.baseline.sampler, config.baseline.seed, progress=say)
+
+    best = state["best"]
+    report = dict(config=config_to_dict(config), start=start_summary, conditions=problem.info,
+                  gradient=dict(iterations=state["iteration"], rollouts=state["rollouts"],
+                                wall_time=state["wall_time"], best=best),
+                  baseline=None if baseline is None else {k: v for k, v in baseline.items() if k != "history"},
+                  feasible=best is not None)
+    designs = {"start": problem.base}
+    if best is not None:
+        designed = problem.params(best["u"])
+        final = evaluate_params(problem, designed)
+        report["design"] = final
+        designs["designed"] = designed
+        (out / "params.toml").write_text(params_to_toml(designed.replace(env_damping=0.0, env_stiffness=0.0)))
+    if baseline is not None and baseline["best"] is not None:
+        # The gradient-free search's best feasible design, for comparison (params.toml stays the
+        # gradient design's).
+        (out / "baseline-params.toml").write_text(params_to_toml(
+            problem.params(baseline["best"]["u"]).replace(env_damping=0.0, env_stiffness=0.0)))
+    _write_json(out / "history.json", dict(gradient=state["history"],
+                                           baseline=None if baseline is None else baseline["history"]))
+    _write_json(out / "report.json", report)
+    if not args.no_plots:
+        from ..plotting.design import plot_history, plot_responses
+
+        histories = {config.optimiser.method: state["history"]}
+        if baseline is not None:
+            histories[baseline["sampler"]] = baseline["history"]
+        plot_history(histories, out / "history.png")
+        plot_responses(responses(problem, designs), out / "responses.png")
+    (out / "report.md").write_text(_markdown(report))
+    if best is None:
+        print(f"teleop-jax design: no feasible design found in {state['iteration']} iterations; "
+              f"see {out / 'report.md'} (no params.toml written)", file=sys.stderr)
+        return 1
+    print(f"feasible design: objective {best['objective']:.5g} (start: "
+          f"{'%.5g' % start_summary['objective'] if start_summary['feasible'] else 'infeasible'}); "
+          f"wrote {out / 'params.toml'}")
+    return 0
+
+
+def _fmt(x) -> str:
+    return f"{x:.5g}" if isinstance(x, float) else str(x)
+
+
+def _markdown(report: dict) -> str:
+    lines = ["# teleop-jax design report", ""]
+    rows = [("start", report["start"])]
+    if "design" in report:
+        rows.append(("designed", report["design"]))
+    keys = ["feasible", "objective", "loss", "position_nmse", "force_nmse", "impedance", "diverged",
+            "passivity_margin", "decay_rate", "decay_margin", "bound_margin"]
+    lines += ["| design | " + " | ".join(keys) + " |", "|" + " --- |" * (len(keys) + 1)]
+    for name, s in rows:
+        lines.append(f"| {name} | " + " | ".join(_fmt(s[k]) for k in keys) + " |")
+    lines.append("")
+    if not report["start"]["feasible"]:
+        lines.append("Start is infeasible: " + "; ".join(report["start"]["infeasible_reasons"]) + ".")
+    g = report["gradient"]
+    lines += ["", f"Gradient design: {g['iterations']} iterations, {g['rollouts']} rollouts, {g['wall_time']:.1f} s."]
+    if report["baseline"]:
+        b = report["baseline"]
+        bb = b["best"]
+        lines.append(f"Baseline ({b['sampler']}): {b['trials']} trials, {b['rollouts']} rollouts, {b['wall_time']:.1f} s; "
+                     + (f"best feasible objective {bb['objective']:.5g} at {bb['rollouts']} rollouts." if bb else "no feasible trial."))
+    if "design" in report:
+        lines += ["", "## Designed parameters", "", "| name | start | designed |", "| --- | --- | --- |"]
+        for name, value in report["design"]["params"].items():
+            lines.append(f"| {name} | {report['start']['params'][name]:.6g} | {value:.6g} |")
+    else:
+        lines += ["", "**No feasible design was found; no params.toml was written.**"]
+    lines += ["", "Figures: history.png (objective vs rollouts and wall time), responses.png (before / after)."]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,69 @@
+"""`teleop-jax predict`: reload a run folder and score its stack on a dataset's test split."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from ..errors import UserError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("predict", help="reload a training run and score it on a dataset's test split",
+                       description="Reload the models of a `teleop-jax train` run folder (no code is executed "
+                                   "from it), rebuild the test windows with the run's window, stride and scalers, "
+                                   "and score the stack, its base learners and the baselines. On the run's own "
+                                   "dataset the metrics equal the stored ones exactly.")
+    p.add_argument("run_dir", metavar="RUN", help="run folder written by `teleop-jax train`")
+    p.add_argument("--data", required=True, metavar="PATH.h5", help="dataset (normally the run's own)")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the scores as JSON")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.set_defaults(func=run)
+
+
+def _diff(a, b, path=""):
+    """Paths where nested dicts a and b differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{path}.{k}" if path else k)
+        return out
+    return [] if a == b else [path]
+
+
+def run(args) -> int:
+    from ..ensemble import run as runlib
+
+    stack, info, ridge, stored = runlib.read_run(args.run_dir)
+    ds, prep = runlib.load_data(args.data, info["dataset"]["window"], info["dataset"]["stride"])
+    same_data = ds.meta["content_hash"] == info["dataset"]["content_hash"]
+    scalers = runlib.Scalers(**info["scalers"])
+    test = runlib.split(ds, prep, "test", scalers)
+    report = runlib.score(stack, test, scalers, ridge)
+    metrics = runlib.finite_or_none(runlib.metrics_only(report))
+    expected = stored.get("test", {}).get("metrics")
+    differ = _diff(metrics, expected) if expected is not None else ["(no stored metrics)"]
+    if args.json:
+        from pathlib import Path
+
+        Path(args.json).write_text(json.dumps({"same_dataset": same_data, "reproduced": not differ,
+                                               "test": runlib.finite_or_none(report)}, indent=2, sort_keys=True))
+    if not args.quiet:
+        m = metrics
+        r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.6f}" for o in runlib.OUTPUT_NAMES)  # noqa: E731
+        print(f"test ({report['n_rows']} windows) R² (N1/M2): stack {r2('stack')}, "
+              + ", ".join(f"{n} {r2(n)}" for n in stack.learner_names)
+              + f", ridge {r2('ridge_baseline')}, wave channel {r2('wave_baseline')}; "
+              f"stacked inference {1e3 * report['inference_per_window_s']:.4f} ms per window")
+        if not same_data:
+            print(f"note: {args.data} is not the run's dataset (content hash differs); scores are new",
+                  file=sys.stderr)
+        elif differ:
+            print(f"warning: {len(differ)} metric(s) differ from the run's metrics.json, e.g. {differ[0]}",
+                  file=sys.stderr)
+        else:
+            print("reproduced: every test metric equals the run's metrics.json exactly")
+    if same_data and differ:
+        raise UserError(f"the test metrics of {args.run_dir} were not reproduced ({len(differ)} differ, "
+                        f"e.g. {differ[0]})")
+    return 0

@@ -1,0 +1,65 @@
+"""Gradient-free baseline: Optuna (CMA-ES or TPE) on the same loss, unit box and rollout budget.
+
+Each trial is one forward evaluation of the whole batch of conditions (as many rollouts as one
+gradient iteration). The first trial is the start design, as for the gradient method. Only a
+feasible trial can be the answer.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+
+from ..errors import UserError
+from .problem import DesignProblem
+
+
+def run_baseline(problem: DesignProblem, trials: int, sampler: str = "cmaes", seed: int = 0,
+                 progress: Callable[[str], None] | None = None) -> dict:
+    try:
+        import optuna
+    except ImportError:  # pragma: no cover - optuna is a declared dependency of the learn extra
+        raise UserError("the gradient-free baseline needs optuna (pip install 'teleop-jax[learn]')") from None
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    progress = progress or (lambda line: None)
+    space = problem.space
+    start = np.clip(problem.start(), 0.0, 1.0)
+    keys = [f"u{i}_{name}" for i, name in enumerate(space.names)]
+    if sampler == "cmaes":
+        try:
+            import cmaes  # noqa: F401
+        except ImportError:
+            raise UserError("sampler 'cmaes' needs the cmaes package (pip install cmaes), or use sampler = 'tpe'") from None
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)   # sigma0 is deprecated in newer optuna, still honoured
+            chosen = optuna.samplers.CmaEsSampler(x0=dict(zip(keys, start.tolist())), sigma0=0.2, seed=seed)
+    elif sampler == "tpe":
+        chosen = optuna.samplers.TPESampler(seed=seed)
+    else:
+        raise UserError(f"unknown sampler {sampler!r}; choose cmaes or tpe")
+    study = optuna.create_study(direction="minimize", sampler=chosen)
+    study.enqueue_trial(dict(zip(keys, start.tolist())))
+    history, best = [], None
+    wall, rollouts = 0.0, 0
+    for i in range(trials):
+        trial = study.ask({k: optuna.distributions.FloatDistribution(0.0, 1.0) for k in keys})
+        u = np.array([trial.params[k] for k in keys])
+        t0 = time.perf_counter()
+        loss, summary = problem.value(u)
+        wall += time.perf_counter() - t0
+        rollouts += problem.n_conditions
+        study.tell(trial, loss if np.isfinite(loss) else 1e30)
+        if summary["feasible"] and (best is None or summary["objective"] < best["objective"]):
+            best = dict(u=u.tolist(), iteration=i + 1, rollouts=rollouts, wall_time=wall,
+                        **{k: summary[k] for k in ("loss", "objective", "params", "passivity_margin", "decay_margin")})
+        history.append(dict(kind=sampler, iteration=i + 1, loss=loss, objective=summary["objective"],
+                            feasible=summary["feasible"], diverged=summary["diverged"],
+                            passivity_margin=summary["passivity_margin"], decay_margin=summary["decay_margin"],
+                            rollouts=rollouts, wall_time=wall, params=summary["params"]))
+        progress(f"{sampler} trial {i + 1:4d}/{trials}  loss {loss:11.5g}  J {summary['objective']:9.5g}  "
+                 f"{'feasible' if summary['feasible'] else 'infeasible'}  rollouts {rollouts}  {wall:.1f}s")
+    return dict(sampler=sampler, trials=trials, history=history, best=best, rollouts=rollouts, wall_time=wall)

@@ -1,0 +1,460 @@
+"""The design objective and constraints, as pure JAX functions of the designed parameters.
+
+A design is a point `u` in the unit box [0, 1]^d (one coordinate per designed parameter, mapped
+linearly or logarithmically onto its bounds), so the optimisers share one parametrisation and the
+gain bounds can never be violated. For each design the whole batch of conditions is simulated
+(environment groups by `vmap`, conditions within a group as the simulator's batch) and scored:
+
+transparency (the objective J, all terms dimensionless; NMSE = normalised mean-square error)
+  position  mean over conditions of log(1 + NMSE), NMSE = Σ(x_m − x_s)² / Σx_m²
+  force     mean over conditions of log(1 + NMSE), NMSE = Σ(F_h − F_e)² / ΣF_h² (contact conditions; 0 in free space)
+  impedance Lawrence's transparency Z_t = Z_e: mean over a log frequency grid, environments and
+            nominal delays of |Z_t − Z_e|² / (|Z_t| + |Z_e| + |Z_m|)², with Z_t(jω) = F_h/V_h solved
+            exactly from the loop equations at constant delay (e^{−jωT})
+constraints (margins >= 0 is feasible)
+  divergence   no rollout diverges (status == −1)
+  passivity    min_t E(t) + tolerance >= 0 on every rollout
+  decay        once the operator force stops, v_m, v_s and x_m − x_s decay at a rate >= min_decay_rate:
+               σ = −log(rms over the last quarter of the tail / max(rms while forced, rms over its first quarter)) / t_late
+               (noise-free conditions; a signal below decay_floor of its peak counts as decayed)
+  bounds       by construction (the unit box)
+The optimised loss is J plus penalties, linear in the violations (exact-penalty style): the relative
+passivity violation (through tanh), the decay-rate shortfall (for a diverged rollout, its growth
+rate before the divergence takes the place of the decay rate), and a constant per diverged rollout.
+A diverged rollout's transparency terms are taken over its finite part, before the divergence.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ..signals import forces as force_lib
+from ..sim import Drive, Held, Params, SimConfig, load_preset, rollout
+from .config import BaselineConfig, DesignConfig, OptimiserConfig
+
+RECORD = ("x_m", "x_s", "v_m", "v_s", "F_h", "F_e", "E")
+_TINY = 1e-12
+
+
+# ----------------------------------------------------------------------------- parametrisation
+@dataclasses.dataclass(frozen=True)
+class Space:
+    """Map between unit coordinates u ∈ [0, 1]^d and the designed parameter values."""
+
+    names: tuple[str, ...]
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    log: tuple[bool, ...]
+
+    @classmethod
+    def from_config(cls, config: DesignConfig) -> "Space":
+        bounds = [config.bound(n) for n in config.params]
+        return cls(tuple(config.params), tuple(b.low for b in bounds), tuple(b.high for b in bounds),
+                   tuple(b.scale == "log" for b in bounds))
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    def to_values(self, u):
+        u = jnp.asarray(u)
+        lo, hi, lg = (jnp.asarray(a, u.dtype) for a in (self.low, self.high, self.log))
+        linear = lo + (hi - lo) * u
+        logged = jnp.exp(jnp.log(jnp.where(lg > 0, lo, 1.0)) + (jnp.log(jnp.where(lg > 0, hi, 2.0))
+                                                                - jnp.log(jnp.where(lg > 0, lo, 1.0))) * u)
+        return jnp.where(lg > 0, logged, linear)
+
+    def to_unit(self, values) -> np.ndarray:
+        """Unit coordinates of the given values (outside [0, 1] where a value is out of bounds)."""
+        v = np.asarray(values, np.float64)
+        lo, hi, lg = np.asarray(self.low), np.asarray(self.high), np.asarray(self.log)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            logged = (np.log(np.where(v > 0, v, np.nan)) - np.log(np.where(lg, lo, 1.0))) / (
+                np.log(np.where(lg, hi, 2.0)) - np.log(np.where(lg, lo, 1.0)))
+        return np.where(lg, logged, (v - lo) / (hi - lo))
+
+    def values_of(self, params: Params) -> np.ndarray:
+        return np.array([float(getattr(params, n)) for n in self.names])
+
+    def apply(self, base: Params, u) -> Params:
+        values = self.to_values(u)
+        return base.replace(**{n: values[i] for i, n in enumerate(self.names)})
+
+    def bound_margins(self, values) -> dict[str, float]:
+        """Per parameter min(value − low, high − value) (>= 0 inside the box)."""
+        return {n: float(min(v - lo, hi - v)) for n, v, lo, hi in zip(self.names, values, self.low, self.high)}
+
+
+# ----------------------------------------------------------------------------- conditions
+@struct.dataclass
+class Conditions:
+    """The batch every design is scored on: G environment groups × K conditions each."""
+
+    force: Any            # (G, K, N)
+    delay_forward: Any    # (G, K, Hd) s, held for jitter hold steps
+    delay_backward: Any
+    noise: Any            # (G, K, Hn, 2)
+    env_damping: Any      # (G,)
+    env_stiffness: Any    # (G,)
+    noise_free: Any       # (G, K) bool: the decay constraint is measured here
+    delay_hold: int = struct.field(pytree_node=False, default=1)
+    noise_hold: int = struct.field(pytree_node=False, default=1)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.force.shape[:2])
+
+    def take(self, start: int, stop: int) -> "Conditions":
+        """Conditions [start, stop) of every group (a gradient chunk)."""
+        cut = lambda a: a[:, start:stop]
+        return self.replace(force=cut(self.force), delay_forward=cut(self.delay_forward),
+                            delay_backward=cut(self.delay_backward), noise=cut(self.noise),
+                            noise_free=cut(self.noise_free))
+
+
+def _force(kind: str, key, t, amplitude: float, active: float):
+    k1, k2, k3 = jax.random.split(key, 3)
+    if kind == "step":
+        level = amplitude * jax.random.uniform(k1, (), minval=0.5, maxval=1.0) * jnp.where(
+            jax.random.bernoulli(k2), 1.0, -1.0)
+        t0 = jax.random.uniform(k3, (), minval=0.05 * active, maxval=0.3 * active)
+        f = force_lib.step(t, level, t0)
+    elif kind == "sine":
+        freq = jnp.exp(jax.random.uniform(k1, (), minval=math.log(0.1), maxval=math.log(1.0)))
+        f = force_lib.sine(t, amplitude, freq)
+    else:  # spline
+        f = force_lib.random_spline(k1, t, amplitude, knot_spacing=max(0.25, active / 6.0))
+    return jnp.where(t < active, f, 0.0)
+
+
+def build_conditions(config: DesignConfig) -> tuple[Conditions, list[dict]]:
+    """The conditions and a description of each (for the report), deterministic in problem.seed."""
+    p = config.problem
+    n = p.n_steps
+    t = jnp.arange(n) * p.dt
+    active = (1.0 - p.quiet_fraction) * p.duration
+    cells = [(d, j, w) for d in p.delays for j in p.jitter_variances for w in p.noise_powers]
+    delay_hold = max(1, int(round(p.jitter_sample_time / p.dt)))
+    noise_hold = max(1, int(round(p.noise_sample_time / p.dt)))
+    hd, hn = math.ceil(n / delay_hold), math.ceil(n / noise_hold)
+    root = jax.random.PRNGKey(p.seed)
+    G, K = len(p.environments), p.conditions_per_environment
+    forces_, dfw, dbw, noises, quiet, info = [], [], [], [], [], []
+    for g, (be, ke) in enumerate(p.environments):
+        for k in range(K):
+            delay, jitter, power = cells[k % len(cells)]
+            kind = p.forces[(k // len(cells)) % len(p.forces)]
+            key = jax.random.fold_in(root, g * K + k)
+            kf, kd, kb, kn = jax.random.split(key, 4)
+            forces_.append(_force(kind, kf, t, p.force_amplitude, active))
+            sd = math.sqrt(jitter)
+            dfw.append(jnp.maximum(delay + sd * jax.random.normal(kd, (hd,)), p.dt))
+            # Both directions share one delay profile (as in the simulator's make_drive default).
+            dbw.append(dfw[-1])
+            noises.append(math.sqrt(power / p.noise_sample_time) * jax.random.normal(kn, (hn, 2)))
+            quiet.append(power == 0.0)
+            info.append(dict(group=g, env_damping=be, env_stiffness=ke, delay=delay, jitter_variance=jitter,
+                             noise_power=power, force=kind))
+    shape = lambda xs, *rest: jnp.stack(xs).reshape(G, K, *rest).astype(jnp.float32)
+    conditions = Conditions(
+        force=shape(forces_, n), delay_forward=shape(dfw, hd), delay_backward=shape(dbw, hd),
+        noise=shape(noises, hn, 2),
+        env_damping=jnp.asarray([e[0] for e in p.environments], jnp.float32),
+        env_stiffness=jnp.asarray([e[1] for e in p.environments], jnp.float32),
+        noise_free=jnp.asarray(quiet).reshape(G, K), delay_hold=delay_hold, noise_hold=noise_hold)
+    return conditions, info
+
+
+def sim_config(config: DesignConfig) -> SimConfig:
+    p = config.problem
+    return SimConfig(n_steps=p.n_steps, dt=p.dt, max_delay=p.max_delay, channel=p.channel,
+                     noise_mode=p.noise_mode, record=RECORD, decimate=p.decimate,
+                     divergence_threshold=p.divergence_threshold, dtype=p.dtype)
+
+
+def base_params(config: DesignConfig) -> Params:
+    """The plant (and the start of the design): the problem's preset with free-space environment."""
+    return load_preset(config.problem.preset).replace(env_damping=0.0, env_stiffness=0.0)
+
+
+# ----------------------------------------------------------------------------- metrics
+def _simulate_groups(params: Params, conditions: Conditions, sim: SimConfig):
+    def group(be, ke, force, dfw, dbw, noise):
+        drive = Drive(force, Held(dfw, conditions.delay_hold), Held(dbw, conditions.delay_hold),
+                      Held(noise, conditions.noise_hold))
+        return rollout(params.replace(env_damping=be, env_stiffness=ke), drive, sim)
+
+    return jax.vmap(group)(conditions.env_damping, conditions.env_stiffness, conditions.force,
+                           conditions.delay_forward, conditions.delay_backward, conditions.noise)
+
+
+def _nmse(error, reference):
+    """Σ error² / Σ reference², scaled first so that large (growing) signals cannot overflow."""
+    scale = jnp.maximum(jnp.max(jnp.abs(reference), -1, keepdims=True), jnp.max(jnp.abs(error), -1, keepdims=True))
+    scale = jnp.maximum(scale, _TINY)
+    return jnp.sum((error / scale) ** 2, -1) / (jnp.sum((reference / scale) ** 2, -1) + _TINY)
+
+
+def _growth_rate(z, finite, dt_rec, cap):
+    """Least-squares slope (1/s) of log of the running peak of z over the finite samples below `cap`.
+
+    ≈ the growth rate λ of an unstable response, whatever its length, so it is a smooth measure
+    for a rollout that diverged part way (where the records end). Samples above `cap` (close to
+    the divergence) are left out: their gradients are dominated by float32 round-off."""
+    finite = finite & (z <= cap)
+    envelope = jax.lax.cummax(jnp.where(finite, z, 0.0), axis=z.ndim - 1)
+    top = jax.lax.stop_gradient(jnp.max(envelope, -1, keepdims=True))
+    log_env = jnp.log(jnp.maximum(envelope, 1e-9 * top + 1e-30))
+    w = finite.astype(z.dtype)
+    t = jnp.broadcast_to(jnp.arange(z.shape[-1], dtype=z.dtype) * dt_rec, z.shape)
+    count = jnp.maximum(jnp.sum(w, -1, keepdims=True), 1.0)
+    t_mean = jnp.sum(w * t, -1, keepdims=True) / count
+    l_mean = jnp.sum(w * log_env, -1, keepdims=True) / count
+    cov = jnp.sum(w * (t - t_mean) * (log_env - l_mean), -1)
+    var = jnp.sum(w * (t - t_mean) ** 2, -1)
+    return cov / jnp.maximum(var, _TINY)
+
+
+def rollout_metrics(records: dict, status, conditions: Conditions, config: DesignConfig):
+    """Per-condition metrics (G, K) from the records of one batch of rollouts."""
+    p, c = config.problem, config.constraints
+    diverged = status >= 0
+    finite = jnp.isfinite(records["x_m"])
+    safe = {k: jnp.where(jnp.isfinite(v), v, 0.0) for k, v in records.items()}
+    x_m, x_s, v_m, v_s, f_h, f_e, energy = (safe[k] for k in RECORD)
+    e_pos = _nmse(x_m - x_s, x_m)
+    e_force = _nmse(f_h - f_e, f_h)
+    # Passivity: min over t of the channel energy (0 before the first sample).
+    e_min = jnp.minimum(jnp.min(jnp.where(finite, energy, jnp.inf), -1), 0.0)
+    e_max = jnp.max(jnp.where(finite, jnp.abs(energy), 0.0), -1)
+    passivity_margin = e_min + c.passivity_tolerance
+    # Decay once the force has stopped: the RMS over the last quarter of the quiet tail against the
+    # larger of the RMS while the force acts and the RMS over the first quarter of the tail, as a
+    # rate: σ = −log(rms_late / rms_reference) / t_late, t_late being the
+    # time from the force stopping to the middle of that window. A stable response gives σ > 0; an
+    # unstable one σ ≈ −(growth rate), so the margin is smooth across the stability boundary.
+    n = x_m.shape[-1]
+    dt_rec = p.dt * p.decimate
+    q0 = int(round((1.0 - p.quiet_fraction) * n))
+    a = n - max((n - q0) // 4, 1)
+    t_late = ((a + n) / 2 - q0) * dt_rec
+    rates = []
+    for sig in (v_m, v_s, x_m - x_s):
+        scale = jnp.maximum(jnp.max(jnp.abs(sig), -1, keepdims=True), _TINY)
+        sig = sig / scale                                # peak 1: nothing overflows below
+        rms = lambda x: jnp.sqrt(jnp.mean(x**2, -1) + 1e-24)   # (+ε: finite gradient at 0)
+        reference = jnp.maximum(rms(sig[..., :q0]), rms(sig[..., q0:q0 + (n - a)]))
+        late = rms(sig[..., a:])
+        ratio = jnp.maximum(late, c.decay_floor) / jnp.maximum(reference, c.decay_floor)
+        rates.append(-jnp.log(ratio) / t_late)
+    rates = jnp.stack(rates)
+    decay_rate = jnp.min(rates, 0)
+    # The loss sees a soft minimum (temperature 0.02 1/s), so it is smooth where two signals'
+    # rates cross; the reported margin uses the exact minimum.
+    soft_rate = -0.02 * jax.nn.logsumexp(-rates / 0.02, axis=0)
+    # A diverged rollout has no tail: use minus its growth rate before the divergence instead.
+    growth = _growth_rate(jnp.abs(x_m) + jnp.abs(x_s) + jnp.abs(v_m) + jnp.abs(v_s), finite, dt_rec,
+                          1e-3 * p.divergence_threshold)
+    decay_rate = jnp.where(diverged, -jnp.maximum(growth, 0.0), decay_rate)
+    soft_rate = jnp.where(diverged, -jnp.maximum(growth, 0.0), soft_rate)
+    measured = conditions.noise_free | diverged
+    decay_margin = jnp.where(measured, decay_rate - c.min_decay_rate, jnp.inf)
+    soft_margin = jnp.where(measured, soft_rate - c.min_decay_rate, jnp.inf)
+    return dict(diverged=diverged, status=status, position=e_pos, force=e_force, energy_min=e_min,
+                energy_max=e_max, passivity_margin=passivity_margin, decay_rate=decay_rate,
+                decay_margin=decay_margin, soft_decay_margin=soft_margin, growth=growth)
+
+
+def loss_terms(metrics: dict, conditions: Conditions, config: DesignConfig):
+    """Per-condition (G, K) transparency and penalty terms; the loss is their mean (+ impedance)."""
+    o, c = config.objective, config.constraints
+    contact = ((conditions.env_damping > 0) | (conditions.env_stiffness > 0))[:, None]
+    healthy = ~metrics["diverged"]
+    # log(1 + NMSE) ≈ NMSE for a good design and stays well scaled for a bad one. A diverged
+    # rollout is scored on its finite part (its records before the divergence).
+    transparency = (o.position * jnp.log1p(metrics["position"])
+                    + o.force * jnp.where(contact, jnp.log1p(metrics["force"]), 0.0))
+    # ... but only its growth rate (below) steers the gradient: the rest of a diverging
+    # trajectory's gradient is swamped by round-off near the divergence.
+    transparency = jnp.where(healthy, transparency, jax.lax.stop_gradient(transparency))
+    # Exact-penalty style: linear in the violation from the boundary on. The decay shortfall of an
+    # unstable response grows with its growth rate, so the penalty's gradient points to stability.
+    pass_violation = jax.nn.relu(-metrics["passivity_margin"]) / (metrics["energy_max"] + c.passivity_tolerance + _TINY)
+    margin = jnp.where(jnp.isfinite(metrics["soft_decay_margin"]), metrics["soft_decay_margin"], 1.0)
+    # softplus with a 0.01 1/s corner instead of relu: smooth at the (buffered) boundary.
+    decay_violation = 0.01 * jax.nn.softplus((c.decay_buffer - margin) / 0.01) / c.decay_scale
+    penalty = c.penalty * (jnp.where(healthy, jnp.tanh(pass_violation), 0.0) + decay_violation)
+    divergence = jnp.where(healthy, 0.0, c.divergence_penalty)
+    return transparency, penalty + divergence
+
+
+# ----------------------------------------------------------------------------- impedance (Lawrence)
+def transmitted_impedance(params: Params, env_damping, env_stiffness, delay, omega):
+    """Z_t(jω) = F_h / V_h seen by the operator, from the loop equations at constant delay T.
+
+    With V_h = 1, D = e^{−jωT}, G = C2·Z_e + C4:
+      (1 + C6 − b·C3)·F_h − D·G·V_e = Z_m + C_m + b·C1
+      −D·C3·F_h + (Z_s + C_s + (1 + C5)·Z_e + (1 − D²)·G/b)·V_e = D·C1
+    """
+    p = params
+    s = 1j * omega
+    pi = lambda prop, integ: prop + integ / s
+    z_e = pi(env_damping, env_stiffness)
+    z_m = p.master_mass * s + p.master_damping
+    z_s = p.slave_mass * s + p.slave_damping
+    c_m, c_s = pi(p.cm_p, p.cm_i), pi(p.cs_p, p.cs_i)
+    c1, c4 = pi(p.c1_p, p.c1_i), pi(p.c4_p, p.c4_i)
+    d = jnp.exp(-s * delay)
+    g = p.c2 * z_e + c4
+    a11 = 1.0 + p.c6 - p.b * p.c3
+    a12 = -d * g
+    a21 = -d * p.c3
+    a22 = z_s + c_s + (1.0 + p.c5) * z_e + (1.0 - d * d) * g / p.b
+    r1 = z_m + c_m + p.b * c1
+    r2 = d * c1
+    z_t = (r1 * a22 - a12 * r2) / (a11 * a22 - a12 * a21)
+    return z_t, z_e, z_m
+
+
+def impedance_mismatch(params: Params, config: DesignConfig):
+    o, p = config.objective, config.problem
+    freqs = jnp.geomspace(o.frequency_min, o.frequency_max, o.n_frequencies)
+    omega = 2 * jnp.pi * freqs
+    values = []
+    for be, ke in p.environments:
+        for delay in p.delays:
+            z_t, z_e, z_m = transmitted_impedance(params, be, ke, delay, omega)
+            rel = jnp.abs(z_t - z_e) / (jnp.abs(z_t) + jnp.abs(z_e) + jnp.abs(z_m))
+            values.append(jnp.mean(rel**2))
+    return jnp.mean(jnp.stack(values))
+
+
+# ----------------------------------------------------------------------------- the problem
+def _chunk_loss(u, conditions: Conditions, base: Params, config: DesignConfig, n_conditions: int):
+    """Sum over a chunk of conditions of the per-condition loss terms, / the number of all conditions."""
+    params = Space.from_config(config).apply(base, u)
+    records, status = _simulate_groups(params, conditions, sim_config(config))
+    metrics = rollout_metrics(records, status, conditions, config)
+    transparency, penalty = loss_terms(metrics, conditions, config)
+    total = jnp.sum(transparency + penalty) / n_conditions
+    return total, dict(metrics, transparency=transparency, penalty=penalty)
+
+
+def _impedance_loss(u, base: Params, config: DesignConfig):
+    params = Space.from_config(config).apply(base, u)
+    return config.objective.impedance * impedance_mismatch(params, config)
+
+
+# Module-level jits with the (hashable, frozen) configuration static: a new DesignProblem with the
+# same configuration reuses the compiled programs.
+_STATIC = ("config", "n_conditions")
+_chunk_value = jax.jit(_chunk_loss, static_argnames=_STATIC)
+_chunk_value_and_grad = jax.jit(jax.value_and_grad(_chunk_loss, has_aux=True), static_argnames=_STATIC)
+_impedance_value = jax.jit(_impedance_loss, static_argnames=("config",))
+_impedance_value_and_grad = jax.jit(jax.value_and_grad(_impedance_loss), static_argnames=("config",))
+
+
+class DesignProblem:
+    """Compiled evaluators of one design configuration.
+
+    `value_and_grad(u)` and `value(u)` return ``(loss, summary)``: the penalised loss and a dict of
+    numpy metrics (objective J, its terms, constraint margins, feasibility, rollouts used).
+    """
+
+    def __init__(self, config: DesignConfig):
+        self.config = config
+        self.space = Space.from_config(config)
+        self.base = base_params(config)
+        self.sim = sim_config(config)
+        self.conditions, self.info = build_conditions(config)
+        G, K = self.conditions.shape
+        self.n_conditions = G * K
+        chunk = config.problem.chunk or K
+        self.chunks = [(i, i + chunk) for i in range(0, K, chunk)]
+        # The compiled programs depend on what is scored, not on how it is optimised.
+        self._key = dataclasses.replace(config, optimiser=OptimiserConfig(), baseline=BaselineConfig())
+
+    # pure pieces -------------------------------------------------------------
+    def params(self, u) -> Params:
+        return self.space.apply(self.base, jnp.asarray(u, jnp.float32))
+
+    # evaluators --------------------------------------------------------------
+    def _evaluate(self, u, with_grad: bool):
+        u = jnp.asarray(u, jnp.float32)
+        total, grad, parts = 0.0, jnp.zeros_like(u), []
+        for start, stop in self.chunks:
+            chunk = self.conditions.take(start, stop)
+            if with_grad:
+                (value, aux), g = _chunk_value_and_grad(u, chunk, self.base, self._key, self.n_conditions)
+                grad = grad + g
+            else:
+                value, aux = _chunk_value(u, chunk, self.base, self._key, self.n_conditions)
+            total = total + value
+            parts.append(jax.device_get(aux))
+        if with_grad:
+            imp, g = _impedance_value_and_grad(u, self.base, self._key)
+            grad = grad + g
+        else:
+            imp = _impedance_value(u, self.base, self._key)
+        loss = float(total + imp)
+        metrics = {k: np.concatenate([np.asarray(p_[k]) for p_ in parts], axis=1) for k in parts[0]}
+        summary = summarise(metrics, float(imp), loss, self.space, u, self.config)
+        return loss, (np.asarray(grad, np.float64) if with_grad else None), summary
+
+    def value_and_grad(self, u):
+        return self._evaluate(u, True)
+
+    def value(self, u):
+        loss, _, summary = self._evaluate(u, False)
+        return loss, summary
+
+    def start(self) -> np.ndarray:
+        """Unit coordinates of the preset's values (may lie outside the box)."""
+        return self.space.to_unit(self.space.values_of(self.base))
+
+
+def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, config: DesignConfig) -> dict:
+    """Scalars for the history and report. `objective` is J (transparency only), NaN if any rollout diverged."""
+    u = np.asarray(u, np.float64)
+    values = np.asarray(space.to_values(jnp.asarray(u, jnp.float32)), np.float64)
+    diverged = metrics["diverged"]
+    n = diverged.size
+    healthy = ~diverged
+    contact_groups = np.array([(be > 0) or (ke > 0) for be, ke in config.problem.environments])
+    contact = np.broadcast_to(contact_groups[:, None], diverged.shape)
+    pos = float(np.mean(metrics["position"][healthy])) if healthy.any() else float("nan")
+    frc = float(np.mean(metrics["force"][healthy & contact])) if (healthy & contact).any() else 0.0
+    transparency = float(np.sum(metrics["transparency"]) / n)
+    in_box = bool(np.all((u >= -1e-9) & (u <= 1 + 1e-9)))
+    pass_margin = float(np.min(np.where(healthy, metrics["passivity_margin"], np.inf))) if healthy.any() else float("nan")
+    decay = np.where(healthy & np.isfinite(metrics["decay_margin"]), metrics["decay_margin"], np.inf)
+    decay_margin = float(np.min(decay)) if np.isfinite(decay).any() else float("inf")
+    bound_margin = float(min(space.bound_margins(values).values()))
+    n_div = int(diverged.sum())
+    feasible = bool(n_div == 0 and pass_margin >= 0 and decay_margin >= 0 and in_box)
+    reasons = []
+    if n_div:
+        reasons.append(f"{n_div}/{n} rollouts diverged")
+    if n_div < n and not pass_margin >= 0:
+        reasons.append(f"passivity violated (min E + tol = {pass_margin:.3g} J)")
+    if decay_margin < 0:
+        reasons.append(f"decay rate below the minimum by {-decay_margin:.3g} 1/s")
+    if not in_box:
+        reasons.append("parameters outside their bounds")
+    return dict(
+        loss=loss,
+        objective=(transparency + impedance) if n_div == 0 else float("nan"),
+        transparency=transparency, impedance=impedance, position_nmse=pos, force_nmse=frc,
+        penalty=float(np.sum(metrics["penalty"]) / n),
+        feasible=feasible, infeasible_reasons=reasons, diverged=n_div, rollouts=n,
+        passivity_margin=pass_margin, decay_margin=decay_margin, bound_margin=bound_margin,
+        decay_rate=float(np.min(np.where(healthy, metrics["decay_rate"], np.inf))) if healthy.any() else float("nan"),
+        params={name: float(v) for name, v in zip(space.names, values)},
+    )

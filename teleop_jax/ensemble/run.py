@@ -1,0 +1,230 @@
+"""A training run end to end: dataset → stack → metrics (Tables 2 and 3) → run folder, and back.
+
+Used by `teleop-jax train` and `teleop-jax predict`. A run folder holds the stack's artifacts
+(`io/artifacts.py`: ``manifest.json`` and the model files), ``baselines.npz`` (the ridge filter's
+coefficients), ``metrics.json`` and ``metrics.md``. The manifest's ``extra.run`` records what
+`predict` needs to rebuild the same test rows: the dataset's content hash, window, stride, the
+scalers (float32 values, exact in JSON), the presets and configs.
+
+Baselines scored next to the learners, on the same test windows:
+
+* ``wave_baseline``: what the modified wave channel itself delivers under the disturbance — the
+  dataset's *disturbed* rollout N1 / M2 at each window's last sample, against the ideal targets.
+  This is the number to beat.
+* ``ridge_baseline``: a plain linear filter, ridge regression (alpha 1) from the flattened
+  standardised window to the standardised targets.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from teleop_jax.errors import UserError
+from teleop_jax.models import metrics as metrics_lib
+from teleop_jax.models.config import N_OUTPUTS
+
+RUN_FORMAT = "teleop-jax.train-run"
+RUN_VERSION = 1
+METRICS_JSON = "metrics.json"
+METRICS_MD = "metrics.md"
+BASELINES = "baselines.npz"
+OUTPUT_NAMES = ("N1", "M2")
+
+
+class Split:
+    """One split's rows: standardised windows X, targets y, Prophet times t, wave-channel outputs."""
+
+    def __init__(self, X, y, t, y_wave, y_phys):
+        self.X, self.y, self.t, self.y_wave, self.y_phys = X, y, t, y_wave, y_phys
+
+
+class Scalers:
+    def __init__(self, in_mean, in_scale, out_mean, out_scale):
+        f = lambda v: np.asarray(v, np.float32)  # noqa: E731
+        self.in_mean, self.in_scale, self.out_mean, self.out_scale = f(in_mean), f(in_scale), f(out_mean), f(out_scale)
+
+    @classmethod
+    def of(cls, prep):
+        return cls(prep.input_scaler.mean, prep.input_scaler.scale, prep.target_scaler.mean, prep.target_scaler.scale)
+
+    def to_dict(self):
+        return {k: getattr(self, k).tolist() for k in ("in_mean", "in_scale", "out_mean", "out_scale")}
+
+
+def load_data(path, window: int | None = None, stride: int | None = None):
+    """(dataset, prepared) with the dataset's own preprocessing, window / stride overridable."""
+    from teleop_jax.io.store import load_dataset
+
+    ds = load_dataset(path)
+    overrides = {k: v for k, v in (("window", window), ("stride", stride)) if v is not None}
+    prep = ds.prepare(**overrides)
+    if prep.input_scaler.mean.shape[0] != 3:
+        raise UserError(f"{path}: the learners take 3 inputs (M1, N2, T_d); this dataset has "
+                        f"{prep.input_scaler.mean.shape[0]} (independent_directions?)")
+    return ds, prep
+
+
+def split(ds, prep, name: str, scalers: Scalers) -> Split:
+    """The rows of split `name`, standardised with `scalers` (the run's, not necessarily `prep`'s)."""
+    from teleop_jax.data.windows import gather
+    from teleop_jax.ensemble.stacking import timeline_times
+
+    windows = prep.splits.windows[name]
+    if windows.shape[0] == 0:
+        raise UserError(f"{ds.path}: split {name!r} holds no window")
+    w = prep.splits.window
+    x, y = gather(prep.inputs, prep.targets, windows, w)
+    X = ((x - scalers.in_mean) / scalers.in_scale).astype(np.float32)
+    yz = ((y - scalers.out_mean) / scalers.out_scale).astype(np.float32)
+    traj, end = windows[:, 0], windows[:, 1] + w - 1
+    wave = np.stack([ds.arrays["disturbed/N1"][traj, end], ds.arrays["disturbed/M2"][traj, end]], axis=1)
+    t = timeline_times(windows, prep.splits.n_samples, w, ds.config.sample_time)
+    return Split(X, yz, t, wave.astype(np.float32), y.astype(np.float32))
+
+
+# --------------------------------------------------------------------------- ridge baseline
+
+def fit_ridge(X, y, alpha: float = 1.0):
+    """(coef (2, w·3), intercept (2,)) of ridge regression on flattened windows (float64)."""
+    from sklearn.linear_model import Ridge
+
+    r = Ridge(alpha=alpha).fit(X.reshape(X.shape[0], -1).astype(np.float64), y.astype(np.float64))
+    return np.asarray(r.coef_, np.float64), np.asarray(r.intercept_, np.float64)
+
+
+def ridge_predict(coef, intercept, X):
+    return (X.reshape(X.shape[0], -1).astype(np.float64) @ coef.T + intercept).astype(np.float32)
+
+
+def ridge_bytes(coef, intercept) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, ridge_coef=coef, ridge_intercept=intercept)
+    return buf.getvalue()
+
+
+# --------------------------------------------------------------------------- scoring
+
+def score(stack, data: Split, scalers: Scalers, ridge, registry=None) -> dict:
+    """Test metrics of the stack, every refit base learner and both baselines, with inference
+    seconds per learner. The same code runs in `train` and `predict`, so the numbers agree."""
+    from teleop_jax.ensemble.stacking import LEARNERS
+
+    registry = LEARNERS if registry is None else registry
+    ev = lambda pred: metrics_lib.evaluate(data.y, pred, mean=scalers.out_mean, scale=scalers.out_scale,  # noqa: E731
+                                           standardised_input=True)
+    out, inference = {}, {}
+    feats = []
+    for name in stack.learner_names:
+        start = time.perf_counter()
+        pred = registry[name].predict(stack.base_models[name], data.X, t=data.t)
+        inference[name] = time.perf_counter() - start
+        feats.append(np.asarray(pred, np.float32))
+        out[name] = ev(pred)
+    start = time.perf_counter()
+    stacked = np.asarray(stack.meta.predict(np.concatenate(feats, axis=1)), np.float32).reshape(-1, N_OUTPUTS)
+    inference["meta"] = time.perf_counter() - start
+    inference["stack"] = sum(inference.values())
+    out["stack"] = ev(stacked)
+    start = time.perf_counter()
+    out["ridge_baseline"] = ev(ridge_predict(*ridge, data.X))
+    inference["ridge_baseline"] = time.perf_counter() - start
+    out["wave_baseline"] = metrics_lib.evaluate(data.y_phys, data.y_wave, mean=scalers.out_mean,
+                                                scale=scalers.out_scale)
+    n = data.X.shape[0]
+    return {"metrics": out, "inference_s": inference, "inference_per_window_s": inference["stack"] / n, "n_rows": n}
+
+
+def metrics_only(report: dict) -> dict:
+    """The deterministic part of a test report (no timings): what `predict` must reproduce."""
+    return json.loads(json.dumps(report["metrics"]))
+
+
+def markdown(result: dict) -> str:
+    """Tables 2 and 3 as Markdown: metrics per output and model, then times."""
+    test = result["test"]
+    m = test["metrics"]
+    order = [k for k in ("stack", "prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "ridge_baseline", "wave_baseline")
+             if k in m]
+    lines = [f"# Learned channel: test metrics ({test['n_rows']} windows)", "",
+             f"Dataset `{result['dataset']['path']}` (content hash {result['dataset']['content_hash'][:12]}…), "
+             f"window {result['dataset']['window']}, stride {result['dataset']['stride']}, preset "
+             f"`{result['preset']}`.", "",
+             "Standardised: targets z-scored with the fit part's scaler; the paper's percentages are 100 × these.",
+             ""]
+    for units in ("standardised", "physical"):
+        lines += [f"## {units.capitalize()} units", "",
+                  "| model | output | RMSE | MAE | MSE | R² |", "|---|---|---|---|---|---|"]
+        for name in order:
+            for out in OUTPUT_NAMES:
+                v = m[name][units][out]
+                lines.append(f"| {name} | {out} | {v['rmse']:.5g} | {v['mae']:.5g} | {v['mse']:.5g} | {v['r2']:.5f} |")
+        lines.append("")
+    lines += ["## Times (seconds)", "", "| model | training | test inference |", "|---|---|---|"]
+    train_s = result["train_s"]
+    for name in order:
+        if name == "wave_baseline":
+            continue
+        lines.append(f"| {name} | {train_s.get(name, float('nan')):.3f} | {test['inference_s'].get(name, float('nan')):.4f} |")
+    lines += ["", f"Stacked inference per window: {1e3 * test['inference_per_window_s']:.4f} ms "
+                  f"(batch of {test['n_rows']}). Total training: {train_s['total']:.1f} s.", ""]
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- run folder
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def read_run(path):
+    """(stack, run info, ridge, stored metrics) of a run folder; any problem is a one-line UserError."""
+    from teleop_jax.io.artifacts import load_stack
+
+    root = Path(path)
+    if not root.is_dir():
+        raise UserError(f"run folder {root} does not exist")
+    manifest_path = root / "manifest.json"
+    if not manifest_path.is_file():
+        raise UserError(f"{root} is not a training run (no manifest.json)")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except json.JSONDecodeError as err:
+        raise UserError(f"{manifest_path} is not valid JSON: {err}") from None
+    run = (manifest.get("extra") or {}).get("run")
+    if not isinstance(run, dict) or run.get("format") != RUN_FORMAT:
+        raise UserError(f"{root} is not a teleop-jax training run (its manifest has no run record)")
+    if run.get("version") != RUN_VERSION:
+        raise UserError(f"{root} was written as run format version {run.get('version')} "
+                        f"(teleop-jax {run.get('teleop_jax')}); this teleop-jax reads version {RUN_VERSION}")
+    for name in (BASELINES, METRICS_JSON):
+        if not (root / name).is_file():
+            raise UserError(f"{root}: file {name} is missing")
+    stack = load_stack(root)                     # checks format, version and every model file's SHA-256
+    data = (root / BASELINES).read_bytes()
+    if _sha(data) != run["baselines_sha256"]:
+        raise UserError(f"{root}: file {BASELINES} does not match its SHA-256 in the manifest")
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        ridge = (z["ridge_coef"], z["ridge_intercept"])
+    try:
+        stored = json.loads((root / METRICS_JSON).read_text())
+    except json.JSONDecodeError as err:
+        raise UserError(f"{root / METRICS_JSON} is not valid JSON: {err}") from None
+    return stack, run, ridge, stored
+
+
+def finite_or_none(obj):
+    """JSON has no NaN: replace non-finite floats by None."""
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_none(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

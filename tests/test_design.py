@@ -1,0 +1,194 @@
+"""Tests of `teleop_jax.design` and `teleop-jax design` on a tiny problem (few compiles, short horizons)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from teleop_jax.design import DesignProblem, config_from_dict, transmitted_impedance
+from teleop_jax.design.baseline import run_baseline
+from teleop_jax.design.optimise import GradientDesign
+from teleop_jax.design.report import evaluate_params
+from teleop_jax.errors import UserError
+from teleop_jax.sim import load_preset, paper_params
+
+# Free space and a soft contact (K_e = 1 N/m, where the paper's gains are unstable), 2 conditions each.
+TINY = {
+    "problem": {"duration": 4.0, "quiet_fraction": 0.5, "environments": [[0.0, 0.0], [0.0, 1.0]],
+                "conditions_per_environment": 2, "jitter_variances": [0.0], "forces": ["step", "sine"]},
+    "constraints": {"min_decay_rate": 0.05},
+    "optimiser": {"iterations": 12, "checkpoint_every": 2},
+}
+
+
+@pytest.fixture(scope="module")
+def config():
+    return config_from_dict(TINY)
+
+
+@pytest.fixture(scope="module")
+def problem(config):
+    return DesignProblem(config)
+
+
+@pytest.fixture(scope="module")
+def designed(problem):
+    return GradientDesign(problem).run()
+
+
+@pytest.fixture
+def main(monkeypatch):
+    """The real CLI entry point, with only the design command registered (so that another
+    command's import problems cannot fail these tests)."""
+    from teleop_jax import cli
+
+    monkeypatch.setattr(cli, "COMMANDS", ["design"])
+    return cli.main
+
+
+def write_config(path, table):
+    lines = []
+    for section, values in table.items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_gradient_matches_finite_differences(problem):
+    # A stable interior design (the paper's gains with C5 inside its box), along two directions.
+    u = np.clip(problem.start(), 0.05, 0.95)
+    u[problem.space.names.index("c5")] = 0.6
+    loss, grad, summary = problem.value_and_grad(u)
+    assert summary["diverged"] == 0 and np.all(np.isfinite(grad))
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        d = rng.normal(size=u.shape)
+        d /= np.linalg.norm(d)
+        eps = 2e-3
+        fd = (problem.value(u + eps * d)[0] - problem.value(u - eps * d)[0]) / (2 * eps)
+        assert fd == pytest.approx(float(grad @ d), rel=0.05, abs=1e-3 * (1 + abs(fd)))
+
+
+def test_infeasible_start_is_reported(problem):
+    summary = evaluate_params(problem, paper_params())
+    assert not summary["feasible"]
+    assert summary["infeasible_reasons"]
+    # The paper's C5 = -5.8165 lies outside the default box as well.
+    assert summary["bound_margin"] < 0
+    assert any("bounds" in r for r in summary["infeasible_reasons"])
+
+
+def test_optimiser_lowers_the_objective_and_keeps_the_constraints(problem, designed):
+    history = designed["history"]
+    assert history[0]["loss"] > history[-1]["loss"]
+    best = designed["best"]
+    assert best is not None, "no feasible design found on the tiny problem"
+    assert best["loss"] < history[0]["loss"]
+    # Re-evaluate the answer: it is feasible, inside its bounds, with non-negative margins.
+    loss, summary = problem.value(best["u"])
+    assert summary["feasible"] and summary["diverged"] == 0
+    assert summary["passivity_margin"] >= 0 and summary["decay_margin"] >= 0 and summary["bound_margin"] >= 0
+    assert summary["objective"] == pytest.approx(best["objective"], rel=1e-6)
+    # The best feasible objective only improves from the first feasible iterate on.
+    feasible = [r["objective"] for r in history if r["feasible"]]
+    assert min(feasible) == pytest.approx(best["objective"])
+
+
+def test_checkpoint_resume_matches_an_uninterrupted_run(problem, designed, tmp_path):
+    path = tmp_path / "checkpoint.json"
+    first = GradientDesign(problem, checkpoint=path)
+    first.load_or_init()
+    first.run(stop_after=5)
+    assert path.exists() and not list(tmp_path.glob(".*tmp*"))
+    assert json.loads(path.read_text())["iteration"] == 5
+    second = GradientDesign(problem, checkpoint=path)
+    assert second.load_or_init() is True
+    state = second.run()
+    assert state["iteration"] == problem.config.optimiser.iterations
+    ours = [r["loss"] for r in state["history"]]
+    reference = [r["loss"] for r in designed["history"]]
+    np.testing.assert_allclose(ours, reference, rtol=1e-6)
+    # A checkpoint of another configuration is refused, not silently reused.
+    other = DesignProblem(dataclasses.replace(problem.config, objective=dataclasses.replace(
+        problem.config.objective, impedance=0.25)))
+    with pytest.raises(UserError, match="different design configuration"):
+        GradientDesign(other, checkpoint=path).load_or_init()
+
+
+def test_baseline_counts_rollouts(problem):
+    result = run_baseline(problem, trials=3, sampler="tpe", seed=0)
+    assert len(result["history"]) == 3
+    assert result["rollouts"] == 3 * problem.n_conditions
+    # The first trial is the (projected) start design, as for the gradient method.
+    first = result["history"][0]["params"]
+    assert first["c5"] == pytest.approx(-2.0)
+
+
+def test_cli_writes_a_preset_that_reproduces_the_objective(tmp_path, problem, designed, main):
+    cfg = write_config(tmp_path / "design.toml", TINY)
+    out = tmp_path / "out"
+    assert main(["design", "--config", str(cfg), "--out", str(out), "--quiet"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["feasible"] and report["design"]["feasible"]
+    assert not report["start"]["feasible"]
+    for name in ("params.toml", "report.md", "history.json", "history.png", "responses.png", "checkpoint.json"):
+        assert (out / name).exists(), name
+    loaded = load_preset(str(out / "params.toml"))
+    again = evaluate_params(problem, loaded)
+    assert again["feasible"]
+    assert again["objective"] == pytest.approx(report["design"]["objective"], rel=1e-5)
+    assert again["objective"] == pytest.approx(report["gradient"]["best"]["objective"], rel=1e-5)
+    # A rerun resumes from the finished checkpoint: no new iterations, the same answer.
+    assert main(["design", "--config", str(cfg), "--out", str(out), "--quiet", "--no-plots"]) == 0
+    rerun = json.loads((out / "report.json").read_text())
+    assert rerun["gradient"]["iterations"] == report["gradient"]["iterations"]
+    assert rerun["gradient"]["best"]["objective"] == pytest.approx(report["gradient"]["best"]["objective"])
+    # More iterations continue the finished run.
+    more = report["gradient"]["iterations"] + 1
+    assert main(["design", "--config", str(cfg), "--out", str(out), "--quiet", "--no-plots",
+                 "--iterations", str(more)]) == 0
+    assert json.loads((out / "report.json").read_text())["gradient"]["iterations"] == more
+
+
+def test_cli_reports_no_feasible_design(tmp_path, capsys, main):
+    cfg = write_config(tmp_path / "design.toml", TINY)
+    out = tmp_path / "out"
+    # One iteration: only the (infeasible, projected) start is scored -> nothing feasible to return.
+    assert main(["design", "--config", str(cfg), "--out", str(out), "--quiet", "--no-plots",
+                 "--iterations", "1"]) == 1
+    assert not (out / "params.toml").exists()
+    assert "no feasible design" in capsys.readouterr().err
+    assert "No feasible design" in (out / "report.md").read_text()
+
+
+def test_config_errors_are_user_errors(tmp_path, main):
+    with pytest.raises(UserError, match="unknown key"):
+        config_from_dict({"problem": {"durtion": 1.0}})
+    with pytest.raises(UserError, match="not designable"):
+        config_from_dict({"bounds": {"master_mass": [0.1, 1.0]}})
+    with pytest.raises(UserError, match="low < high"):
+        config_from_dict({"bounds": {"c2": [1.0, -1.0]}})
+    with pytest.raises(UserError, match="max_delay"):
+        config_from_dict({"problem": {"delays": [1.0], "max_delay": 0.5}})
+    assert main(["design", "--config", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_transmitted_impedance_limits():
+    p = paper_params()
+    omega = jnp.asarray([1e-3, 1.0, 10.0])
+    # Zero delay, free space: the slave side does not load the master at all when C3 = C4 = C2 = 0
+    # and C1 = 0, so Z_t is just the master's own impedance plus its local controller.
+    q = p.replace(c1_p=0.0, c1_i=0.0, c2=0.0, c3=0.0, c4_p=0.0, c4_i=0.0, c6=0.0)
+    z_t, _, z_m = transmitted_impedance(q, 0.0, 0.0, 0.0, omega)
+    expected = z_m + q.cm_p + q.cm_i / (1j * omega)
+    np.testing.assert_allclose(np.asarray(z_t), np.asarray(expected), rtol=1e-5)
+    # Paper gains, free space, low frequency: the stiffness the operator feels is
+    # (cm_i + b·c1_i) / (1 + c6 − b·c3), the inverse of the 1 N step's 0.016 m.
+    z_t, _, _ = transmitted_impedance(p, 0.0, 0.0, 0.1, jnp.asarray([1e-3]))
+    stiffness = float(jnp.real(z_t[0] * 1j * 1e-3))
+    assert stiffness == pytest.approx(1.0 / 0.01614, rel=0.05)
