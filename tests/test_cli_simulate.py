@@ -91,11 +91,13 @@ def test_bad_files(tmp_path, capsys):
 
 
 def test_demo_writes_a_run_folder(tmp_path, capsys):
-    code, stdout, err = run_cli(["demo", "--out", str(tmp_path / "run"), "--duration", "1"], capsys)
+    code, stdout, err = run_cli(["demo", "--out", str(tmp_path / "run"), "--duration", "1", "--stages", "responses"],
+                                capsys)
     assert code == 0, err
-    report = (tmp_path / "run" / "report.md").read_text()
+    assert "[responses/report.md](responses/report.md)" in (tmp_path / "run" / "report.md").read_text()
+    report = (tmp_path / "run" / "responses" / "report.md").read_text()
     for label in ("step", "sine", "chirp", "spline"):
-        assert (tmp_path / "run" / f"{label}.png").stat().st_size > 10_000
+        assert (tmp_path / "run" / "responses" / f"{label}.png").stat().st_size > 10_000
         assert f"![{label}]({label}.png)" in report
 
 

@@ -1,8 +1,16 @@
-"""`teleop-jax demo`: the main job on an embedded default.
+"""`teleop-jax demo`: the main job, the whole pipeline on the embedded small default.
 
-Simulates the paper preset, ideal (constant 0.1 s delay, no noise) and disturbed (the paper's
-delay jitter and band-limited noise), for a few operator inputs, and writes a run folder with a
-Markdown report and plots.
+Stages, each into its own subfolder of one run folder, with one `report.md` linking them:
+
+1. responses: the paper preset simulated ideal (constant 0.1 s delay, no noise) and disturbed (the
+   paper's delay jitter and band-limited noise) for a few operator inputs;
+2. data: `generate --preset small`;
+3. tune: a short Optuna study (SQLite file in the run folder) for the CNN-LSTM;
+4. train: the stacked learned channel with the tuned parameters (`train --preset small`);
+5. verify: `verify --quick` of that run (Lipschitz and passivity evidence, closed loop);
+6. sweep: a `sweeps/small.toml` delay / noise sweep of the built-in channels.
+
+A stage whose output is already complete is kept (rerun after a kill to resume); `--fresh` redoes all.
 """
 
 from __future__ import annotations
@@ -12,6 +20,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+STAGES = ("responses", "data", "tune", "train", "verify", "sweep")
 
 DEMO_INPUTS = [
     ("step", "step:amplitude=100,t0=1"),
@@ -25,8 +35,18 @@ def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="the main job on the embedded small default: a run folder with report and plots",
                        description=__doc__.splitlines()[0])
     p.add_argument("--out", default="runs/demo", help="run folder (default runs/demo)")
-    p.add_argument("--duration", type=float, default=20.0, help="simulated time per input [s]")
+    p.add_argument("--duration", type=float, default=20.0, help="simulated time per demo input [s]")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stages", default=",".join(STAGES), metavar="A,B",
+                   help=f"stages to run, in pipeline order (default all: {','.join(STAGES)})")
+    p.add_argument("--tune-trials", type=int, default=3, help="Optuna trials of the short tuning study")
+    p.add_argument("--learn-preset", default="small", choices=["small", "tiny"],
+                   help="learner sizes for tune and train (tiny: seconds, for tests)")
+    p.add_argument("--data-set", action="append", default=[], metavar="NAME=VALUE",
+                   help="dataset config override passed to generate (repeatable)")
+    p.add_argument("--sweep-config", default=None, metavar="FILE.toml",
+                   help="sweep config (default: the shipped sweeps/small.toml, or its values if not found)")
+    p.add_argument("--fresh", action="store_true", help="redo every stage, even finished ones")
     p.set_defaults(func=run)
 
 
@@ -44,12 +64,11 @@ def _scenarios(duration: float, seed: int):
         yield label, spec, ideal, disturbed
 
 
-def run(args) -> int:
+def _responses(args, out: Path) -> dict:
     from ..io.atomic import save_npz, write_text
     from ..plotting.rollout import plot_rollout
     from .simulate import divergence_message, run_scenario
 
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, summary = [], {}
     start = time.perf_counter()
@@ -76,11 +95,11 @@ def run(args) -> int:
         rows.append(f"| {label} | `{spec}` | {entry['ideal_tracking_rms_m']:.4g} | {entry['disturbed_tracking_rms_m']:.4g} "
                     f"| {entry['ideal_min_energy_J']:.3g} | {entry['disturbed_min_energy_J']:.3g} | {n_err:.3g} | {m_err:.3g} "
                     f"| ![{label}]({label}.png) |")
-        print(f"[demo] {label:<7} ideal + disturbed simulated in {elapsed:.2f} s", flush=True)
+        print(f"[demo] responses: {label:<7} ideal + disturbed simulated in {elapsed:.2f} s", flush=True)
     total = time.perf_counter() - start
     write_text(out / "summary.json", json.dumps(summary, indent=2))
     report = [
-        "# teleop-jax demo", "",
+        "# Responses: ideal against disturbed", "",
         f"Paper preset (modified wave channel, b = 62.1208), {args.duration:g} s per input at dt = 1 ms.",
         "Ideal: constant one-way delay 0.1 s, no noise. Disturbed: delay 0.1 s + N(0, 0.001 s²) held 2 s,",
         "band-limited white noise of power 1 and sample time 0.1 s on M1 and N2, in the loop.", "",
@@ -94,5 +113,115 @@ def run(args) -> int:
         f"Total wall time {total:.1f} s (including compilation). Arrays: `<input>.npz`; numbers: `summary.json`.", "",
     ]
     write_text(out / "report.md", "\n".join(report))
-    print(f"[demo] wrote {out / 'report.md'} in {total:.1f} s")
+    return summary
+
+
+# --------------------------------------------------------------------------- the pipeline
+
+def _cli(stage: str, argv: list[str]) -> None:
+    from ..cli import main
+    from ..errors import UserError
+
+    print(f"[demo] {stage}: teleop-jax {' '.join(argv)}", flush=True)
+    if main(argv) != 0:
+        raise UserError(f"stage {stage} failed (command above); fix it and rerun the demo to resume")
+
+
+def _sweep_config(args, out: Path) -> Path:
+    """The shipped sweeps/small.toml when it is here (a source checkout), else the same values."""
+    if args.sweep_config:
+        return Path(args.sweep_config)
+    shipped = Path(__file__).resolve().parents[2] / "sweeps" / "small.toml"
+    if shipped.is_file():
+        return shipped
+    from ..io.atomic import write_text
+
+    path = out / "sweep-small.toml"
+    write_text(path, SMALL_SWEEP)
+    return path
+
+
+SMALL_SWEEP = """[sweep]
+channels = ["pure-delay", "wave", "modified-wave", "modified-wave+pc"]
+delays = [0.05, 0.1, 0.2, 0.5]
+jitter_variances = [0.0, 0.001]
+noise_powers = [0.0, 1.0]
+env_stiffness = [0.0]
+n_inputs = 8
+force = "random-mixture:amplitude=100"
+duration = 10.0
+dt = 0.001
+"""
+
+
+def _done(path: Path, fresh: bool) -> bool:
+    return path.exists() and not fresh
+
+
+def run(args) -> int:
+    import shutil
+
+    from ..errors import UserError
+    from ..io.atomic import write_text
+
+    stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    unknown = [s for s in stages if s not in STAGES]
+    if unknown or not stages:
+        raise UserError(f"unknown stage(s) {unknown}; choose from {','.join(STAGES)}")
+    if "verify" in stages and "train" not in stages and not (Path(args.out) / "run" / "metrics.json").exists():
+        raise UserError("stage verify needs a trained run: add stage train")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data, best, run_dir = out / "data" / "small.h5", out / "tune" / "best.json", out / "run"
+    timings, links = {}, []
+    start = time.perf_counter()
+    for index, stage in enumerate(s for s in STAGES if s in stages):
+        tick = time.perf_counter()
+        print(f"[demo] stage {index + 1}/{len(stages)}: {stage}", flush=True)
+        if stage == "responses":
+            _responses(args, out / "responses")
+            links.append(("responses", "responses/report.md", "ideal vs disturbed closed-loop responses, paper preset"))
+        elif stage == "data":
+            if not _done(data, args.fresh):
+                sets = [a for kv in args.data_set for a in ("--set", kv)]
+                _cli(stage, ["generate", "--preset", "small", *sets, "--seed", str(args.seed), "--out", str(data),
+                             "--overwrite", "--plot", str(out / "data"), "--no-progress"])
+            links.append(("data", "data/", "the dataset (HDF5) with its split figure and overlay"))
+        elif stage == "tune":
+            if not _done(best, args.fresh):
+                db = out / "tune" / "optuna.db"
+                if args.fresh and db.exists():
+                    db.unlink()
+                db.parent.mkdir(parents=True, exist_ok=True)
+                _cli(stage, ["tune", "--data", str(data), "--learner", "cnn_lstm", "--preset", args.learn_preset,
+                             "--trials", str(args.tune_trials), "--storage", f"sqlite:///{db}", "--seed", str(args.seed),
+                             "--out", str(best), "--quiet"])
+            links.append(("tune", "tune/best.json", f"best CNN-LSTM parameters of {args.tune_trials} Optuna trials"))
+        elif stage == "train":
+            if not _done(run_dir / "metrics.json", args.fresh):
+                shutil.rmtree(run_dir, ignore_errors=True)
+                params = ["--params", str(best)] if best.exists() else []
+                _cli(stage, ["train", "--data", str(data), "--out", str(run_dir), "--preset", args.learn_preset,
+                             *params, "--seed", str(args.seed), "--quiet"])
+            links.append(("train", "run/metrics.md", "test metrics of the stack, its base learners and the baselines"))
+        elif stage == "verify":
+            if not _done(run_dir / "verify.json", args.fresh):
+                _cli(stage, ["verify", str(run_dir), "--data", str(data), "--quick", "--seed", str(args.seed),
+                             "--quiet"])
+            links.append(("verify", "run/verify.md", "Lipschitz and passivity evidence, closed loop with the learned channel"))
+        elif stage == "sweep":
+            _cli(stage, ["sweep", str(_sweep_config(args, out)), "--out", str(out / "sweep"),
+                         *(["--fresh"] if args.fresh else [])])
+            links.append(("sweep", "sweep/sweep.md", "delay / noise sweep of the built-in channels"))
+        timings[stage] = time.perf_counter() - tick
+        print(f"[demo] stage {stage} done in {timings[stage]:.1f} s", flush=True)
+    total = time.perf_counter() - start
+    write_text(out / "demo.json", json.dumps({"stages_s": timings, "total_s": total}, indent=2))
+    report = ["# teleop-jax demo", "",
+              "The whole pipeline on the embedded small default. Each stage's own report:", "",
+              "| stage | report | what | wall time [s] |", "|---|---|---|---|",
+              *[f"| {name} | [{path}]({path}) | {what} | {timings[name]:.1f} |" for name, path, what in links], "",
+              f"Total wall time {total:.1f} s (a stage whose output was complete is kept, so its time is small).", ""]
+    write_text(out / "report.md", "\n".join(report))
+    print(f"[demo] wrote {out / 'report.md'} in {total:.1f} s", flush=True)
     return 0

@@ -19,6 +19,7 @@ K-Means and forest.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -102,27 +103,59 @@ def overrides_from_params(learner: str, params: dict, preset: str = "small") -> 
 
 # --------------------------------------------------------------------------- storage
 
+_CREATION_RACE = ("already exists", "UNIQUE constraint failed", "duplicate key")
+
+
+@contextlib.contextmanager
+def _creation_lock(url: str):
+    """For a SQLite file, an exclusive lock on a sibling file while the storage opens (and maybe
+    creates its schema), so that workers starting together do not race; a no-op for servers."""
+    path = url[len("sqlite:///"):] if url.startswith("sqlite:///") else ""
+    if not path or path == ":memory:":
+        yield
+        return
+    import fcntl
+
+    lock = Path(path).with_name(Path(path).name + ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def open_storage(url: str, heartbeat: int = 30):
     """An RDBStorage for `url`; SQLite waits for locks (several workers) instead of failing."""
+    import warnings
+
     import optuna
 
     kwargs = {}
     if url.startswith("sqlite"):
         kwargs["engine_kwargs"] = {"connect_args": {"timeout": 120}}
-    if heartbeat and heartbeat > 0:
-        kwargs.update(heartbeat_interval=heartbeat, grace_period=4 * heartbeat,
-                      heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=1))
-    try:
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            return optuna.storages.RDBStorage(url, **kwargs)
-    except ImportError as err:
-        hint = " (PostgreSQL needs the psycopg driver: pip install 'psycopg[binary]')" if "postgres" in url else ""
-        raise UserError(f"cannot open storage {_safe(url)}: {err}{hint}") from None
-    except Exception as err:  # sqlalchemy errors: bad URL, server down, unwritable file
-        raise UserError(f"cannot open storage {_safe(url)}: {str(err).splitlines()[0]}") from None
+    attempts = 10
+    for attempt in range(attempts):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                if heartbeat and heartbeat > 0:
+                    kwargs.update(heartbeat_interval=heartbeat, grace_period=4 * heartbeat,
+                                  heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
+                                      max_retry=1))
+                with _creation_lock(url):
+                    return optuna.storages.RDBStorage(url, **kwargs)
+        except ImportError as err:
+            hint = " (PostgreSQL needs the psycopg driver: pip install 'psycopg[binary]')" if "postgres" in url else ""
+            raise UserError(f"cannot open storage {_safe(url)}: {err}{hint}") from None
+        except Exception as err:  # sqlalchemy errors: bad URL, server down, unwritable file
+            # Two workers opening a new storage at once race to create its tables; the loser
+            # finds them made by the winner on the next try.
+            if any(m in str(err) for m in _CREATION_RACE) and attempt < attempts - 1:
+                time.sleep(0.2 * (attempt + 1))
+                continue
+            raise UserError(f"cannot open storage {_safe(url)}: {str(err).splitlines()[0]}") from None
 
 
 def _safe(url: str) -> str:
