@@ -42,7 +42,7 @@ def drive_for(batch, n_steps, seed=0):
     keys = jax.random.split(jax.random.PRNGKey(seed), batch)
     # Forces are drawn 256 trajectories at a time: the mixture's intermediates for the whole batch
     # of a long rollout would dominate the peak memory of the benchmark.
-    chunk = jax.jit(jax.vmap(lambda k: forces.random_mixture(k, t, 100.0)))
+    chunk = jax.vmap(lambda k: forces.random_mixture(k, t, 100.0))
     force = jnp.concatenate([chunk(keys[i:i + 256]) for i in range(0, batch, 256)])
     return make_drive(jax.random.PRNGKey(seed + 1), force, DT, jitter_variance=0.001, jitter_sample_time=2.0,
                       noise_power=1.0, noise_sample_time=0.1)

@@ -1,36 +1,36 @@
-"""`teleop-jax demo`: the pipeline stages on tiny settings, their files, numbers and resume."""
+"""`teleop-jax demo` and `teleop-jax paper`: the pipeline stages on tiny settings, their files,
+their numbers against the run's own JSON, and resume."""
 
 import json
 import math
+import shutil
+
+import pytest
 
 from teleop_jax.cli import main
-
-TINY_SWEEP = """[sweep]
-channels = ["modified-wave", "modified-wave+pc"]
-delays = [0.1]
-jitter_variances = [0.001]
-noise_powers = [1.0]
-env_stiffness = [0.0]
-n_inputs = 2
-force = "random-mixture:amplitude=100"
-duration = 1.0
-dt = 0.001
-"""
+from teleop_jax.commands.paper import QUICK_SWEEP
 
 STAGES = "data,tune,train,sweep"
 
 
 def _demo(out, sweep):
+    # the same sizes as `paper --quick`, so that its pipeline finds these stages finished
     return main(["demo", "--out", str(out), "--stages", STAGES, "--learn-preset", "tiny", "--tune-trials", "1",
                  "--data-set", "duration=1.0", "--data-set", "window=20", "--data-set", "stride=10",
                  "--sweep-config", str(sweep)])
 
 
-def test_demo_pipeline_writes_linked_reports_and_resumes(tmp_path, capsys):
-    sweep = tmp_path / "sweep.toml"
-    sweep.write_text(TINY_SWEEP)
-    out = tmp_path / "demo"
-    assert _demo(out, sweep) == 0
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demo")
+    sweep = root / "sweep-quick.toml"
+    sweep.write_text(QUICK_SWEEP)
+    assert _demo(root / "demo", sweep) == 0
+    return root / "demo", sweep
+
+
+def test_demo_writes_linked_reports(demo_dir):
+    out, _ = demo_dir
     report = (out / "report.md").read_text()
     for link in ("tune/best.json", "run/metrics.md", "sweep/sweep.md"):
         assert f"]({link})" in report and (out / link).is_file(), link
@@ -42,18 +42,59 @@ def test_demo_pipeline_writes_linked_reports_and_resumes(tmp_path, capsys):
     metrics = json.loads((out / "run" / "metrics.json").read_text())["test"]["metrics"]
     assert all(math.isfinite(metrics[m]["standardised"][o]["rmse"]) for m in ("stack", "wave_baseline") for o in ("N1", "M2"))
     rows = json.loads((out / "sweep" / "sweep.json").read_text())["rows"]
-    assert {r["channel"] for r in rows} == {"modified-wave", "modified-wave+pc"}
-    stages = json.loads((out / "demo.json").read_text())["stages_s"]
-    assert set(stages) == set(STAGES.split(","))
+    assert {r["channel"] for r in rows} == {"wave", "modified-wave", "modified-wave+pc"}
+    assert set(json.loads((out / "demo.json").read_text())["stages_s"]) == set(STAGES.split(","))
 
-    # a rerun keeps the finished stages: the run folder is not rewritten
+
+def test_demo_rerun_keeps_finished_stages(demo_dir, capsys):
+    out, sweep = demo_dir
     stamp = (out / "run" / "metrics.json").stat().st_mtime_ns
     capsys.readouterr()
     assert _demo(out, sweep) == 0
     assert (out / "run" / "metrics.json").stat().st_mtime_ns == stamp
-    assert "teleop-jax train" not in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "teleop-jax train" not in printed and "done earlier, kept" in printed
 
 
 def test_demo_rejects_unknown_stages(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--stages", "data,nope"]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+def _pct(cell):
+    return float(cell.rstrip("%")) / 100
+
+
+def test_paper_tables_match_the_run(demo_dir, tmp_path):
+    out, _ = demo_dir
+    paper = tmp_path / "paper"
+    assert main(["paper", "--run", str(out / "run"), "--sweep", str(out / "sweep"), "--out", str(paper)]) == 0
+    for name in ("table2", "table3", "stability"):
+        assert (paper / f"{name}.md").is_file() and r"\begin{tabular}" in (paper / f"{name}.tex").read_text()
+    for fig in ("fig_splits", "fig_base_predictions", "fig_meta_predictions", "fig_baseline", "fig_sweep"):
+        for ext in ("png", "pdf"):
+            assert (paper / f"{fig}.{ext}").stat().st_size > 5_000, (fig, ext)
+    # every "ours" number of Table 2 is the run's own standardised metric, x 100
+    metrics = json.loads((out / "run" / "metrics.json").read_text())["test"]["metrics"]
+    rows = [r.strip("|").split("|") for r in (paper / "table2.md").read_text().splitlines()[2:]]
+    ours = {r[0].strip(): [c.strip() for c in r[2:]] for r in rows if r[1].strip() == "ours"}
+    z = metrics["stack"]["standardised"]
+    assert _pct(ours["Meta Model (XGBoost)"][0]) == pytest.approx(z["N1"]["rmse"], abs=1e-5)
+    assert _pct(ours["Meta Model (XGBoost)"][5]) == pytest.approx(z["M2"]["r2"], abs=1e-5)
+    assert len(ours) == 6 and all(math.isfinite(_pct(c)) for cells in ours.values() for c in cells)
+    readme = (paper / "README.md").read_text()
+    assert "lower bound" in readme and "![fig_sweep](fig_sweep.png)" in readme
+
+
+def test_paper_quick_resumes_a_finished_pipeline(demo_dir, tmp_path):
+    out, _ = demo_dir
+    paper = tmp_path / "quick"
+    shutil.copytree(out, paper / "pipeline")
+    assert main(["paper", "--quick", "--out", str(paper)]) == 0
+    body = json.loads((paper / "paper.json").read_text())
+    assert body["run"] == str(paper / "pipeline" / "run") and (paper / "table2.md").is_file()
+
+
+def test_paper_rejects_a_missing_run(tmp_path, capsys):
+    assert main(["paper", "--run", str(tmp_path / "nope"), "--out", str(tmp_path / "p")]) == 2
+    assert "does not exist" in capsys.readouterr().err

@@ -75,7 +75,7 @@ def _markdown(config, rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _plot(config, rows, out: Path) -> None:
+def _plot(config, rows, out: Path, names=("sweep.png",)) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -99,5 +99,6 @@ def _plot(config, rows, out: Path) -> None:
     axes[1].legend(fontsize=6, loc="best")
     fig.suptitle(f"sweep at K_e = {config.env_stiffness[0]:g} N/m")
     fig.tight_layout()
-    fig.savefig(out / "sweep.png", dpi=110)
+    for name in names:
+        fig.savefig(out / name, dpi=110)
     plt.close(fig)
