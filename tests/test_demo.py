@@ -98,3 +98,14 @@ def test_paper_quick_resumes_a_finished_pipeline(demo_dir, tmp_path):
 def test_paper_rejects_a_missing_run(tmp_path, capsys):
     assert main(["paper", "--run", str(tmp_path / "nope"), "--out", str(tmp_path / "p")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_demo_fallback_sweep_is_the_shipped_small_sweep(tmp_path):
+    from pathlib import Path
+
+    from teleop_jax.commands.demo import SMALL_SWEEP
+    from teleop_jax.sweep import load_sweep_config
+
+    (tmp_path / "s.toml").write_text(SMALL_SWEEP)
+    shipped = Path(__file__).resolve().parents[1] / "sweeps" / "small.toml"
+    assert load_sweep_config(tmp_path / "s.toml") == load_sweep_config(shipped)

@@ -141,17 +141,9 @@ def _sweep_config(args, out: Path) -> Path:
     return path
 
 
-SMALL_SWEEP = """[sweep]
-channels = ["pure-delay", "wave", "modified-wave", "modified-wave+pc"]
-delays = [0.05, 0.1, 0.2, 0.5]
-jitter_variances = [0.0, 0.001]
-noise_powers = [0.0, 1.0]
-env_stiffness = [0.0]
-n_inputs = 8
-force = "random-mixture:amplitude=100"
-duration = 10.0
-dt = 0.001
-"""
+# sweeps/small.toml's values: SweepConfig's defaults with 10 s rollouts (for an install without the
+# source tree's sweeps/ folder).
+SMALL_SWEEP = "[sweep]\nduration = 10.0\n"
 
 
 def _done(path: Path, fresh: bool) -> bool:

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.toml import read_toml
 from ..sim import PARAM_NAMES
 
 # The four-channel gains (with their PI parts) and the wave impedance: designed by default.
@@ -252,14 +252,7 @@ def config_from_dict(table: dict) -> DesignConfig:
 def load_config(path: str | Path | None) -> DesignConfig:
     if path is None:
         return config_from_dict({})
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"design config {path} does not exist")
-    try:
-        table = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise UserError(f"design config {path} is not valid TOML: {err}") from None
-    return config_from_dict(table)
+    return config_from_dict(read_toml(path, "design config"))
 
 
 def config_to_dict(config: DesignConfig) -> dict:
