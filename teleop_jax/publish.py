@@ -53,7 +53,14 @@ def _md(header, rows) -> str:
 
 
 def _tex(header, rows, caption: str) -> str:
-    esc = lambda s: str(s).replace("%", r"\%").replace("_", r"\_").replace("²", r"$^2$").replace("–", "--")  # noqa: E731
+    subs = {"%": r"\%", "_": r"\_", "²": r"$^2$", "–": "--", "‖": r"$\|$", "≤": r"$\le$", "−": "-", "′": "'"}
+
+    def esc(text):
+        text = str(text)
+        for a, b in subs.items():
+            text = text.replace(a, b)
+        return text
+
     lines = [r"\begin{table}[h]", r"\centering", rf"\caption{{{esc(caption)}}}",
              r"\begin{tabular}{l" + "r" * (len(header) - 1) + "}", r"\toprule",
              " & ".join(esc(h) for h in header) + r" \\", r"\midrule"]
@@ -99,11 +106,11 @@ def stability_table(paper_metrics: dict) -> tuple[str, str]:
     g = paper_metrics.get
     rows = [
         ["Avg. Lipschitz (L)", _num(g("lipschitz_mean")), _num(PAPER_STABILITY["lipschitz_mean"]),
-         "max over sampled pairs of |f(x)-f(x')| / |x-x'|: a lower bound on L"],
+         "max over sampled pairs of ‖f(x) − f(x′)‖ / ‖x − x′‖: a lower bound on L"],
         ["L for Output 1", _num(g("lipschitz_N1")), _num(PAPER_STABILITY["lipschitz_N1"]), "lower bound, N1"],
         ["L for Output 2", _num(g("lipschitz_M2")), _num(PAPER_STABILITY["lipschitz_M2"]), "lower bound, M2"],
         ["Passivity ratio", _pct(g("passivity_ratio")), _pct(PAPER_STABILITY["passivity_ratio"]),
-         "share of test samples with |y| <= |u|: sample-wise non-expansiveness, not passivity"],
+         "share of test samples with ‖y‖ ≤ ‖u‖: sample-wise non-expansiveness, not passivity"],
         ["test samples", _num(g("n_test"), 6), str(PAPER_STABILITY["n_test"]), ""],
     ]
     return _md(header, rows), _tex(header, rows, "Stability and passivity analysis of the meta-model")

@@ -90,9 +90,15 @@ def test_paper_quick_resumes_a_finished_pipeline(demo_dir, tmp_path):
     out, _ = demo_dir
     paper = tmp_path / "quick"
     shutil.copytree(out, paper / "pipeline")
-    assert main(["paper", "--quick", "--out", str(paper)]) == 0
+    assert main(["paper", "--quick", "--out", str(paper)]) == 0      # adds the verify stage, keeps the rest
     body = json.loads((paper / "paper.json").read_text())
     assert body["run"] == str(paper / "pipeline" / "run") and (paper / "table2.md").is_file()
+    # the stability table carries the run's own verify.json numbers
+    verify = json.loads((paper / "pipeline" / "run" / "verify.json").read_text())["paper_metrics"]
+    assert body["stability"]["lipschitz_mean"] == verify["lipschitz_estimate"]["avg"]
+    row = next(r for r in (paper / "stability.md").read_text().splitlines() if r.startswith("| Avg. Lipschitz"))
+    assert float(row.split("|")[2]) == pytest.approx(verify["lipschitz_estimate"]["avg"], rel=1e-3)
+    assert "](fig_verify" in (paper / "README.md").read_text()
 
 
 def test_paper_rejects_a_missing_run(tmp_path, capsys):

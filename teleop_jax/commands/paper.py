@@ -99,7 +99,12 @@ def _split_figure(ds, stem: str) -> list[str]:
 
 def _paper_stability(verify: dict) -> dict:
     """The paper's stability numbers out of a verify.json (`paper_metrics`), or {} when absent."""
-    return dict(verify.get("paper_metrics") or {})
+    p = verify.get("paper_metrics")
+    if not p:
+        return {}
+    lip, ratio = p["lipschitz_estimate"], p["passivity_ratio"]
+    return {"lipschitz_mean": lip["avg"], "lipschitz_N1": lip["N1"], "lipschitz_M2": lip["M2"],
+            "passivity_ratio": ratio["value"], "n_test": ratio["n_samples"]}
 
 
 def run(args) -> int:

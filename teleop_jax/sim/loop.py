@@ -49,6 +49,7 @@ class SimConfig:
     time_major: bool = False  # records (n_records, B) instead of (B, n_records): skips a transpose
     passivity_control: bool = False  # time-domain passivity observer / controller on the channel
     max_pc_damping: float = 1e4      # cap on the controller's damping [N·s/m]
+    pc_iterations: int = 3           # secant passes on the controller's damping (each re-solves the step)
 
     def __post_init__(self):
         if not (self.dt > 0):
@@ -70,6 +71,9 @@ class SimConfig:
             raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
         if self.dtype == "float64" and not jax.config.jax_enable_x64:
             raise ValueError("dtype float64 needs x64: call jax.config.update('jax_enable_x64', True) first")
+        if self.pc_iterations < 0 or not self.max_pc_damping > 0:
+            raise ValueError(f"pc_iterations must be >= 0 and max_pc_damping > 0, got {self.pc_iterations}, "
+                             f"{self.max_pc_damping}")
 
     @property
     def buffer_length(self) -> int:
@@ -222,9 +226,22 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
         # Time-domain passivity observer / controller (Hannaford & Ryu 2002; Ryu, Kwon & Hannaford
         # 2004): if this step would leave the observed channel energy negative, add just enough
         # series damping alpha·M1 to N1 at the master port to dissipate the deficit, and re-solve.
-        trial = state.energy + config.dt * (sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"])
-        alpha = -trial / (config.dt * sig["M1_port"] ** 2 + 1e-12)
-        alpha = jnp.clip(jnp.where(trial < 0, alpha, 0.0), 0.0, config.max_pc_damping)
+        # The damping moves the port signals it was computed from, so further passes solve
+        # E_k(alpha) = 0 by the secant method from (0, E_k(0)) and that first alpha.
+        energy_after = lambda sig: state.energy + config.dt * (sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"])
+        trial = energy_after(sig)
+        deficit = trial < 0
+        alpha = jnp.where(deficit, -trial / (config.dt * sig["M1_port"] ** 2 + 1e-12), 0.0)
+        alpha = jnp.clip(alpha, 0.0, config.max_pc_damping)
+        previous = (jnp.zeros_like(alpha), trial)
+        for _ in range(config.pc_iterations):
+            sig = _implicit_solve(config, params, channel, state, inputs, damping=alpha)
+            e = energy_after(sig)
+            a0, e0 = previous
+            slope = e - e0
+            secant = jnp.where(slope != 0, e * (alpha - a0) / jnp.where(slope != 0, slope, 1.0), 0.0)
+            previous = (alpha, e)
+            alpha = jnp.clip(jnp.where(deficit & (e < 0), alpha - secant, alpha), 0.0, config.max_pc_damping)
         sig = _implicit_solve(config, params, channel, state, inputs, damping=alpha)
 
     power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]

@@ -1,0 +1,407 @@
+"""The stacked learned channel of a run as one pure JAX function of a standardised window.
+
+`EnsembleJax(stack)` rebuilds every fitted piece of a `StackedModel` (as `load_stack` returns it)
+from its stored numbers, with no call back into scikit-learn, Prophet or XGBoost:
+
+* the networks (Prophet-LSTM's two residual LSTMs, LSTM-KMeans-RF's LSTM, the CNN-LSTM): the same
+  linen modules applied with the stored parameters, deterministic (no dropout);
+* K-Means: nearest centre, by the labelling formula scikit-learn's Lloyd step uses
+  (‖c‖² − 2 x·c, float32, first index on ties);
+* the random forest: every tree as node arrays (children, split feature, threshold, leaf values),
+  walked by a fixed-depth loop of gathers (depth = the deepest tree), leaf values averaged over the
+  trees in float64 where x64 is on. scikit-learn splits float32 inputs with `x <= threshold` in
+  float64; the thresholds are rounded *down* to float32 here, which gives the same decision for
+  every float32 x and works without x64;
+* the XGBoost meta-learner: its trees parsed from `booster.save_raw("json")`: `x < split_condition`
+  in float32 (missing values follow `default_left`, never used here), leaves summed per target
+  (`tree_info`) plus the per-target `base_score` of `learner_model_param` (XGBoost ≥ 2 stores a
+  vector "[b1,b2]" for two targets; a scalar is broadcast). Only `gbtree` with an identity link
+  (`reg:squarederror`, `reg:absoluteerror`, `reg:pseudohubererror`) is supported;
+* Prophet, per output, exactly as `Prophet.predict` computes `yhat` without uncertainty samples:
+  ``t̃ = (t − start) / t_scale``; trend piecewise linear ``(k + Σ_{s_j ≤ t̃} δ_j) t̃ + (m − Σ_{s_j ≤ t̃} δ_j s_j)``
+  (or flat ``m``), times ``y_scale``, plus ``floor`` (0 for absmax scaling, y_min for minmax);
+  Fourier seasonalities ``sin / cos(2π (i+1) d / P)`` with d the days since 1970-01-01 of the
+  Prophet timestamp (2000-01-01 + t seconds, the learner's epoch); extra regressors standardised
+  with their fitted ``mu`` / ``std``; ``yhat = trend · (1 + Σ multiplicative) + y_scale · Σ additive``.
+  Logistic growth, holidays and conditional seasonalities are not supported (the learner never
+  makes them) and raise. The seasonal phase is reduced with the epoch offset taken out in
+  float64 first (Prophet itself evaluates ``sin`` at ~6·10⁹ rad for a 1 s period, so it carries
+  ~1e-6 rad of rounding of its own; this is the only place where the two can differ beyond float
+  rounding, and only when a seasonality is configured — none is by default).
+
+Units: inputs are windows standardised with the run's input scaler, (window, 3) of (M1, N2, T_d),
+oldest row first; the output is the standardised (N1, M2) at the window's last step, as
+`predict_stack` returns them. Prophet needs the time ``t`` (seconds) of that last step on the
+learner's clock: the timeline of all trajectories laid end to end (`stacking.timeline_times`:
+``(trajectory · n_samples + start + window − 1) · dt``). The flat trend of the default configs
+makes Prophet independent of t; with a linear trend t matters, and the closed loop
+(`closed_loop.py`) uses ``t = t0 + k · dt`` with ``t0`` its documented offset.
+
+`EnsembleJax.__call__(window, t)` is the whole stack for one window; `predict(X, t)` is a jitted
+vmapped batch with the layout of `predict_stack(..., return_base=True)`. The parts are exposed for
+the verification: `members[name](window, t)`, `meta(features)`, `prophet_part(x_last, t)`,
+`networks` (name → (module, params)).
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from teleop_jax.errors import UserError
+from teleop_jax.models import networks as nets
+
+_DAYS_1970_TO_2000 = 10957          # pd.Timestamp("2000-01-01") − pd.Timestamp("1970-01-01"), days
+
+
+def _wide():
+    """The widest float JAX has right now (float64 with x64, else float32)."""
+    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+
+
+# --------------------------------------------------------------------------- networks
+
+class _Net:
+    def __init__(self, net_model):
+        params = net_model.params
+        dense = sorted((k for k in params if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
+        n_out = int(np.shape(params[dense[-1]]["bias"])[-1])
+        self.module = nets.build(net_model.net, n_out)
+        self.params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
+        self.config = net_model.net
+
+    def __call__(self, window):
+        """(window, 3) → (n_out,), float32, deterministic."""
+        return self.module.apply({"params": self.params}, window.astype(jnp.float32)[None])[0]
+
+
+# --------------------------------------------------------------------------- trees
+
+def _tree_depth(left, right, roots):
+    depth = 0
+    for root in roots:
+        frontier, d = [int(root)], 0
+        while frontier:
+            nxt = []
+            for node in frontier:
+                if left[node] != -1:
+                    nxt += [int(left[node]), int(right[node])]
+            if nxt:
+                d += 1
+            frontier = nxt
+        depth = max(depth, d)
+    return depth
+
+
+def _float32_round_down(threshold64):
+    """Largest float32 ≤ threshold: for float32 x, x <= t32 exactly when x <= threshold64."""
+    t = np.asarray(threshold64, np.float64)
+    t32 = t.astype(np.float32)
+    over = t32.astype(np.float64) > t
+    t32[over] = np.nextafter(t32[over], np.float32(-np.inf))
+    return t32
+
+
+class _Forest:
+    """scikit-learn regression forest (`ForestArrays`): mean over trees of the reached leaf's values."""
+
+    def __init__(self, forest):
+        left, right = np.asarray(forest.left), np.asarray(forest.right)
+        roots = np.asarray(forest.roots)
+        self.depth = _tree_depth(left, right, roots)
+        self.left = jnp.asarray(left, jnp.int32)
+        self.right = jnp.asarray(right, jnp.int32)
+        self.feature = jnp.asarray(np.maximum(np.asarray(forest.feature), 0), jnp.int32)
+        self.threshold = jnp.asarray(_float32_round_down(forest.threshold))
+        self.value = jnp.asarray(forest.value, _wide())
+        self.roots = jnp.asarray(roots, jnp.int32)
+        self.n_trees = int(roots.shape[0])
+
+    def leaves(self, x):
+        """Leaf index reached in each tree, (n_trees,), for one float32 input row x (n_features,)."""
+        x = x.astype(jnp.float32)
+
+        def down(node, _):
+            inner = self.left[node] != -1
+            go_left = x[self.feature[node]] <= self.threshold[node]
+            return jnp.where(inner, jnp.where(go_left, self.left[node], self.right[node]), node), None
+
+        node, _ = jax.lax.scan(down, self.roots, None, length=max(self.depth, 1))
+        return node
+
+    def __call__(self, x):
+        return jnp.mean(self.value[self.leaves(x)], axis=0)          # (n_outputs,), wide float
+
+
+_IDENTITY_OBJECTIVES = ("reg:squarederror", "reg:absoluteerror", "reg:pseudohubererror")
+
+
+def _parse_floats(text):
+    text = str(text).strip().strip("[]")
+    return np.asarray([float(v) for v in text.split(",") if v.strip()], np.float32)
+
+
+class _XGBTrees:
+    """An XGBoost `gbtree` regressor as node arrays: per target, base_score + Σ leaf values."""
+
+    def __init__(self, booster, n_targets: int):
+        model = json.loads(bytes(booster.save_raw("json")))
+        learner = model["learner"]
+        objective = learner["objective"]["name"]
+        if objective not in _IDENTITY_OBJECTIVES:
+            raise UserError(f"the meta-learner's objective {objective!r} has no identity link; not supported")
+        gb = learner["gradient_booster"]
+        if gb.get("name", "gbtree") != "gbtree":
+            raise UserError(f"the meta-learner's booster {gb.get('name')!r} is not supported (gbtree only)")
+        base = _parse_floats(learner["learner_model_param"]["base_score"])
+        self.base_score = jnp.asarray(np.broadcast_to(base, (n_targets,)).copy(), jnp.float32)
+        trees = gb["model"]["trees"]
+        info = np.asarray(gb["model"]["tree_info"], np.int64)
+        offsets = np.cumsum([0] + [len(t["left_children"]) for t in trees])
+        left, right, feature, cond, default_left, roots = [], [], [], [], [], []
+        for t, off in zip(trees, offsets[:-1]):
+            lc, rc = np.asarray(t["left_children"], np.int64), np.asarray(t["right_children"], np.int64)
+            leaf = lc == -1
+            left.append(np.where(leaf, -1, lc + off))
+            right.append(np.where(leaf, -1, rc + off))
+            feature.append(np.where(leaf, 0, np.asarray(t["split_indices"], np.int64)))
+            cond.append(np.asarray(t["split_conditions"], np.float32))
+            default_left.append(np.asarray(t["default_left"], bool))
+            roots.append(off)
+            if any(s != 0 for s in t.get("split_type", [])):
+                raise UserError("the meta-learner has categorical splits; not supported")
+        left, right = np.concatenate(left), np.concatenate(right)
+        self.depth = _tree_depth(left, right, roots)
+        self.left, self.right = jnp.asarray(left, jnp.int32), jnp.asarray(right, jnp.int32)
+        self.feature = jnp.asarray(np.concatenate(feature), jnp.int32)
+        self.cond = jnp.asarray(np.concatenate(cond), jnp.float32)       # leaves: the leaf value
+        self.default_left = jnp.asarray(np.concatenate(default_left))
+        self.roots = jnp.asarray(roots, jnp.int32)
+        self.onehot = jnp.asarray(info[:, None] == np.arange(n_targets)[None, :], jnp.float32)  # (trees, targets)
+        self.n_trees = len(trees)
+
+    def __call__(self, x):
+        """(n_features,) float32 → (n_targets,) float32."""
+        x = x.astype(jnp.float32)
+
+        def down(node, _):
+            inner = self.left[node] != -1
+            v = x[self.feature[node]]
+            go_left = jnp.where(jnp.isnan(v), self.default_left[node], v < self.cond[node])
+            return jnp.where(inner, jnp.where(go_left, self.left[node], self.right[node]), node), None
+
+        node, _ = jax.lax.scan(down, self.roots, None, length=max(self.depth, 1))
+        leaf = self.cond[node]                                            # (trees,)
+        return self.base_score + jnp.sum(leaf[:, None] * self.onehot, axis=0)
+
+
+# --------------------------------------------------------------------------- Prophet
+
+class _Prophet:
+    """One fitted Prophet's yhat as a function of (t seconds, regressor values)."""
+
+    def __init__(self, pm, channels):
+        import pandas as pd
+
+        if pm.growth not in ("linear", "flat"):
+            raise UserError(f"Prophet growth {pm.growth!r} is not supported (linear or flat)")
+        if pm.logistic_floor or pm.holidays is not None or getattr(pm, "country_holidays", None):
+            raise UserError("Prophet holidays / logistic floor are not supported")
+        if any(p.get("condition_name") for p in pm.seasonalities.values()):
+            raise UserError("conditional Prophet seasonalities are not supported")
+        wide = np.float64
+        self.growth = pm.growth
+        self.channels = [int(c) for c in channels]
+        self.k = float(np.nanmean(pm.params["k"]))
+        self.m = float(np.nanmean(pm.params["m"]))
+        self.deltas = np.nanmean(pm.params["delta"], axis=0).astype(wide)
+        self.changepoints = np.asarray(pm.changepoints_t, wide)
+        self.y_scale = float(pm.y_scale)
+        self.floor = 0.0 if pm.scaling == "absmax" else float(pm.y_min)
+        self.start_s = float((pm.start - pd.Timestamp("2000-01-01")).total_seconds())
+        self.t_scale_s = float(pm.t_scale.total_seconds())
+        # Column order and modes exactly as Prophet builds them, from a one-row frame.
+        row = {"ds": [pm.start]}
+        for name in pm.extra_regressors:
+            row[name] = [0.0]
+        from teleop_jax.models.learners import prophet_quiet
+
+        with prophet_quiet():
+            df = pm.setup_dataframe(pd.DataFrame(row))
+            features, _, component_cols, _ = pm.make_all_seasonality_features(df)
+        columns = list(features.columns)
+        beta = np.nanmean(np.asarray(pm.params["beta"], wide), axis=0)
+        mult = component_cols["multiplicative_terms"].to_numpy(wide)
+        add = component_cols["additive_terms"].to_numpy(wide)
+        # seasonal features: (phase offset r, multiple (i+1)/period_s, sin?) per column
+        phase, rate, is_sin, is_fourier = [], [], [], []
+        reg_index = []
+        for col in columns:
+            if col in pm.extra_regressors:
+                phase.append(0.0), rate.append(0.0), is_sin.append(False), is_fourier.append(False)
+                reg_index.append(list(pm.extra_regressors).index(col))
+                continue
+            name, j = col.rsplit("_delim_", 1)
+            props = pm.seasonalities[name]
+            j = int(j) - 1
+            order = j // 2 + 1
+            period_days = float(props["period"])
+            phase.append(float(np.mod(order * _DAYS_1970_TO_2000 / period_days, 1.0)))
+            rate.append(order / (period_days * 86400.0))
+            is_sin.append(j % 2 == 0)
+            is_fourier.append(True)
+            reg_index.append(0)
+        self.n_features = len(columns)
+        reg_names = list(pm.extra_regressors)
+        self.reg_mu = np.asarray([pm.extra_regressors[n]["mu"] for n in reg_names], wide)
+        self.reg_std = np.asarray([pm.extra_regressors[n]["std"] for n in reg_names], wide)
+        # regressor name x{c} → input channel c
+        self.reg_channel = [int(n[1:]) for n in reg_names]
+        self.beta_mult = beta * mult
+        self.beta_add = beta * add
+        self.phase, self.rate = np.asarray(phase, wide), np.asarray(rate, wide)
+        self.is_sin, self.is_fourier = np.asarray(is_sin), np.asarray(is_fourier)
+        self.reg_index = np.asarray(reg_index, np.int64)
+
+    def features(self, x_last, t):
+        """The seasonal / regressor feature row (n_features,) at time t (s) with last inputs x_last (3,)."""
+        dt = _wide()
+        t = jnp.asarray(t, dt)
+        if self.reg_mu.size:
+            regs = (jnp.stack([x_last[c] for c in self.reg_channel]).astype(dt) - jnp.asarray(self.reg_mu, dt)) \
+                / jnp.asarray(self.reg_std, dt)
+            reg_col = regs[jnp.asarray(self.reg_index)]
+        else:
+            reg_col = jnp.zeros((self.n_features,), dt)
+        arg = 2 * jnp.pi * (jnp.asarray(self.phase, dt) + jnp.asarray(self.rate, dt) * t)
+        fourier = jnp.where(jnp.asarray(self.is_sin), jnp.sin(arg), jnp.cos(arg))
+        return jnp.where(jnp.asarray(self.is_fourier), fourier, reg_col)
+
+    def trend(self, t):
+        dt = _wide()
+        tt = (jnp.asarray(t, dt) - self.start_s) / self.t_scale_s
+        if self.growth == "flat":
+            base = jnp.asarray(self.m, dt)
+        else:
+            on = (jnp.asarray(self.changepoints, dt) <= tt).astype(dt)
+            d = jnp.asarray(self.deltas, dt) * on
+            base = (self.k + jnp.sum(d)) * tt + (self.m + jnp.sum(d * -jnp.asarray(self.changepoints, dt)))
+        return base * self.y_scale + self.floor
+
+    def __call__(self, x_last, t):
+        """yhat (scalar, wide float) for last-step inputs x_last (3,) at time t."""
+        dt = _wide()
+        feats = self.features(x_last, t)
+        mult = jnp.sum(feats * jnp.asarray(self.beta_mult, dt))
+        add = jnp.sum(feats * jnp.asarray(self.beta_add, dt)) * self.y_scale
+        return self.trend(t) * (1 + mult) + add
+
+    def gradient(self, t):
+        """∂yhat/∂x_last (3,) at time t: Prophet is affine in its regressors, so this is exact."""
+        return jax.grad(lambda x: self(x, t))(jnp.zeros((3,), _wide()))
+
+
+# --------------------------------------------------------------------------- the stack
+
+class EnsembleJax:
+    """The stacked predictor of a `StackedModel` as pure JAX functions (see the module doc)."""
+
+    def __init__(self, stack):
+        self.window = int(stack.window)
+        self.learner_names = tuple(stack.learner_names)
+        self.dt, self.t_end = float(stack.dt), float(stack.t_end)
+        self.networks = {}
+        self.members = {}
+        for name in self.learner_names:
+            model = stack.base_models[name]
+            if name == "cnn_lstm":
+                net = _Net(model.net)
+                self.networks["cnn_lstm"] = net
+                self.members[name] = self._cnn_lstm(net)
+            elif name == "lstm_kmeans_rf":
+                net = _Net(model.lstm)
+                self.networks["lstm_kmeans_rf.lstm"] = net
+                self.kmeans_centres = np.asarray(model.kmeans.cluster_centers_)
+                self.forest = _Forest(model.forest)
+                self.members[name] = self._lstm_kmeans_rf(net, self.kmeans_centres, self.forest, int(model.tab_lags))
+            elif name == "prophet_lstm":
+                self.prophets = [_Prophet(pm, ch) for pm, ch in zip(model.prophets, model.regressors)]
+                lstms = [_Net(n) for n in model.lstms]
+                for d, n in enumerate(lstms):
+                    self.networks[f"prophet_lstm.lstm_{d}"] = n
+                self.members[name] = self._prophet_lstm(self.prophets, lstms)
+            else:
+                raise UserError(f"unknown learner {name!r}")
+        self.meta_trees = _XGBTrees(stack.meta.get_booster(), 2)
+        self._batch = jax.jit(jax.vmap(lambda x, t: self.stack_and_features(x, t)))
+
+    # members: (window (w, 3), t) → (2,) float32, standardised (N1, M2)
+    @staticmethod
+    def _cnn_lstm(net):
+        return lambda window, t=0.0: net(window)
+
+    @staticmethod
+    def _lstm_kmeans_rf(net, centres, forest, lags):
+        c = jnp.asarray(centres)
+        c_norm = jnp.asarray(np.einsum("ij,ij->i", centres, centres))
+
+        def member(window, t=0.0):
+            p = net(window)                                               # (2,) float32
+            aug = jnp.concatenate([window[-lags:, :].reshape(-1).astype(jnp.float32), p])
+            x = aug.astype(c.dtype)
+            label = jnp.argmin(c_norm - 2.0 * jnp.dot(c, x, precision=jax.lax.Precision.HIGHEST))
+            rf_in = jnp.concatenate([aug, label.astype(jnp.float32)[None]])
+            return (p.astype(_wide()) + forest(rf_in)).astype(jnp.float32)
+        return member
+
+    @staticmethod
+    def _prophet_lstm(prophets, lstms):
+        def member(window, t=0.0):
+            last = window[-1, :]
+            outs = [pr(last, t).astype(jnp.float32) + net(window)[0] for pr, net in zip(prophets, lstms)]
+            return jnp.stack(outs)
+        return member
+
+    def prophet_part(self, x_last, t):
+        """Prophet's yhat per output (2,), as float32 (the learner casts it so)."""
+        return jnp.stack([pr(x_last, t).astype(jnp.float32) for pr in self.prophets])
+
+    def features(self, window, t=0.0):
+        """Meta-features (2 L,) float32: the refit learners' predictions side by side."""
+        return jnp.concatenate([self.members[name](window, t) for name in self.learner_names]).astype(jnp.float32)
+
+    def meta(self, features):
+        return self.meta_trees(features)
+
+    def stack_and_features(self, window, t=0.0):
+        f = self.features(window, t)
+        return self.meta(f), f
+
+    def __call__(self, window, t=0.0):
+        """The stacked prediction (2,) for one standardised window (window, 3) at time t."""
+        return self.meta(self.features(window, t))
+
+    def predict(self, X, t=None, *, return_base: bool = False, chunk: int = 256):
+        """Batch (n, window, 3) → (n, 2) [, meta-features (n, 2 L)], as `predict_stack`. Without `t`,
+        the rows follow the last fit row (the learners' convention)."""
+        X = np.asarray(X, np.float32)
+        n = X.shape[0]
+        if t is None:
+            t = self.t_end + self.dt * np.arange(1, n + 1, dtype=np.float64)
+        t = np.asarray(t, np.float64)
+        outs, feats = [], []
+        for i in range(0, n, chunk):
+            xs, ts = X[i:i + chunk], t[i:i + chunk]
+            pad = chunk - xs.shape[0] if n > chunk else 0
+            if pad:
+                xs = np.concatenate([xs, np.repeat(xs[-1:], pad, 0)])
+                ts = np.concatenate([ts, np.repeat(ts[-1:], pad, 0)])
+            o, f = self._batch(jnp.asarray(xs), jnp.asarray(ts, _wide()))
+            k = xs.shape[0] - pad
+            outs.append(np.asarray(o)[:k])
+            feats.append(np.asarray(f)[:k])
+        out, feat = np.concatenate(outs), np.concatenate(feats)
+        return (out, feat) if return_base else out
