@@ -337,7 +337,7 @@ def markdown(result: dict) -> str:
         lines += ["", f"Streaming latency of one stack evaluation (one window, jitted, this CPU): p50 "
                       f"{lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms over {lat['n_calls']} calls. A simulator "
                       "step evaluates the channel more than once (the linearised implicit solve: two jvps and an "
-                      "evaluation, twice that with the PC), so this is not the cost of a loop step."]
+                      "evaluation, and again per passivity-controller pass), so this is not the cost of a loop step."]
     lines.append("")
     return "\n".join(lines)
 
