@@ -53,7 +53,7 @@ def test_demo_rerun_keeps_finished_stages(demo_dir, capsys):
     assert _demo(out, sweep) == 0
     assert (out / "run" / "metrics.json").stat().st_mtime_ns == stamp
     printed = capsys.readouterr().out
-    assert "teleop-jax train" not in printed and "done earlier, kept" in printed
+    assert "teleop-jax train" not in printed and "train: finished earlier, kept" in printed
 
 
 def test_demo_rejects_unknown_stages(tmp_path, capsys):

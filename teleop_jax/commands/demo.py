@@ -8,7 +8,8 @@ Stages, each into its own subfolder of one run folder, with one `report.md` link
 3. tune: a short Optuna study (SQLite file in the run folder) for the CNN-LSTM;
 4. train: the stacked learned channel with the tuned parameters (`train --preset small`);
 5. verify: `verify --quick` of that run (Lipschitz and passivity evidence, closed loop);
-6. sweep: a `sweeps/small.toml` delay / noise sweep of the built-in channels.
+6. sweep: a `sweeps/small.toml` delay / noise sweep of the built-in channels;
+7. paper: the paper's tables and figures from this run (`teleop-jax paper`).
 
 A stage whose output is already complete is kept (rerun after a kill to resume); `--fresh` redoes all.
 """
@@ -21,7 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-STAGES = ("responses", "data", "tune", "train", "verify", "sweep")
+STAGES = ("responses", "data", "tune", "train", "verify", "sweep", "paper")
+REPORTS = {  # stage: (its report in the run folder, what it holds)
+    "responses": ("responses/report.md", "ideal vs disturbed closed-loop responses, paper preset"),
+    "data": ("data/", "the dataset (HDF5) with its split figure and overlay"),
+    "tune": ("tune/best.json", "best CNN-LSTM parameters of the short Optuna study"),
+    "train": ("run/metrics.md", "test metrics of the stack, its base learners and the baselines"),
+    "verify": ("run/verify.md", "Lipschitz and passivity evidence, closed loop with the learned channel"),
+    "sweep": ("sweep/sweep.md", "delay / noise sweep of the built-in channels"),
+    "paper": ("paper/README.md", "the paper's tables and figures from this run, beside the paper's"),
+}
 
 DEMO_INPUTS = [
     ("step", "step:amplitude=100,t0=1"),
@@ -165,55 +175,59 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data, best, run_dir = out / "data" / "small.h5", out / "tune" / "best.json", out / "run"
-    timings, links = {}, []
+    finished = {"data": data, "tune": best, "train": run_dir / "metrics.json", "verify": run_dir / "verify.json"}
+    timings = {}
     start = time.perf_counter()
     for index, stage in enumerate(s for s in STAGES if s in stages):
         tick = time.perf_counter()
+        if stage in finished and _done(finished[stage], args.fresh):
+            print(f"[demo] stage {index + 1}/{len(stages)}: {stage}: finished earlier, kept", flush=True)
+            continue
         print(f"[demo] stage {index + 1}/{len(stages)}: {stage}", flush=True)
         if stage == "responses":
             _responses(args, out / "responses")
-            links.append(("responses", "responses/report.md", "ideal vs disturbed closed-loop responses, paper preset"))
         elif stage == "data":
-            if not _done(data, args.fresh):
-                sets = [a for kv in args.data_set for a in ("--set", kv)]
-                _cli(stage, ["generate", "--preset", "small", *sets, "--seed", str(args.seed), "--out", str(data),
-                             "--overwrite", "--plot", str(out / "data"), "--no-progress"])
-            links.append(("data", "data/", "the dataset (HDF5) with its split figure and overlay"))
+            sets = [a for kv in args.data_set for a in ("--set", kv)]
+            _cli(stage, ["generate", "--preset", "small", *sets, "--seed", str(args.seed), "--out", str(data),
+                         "--overwrite", "--plot", str(out / "data"), "--no-progress"])
         elif stage == "tune":
-            if not _done(best, args.fresh):
-                db = out / "tune" / "optuna.db"
-                if args.fresh and db.exists():
-                    db.unlink()
-                db.parent.mkdir(parents=True, exist_ok=True)
-                _cli(stage, ["tune", "--data", str(data), "--learner", "cnn_lstm", "--preset", args.learn_preset,
-                             "--trials", str(args.tune_trials), "--storage", f"sqlite:///{db}", "--seed", str(args.seed),
-                             "--out", str(best), "--quiet"])
-            links.append(("tune", "tune/best.json", f"best CNN-LSTM parameters of {args.tune_trials} Optuna trials"))
+            db = out / "tune" / "optuna.db"
+            if args.fresh and db.exists():
+                db.unlink()
+            db.parent.mkdir(parents=True, exist_ok=True)
+            _cli(stage, ["tune", "--data", str(data), "--learner", "cnn_lstm", "--preset", args.learn_preset,
+                         "--trials", str(args.tune_trials), "--storage", f"sqlite:///{db}", "--seed", str(args.seed),
+                         "--out", str(best)])
         elif stage == "train":
-            if not _done(run_dir / "metrics.json", args.fresh):
-                shutil.rmtree(run_dir, ignore_errors=True)
-                params = ["--params", str(best)] if best.exists() else []
-                _cli(stage, ["train", "--data", str(data), "--out", str(run_dir), "--preset", args.learn_preset,
-                             *params, "--seed", str(args.seed), "--quiet"])
-            links.append(("train", "run/metrics.md", "test metrics of the stack, its base learners and the baselines"))
+            shutil.rmtree(run_dir, ignore_errors=True)
+            params = ["--params", str(best)] if best.exists() else []
+            _cli(stage, ["train", "--data", str(data), "--out", str(run_dir), "--preset", args.learn_preset,
+                         *params, "--seed", str(args.seed)])
         elif stage == "verify":
-            if not _done(run_dir / "verify.json", args.fresh):
-                _cli(stage, ["verify", str(run_dir), "--data", str(data), "--quick", "--seed", str(args.seed),
-                             "--quiet"])
-            links.append(("verify", "run/verify.md", "Lipschitz and passivity evidence, closed loop with the learned channel"))
+            _cli(stage, ["verify", str(run_dir), "--data", str(data), "--quick", "--seed", str(args.seed)])
         elif stage == "sweep":
             _cli(stage, ["sweep", str(_sweep_config(args, out)), "--out", str(out / "sweep"),
                          *(["--fresh"] if args.fresh else [])])
-            links.append(("sweep", "sweep/sweep.md", "delay / noise sweep of the built-in channels"))
+        elif stage == "paper":
+            sweep = ["--sweep", str(out / "sweep")] if (out / "sweep" / "sweep.json").is_file() else []
+            _cli(stage, ["paper", "--run", str(run_dir), "--data", str(data), *sweep, "--out", str(out / "paper")])
         timings[stage] = time.perf_counter() - tick
         print(f"[demo] stage {stage} done in {timings[stage]:.1f} s", flush=True)
     total = time.perf_counter() - start
-    write_text(out / "demo.json", json.dumps({"stages_s": timings, "total_s": total}, indent=2))
+    # A run of some stages keeps the report rows (and times) of stages finished earlier.
+    try:
+        earlier = json.loads((out / "demo.json").read_text())["stages_s"]
+    except (OSError, ValueError, KeyError):
+        earlier = {}
+    timings = {**earlier, **timings}
+    write_text(out / "demo.json", json.dumps({"stages_s": timings, "total_s": sum(timings.values())}, indent=2))
+    rows = [f"| {name} | [{path}]({path}) | {what} | {timings[name]:.1f} |"
+            for name, (path, what) in REPORTS.items() if name in timings and (out / path).exists()]
     report = ["# teleop-jax demo", "",
               "The whole pipeline on the embedded small default. Each stage's own report:", "",
-              "| stage | report | what | wall time [s] |", "|---|---|---|---|",
-              *[f"| {name} | [{path}]({path}) | {what} | {timings[name]:.1f} |" for name, path, what in links], "",
-              f"Total wall time {total:.1f} s (a stage whose output was complete is kept, so its time is small).", ""]
+              "| stage | report | what | wall time [s] |", "|---|---|---|---|", *rows, "",
+              f"This run: {total:.1f} s; the times above are each stage's last real run (a stage whose "
+              "output was complete is kept, not rerun).", ""]
     write_text(out / "report.md", "\n".join(report))
     print(f"[demo] wrote {out / 'report.md'} in {total:.1f} s", flush=True)
     return 0
