@@ -1,4 +1,7 @@
-"""Delay / jitter / noise / stiffness sweeps of the built-in channels, side by side.
+"""Delay / jitter / noise / stiffness sweeps of the channels, side by side.
+
+The built-in channels, and with `run = "RUN"` in the config the learned ensemble of a trained run
+(`learned`, and `learned+pc` inside the passivity controller) as the simulator's channel.
 
 Pure numerics: a grid of conditions becomes one batched rollout per (channel, stiffness) group —
 conditions × operator inputs along the batch axis — and each condition is summarised by tracking
@@ -9,6 +12,7 @@ files, resume and plots.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 
@@ -22,6 +26,7 @@ from .signals import band_limited_noise, parse_force_spec
 from .sim import BUILTIN_CHANNELS, Drive, Held, SimConfig, load_preset, params_from_dict, simulate
 
 PC_SUFFIX = "+pc"  # "modified-wave+pc": the channel inside the passivity observer / controller
+LEARNED = "learned"  # the stacked ensemble of the config's `run`
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,12 +46,16 @@ class SweepConfig:
     preset: str = "paper"
     decimate: int = 1  # the energy minimum is taken over recorded samples only
     seed: int = 0
+    run: str = ""      # a trained run folder, for the channels "learned" and "learned+pc"
 
     def __post_init__(self):
         for name in self.channels:
-            if name.removesuffix(PC_SUFFIX) not in BUILTIN_CHANNELS:
-                raise UserError(f"sweep: unknown channel {name!r}; use {', '.join(BUILTIN_CHANNELS)} "
+            base = name.removesuffix(PC_SUFFIX)
+            if base not in BUILTIN_CHANNELS and base != LEARNED:
+                raise UserError(f"sweep: unknown channel {name!r}; use {', '.join(BUILTIN_CHANNELS)} or {LEARNED} "
                                 f"(append {PC_SUFFIX!r} for the passivity controller)")
+            if base == LEARNED and not self.run:
+                raise UserError(f"sweep: channel {name!r} needs run = \"RUN\" (a folder of `teleop-jax train`)")
         for field, low in (("delays", 0.0), ("jitter_variances", 0.0), ("noise_powers", 0.0)):
             values = getattr(self, field)
             if not values or any(not math.isfinite(v) or v < low for v in values):
@@ -114,15 +123,38 @@ def summarise(records, status, n_conditions: int, n_inputs: int) -> list[dict]:
     return rows
 
 
+@functools.lru_cache(maxsize=2)
+def learned_channel_of(run: str, dt: float):
+    """The stacked ensemble of a trained run as a simulator channel (see `verify.closed_loop`)."""
+    from .ensemble import run as runlib
+    from .io.store import load_dataset
+    from .verify.closed_loop import learned_channel
+    from .verify.ensemble_jax import EnsembleJax
+
+    stack, info, _, _ = runlib.read_run(run)
+    sample_time = float(info["dataset"]["sample_time"])
+    if abs(sample_time - dt) > 1e-12:
+        raise UserError(f"sweep: the learned channel of {run} was trained at a sample time of {sample_time} s; "
+                        f"set dt = {sample_time}")
+    data_path = info["dataset"]["path"]
+    try:
+        nominal_delay = float(load_dataset(data_path, verify=False, signals=()).config.delay)
+    except UserError as err:
+        raise UserError(f"sweep: the learned channel needs its training dataset for the nominal delay: {err}") from None
+    return learned_channel(EnsembleJax(stack), runlib.Scalers(**info["scalers"]), nominal_delay, dt)
+
+
 def run_group(config: SweepConfig, channel: str, stiffness: float) -> list[dict]:
     """One compiled, batched rollout for every condition of the grid with one channel and stiffness."""
     conditions = config.conditions()
     params = params_from_dict({"env_stiffness": stiffness}, base=load_preset(config.preset))
     max_delay = max(config.delays) + 5 * math.sqrt(max(config.jitter_variances)) + 2 * config.dt
+    base = channel.removesuffix(PC_SUFFIX)
     sim_config = SimConfig(n_steps=config.n_steps, dt=config.dt, max_delay=max_delay,
-                           channel=channel.removesuffix(PC_SUFFIX), noise_mode=config.noise_mode,
+                           channel=base, noise_mode=config.noise_mode,
                            record=("x_m", "x_s", "F_h", "F_e", "E"), decimate=config.decimate,
                            passivity_control=channel.endswith(PC_SUFFIX))
-    records, status = simulate(params, group_drive(config, conditions), sim_config)
+    learned = learned_channel_of(config.run, config.dt) if base == LEARNED else None
+    records, status = simulate(params, group_drive(config, conditions), sim_config, learned)
     rows = summarise(records, status, len(conditions), config.n_inputs)
     return [dict(channel=channel, env_stiffness=stiffness, **c, **r) for c, r in zip(conditions, rows)]

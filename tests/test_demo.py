@@ -115,3 +115,32 @@ def test_demo_fallback_sweep_is_the_shipped_small_sweep(tmp_path):
     (tmp_path / "s.toml").write_text(SMALL_SWEEP)
     shipped = Path(__file__).resolve().parents[1] / "sweeps" / "small.toml"
     assert load_sweep_config(tmp_path / "s.toml") == load_sweep_config(shipped)
+
+
+def test_sweep_puts_the_learned_channel_beside_the_built_in_ones(demo_dir, tmp_path):
+    out, _ = demo_dir
+    config = tmp_path / "learned.toml"
+    config.write_text(f"""[sweep]
+channels = ["modified-wave", "learned", "learned+pc"]
+delays = [0.1]
+jitter_variances = [0.001]
+noise_powers = [1.0]
+n_inputs = 2
+duration = 0.5
+run = "{out / 'run'}"
+""")
+    assert main(["sweep", str(config), "--out", str(tmp_path / "sweep")]) == 0
+    rows = {r["channel"]: r for r in json.loads((tmp_path / "sweep" / "sweep.json").read_text())["rows"]}
+    assert set(rows) == {"modified-wave", "learned", "learned+pc"}
+    assert rows["modified-wave"]["share_passive"] == 1.0
+    for name in ("learned", "learned+pc"):
+        assert math.isfinite(rows[name]["position_rms_m"]) or rows[name]["share_diverged"] > 0
+    # the controller never leaves the learned channel worse off in energy
+    assert rows["learned+pc"]["min_energy_J"] >= rows["learned"]["min_energy_J"] - 1e-9
+
+
+def test_sweep_learned_channel_needs_a_run(tmp_path, capsys):
+    config = tmp_path / "bad.toml"
+    config.write_text('[sweep]\nchannels = ["learned"]\n')
+    assert main(["sweep", str(config), "--out", str(tmp_path / "s")]) == 2
+    assert "needs run" in capsys.readouterr().err
