@@ -19,16 +19,15 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
-import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from common import timed, write_results  # noqa: E402
 from teleop_jax.reference import simulate_numpy  # noqa: E402
 from teleop_jax.signals import forces, make_drive  # noqa: E402
 from teleop_jax.sim import SIGNALS, SimConfig, paper_params, simulate, simulate_sharded  # noqa: E402
@@ -46,19 +45,6 @@ def drive_for(batch, n_steps, seed=0):
     force = jnp.concatenate([chunk(keys[i:i + 256]) for i in range(0, batch, 256)])
     return make_drive(jax.random.PRNGKey(seed + 1), force, DT, jitter_variance=0.001, jitter_sample_time=2.0,
                       noise_power=1.0, noise_sample_time=0.1)
-
-
-def timed(fn, repeats=3):
-    """(first call incl. compile, best of `repeats` later calls) in seconds."""
-    start = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - start
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - start)
-    return first, best
 
 
 def step_flops(batch, config):
@@ -189,12 +175,7 @@ def main():
     print(f"long   {long_batch} x {long_steps * DT:g} s, decimated 10, 4 signals: {elapsed:.1f} s, "
           f"peak RSS {peak_rss_gib():.2f} GiB", flush=True)
 
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    write_results(args.out, results)
 
 
 if __name__ == "__main__":

@@ -16,31 +16,16 @@ Writes benchmarks/results/verify.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import time
-from pathlib import Path
 
 import jax
-import numpy as np
 
+from common import timed, write_results
 from teleop_jax.ensemble import run as runlib
 from teleop_jax.sim import SimConfig, params_from_dict, simulate
 from teleop_jax.verify import closed_loop, report
 from teleop_jax.verify.ensemble_jax import EnsembleJax
-
-
-def timed(fn, repeats=2):
-    start = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - start
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - start)
-    return first, best
 
 
 def main():
@@ -81,7 +66,7 @@ def main():
         for name in ("learned", "modified-wave"):
             sim_cfg = SimConfig(n_steps=args.steps, dt=cfg.dt, max_delay=max_delay, channel=name,
                                 noise_mode=cfg.noise_mode, record=("E",))
-            first, best = timed(lambda: simulate(params, drive, sim_cfg, channel if name == "learned" else None))
+            first, best = timed(lambda: simulate(params, drive, sim_cfg, channel if name == "learned" else None), repeats=2)
             row[name] = {"compile_and_first_run_s": first, "run_s": best, "steps_per_s": b * args.steps / best}
         loop[str(b)] = row
         print(f"closed   batch {b:5d}: learned {row['learned']['steps_per_s']:.3g} trajectory-steps/s, "
@@ -94,12 +79,7 @@ def main():
                                                   "an extrapolation, not a measurement"}
     print(f"extrapolated: 1024 rollouts x 60 s would take {target_steps / best_rate / 60:.1f} min", flush=True)
 
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    write_results(args.out, results)
 
 
 if __name__ == "__main__":

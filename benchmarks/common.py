@@ -1,0 +1,31 @@
+"""Helpers shared by the benchmark scripts (run as `python benchmarks/NAME.py`)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import jax
+
+
+def timed(fn, repeats: int = 3):
+    """(first call incl. compile, best of `repeats` later calls) in seconds."""
+    start = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - start
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - start)
+    return first, best
+
+
+def write_results(path, results: dict) -> None:
+    """Atomically write `results` as JSON to `path` and say so."""
+    from teleop_jax.io.atomic import write_text
+
+    out = Path(path)
+    write_text(out, json.dumps(results, indent=2))
+    print(f"wrote {out}")
