@@ -156,10 +156,6 @@ def _sweep_config(args, out: Path) -> Path:
 SMALL_SWEEP = "[sweep]\nduration = 10.0\n"
 
 
-def _done(path: Path, fresh: bool) -> bool:
-    return path.exists() and not fresh
-
-
 def run(args) -> int:
     import shutil
 
@@ -180,7 +176,7 @@ def run(args) -> int:
     start = time.perf_counter()
     for index, stage in enumerate(s for s in STAGES if s in stages):
         tick = time.perf_counter()
-        if stage in finished and _done(finished[stage], args.fresh):
+        if stage in finished and finished[stage].exists() and not args.fresh:
             print(f"[demo] stage {index + 1}/{len(stages)}: {stage}: finished earlier, kept", flush=True)
             continue
         print(f"[demo] stage {index + 1}/{len(stages)}: {stage}", flush=True)

@@ -65,12 +65,16 @@ def _pipeline(args, out: Path) -> tuple[Path, Path, Path]:
     return root / "run", root / "data" / "small.h5", root / "sweep"
 
 
-def _predictions(run_dir: Path, data_path: Path):
-    """Test-split targets, base-learner and stacked predictions, wave-channel outputs, in newtons."""
+def _predictions(run_dir: Path, data_path: Path | None):
+    """Test-split targets, base-learner and stacked predictions, wave-channel outputs, in newtons.
+    The dataset is the run's own (as its manifest records it) unless `data_path` is given."""
     from ..ensemble import run as runlib
     from ..ensemble.stacking import predict_stack
 
     stack, info, _, stored = runlib.read_run(run_dir)
+    data_path = Path(data_path or info["dataset"]["path"])
+    if not data_path.is_file():
+        raise UserError(f"dataset {data_path} not found; pass --data")
     ds, prep = runlib.load_data(data_path, info["dataset"]["window"], info["dataset"]["stride"])
     if ds.meta.get("content_hash") != info["dataset"]["content_hash"]:
         raise UserError(f"{data_path} is not the dataset {run_dir} was trained on (content hash differs)")
@@ -79,7 +83,7 @@ def _predictions(run_dir: Path, data_path: Path):
     pred, feats = predict_stack(stack, test.X, t=test.t, return_base=True)
     phys = lambda z: z * scalers.out_scale + scalers.out_mean  # noqa: E731
     base = {name: phys(feats[:, 2 * j:2 * j + 2]) for j, name in enumerate(stack.learner_names)}
-    return dict(t=test.t, target=test.y_phys, stack=phys(pred), base=base, wave=test.y_wave, stored=stored, ds=ds,
+    return dict(t=test.t, target=test.y_phys, stack=phys(pred), base=base, wave=test.y_wave, stored=stored, ds=ds, data=data_path,
                 prep=prep)
 
 
@@ -110,6 +114,7 @@ def _paper_stability(verify: dict) -> dict:
 def run(args) -> int:
     from .. import publish
     from ..io.atomic import write_text
+    from ..io.jsonfile import read_json
     from ..sweep import SweepConfig
     from .sweep import _plot as plot_sweep
 
@@ -122,19 +127,13 @@ def run(args) -> int:
         run_dir, data_path, sweep_dir = _pipeline(args, out)
     else:
         run_dir = Path(args.run)
-        if not run_dir.is_dir():
-            raise UserError(f"run folder {run_dir} does not exist")
         data_path = Path(args.data) if args.data else None
         sweep_dir = Path(args.sweep) if args.sweep else None
-    if data_path is None:
-        manifest = json.loads((run_dir / "manifest.json").read_text()) if (run_dir / "manifest.json").is_file() else {}
-        data_path = Path(((manifest.get("extra") or {}).get("run") or {}).get("dataset", {}).get("path", ""))
-    if not data_path.is_file():
-        raise UserError(f"dataset {data_path} not found; pass --data")
 
     say = lambda m: print(f"[paper] {m}", file=sys.stderr, flush=True)  # noqa: E731
-    say(f"run {run_dir}, dataset {data_path}")
     p = _predictions(run_dir, data_path)
+    data_path = p["data"]
+    say(f"run {run_dir}, dataset {data_path}")
     stored = p["stored"]
     written = {}
 
@@ -147,7 +146,7 @@ def run(args) -> int:
     inference = dict(stored["test"]["inference_s"])
     tables("table3", publish.table3(stored["train_s"], inference))
     verify_path = run_dir / "verify.json"
-    verify = json.loads(verify_path.read_text()) if verify_path.is_file() else {}
+    verify = read_json(verify_path) if verify_path.is_file() else {}
     stability = _paper_stability(verify)
     tables("stability", publish.stability_table(stability))
 
@@ -166,7 +165,7 @@ def run(args) -> int:
         p["t"], p["target"], {"modified wave channel, disturbed": p["wave"]}, stem("fig_baseline"),
         "The modified wave channel's response on the test part against the targets"))
     if sweep_dir is not None and (sweep_dir / "sweep.json").is_file():
-        sweep = json.loads((sweep_dir / "sweep.json").read_text())
+        sweep = read_json(sweep_dir / "sweep.json")
         config = SweepConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in sweep["config"].items()})
         plot_sweep(config, sweep["rows"], out, names=("fig_sweep.png", "fig_sweep.pdf"))
         written["fig_sweep"] = ["fig_sweep.png", "fig_sweep.pdf"]

@@ -186,6 +186,7 @@ def _sha(data: bytes) -> str:
 def read_run(path):
     """(stack, run info, ridge, stored metrics) of a run folder; any problem is a one-line UserError."""
     from teleop_jax.io.artifacts import load_stack
+    from teleop_jax.io.jsonfile import read_json
 
     root = Path(path)
     if not root.is_dir():
@@ -193,10 +194,7 @@ def read_run(path):
     manifest_path = root / "manifest.json"
     if not manifest_path.is_file():
         raise UserError(f"{root} is not a training run (no manifest.json)")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except json.JSONDecodeError as err:
-        raise UserError(f"{manifest_path} is not valid JSON: {err}") from None
+    manifest = read_json(manifest_path)
     run = (manifest.get("extra") or {}).get("run")
     if not isinstance(run, dict) or run.get("format") != RUN_FORMAT:
         raise UserError(f"{root} is not a teleop-jax training run (its manifest has no run record)")
@@ -212,10 +210,7 @@ def read_run(path):
         raise UserError(f"{root}: file {BASELINES} does not match its SHA-256 in the manifest")
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
         ridge = (z["ridge_coef"], z["ridge_intercept"])
-    try:
-        stored = json.loads((root / METRICS_JSON).read_text())
-    except json.JSONDecodeError as err:
-        raise UserError(f"{root / METRICS_JSON} is not valid JSON: {err}") from None
+    stored = read_json(root / METRICS_JSON)
     return stack, run, ridge, stored
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from teleop_jax.errors import UserError
+from teleop_jax.io.jsonfile import read_json
 from teleop_jax.models import config as cfg
 from teleop_jax.models.learners import CNNLSTMModel, LSTMKMRFModel, NetModel, ProphetLSTMModel, prophet_quiet
 
@@ -259,10 +260,7 @@ def _read_manifest(path, kind: str):
     mpath = root / MANIFEST
     if not mpath.is_file():
         raise UserError(f"{root} is not a learned-channel artifact folder (no {MANIFEST})")
-    try:
-        manifest = json.loads(mpath.read_text())
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{mpath} is not valid JSON: {exc}") from None
+    manifest = read_json(mpath)
     if manifest.get("format") != FORMAT:
         raise UserError(f"{root} holds {manifest.get('format')!r}, not a {FORMAT} artifact")
     if manifest.get("version") != VERSION:

@@ -15,7 +15,6 @@ errors.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 from teleop_jax.errors import UserError
@@ -85,12 +84,9 @@ def read_params(path) -> dict:
     a ``"params"`` key next to other information (study, value)."""
     path = Path(path)
     if path.suffix == ".json":
-        if not path.is_file():
-            raise UserError(f"parameter file {path} does not exist")
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise UserError(f"parameter file {path} is not valid JSON: {err}") from None
+        from teleop_jax.io.jsonfile import read_json
+
+        data = read_json(path, "parameter file")
     else:
         from teleop_jax.io.toml import read_toml
 

@@ -252,6 +252,10 @@ def _f(v, spec=".4g"):
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
 
+def _condition_label(c: dict) -> str:
+    return f"T0 {c['delay']:g} s, jitter {c['jitter_variance']:g} s², noise {c['noise_power']:g}"
+
+
 def markdown(result: dict) -> str:
     r = result
     lines = [f"# Verification of run `{r['run']}`", "",
@@ -307,8 +311,7 @@ def markdown(result: dict) -> str:
               "| condition | channel | passive | passive within 1 mJ | min E [J] (worst) | diverged | "
               "position RMS [m] mean / max | force RMS [N] mean / max |", "|---|---|---|---|---|---|---|---|"]
     for row in cl["conditions"]:
-        c = row["condition"]
-        cond = f"T0 {c['delay']:g} s, jitter {c['jitter_variance']:g} s², noise {c['noise_power']:g}"
+        cond = _condition_label(row["condition"])
         for lab, v in row["channels"].items():
             lines.append(f"| {cond} | {lab} | {100 * v['share_passive']:.0f} % | "
                          f"{100 * v['share_passive_within_1mJ']:.0f} % | {_f(v['min_energy']['min'], '.3g')} | "
@@ -318,8 +321,7 @@ def markdown(result: dict) -> str:
               "| condition | channel | Δ passive | Δ passive within 1 mJ | Δ min E [J] | Δ diverged | Δ position RMS [m] | "
               "Δ force RMS [N] |", "|---|---|---|---|---|---|---|---|"]
     for row in cl["conditions"]:
-        c = row["condition"]
-        cond = f"T0 {c['delay']:g} s, jitter {c['jitter_variance']:g} s², noise {c['noise_power']:g}"
+        cond = _condition_label(row["condition"])
         for lab, v in row["pc_effect"].items():
             lines.append(f"| {cond} | {lab} | {100 * v['share_passive_gain']:+.0f} pp | "
                          f"{100 * v['share_passive_within_1mJ_gain']:+.0f} pp | "
