@@ -31,7 +31,7 @@ from common import timed, write_results  # noqa: E402
 from teleop_jax.reference import simulate_numpy  # noqa: E402
 from teleop_jax.signals import forces, make_drive  # noqa: E402
 from teleop_jax.sim import SIGNALS, SimConfig, paper_params, simulate, simulate_sharded  # noqa: E402
-from teleop_jax.sim.loop import init_state, step  # noqa: E402
+from teleop_jax.sim.loop import default_channel, init_state, step  # noqa: E402
 
 DT = 1e-3
 
@@ -50,9 +50,10 @@ def drive_for(batch, n_steps, seed=0):
 def step_flops(batch, config):
     """XLA's own count of FLOPs of one batched step (outside any loop), per trajectory."""
     params = paper_params().astype(config.dtype)
-    state = init_state(config, batch)
+    channel = default_channel()
+    state = init_state(config, batch, channel)
     args = (state, jnp.int32(5), jnp.ones(batch), jnp.full(batch, 0.1), jnp.full(batch, 0.1), jnp.zeros((batch, 2)))
-    compiled = jax.jit(lambda s, k, f, tf, tb, n: step(config, params, None, s, k, f, tf, tb, n)).lower(*args).compile()
+    compiled = jax.jit(lambda s, k, f, tf, tb, n: step(config, params, channel, s, k, f, tf, tb, n)).lower(*args).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     return float(cost.get("flops", float("nan"))) / batch

@@ -3,7 +3,7 @@
 Used as the float64 reference in the tests and as the batched-NumPy baseline of the simulator
 benchmark. It keeps the full history of the line signals instead of a ring buffer and solves the
 implicit step from hand-derived affine coefficients instead of automatic differentiation.
-Modified wave channel only.
+The three channel laws are written out again here, by hand, on the full histories.
 """
 
 from __future__ import annotations
@@ -53,14 +53,32 @@ def _delayed(history, k, delay, dt, current: Affine) -> Affine:
     return current * (now * (1 - frac)) + Affine(np.where(now, 0.0, (1 - frac) * newer_past) + frac * older)
 
 
-def simulate_numpy(p: dict, force, delay_forward, delay_backward, noise, dt: float):
-    """force, delays (s), per step (B, N); noise (B, N, 2) on (M1, N2), in the loop. Returns a dict of (B, N)."""
+LAWS = ("modified-wave", "wave", "pure-delay")
+
+
+def _channel(law, b, m1, n2, k, forward_hist, backward_hist, delay_forward, delay_backward, dt):
+    """(N1, M2, forward value, backward value) of one law at step k, the lines as full histories."""
+    if law == "modified-wave":
+        n1 = m1 * b + _delayed(backward_hist, k, delay_backward, dt, n2)
+        return n1, (_delayed(forward_hist, k, delay_forward, dt, n1) - n2) / b, n1, n2
+    m1_delayed = _delayed(forward_hist, k, delay_forward, dt, m1)
+    n2_delayed = _delayed(backward_hist, k, delay_backward, dt, n2)
+    if law == "wave":
+        return n2_delayed + (m1 - m1_delayed) * b, m1_delayed + (n2 - n2_delayed) / b, m1, n2
+    if law == "pure-delay":
+        return n2_delayed, m1_delayed, m1, n2
+    raise ValueError(f"unknown law {law!r}; known: {LAWS}")
+
+
+def simulate_numpy(p: dict, force, delay_forward, delay_backward, noise, dt: float, law: str = "modified-wave"):
+    """force, delays (s), per step (B, N); noise (B, N, 2) on (M1, N2), in the loop; `law` one of
+    LAWS. Returns a dict of (B, N)."""
     force = np.asarray(force, float)
     batch, n = force.shape
     x_m = v_m = x_s = v_s = np.zeros(batch)
     energy = np.zeros(batch)
-    n1_hist = np.zeros((batch, n))
-    n2_hist = np.zeros((batch, n))
+    forward_hist = np.zeros((batch, n))
+    backward_hist = np.zeros((batch, n))
     out = {k: np.zeros((batch, n)) for k in ("x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "M1", "M2", "N1", "N2", "E")}
     for k in range(n):
         vm = Affine(0.0, 1.0, 0.0)
@@ -71,8 +89,8 @@ def simulate_numpy(p: dict, force, delay_forward, delay_backward, noise, dt: flo
         f_e = vs * p["env_damping"] + xs * p["env_stiffness"]
         m1 = f_h * p["c3"] + vm * p["c1_p"] + xm * p["c1_i"] + noise[:, k, 0]
         n2 = f_e * p["c2"] + vs * p["c4_p"] + xs * p["c4_i"] + noise[:, k, 1]
-        n1 = m1 * p["b"] + _delayed(n2_hist, k, delay_backward[:, k], dt, n2)
-        m2 = (_delayed(n1_hist, k, delay_forward[:, k], dt, n1) - n2) / p["b"]
+        n1, m2, forward, backward = _channel(law, p["b"], m1, n2, k, forward_hist, backward_hist,
+                                             delay_forward[:, k], delay_backward[:, k], dt)
         master = ((vm - v_m) * (p["master_mass"] / dt) + vm * p["master_damping"] - f_h * (1 + p["c6"])
                   + vm * p["cm_p"] + xm * p["cm_i"] + n1)
         slave = ((vs - v_s) * (p["slave_mass"] / dt) + vs * p["slave_damping"] - m2
@@ -82,9 +100,10 @@ def simulate_numpy(p: dict, force, delay_forward, delay_backward, noise, dt: flo
         v_s = (-master.a * slave.c + slave.a * master.c) / det
         values = {name: sig.at(v_m, v_s) for name, sig in
                   dict(x_m=xm, x_s=xs, F_h=f_h, F_e=f_e, M1=m1, M2=m2, N1=n1, N2=n2).items()}
+        forward_hist[:, k] = forward.at(v_m, v_s) if isinstance(forward, Affine) else forward
+        backward_hist[:, k] = backward.at(v_m, v_s) if isinstance(backward, Affine) else backward
         x_m, x_s = values["x_m"], values["x_s"]
         energy = energy + dt * (values["M1"] * values["N1"] - values["M2"] * values["N2"])
-        n1_hist[:, k], n2_hist[:, k] = values["N1"], values["N2"]
         values.update(v_m=v_m, v_s=v_s, E=energy)
         for name, value in values.items():
             out[name][:, k] = value

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 import teleop_jax.sim as sim
+from teleop_jax.errors import UserError
 from teleop_jax.signals import band_limited_noise, forces, jitter_delay, make_drive
-from teleop_jax.sim import Drive, Held, LearnedChannel, SimConfig, paper_params, rollout, simulate
+from teleop_jax import channels
+from teleop_jax.sim import Drive, Held, SimConfig, WindowChannel, paper_params, rollout, simulate
 from teleop_jax.sim.loop import _rollout_jit
 
 DT = 1e-3
@@ -26,27 +28,30 @@ GRAD_NAMES = ["c1_p", "c1_i", "c2", "c3", "c4_p", "c4_i", "c5", "c6", "b",
               "operator_damping", "operator_stiffness", "env_damping", "env_stiffness"]
 
 
-def tracking_loss(params, delay, config):
-    drive = sine_drive(delay)
-    r, _ = rollout(params, drive, config)
+def tracking_loss(params, delay, config, name):
+    drive = sine_drive(delay, n=config.n_steps)
+    r, _ = rollout(params, drive, config, channels.make(name))
     return jnp.mean((r["x_m"] - r["x_s"]) ** 2) + 1e-3 * jnp.mean((r["F_h"] - r["F_e"]) ** 2)
 
 
-def test_gradients_agree_with_finite_differences():
-    config = SimConfig(n_steps=N, dtype="float64", record=("x_m", "x_s", "F_h", "F_e"), max_delay=0.5)
+@pytest.mark.parametrize("name", channels.BUILTIN)
+def test_gradients_agree_with_finite_differences(name):
+    config = SimConfig(n_steps=N if name == "modified-wave" else 600, dtype="float64",
+                       record=("x_m", "x_s", "F_h", "F_e"), max_delay=0.5)
     params = paper_params().replace(env_stiffness=0.05, env_damping=0.05, operator_damping=0.1, operator_stiffness=0.1)
-    loss = jax.jit(tracking_loss, static_argnames="config")
-    grad_params, grad_delay = jax.jit(jax.grad(tracking_loss, argnums=(0, 1)), static_argnames="config")(params, 0.1037, config)
-    for name in GRAD_NAMES:
-        value = float(getattr(params, name))
+    loss = jax.jit(tracking_loss, static_argnames=("config", "name"))
+    grad_params, grad_delay = jax.jit(jax.grad(tracking_loss, argnums=(0, 1)), static_argnames=("config", "name"))(
+        params, 0.1037, config, name)
+    for param in GRAD_NAMES:
+        value = float(getattr(params, param))
         h = 1e-6 * max(abs(value), 1e-2)
-        up = loss(params.replace(**{name: value + h}), 0.1037, config)
-        down = loss(params.replace(**{name: value - h}), 0.1037, config)
+        up = loss(params.replace(**{param: value + h}), 0.1037, config, name)
+        down = loss(params.replace(**{param: value - h}), 0.1037, config, name)
         fd = float(up - down) / (2 * h)
-        ad = float(getattr(grad_params, name))
-        assert ad == pytest.approx(fd, rel=1e-4, abs=1e-9), name
+        ad = float(getattr(grad_params, param))
+        assert ad == pytest.approx(fd, rel=1e-4, abs=1e-9), param
     h = 1e-7  # inside one interpolation segment, so the loss is smooth in the delay
-    fd = float(loss(params, 0.1037 + h, config) - loss(params, 0.1037 - h, config)) / (2 * h)
+    fd = float(loss(params, 0.1037 + h, config, name) - loss(params, 0.1037 - h, config, name)) / (2 * h)
     assert float(grad_delay) != 0.0
     assert float(grad_delay) == pytest.approx(fd, rel=1e-4)
 
@@ -106,9 +111,9 @@ def _active(params, history, state):
 
 def test_learned_channel_interface_reproduces_a_builtin_channel():
     drive = sine_drive(0.0, 800, batch=2)
-    channel = LearnedChannel(params={"b": jnp.float32(62.1208)}, init_state=jnp.int32(0),
-                             apply=_modified_wave_at_zero_delay, window=4)
-    learned, status = simulate(paper_params(), drive, SimConfig(n_steps=800, channel="learned", max_delay=0.5), channel)
+    channel = WindowChannel(params={"b": jnp.float32(62.1208)}, init_state=jnp.int32(0),
+                            apply=_modified_wave_at_zero_delay, window=4)
+    learned, status = simulate(paper_params(), drive, SimConfig(n_steps=800, max_delay=0.5), channel)
     builtin, _ = simulate(paper_params(), drive, SimConfig(n_steps=800, max_delay=0.5))
     assert (np.asarray(status) == -1).all()
     for name in ("x_m", "x_s", "N1", "M2", "E"):
@@ -117,25 +122,46 @@ def test_learned_channel_interface_reproduces_a_builtin_channel():
 
 def test_learned_channel_history_is_ordered_oldest_first():
     drive = sine_drive(10 * DT, 600)
-    channel = LearnedChannel(params=(), init_state=(), apply=_pure_delay_from_history, window=12)
-    config = dict(n_steps=600, max_delay=0.5, dtype="float64")
-    learned, _ = simulate(paper_params(), drive, SimConfig(channel="learned", **config), channel)
-    builtin, _ = simulate(paper_params(), drive, SimConfig(channel="pure-delay", **config))
+    channel = WindowChannel(params=(), init_state=(), apply=_pure_delay_from_history, window=12)
+    config = SimConfig(n_steps=600, max_delay=0.5, dtype="float64")
+    learned, _ = simulate(paper_params(), drive, config, channel)
+    builtin, _ = simulate(paper_params(), drive, config, channels.make("pure-delay"))
     for name in ("x_m", "x_s", "N1", "M2"):
         np.testing.assert_allclose(learned[name], builtin[name], rtol=1e-9, atol=1e-12, err_msg=name)
 
 
 def test_energy_flags_a_non_passive_learned_channel():
     drive = sine_drive(0.0, 1_000)
-    config = SimConfig(n_steps=1_000, channel="learned", max_delay=0.5, dtype="float64")
-    r, status = simulate(paper_params(), drive, config, LearnedChannel({"b": 62.1208}, (), _active, window=1))
+    config = SimConfig(n_steps=1_000, max_delay=0.5, dtype="float64")
+    r, status = simulate(paper_params(), drive, config, WindowChannel({"b": 62.1208}, (), _active, window=1))
     assert float(np.nanmin(np.asarray(r["E"]))) < 0.0
     assert int(status[0]) > 0  # negative damping: the master runs away, and it is reported
 
 
-def test_learned_channel_must_match_the_config():
-    with pytest.raises(ValueError, match="LearnedChannel"):
-        simulate(paper_params(), sine_drive(0.1, 100), SimConfig(n_steps=100, channel="learned"))
+def test_a_delay_past_the_delay_line_is_refused():
+    drive = make_drive(jax.random.PRNGKey(0), sine_drive(0.1, 1_000).force, DT, delay=0.1, jitter_variance=0.01,
+                       jitter_sample_time=0.1)
+    assert float(drive.delay_forward.values.max()) > 0.15                       # the draw does reach past it
+    with pytest.raises(UserError, match="beyond the delay line"):
+        simulate(paper_params(), drive, SimConfig(n_steps=1_000, max_delay=0.15))
+    with pytest.raises(UserError, match="max_delay"):
+        SimConfig(n_steps=10, max_delay=-1.0)
+
+
+def test_the_recorded_delay_is_the_applied_one():
+    """The pure-delay channel's M2 is M1 read at the recorded T_f: check it sample by sample."""
+    n = 1_000
+    drive = make_drive(jax.random.PRNGKey(4), sine_drive(0.1, n).force, DT, delay=0.1, jitter_variance=0.001,
+                       jitter_sample_time=0.1)
+    r, _ = simulate(paper_params(), drive, SimConfig(n_steps=n, max_delay=0.3, dtype="float64"),
+                    channels.make("pure-delay"))
+    m1, m2, t_f = (np.asarray(r[k][0]) for k in ("M1", "M2", "T_f"))
+    k = np.arange(300, n)
+    lag = t_f[k] / DT
+    whole = np.floor(lag).astype(int)
+    frac = lag - whole
+    expected = (1 - frac) * m1[k - whole] + frac * m1[k - whole - 1]
+    np.testing.assert_allclose(m2[k], expected, rtol=1e-9, atol=1e-12)
 
 
 def test_delay_and_noise_profiles():
@@ -171,8 +197,8 @@ def test_force_generators_are_finite_and_bounded():
 def test_config_validation():
     with pytest.raises(ValueError, match="dt must be"):
         SimConfig(n_steps=10, dt=0.0)
-    with pytest.raises(ValueError, match="unknown channel"):
-        SimConfig(n_steps=10, channel="telepathy")
+    with pytest.raises(UserError, match="unknown channel"):
+        channels.make("telepathy")
     with pytest.raises(ValueError, match="divide n_steps"):
         SimConfig(n_steps=10, decimate=3)
     with pytest.raises(ValueError, match="unknown signal"):
@@ -204,25 +230,3 @@ def test_time_major_records_and_sharding_agree_with_the_default():
     np.testing.assert_allclose(sharded["t"], base["t"])
 
 
-def test_passivity_controller_keeps_the_channel_energy_non_negative():
-    drive = sine_drive(0.0, 2_000)
-    channel = LearnedChannel({"b": 62.1208}, (), _active, window=1)
-    config = SimConfig(n_steps=2_000, channel="learned", max_delay=0.5, dtype="float64", passivity_control=True,
-                       divergence_threshold=1e12)
-    r, _ = simulate(paper_params(), drive, config, channel)
-    energy = np.asarray(r["E"])
-    scale = float(np.max(np.abs(np.asarray(r["M1"] * r["N1"])))) * DT  # energy of one step at the peak power
-    assert energy.min() >= -1e-6 * scale
-    x = np.abs(np.asarray(r["x_m"][0]))
-    assert x[-500:].max() > 10 * x[:500].max()  # passive at the channel ports, yet the loop still grows
-    uncontrolled, _ = simulate(paper_params(), drive, dataclasses.replace(config, passivity_control=False), channel)
-    assert float(np.nanmin(np.asarray(uncontrolled["E"]))) < -1e3 * abs(energy.min()) - 1e-6
-
-
-def test_passivity_controller_leaves_a_passive_channel_alone():
-    drive = sine_drive(0.1, 1_000, batch=2)
-    config = SimConfig(n_steps=1_000, max_delay=0.5, dtype="float64")
-    plain, _ = simulate(paper_params(), drive, config)
-    controlled, _ = simulate(paper_params(), drive, dataclasses.replace(config, passivity_control=True))
-    for name in ("x_m", "x_s", "N1", "E"):
-        np.testing.assert_array_equal(np.asarray(controlled[name]), np.asarray(plain[name]), err_msg=name)

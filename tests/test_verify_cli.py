@@ -12,8 +12,9 @@ import pytest
 
 from teleop_jax.cli import main
 from teleop_jax.signals import forces, make_drive
-from teleop_jax.sim import SimConfig, paper_params, simulate
-from teleop_jax.verify import closed_loop
+from teleop_jax.evaluate import summarise
+from teleop_jax.learned.load import paper_window_channel
+from teleop_jax.sim import PassivityControlled, SimConfig, paper_params, simulate_tally
 
 B_WAVE = 62.1208
 
@@ -42,7 +43,7 @@ def test_verify_quick_writes_the_report_with_finite_numbers(run_dir, tmp_path, c
                  "--quiet"]) == 0
     assert capsys.readouterr().err == ""
     result = json.loads((out / "verify.json").read_text())
-    for name in ("verify.md", "verify_worst_rollout.png", "verify_jacobians.png"):
+    for name in ("verify.md", "verify_worst_rollout_0.png", "verify_tracking.png", "verify_jacobians.png"):
         assert (out / name).stat().st_size > 0, name
     paper = result["paper_metrics"]
     assert set(paper) == {"lipschitz_estimate", "passivity_ratio"}
@@ -53,10 +54,13 @@ def test_verify_quick_writes_the_report_with_finite_numbers(run_dir, tmp_path, c
         assert v["max_abs_diff"] <= 1e-5 * max(1.0, v["max_abs_value"]), part
     for name, v in result["jacobians"].items():
         assert v["sigma_max"]["max"] >= v["sigma_max"]["p50"] > 0, name
-    assert len(result["closed_loop"]["conditions"]) == 2
-    for row in result["closed_loop"]["conditions"]:
-        assert set(row["channels"]) == {"learned", "learned+pc", "modified-wave", "modified-wave+pc"}
-        assert row["channels"]["modified-wave"]["share_passive"] == 1.0
+    rows = result["closed_loop"]["rows"]
+    assert len(rows) == 2 * 4
+    assert {r["channel"] for r in rows} == {"learned", "learned+pc", "modified-wave", "modified-wave+pc"}
+    for r in rows:
+        if r["channel"].endswith("+pc"):
+            assert r["share_passive"] == 1.0, r                      # the controller's guarantee
+    assert "not network-causal" in result["closed_loop"]["notes"]["learned"]
     # every number that must exist is finite (None marks 'not computed' / no finite value)
     required = [p for p, v in _numbers({k: result[k] for k in ("paper_metrics", "equivalence", "modulus", "latency")})]
     assert required and all(math.isfinite(v) for _, v in _numbers(result) if v is not None)
@@ -104,37 +108,29 @@ SCALERS = SimpleNamespace(in_mean=np.array([0.1, -0.2, 0.0], np.float32), in_sca
                           out_mean=np.array([0.5, 0.01], np.float32), out_scale=np.array([7.0, 0.2], np.float32))
 
 
+def _summary(channel, drive, n):
+    config = SimConfig(n_steps=n, max_delay=0.5, dtype="float64")
+    return summarise(*simulate_tally(paper_params(), drive, config, channel))
+
+
 def test_integral_passivity_passive_for_modified_wave_active_for_a_gain_channel():
     n = 3_000
-    r, s = simulate(paper_params(), _drive(n, 0.1), SimConfig(n_steps=n, max_delay=0.5, dtype="float64",
-                                                              record=closed_loop.RECORD))
-    assert closed_loop.summarise(r, s)["share_passive"] == 1.0           # modified wave, no noise
-    drive0 = _drive(n, 0.0)
-    cfg = SimConfig(n_steps=n, max_delay=0.5, dtype="float64", channel="learned", record=closed_loop.RECORD)
-    summaries = {}
-    for g in (0.5, 1.5):
-        ch = closed_loop.learned_channel(_GainEnsemble(g, SCALERS), SCALERS, 0.0, 1e-3)
-        summaries[g] = closed_loop.summarise(*simulate(paper_params(), drive0, cfg, ch))
+    assert _summary(None, _drive(n, 0.1), n)["share_passive"] == 1.0           # modified wave, no noise
+    summaries = {g: _summary(paper_window_channel(_GainEnsemble(g, SCALERS), SCALERS, 0.0, 1e-3), _drive(n, 0.0), n)
+                 for g in (0.5, 1.5)}
     assert summaries[0.5]["share_passive"] == 1.0
-    assert summaries[1.5]["share_passive"] < 1.0 and summaries[1.5]["min_energy"]["min"] < 0
+    assert summaries[1.5]["share_passive"] < 1.0 and summaries[1.5]["min_energy_J"] < 0
 
 
 def test_the_passivity_controller_makes_the_active_channel_passive():
     """Without the controller the gain channel runs away (energy −1e11 J); with it no rollout
-    diverges and the observed channel energy never goes below zero (to 1e-9 J). With a single
-    damping pass (no secant refinement) a deficit of a few mJ is left: the damping moves the port
-    signals it was computed from."""
+    diverges and the channel energy never goes below zero (to 1e-9 J)."""
     n = 3_000
-    drive0 = _drive(n, 0.0)
-    ch = closed_loop.learned_channel(_GainEnsemble(1.5, SCALERS), SCALERS, 0.0, 1e-3)
-    base = dict(n_steps=n, max_delay=0.5, dtype="float64", channel="learned", record=closed_loop.RECORD)
-    off = closed_loop.summarise(*simulate(paper_params(), drive0, SimConfig(**base), ch))
-    on = closed_loop.summarise(*simulate(paper_params(), drive0, SimConfig(**base, passivity_control=True), ch))
-    assert off["share_passive"] < 1.0 and off["share_diverged"] == 1.0 and off["min_energy"]["min"] < -1e6
-    assert on["share_diverged"] == 0.0 and on["min_energy"]["min"] > -1e-9 and on["share_passive"] == 1.0
-    single = closed_loop.summarise(*simulate(paper_params(), drive0, SimConfig(**base, passivity_control=True,
-                                                                               pc_iterations=0), ch))
-    assert single["share_diverged"] == 0.0 and single["min_energy"]["min"] < -1e-6
+    ch = paper_window_channel(_GainEnsemble(1.5, SCALERS), SCALERS, 0.0, 1e-3)
+    off = _summary(ch, _drive(n, 0.0), n)
+    on = _summary(PassivityControlled(ch), _drive(n, 0.0), n)
+    assert off["share_passive"] < 1.0 and off["share_diverged"] == 1.0 and off["min_energy_J"] < -1e6
+    assert on["share_diverged"] == 0.0 and on["min_energy_J"] > -1e-9 and on["share_passive"] == 1.0
 
 
 def test_the_channel_wrapper_replays_the_stack_on_recorded_windows(run_dir, learn_dataset):
@@ -151,7 +147,7 @@ def test_the_channel_wrapper_replays_the_stack_on_recorded_windows(run_dir, lear
     wins = prep.splits.windows["test"][:8]
     w = prep.splits.window
     ens = EnsembleJax(stack)
-    ch = closed_loop.learned_channel(ens, scalers, float(ds.config.delay), float(ds.config.dt))
+    ch = paper_window_channel(ens, scalers, float(ds.config.delay), float(ds.config.dt))
     apply = jax.jit(ch.apply)
     expected = predict_stack(stack, test.X[:len(wins)], test.t[:len(wins)]) * scalers.out_scale + scalers.out_mean
     a = ds.arrays

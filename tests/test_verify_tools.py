@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from teleop_jax.signals import forces, make_drive
-from teleop_jax.sim import LearnedChannel, SimConfig, paper_params, simulate
+from teleop_jax.sim import SimConfig, WindowChannel, paper_params, simulate
 from teleop_jax.verify import (integral_passivity, jacobian_spectral_norm, jacobian_spectral_norms,
                                modulus_of_continuity_lower_bound, non_expansive_share,
                                product_of_norms_upper_bound, sampled_lipschitz_lower_bound)
@@ -71,8 +71,8 @@ def test_integral_passivity_says_passive_for_modified_wave_and_not_for_gain_abov
     report = integral_passivity(records["E"], status, tolerance=1e-9)
     assert float(report["share_passive"]) == 1.0
     drive0 = make_drive(jax.random.PRNGKey(1), force, 1e-3, delay=0.0)
-    config = SimConfig(n_steps=n, max_delay=0.5, dtype="float64", channel="learned")
-    run = lambda g: simulate(paper_params(), drive0, config, LearnedChannel({"b": 62.1208, "g": g}, (), _gain, 1))
+    config = SimConfig(n_steps=n, max_delay=0.5, dtype="float64")
+    run = lambda g: simulate(paper_params(), drive0, config, WindowChannel({"b": 62.1208, "g": g}, (), _gain, 1))
     passive = integral_passivity(run(0.5)[0]["E"], tolerance=1e-9)
     active_records, active_status = run(1.5)
     active = integral_passivity(active_records["E"], active_status, tolerance=1e-9)

@@ -66,7 +66,23 @@ def summarize(path, verify: bool = True) -> dict:
         out["windows"] = prepared.splits.counts()
         out["outlier_windows_dropped"] = prepared.outlier_windows
         out["input_names"], out["target_names"] = prepared.input_names, prepared.target_names
+    if "N2_rx" in c.signals:
+        out["received"] = _received(path, c)
     return out
+
+
+def _received(path, c) -> dict:
+    """What each side of the causal channel received, in the disturbed scenario: the arrays, and how
+    often (and how late) the sample a constant-delay channel would use had not yet arrived."""
+    from ..io.store import load_dataset
+
+    ds = load_dataset(path, verify=False, signals=("disturbed/T_f", "disturbed/T_b"))
+    late = {d: np.maximum(ds.arrays[f"disturbed/T_{d}"] - c.delay, 0.0) for d in ("f", "b")}
+    return {"arrays": {"N2_rx": "N2 as the master receives it, read at max(T_b, T0)",
+                       "w_rx": "the master's wave output b·M1 + N2_rx as the slave receives it, read at max(T_f, T0)"},
+            "late_share": {f"T_{d}": float(np.mean(v > 0)) for d, v in late.items()},
+            "mean_lateness_ms": {f"T_{d}": float(1e3 * v[v > 0].mean()) if (v > 0).any() else 0.0
+                                 for d, v in late.items()}}
 
 
 def _fmt_windows(counts) -> str:
@@ -102,6 +118,12 @@ def format_summary(s: dict) -> str:
                      f" quantiles + {s['preprocessing']['outlier_margin']:g} x range, fit on the fit part)")
     else:
         lines.append("  before outlier rule  " + _fmt_windows(s["windows_before_outlier_rule"]))
+    if "received" in s:
+        r = s["received"]
+        lines.append("received     " + "; ".join(f"{k}: {v}" for k, v in r["arrays"].items()))
+        lines.append("  late       " + ", ".join(f"{d} later than T0 at {100 * r['late_share'][d]:.1f} % of steps "
+                                                 f"(by {r['mean_lateness_ms'][d]:.1f} ms on average)"
+                                                 for d in r["late_share"]))
     return "\n".join(lines)
 
 

@@ -18,7 +18,10 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="paper", help="parameter preset: 'paper' or a params.toml file")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override one parameter, e.g. --set env_stiffness=0.1 (repeatable)")
-    p.add_argument("--channel", default="modified-wave", help="modified-wave (default), wave or pure-delay")
+    p.add_argument("--channel", default="modified-wave",
+                   help="a registered channel: modified-wave (default), wave, pure-delay, or learned (with --run)")
+    p.add_argument("--run", default=None, metavar="RUN",
+                   help="a folder of `teleop-jax train`: the trained channel for --channel learned")
     p.add_argument("--dt", type=float, default=1e-3, help="time step [s] (default 1e-3)")
     p.add_argument("--delay", default="0.1",
                    help="one-way delay [s] in both directions, or a .npy of shape (N,) or (B, N)")
@@ -56,6 +59,7 @@ class Scenario:
 
     params: object
     config: object
+    channel: object            # the channel value (teleop_jax.channels.make)
     force: np.ndarray          # (B, N)
     delay: np.ndarray | None   # (B, N) per-step delay profile, or None for a constant
     delay_value: float
@@ -98,12 +102,12 @@ def load_params(preset: str, overrides: list[str]):
 
 
 def build_scenario(args) -> Scenario:
-    from ..sim import CHANNEL_NAMES, SimConfig
+    from .. import channels
+    from ..sim import SimConfig
 
     if not (args.dt > 0 and math.isfinite(args.dt)):
         raise UserError(f"--dt must be > 0, got {args.dt}")
-    if args.channel not in CHANNEL_NAMES or args.channel == "learned":
-        raise UserError(f"unknown channel {args.channel!r}; choose from modified-wave, wave, pure-delay")
+    spec = channels.check_name(args.channel + (channels.PC_SUFFIX if args.passivity_control else ""))
     params = load_params(args.preset, args.set)
     jitter, _ = parse_pair(args.delay_jitter, "delay-jitter", 2.0)
     noise, mode = parse_pair(args.noise, "noise", 0.1, allow_mode=True)
@@ -120,13 +124,13 @@ def build_scenario(args) -> Scenario:
         raise UserError(f"delay {largest:.6g} s is beyond the delay buffer of {max_delay:.6g} s (--max-delay)")
     record = tuple(s.strip() for s in args.record.split(",")) if args.record else None
     try:
-        config = SimConfig(n_steps=n_steps, dt=args.dt, max_delay=max_delay, channel=args.channel,
-                           noise_mode=mode, decimate=args.decimate, dtype="float64" if args.x64 else "float32",
-                           passivity_control=args.passivity_control,
+        config = SimConfig(n_steps=n_steps, dt=args.dt, max_delay=max_delay, noise_mode=mode,
+                           decimate=args.decimate, dtype="float64" if args.x64 else "float32",
                            **({"record": record} if record else {}))
     except ValueError as err:
         raise UserError(str(err)) from None
-    return Scenario(params, config, force, delay, delay_value, jitter, noise)
+    channel = channels.make(spec, run=getattr(args, "run", None), dt=args.dt)
+    return Scenario(params, config, channel, force, delay, delay_value, jitter, noise)
 
 
 def _force_array(args) -> np.ndarray:
@@ -224,7 +228,7 @@ def run_scenario(scenario: Scenario, seed: int):
     from ..sim import simulate
 
     drive = build_drive(scenario, seed)
-    records, status = simulate(scenario.params, drive, scenario.config)
+    records, status = simulate(scenario.params, drive, scenario.config, scenario.channel)
     records = jax.tree.map(np.asarray, records)
     return records, np.asarray(status)
 

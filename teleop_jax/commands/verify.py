@@ -52,6 +52,41 @@ def _plot_jacobians(jac: dict, path) -> None:
     plt.close(fig)
 
 
+def _closed_loop(args, cfg, learned, n_rollouts: int, duration: float, quick: bool, say, out: Path) -> dict:
+    """The run's channel beside the modified wave channel, each with and without the controller,
+    under the default conditions, on held-out inputs; the worst learned rollouts plotted."""
+    from ..evaluate import Setup
+    from ..learned.load import NOT_CAUSAL
+    from ..plotting.closed_loop import plot_rollout_per_channel, plot_tracking
+    from ..sim import params_from_dict
+    from ..verify import closed_loop
+
+    main, extra = closed_loop.default_conditions(cfg, quick)
+    conditions = main + extra
+    setup = Setup(duration=duration, dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
+                  noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode, seed=int(cfg.seed) + 20_000 + args.seed)
+    force_seed = int(cfg.seed) + 10_000 + int(args.seed)
+    force = closed_loop.held_out_forces(cfg, n_rollouts, force_seed, setup.n_steps)
+    channels = closed_loop.compared_channels(learned)
+    loop = closed_loop.run(channels, conditions, force, params_from_dict(dict(cfg.params)), setup, progress=say)
+    for r in loop["rows"]:
+        r["duration_s"] = duration
+    loop["force_seed"] = force_seed
+    loop["notes"] = {} if learned.causal else {"learned": NOT_CAUSAL}
+    plots = []
+    for i, w in enumerate(loop.pop("worst")):
+        name = f"verify_worst_rollout_{i}.png"
+        c = w["condition"]
+        plot_rollout_per_channel(w, out / name, title=f"worst learned rollout (#{w['index']}) under {c.describe()}: "
+                                                       "every channel on its inputs and draws")
+        plots.append(name)
+    plot_tracking(loop["rows"], out / "verify_tracking.png", title=f"closed-loop tracking, {n_rollouts} held-out "
+                                                                     f"rollouts × {duration:g} s per condition")
+    plots.append("verify_tracking.png")
+    loop["plots"] = plots
+    return loop
+
+
 def run(args) -> int:
     import jax
     import numpy as np
@@ -60,6 +95,7 @@ def run(args) -> int:
     from ..ensemble.stacking import predict_stack
     from ..sim import params_from_dict
     from ..verify import closed_loop, report
+    from ..learned.load import channel_of_run
     from ..verify.ensemble_jax import EnsembleJax
 
     start = time.perf_counter()
@@ -125,19 +161,15 @@ def run(args) -> int:
     lat = report.latency(ens, test.X[0], test.t[0], n_calls=100 if quick else 500)
 
     cfg = ds.config
+    if abs(cfg.sample_time - cfg.dt) > 1e-15:
+        raise UserError(f"the dataset was decimated (sample time {cfg.sample_time} s, dt {cfg.dt} s); the learned "
+                        "channel sees one row per simulator step, so closed-loop checks need decimate = 1")
     n_roll = args.rollouts or (4 if quick else 16)
     duration = args.duration or (min(1.0, cfg.duration) if quick else cfg.duration)
     if n_roll < 1 or duration <= 0:
         raise UserError("--rollouts must be >= 1 and --duration > 0")
-    loop = closed_loop.evaluate(ens, scalers, cfg, params_from_dict(dict(cfg.params)), n_rollouts=n_roll,
-                                duration=duration, seed=args.seed, quick=quick, progress=say)
-    worst = loop.pop("worst")
-    plots = []
-    if worst is not None:
-        closed_loop.plot_worst(worst, out / "verify_worst_rollout.png")
-        loop["worst_plot"] = "verify_worst_rollout.png"
-        loop["worst"] = {k: worst[k] for k in ("condition", "index", "min_energy", "status")}
-        plots.append("verify_worst_rollout.png")
+    loop = _closed_loop(args, cfg, channel_of_run(str(args.run_dir), cfg.dt), n_roll, duration, quick, say, out)
+    plots = list(loop["plots"])
     _plot_jacobians(jac, out / "verify_jacobians.png")
     plots.append("verify_jacobians.png")
 
@@ -151,8 +183,9 @@ def run(args) -> int:
     report.write(result, out)
     if not args.quiet:
         L = paper["lipschitz_estimate"]
-        learned = [row["channels"]["learned"]["share_passive"] for row in loop["conditions"]]
+        learned = [f"{100 * r['share_passive']:.0f} % under {r['condition']}" for r in loop["rows"]
+                   if r["channel"] == "learned"]
         print(f"wrote {out / 'verify.json'}, verify.md: Avg. Lipschitz (sampled, lower bound) {L['avg']:.4g}, "
-              f"passivity ratio {100 * paper['passivity_ratio']['value']:.1f} %; closed loop passive "
-              + ", ".join(f"{100 * s:.0f} %" for s in learned) + f" per condition; {result['seconds']:.1f} s")
+              f"passivity ratio {100 * paper['passivity_ratio']['value']:.1f} %; in closed loop the learned channel "
+              f"was passive in " + ", ".join(learned) + f"; {result['seconds']:.1f} s")
     return 0

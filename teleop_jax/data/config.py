@@ -24,6 +24,10 @@ RECORD_MODES = {
     # only what learning needs: inputs M1, N2, T_f (disturbed) and targets N1, M2 (ideal)
     "learning": ("M1", "M2", "N1", "N2", "T_f", "T_b"),
 }
+# What each side of the network-causal learned channel receives at every step, read off its lines
+# by the channel's own playout logic on the recorded port signals (`learned.features.replay`):
+# N2 at the master, the master's wave output w at the slave. Stored when every step is recorded.
+RECEIVED = ("N2_rx", "w_rx")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,6 +90,11 @@ class DataConfig:
 
     @property
     def signals(self) -> tuple[str, ...]:
+        """Every stored per-scenario signal: the simulator's, plus `RECEIVED` at decimate 1."""
+        return RECORD_MODES[self.record] + (RECEIVED if self.decimate == 1 else ())
+
+    @property
+    def simulated_signals(self) -> tuple[str, ...]:
         return RECORD_MODES[self.record]
 
     @property
@@ -142,9 +151,9 @@ def validate(c: DataConfig) -> None:
         _fail(f"decimate {c.decimate} must divide the number of steps {c.n_steps}")
     if c.min_frequency >= c.max_frequency:
         _fail(f"min_frequency {c.min_frequency} must be below max_frequency {c.max_frequency}")
-    from ..sim.channels import CHANNEL_NAMES
-    if c.channel not in CHANNEL_NAMES or c.channel == "learned":
-        _fail(f"channel must be one of {[n for n in CHANNEL_NAMES if n != 'learned']}, got {c.channel!r}")
+    from ..channels import BUILTIN
+    if c.channel not in BUILTIN:
+        _fail(f"channel must be one of {list(BUILTIN)} (an analytic law generates the data), got {c.channel!r}")
     if c.noise_mode not in ("in_loop", "measurement"):
         _fail(f"noise_mode must be 'in_loop' or 'measurement', got {c.noise_mode!r}")
     if c.record not in RECORD_MODES:

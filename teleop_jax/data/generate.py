@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import channels
 from ..signals import forces as force_lib
 from ..signals import profiles
 from ..sim import Drive, Held, SimConfig, params_from_dict, simulate
@@ -46,8 +47,8 @@ def assign_kinds(config: DataConfig) -> np.ndarray:
 
 
 def sim_config(config: DataConfig) -> SimConfig:
-    return SimConfig(n_steps=config.n_steps, dt=config.dt, max_delay=config.max_delay, channel=config.channel,
-                     noise_mode=config.noise_mode, record=config.signals, decimate=config.decimate,
+    return SimConfig(n_steps=config.n_steps, dt=config.dt, max_delay=config.max_delay,
+                     noise_mode=config.noise_mode, record=config.simulated_signals, decimate=config.decimate,
                      dtype="float32")
 
 
@@ -114,7 +115,13 @@ def _make_drives(config: DataConfig, keys, kinds):
 
 
 def _simulate(config: DataConfig, params, drive):
-    records, status = simulate(params, drive, sim_config(config))
+    sim = sim_config(config)
+    records, status = simulate(params, drive, sim, channels.make(config.channel))
+    if config.decimate == 1:
+        from ..learned.features import replay
+
+        records["N2_rx"], records["w_rx"] = replay(records["M1"], records["N2"], records["T_f"], records["T_b"],
+                                                   b=params.b, nominal=config.delay, dt=config.dt, config=sim)
     return records, status
 
 

@@ -144,6 +144,11 @@ class DesignConfig:
 
     def validate(self) -> "DesignConfig":
         p = self.problem
+        from ..channels import check_name, needs_run
+
+        check_name(p.channel)
+        if needs_run(p.channel):
+            raise UserError("problem.channel: a design needs an analytic channel, not a trained one")
         if p.dt <= 0 or p.duration <= 0 or p.n_steps < 10:
             raise UserError(f"problem: need dt > 0 and duration >= 10·dt, got dt={p.dt}, duration={p.duration}")
         if not p.environments:

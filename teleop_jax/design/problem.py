@@ -36,6 +36,7 @@ import numpy as np
 from flax import struct
 
 from ..signals import forces as force_lib
+from .. import channels
 from ..sim import Drive, Held, Params, SimConfig, load_preset, rollout
 from .config import BaselineConfig, DesignConfig, OptimiserConfig
 
@@ -174,8 +175,7 @@ def build_conditions(config: DesignConfig) -> tuple[Conditions, list[dict]]:
 
 def sim_config(config: DesignConfig) -> SimConfig:
     p = config.problem
-    return SimConfig(n_steps=p.n_steps, dt=p.dt, max_delay=p.max_delay, channel=p.channel,
-                     noise_mode=p.noise_mode, record=RECORD, decimate=p.decimate,
+    return SimConfig(n_steps=p.n_steps, dt=p.dt, max_delay=p.max_delay, noise_mode=p.noise_mode, record=RECORD, decimate=p.decimate,
                      divergence_threshold=p.divergence_threshold, dtype=p.dtype)
 
 
@@ -185,11 +185,16 @@ def base_params(config: DesignConfig) -> Params:
 
 
 # ----------------------------------------------------------------------------- metrics
-def _simulate_groups(params: Params, conditions: Conditions, sim: SimConfig):
+def design_channel(config: DesignConfig):
+    """The channel the design is for (a registry name in the config)."""
+    return channels.make(config.problem.channel)
+
+
+def _simulate_groups(params: Params, conditions: Conditions, sim: SimConfig, channel):
     def group(be, ke, force, dfw, dbw, noise):
         drive = Drive(force, Held(dfw, conditions.delay_hold), Held(dbw, conditions.delay_hold),
                       Held(noise, conditions.noise_hold))
-        return rollout(params.replace(env_damping=be, env_stiffness=ke), drive, sim)
+        return rollout(params.replace(env_damping=be, env_stiffness=ke), drive, sim, channel)
 
     return jax.vmap(group)(conditions.env_damping, conditions.env_stiffness, conditions.force,
                            conditions.delay_forward, conditions.delay_backward, conditions.noise)
@@ -340,7 +345,7 @@ def impedance_mismatch(params: Params, config: DesignConfig):
 def _chunk_loss(u, conditions: Conditions, base: Params, config: DesignConfig, n_conditions: int):
     """Sum over a chunk of conditions of the per-condition loss terms, / the number of all conditions."""
     params = Space.from_config(config).apply(base, u)
-    records, status = _simulate_groups(params, conditions, sim_config(config))
+    records, status = _simulate_groups(params, conditions, sim_config(config), design_channel(config))
     metrics = rollout_metrics(records, status, conditions, config)
     transparency, penalty = loss_terms(metrics, conditions, config)
     total = jnp.sum(transparency + penalty) / n_conditions

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import channels
 from ..signals import forces as force_lib
 from ..signals import make_drive
 from ..sim import Params, SimConfig, simulate
@@ -35,9 +36,10 @@ def responses(problem: DesignProblem, designs: dict[str, Params], duration: floa
         envs[f"contact B_e={contact[0]:g}, K_e={contact[1]:g}"] = contact
     inputs = {"step": force_lib.step(t, p.force_amplitude, 0.5),
               "sine": force_lib.sine(t, p.force_amplitude, 0.5)}
-    config = SimConfig(n_steps=n, dt=p.dt, max_delay=p.max_delay, channel=p.channel,
+    config = SimConfig(n_steps=n, dt=p.dt, max_delay=p.max_delay,
                        record=("t", "x_m", "x_s", "F_h", "F_e"), dtype=p.dtype)
     delay = p.delays[0]
+    channel = channels.make(p.channel)
     out = {}
     for env_name, (be, ke) in envs.items():
         for input_name, force in inputs.items():
@@ -45,7 +47,7 @@ def responses(problem: DesignProblem, designs: dict[str, Params], duration: floa
             out[scenario] = {}
             drive = make_drive(jax.random.PRNGKey(0), force[None], p.dt, delay=delay)
             for name, params in designs.items():
-                rec, status = simulate(params.replace(env_damping=be, env_stiffness=ke), drive, config)
+                rec, status = simulate(params.replace(env_damping=be, env_stiffness=ke), drive, config, channel)
                 out[scenario][name] = {k: np.asarray(v if k == "t" else v[0]) for k, v in rec.items()}
                 out[scenario][name]["status"] = int(status[0])
     return out

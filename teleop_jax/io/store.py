@@ -36,7 +36,7 @@ import numpy as np
 from ..errors import UserError
 
 FORMAT = "teleop-jax-dataset"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2   # 2: the received signals N2_rx, w_rx per scenario (decimate 1)
 COMPRESSIONS = ("gzip", "lzf", "none")
 _HASH_BLOCK_ROWS = 64
 

@@ -47,11 +47,16 @@ def no_noise(n_steps: int) -> Held:
 
 def make_drive(key, force, dt: float, *, delay: float = 0.1, jitter_variance: float = 0.0,
                jitter_sample_time: float = 2.0, noise_power: float = 0.0, noise_sample_time: float = 0.1,
-               independent_directions: bool = False):
+               independent_directions: bool = False, full_tables: bool = False):
     """A batch of drives for forces (B, N): nominal delay with optional held Gaussian jitter, and
     optional band-limited noise, each trajectory with its own draws from `key`.
 
-    Both directions share one delay profile unless `independent_directions`.
+    Both directions share one delay profile unless `independent_directions`. A constant delay is
+    used as given (zero included: an algebraic feedthrough); a jittered one is the paper's
+    ``max(T0 + T_d, dt)``. The draws depend on `key` and the shapes only, scaled by the standard
+    deviations: drives made with one key for different conditions share their random numbers.
+    With `full_tables`, a constant delay or zero noise is still a table of the jittered / noisy
+    shape, so that drives of different conditions stack into one batch.
     """
     from ..sim.loop import Drive
 
@@ -62,10 +67,16 @@ def make_drive(key, force, dt: float, *, delay: float = 0.1, jitter_variance: fl
         draw = lambda k: jitter_delay(k, delay, jitter_variance, jitter_sample_time, dt, n_steps)
         forward = jax.vmap(draw)(delay_keys)
         backward = jax.vmap(draw)(backward_keys) if independent_directions else forward
+    elif full_tables:
+        hold = _hold_steps(jitter_sample_time, dt)
+        forward = backward = Held(jnp.full((batch, math.ceil(n_steps / hold)), delay), hold_steps=hold)
     else:
         forward = backward = Held(jnp.full((batch, 1), delay), hold_steps=n_steps)
     if noise_power > 0:
         noise = jax.vmap(lambda k: band_limited_noise(k, noise_power, noise_sample_time, dt, n_steps))(noise_keys)
+    elif full_tables:
+        hold = _hold_steps(noise_sample_time, dt)
+        noise = Held(jnp.zeros((batch, math.ceil(n_steps / hold), 2)), hold_steps=hold)
     else:
         noise = Held(jnp.zeros((batch, 1, 2)), hold_steps=n_steps)
     return Drive(force, forward, backward, noise)

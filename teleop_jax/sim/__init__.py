@@ -1,10 +1,15 @@
 """The batched, differentiable four-channel teleoperation simulator (pure JAX)."""
 
-from .channels import BUILTIN_CHANNELS, CHANNEL_NAMES, LearnedChannel
+from .channels import (ChannelBase, DelayLineChannel, Ports, StepSystem, WindowChannel, freeze, modified_wave,
+                       original_wave, pure_delay)
+from .loop import (RECEIVED_SIGNALS, SIGNALS, Drive, Held, SimConfig, check_drive, default_channel, describe_status,
+                   Tally, rollout, simulate, simulate_tally, step, tally_rollout)
 from .params import PARAM_NAMES, Params, load_preset, paper_params, params_from_dict, params_to_toml
-from .loop import SIGNALS, Drive, Held, SimConfig, describe_status, rollout, simulate, step
+from .passivity import PassivityControlled
 from .shard import simulate_sharded
 
-__all__ = ["BUILTIN_CHANNELS", "CHANNEL_NAMES", "LearnedChannel", "PARAM_NAMES", "Params", "load_preset",
-           "paper_params", "params_from_dict", "params_to_toml", "SIGNALS", "Drive", "Held", "SimConfig",
-           "describe_status", "rollout", "simulate", "simulate_sharded", "step"]
+__all__ = ["ChannelBase", "DelayLineChannel", "Ports", "StepSystem", "WindowChannel", "freeze", "modified_wave",
+           "original_wave", "pure_delay", "RECEIVED_SIGNALS", "SIGNALS", "Drive", "Held", "SimConfig", "check_drive",
+           "default_channel", "describe_status", "Tally", "rollout", "simulate", "simulate_tally", "step", "tally_rollout", "PARAM_NAMES", "Params",
+           "load_preset", "paper_params", "params_from_dict", "params_to_toml", "PassivityControlled",
+           "simulate_sharded"]

@@ -4,10 +4,15 @@ Discretisation: backward Euler on positions and velocities of both devices, x_k 
 with everything else (operator and environment forces, the channel inputs and outputs) evaluated
 at step k. The channel feeds the master's own velocity back through b·M1 (b ≈ 62), a pole of a few
 milliseconds, so the velocities are solved implicitly from the two residual equations of master
-and slave (a 2×2 linear solve per trajectory). For the built-in channels the residuals are affine
-in the velocities and are built symbolically (`affine.py`), so the solve is the exact implicit
-step; for a learned channel they are linearised at the previous velocities by `jax.jvp`, a
-linearly implicit (Rosenbrock–Euler) step.
+and slave (a 2×2 linear solve per trajectory).
+
+The channel is a value (`channels.py`): for an affine channel (every delay-line law, the
+network-causal learned channel) the residuals are built symbolically in one pass (`affine.py`)
+and the solve is the exact implicit step; a non-affine channel is linearised at the previous
+velocities (`jax.linearize`: one evaluation and two tangents), a linearly implicit
+(Rosenbrock–Euler) step, and evaluated once more at the solution. The channel's `damping` hook
+(the passivity controller) sees the step as affine expressions and returns the port damping that
+the solve then includes.
 """
 
 from __future__ import annotations
@@ -18,18 +23,23 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
+from ..errors import UserError
 from . import delay as delay_line
 from .affine import Affine
 from .affine import solve as solve_affine
 from .affine import value as affine_value
-from .channels import BUILTIN_CHANNELS, CHANNEL_NAMES, LearnedChannel
+from .channels import DelayLineChannel, Ports, StepSystem, modified_wave
 from .params import Params
 
 SIGNALS: tuple[str, ...] = (
     "t", "x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "M1", "M2", "N1", "N2", "T_f", "T_b", "E",
 )
+# What the master and the slave received over the network at each step, for channels that say
+# (the delay-line channels: the backward line read at T_b, the forward line read at T_f).
+RECEIVED_SIGNALS: tuple[str, ...] = ("rx_m", "rx_s")
 NOISE_MODES = ("in_loop", "measurement")
 
 
@@ -40,40 +50,31 @@ class SimConfig:
     n_steps: int
     dt: float = 1e-3
     max_delay: float = 2.0
-    channel: str = "modified-wave"
     noise_mode: str = "in_loop"
     record: tuple[str, ...] = SIGNALS
     decimate: int = 1
     divergence_threshold: float = 1e6
     dtype: str = "float32"
     time_major: bool = False  # records (n_records, B) instead of (B, n_records): skips a transpose
-    passivity_control: bool = False  # time-domain passivity observer / controller on the channel
-    max_pc_damping: float = 1e4      # cap on the controller's damping [N·s/m]
-    pc_iterations: int = 3           # secant passes on the controller's damping (each re-solves the step)
 
     def __post_init__(self):
         if not (self.dt > 0):
-            raise ValueError(f"dt must be > 0 s, got {self.dt}")
+            raise UserError(f"dt must be > 0 s, got {self.dt}")
         if self.n_steps < 1:
-            raise ValueError(f"n_steps must be >= 1, got {self.n_steps}")
-        if self.max_delay < 0:
-            raise ValueError(f"max_delay must be >= 0 s, got {self.max_delay}")
-        if self.channel not in CHANNEL_NAMES:
-            raise ValueError(f"unknown channel {self.channel!r}; choose from {', '.join(CHANNEL_NAMES)}")
+            raise UserError(f"n_steps must be >= 1, got {self.n_steps}")
+        if not self.max_delay >= 0:
+            raise UserError(f"max_delay must be >= 0 s, got {self.max_delay}")
         if self.noise_mode not in NOISE_MODES:
-            raise ValueError(f"unknown noise_mode {self.noise_mode!r}; choose from {', '.join(NOISE_MODES)}")
-        unknown = [s for s in self.record if s not in SIGNALS]
+            raise UserError(f"unknown noise_mode {self.noise_mode!r}; choose from {', '.join(NOISE_MODES)}")
+        unknown = [s for s in self.record if s not in SIGNALS + RECEIVED_SIGNALS]
         if unknown:
-            raise ValueError(f"unknown signal(s) {unknown} to record; known: {', '.join(SIGNALS)}")
+            raise UserError(f"unknown signal(s) {unknown} to record; known: {', '.join(SIGNALS + RECEIVED_SIGNALS)}")
         if self.decimate < 1 or self.n_steps % self.decimate:
-            raise ValueError(f"decimate must be >= 1 and divide n_steps={self.n_steps}, got {self.decimate}")
+            raise UserError(f"decimate must be >= 1 and divide n_steps={self.n_steps}, got {self.decimate}")
         if self.dtype not in ("float32", "float64"):
-            raise ValueError(f"dtype must be float32 or float64, got {self.dtype!r}")
+            raise UserError(f"dtype must be float32 or float64, got {self.dtype!r}")
         if self.dtype == "float64" and not jax.config.jax_enable_x64:
-            raise ValueError("dtype float64 needs x64: call jax.config.update('jax_enable_x64', True) first")
-        if self.pc_iterations < 0 or not self.max_pc_damping > 0:
-            raise ValueError(f"pc_iterations must be >= 0 and max_pc_damping > 0, got {self.pc_iterations}, "
-                             f"{self.max_pc_damping}")
+            raise UserError("dtype float64 needs x64: call jax.config.update('jax_enable_x64', True) first")
 
     @property
     def buffer_length(self) -> int:
@@ -113,54 +114,34 @@ class Drive:
 
 @struct.dataclass
 class LoopState:
-    """The loop's state for a batch: scalars per trajectory are (B,), delay lines (B, L)."""
+    """The loop's state for a batch: scalars per trajectory are (B,); the channel's own state."""
 
     x_m: Any
     v_m: Any
     x_s: Any
     v_s: Any
     energy: Any
-    forward_line: Any
-    backward_line: Any
-    history: Any          # learned channel input history (B, window − 1, 4), or () for built-in channels
-    channel_state: Any    # learned channel's own state, or ()
+    channel: Any          # whatever the channel's `init` made: delay lines, carries, ring buffers
     diverged_at: Any      # int32, −1 while the rollout is fine
     healthy: Any          # bool: this state is finite and inside the divergence threshold
 
 
-def init_state(config: SimConfig, batch: int, channel: LearnedChannel | None = None) -> LoopState:
-    """The loop at rest with empty delay lines, for `batch` trajectories (batched layout)."""
+def default_channel() -> DelayLineChannel:
+    """The paper's channel: the modified wave law of Chen et al. over two delay lines."""
+    return DelayLineChannel(modified_wave)
+
+
+def init_state(config: SimConfig, batch: int, channel) -> LoopState:
+    """The loop at rest with the channel at rest, for `batch` trajectories."""
     zero = jnp.zeros((batch,), config.dtype)
-    line = jnp.zeros((config.buffer_length, batch), config.dtype)
-    if config.channel == "learned":
-        history = jnp.zeros((batch, channel.window - 1, 4), config.dtype)
-        channel_state = jax.tree.map(lambda a: jnp.broadcast_to(a, (batch, *jnp.shape(a))), channel.init_state)
-    else:
-        history, channel_state = (), ()
-    return LoopState(zero, zero, zero, zero, zero, line, line, history, channel_state,
+    return LoopState(zero, zero, zero, zero, zero, channel.init(batch, config),
                      jnp.full((batch,), -1, jnp.int32), jnp.ones((batch,), bool))
 
 
-def _channel_outputs(config, params, channel, state, step, m1, n2, t_f, t_b):
-    """(N1, M2, forward value, backward value, new channel state) for the current inputs."""
-    if config.channel == "learned":
-        current = jnp.stack([m1, n2, t_f, t_b], axis=-1)[:, None]
-        window = jnp.concatenate([state.history, current], axis=1)
-        apply = jax.vmap(channel.apply, in_axes=(None, 0, 0))
-        n1, m2, new_channel_state = apply(channel.params, window, state.channel_state)
-        return n1, m2, m1, n2, new_channel_state
-    read_forward = lambda current: delay_line.read(state.forward_line, step, t_f, config.dt, current)
-    read_backward = lambda current: delay_line.read(state.backward_line, step, t_b, config.dt, current)
-    n1, m2, forward, backward = BUILTIN_CHANNELS[config.channel](params.b, m1, n2, read_forward, read_backward)
-    return n1, m2, forward, backward, state.channel_state
-
-
-def _loop_equations(config, params: Params, channel, state: LoopState, step, f_star, t_f, t_b, noise, velocities,
-                    damping=0.0):
-    """All signals at step k for trial velocities (v_m, v_s), and the two dynamics residuals.
-
-    `damping` (per trajectory) is the passivity controller's series damping on the master port.
-    """
+def _equations(config, params: Params, channel, state: LoopState, inputs, velocities):
+    """Every signal at step k for trial velocities (v_m, v_s), and the two dynamics residuals
+    (undamped: the passivity controller's damping is added by the caller)."""
+    k, f_star, t_f, t_b, noise = inputs
     p = params
     dt = config.dt
     v_m, v_s = velocities
@@ -175,17 +156,59 @@ def _loop_equations(config, params: Params, channel, state: LoopState, step, f_s
         m1_port, n2_port = m1_noisy, n2_noisy
     else:
         m1_port, n2_port = m1_clean, n2_clean
-    n1, m2, forward, backward, channel_state = _channel_outputs(
-        config, params, channel, state, step, m1_port, n2_port, t_f, t_b)
-    n1 = n1 + damping * m1_port
+    n1, m2, memo = channel.outputs(params, state.channel, Ports(k, m1_port, n2_port, t_f, t_b, dt))
     master = (p.master_mass * (v_m - state.v_m) / dt + p.master_damping * v_m
               - (1.0 + p.c6) * f_h + p.cm_p * v_m + p.cm_i * x_m + n1)
     slave = (p.slave_mass * (v_s - state.v_s) / dt + p.slave_damping * v_s
              - m2 + (1.0 + p.c5) * f_e + p.cs_p * v_s + p.cs_i * x_s)
     signals = dict(x_m=x_m, v_m=v_m, x_s=x_s, v_s=v_s, F_h=f_h, F_e=f_e,
-                   M1=m1_noisy, N2=n2_noisy, M1_port=m1_port, N2_port=n2_port, N1=n1, M2=m2,
-                   forward=forward, backward=backward, channel_state=channel_state)
-    return (master, slave), signals
+                   M1=m1_noisy, N2=n2_noisy, M1_port=m1_port, N2_port=n2_port, N1=n1, M2=m2)
+    return (master, slave), signals, memo
+
+
+def _linearised(config, params, channel, state, inputs):
+    """A non-affine channel's step as affine expressions in (v_m, v_s), linearised at the previous
+    velocities (one evaluation and two tangents), and its memo at that point."""
+    def port_view(v):
+        (master, slave), sig, memo = _equations(config, params, channel, state, inputs, v)
+        return (master, slave, sig["M1_port"], sig["N1"], sig["M2"], sig["N2_port"]), memo
+
+    v0 = (state.v_m, state.v_s)
+    one, zero = jnp.ones_like(state.v_m), jnp.zeros_like(state.v_m)
+    primal, tangent, memo = jax.linearize(port_view, v0, has_aux=True)
+    d_m, d_s = tangent((one, zero)), tangent((zero, one))
+    return [Affine(f - a * v0[0] - s * v0[1], a, s) for f, a, s in zip(primal, d_m, d_s)], memo
+
+
+def _solve_step(config, params, channel, state: LoopState, inputs):
+    """All signals at step k and the channel's memo, the velocities solved from the implicit step
+    with the channel's damping (see the module doc)."""
+    if channel.affine:
+        symbols = (Affine(0.0, 1.0, 0.0), Affine(0.0, 0.0, 1.0))
+        (master, slave), sig, memo = _equations(config, params, channel, state, inputs, symbols)
+        m1, n1, m2, n2 = sig["M1_port"], sig["N1"], sig["M2"], sig["N2_port"]
+    else:
+        (master, slave, m1, n1, m2, n2), memo = _linearised(config, params, channel, state, inputs)
+    alpha, gamma = channel.damping(state.channel, memo, StepSystem(master, slave, m1, n1, m2, n2, state.energy,
+                                                                    config.dt))
+    damp = lambda n1, m1, m2: (_plus(n1, alpha, m1), _scaled(m2, gamma))
+    v_m, v_s = solve_affine(_plus(master, alpha, m1), _plus(slave, gamma, m2))
+    if channel.affine:
+        n1, m2 = damp(n1, m1, m2)
+        at = lambda x: affine_value(x, v_m, v_s)
+        return {name: at(x) for name, x in dict(sig, N1=n1, M2=m2).items()}, jax.tree.map(at, memo)
+    (_, _), sig, memo = _equations(config, params, channel, state, inputs, (v_m, v_s))
+    n1, m2 = damp(sig["N1"], sig["M1_port"], sig["M2"])
+    return dict(sig, N1=n1, M2=m2), memo
+
+
+def _plus(x, factor, y):
+    """x + factor·y, and no work at all for a literal zero factor (channels without a controller)."""
+    return x if isinstance(factor, float) and factor == 0.0 else x + factor * y
+
+
+def _scaled(x, gamma):
+    return x if isinstance(gamma, float) and gamma == 0.0 else (1.0 - gamma) * x
 
 
 def _healthy(config: SimConfig, state: LoopState):
@@ -195,55 +218,14 @@ def _healthy(config: SimConfig, state: LoopState):
     return functools.reduce(jnp.logical_and, within) & jnp.isfinite(state.energy)
 
 
-def _implicit_solve(config, params, channel, state, inputs, damping):
-    """All signals at step k, the velocities solved from the implicit step (see the module doc)."""
-    equations = lambda v: _loop_equations(config, params, channel, state, *inputs, v, damping)
-    if config.channel == "learned":
-        # A learned channel is nonlinear: linearise the residuals at the previous velocities
-        # (a Rosenbrock–Euler step), solve, and evaluate everything at the new velocities.
-        residuals = lambda v: equations(v)[0]
-        v0 = (state.v_m, state.v_s)
-        one, zero = jnp.ones_like(state.v_m), jnp.zeros_like(state.v_m)
-        (master, slave), (d_master_m, d_slave_m) = jax.jvp(residuals, (v0,), ((one, zero),))
-        _, (d_master_s, d_slave_s) = jax.jvp(residuals, (v0,), ((zero, one),))
-        dv_m, dv_s = solve_affine(Affine(master, d_master_m, d_master_s), Affine(slave, d_slave_m, d_slave_s))
-        return equations((state.v_m + dv_m, state.v_s + dv_s))[1]
-    # Built-in channels are affine in the unknown velocities: one symbolic pass, one exact solve.
-    (master, slave), symbolic = equations((Affine(0.0, 1.0, 0.0), Affine(0.0, 0.0, 1.0)))
-    v_m, v_s = solve_affine(master, slave)
-    return {name: affine_value(expr, v_m, v_s) for name, expr in symbolic.items()}
-
-
 def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star, t_f, t_b, noise):
     """Advance a batch of trajectories one step to t_k = k·dt.
 
-    Every per-trajectory quantity is a (B,) array (`noise` is (B, 2)); all of the loop is
-    elementwise except the delay-line reads. Returns the new state and the signals at t_k.
+    Every per-trajectory quantity is a (B,) array (`noise` is (B, 2)). Returns the new state and
+    the recorded signals at t_k.
     """
     inputs = (k, f_star, t_f, t_b, noise)
-    sig = _implicit_solve(config, params, channel, state, inputs, damping=0.0)
-    if config.passivity_control:
-        # Time-domain passivity observer / controller (Hannaford & Ryu 2002; Ryu, Kwon & Hannaford
-        # 2004): if this step would leave the observed channel energy negative, add just enough
-        # series damping alpha·M1 to N1 at the master port to dissipate the deficit, and re-solve.
-        # The damping moves the port signals it was computed from, so further passes solve
-        # E_k(alpha) = 0 by the secant method from (0, E_k(0)) and that first alpha.
-        energy_after = lambda sig: state.energy + config.dt * (sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"])
-        trial = energy_after(sig)
-        deficit = trial < 0
-        alpha = jnp.where(deficit, -trial / (config.dt * sig["M1_port"] ** 2 + 1e-12), 0.0)
-        alpha = jnp.clip(alpha, 0.0, config.max_pc_damping)
-        previous = (jnp.zeros_like(alpha), trial)
-        for _ in range(config.pc_iterations):
-            sig = _implicit_solve(config, params, channel, state, inputs, damping=alpha)
-            e = energy_after(sig)
-            a0, e0 = previous
-            slope = e - e0
-            secant = jnp.where(slope != 0, e * (alpha - a0) / jnp.where(slope != 0, slope, 1.0), 0.0)
-            previous = (alpha, e)
-            alpha = jnp.clip(jnp.where(deficit & (e < 0), alpha - secant, alpha), 0.0, config.max_pc_damping)
-        sig = _implicit_solve(config, params, channel, state, inputs, damping=alpha)
-
+    sig, memo = _solve_step(config, params, channel, state, inputs)
     power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
     energy = state.energy + config.dt * power
     # Divergence is judged on the state this step starts from (its verdict is in memory), not on
@@ -254,38 +236,34 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
 
     # After divergence the state is frozen (so nothing overflows into NaN gradients) and records are NaN.
     keep = lambda new, old: jnp.where(ok, new, old)
-    if config.channel == "learned":
-        current = jnp.stack([sig["M1_port"], sig["N2_port"], t_f, t_b], axis=-1)[:, None]
-        history = jnp.concatenate([state.history, current], axis=1)[:, 1:]
-        channel_state = jax.tree.map(lambda new, old: jnp.where(ok.reshape(ok.shape + (1,) * (new.ndim - 1)), new, old),
-                                     sig["channel_state"], state.channel_state)
-        forward_line, backward_line = state.forward_line, state.backward_line
-    else:
-        history, channel_state = state.history, state.channel_state
-        forward_line = delay_line.write(state.forward_line, k, keep(sig["forward"], 0.0))
-        backward_line = delay_line.write(state.backward_line, k, keep(sig["backward"], 0.0))
+    solved = Ports(k, sig["M1_port"], sig["N2_port"], t_f, t_b, config.dt, sig["N1"], sig["M2"])
     new_state = LoopState(
         x_m=keep(sig["x_m"], state.x_m), v_m=keep(sig["v_m"], state.v_m),
         x_s=keep(sig["x_s"], state.x_s), v_s=keep(sig["v_s"], state.v_s),
-        energy=keep(energy, state.energy), forward_line=forward_line, backward_line=backward_line,
-        history=history, channel_state=channel_state, diverged_at=diverged_at, healthy=state.healthy)
+        energy=keep(energy, state.energy), channel=channel.update(params, state.channel, memo, solved, ok),
+        diverged_at=diverged_at, healthy=state.healthy)
     new_state = new_state.replace(healthy=_healthy(config, new_state))
     nan = jnp.asarray(jnp.nan, state.v_m.dtype)
     values = dict(sig, T_f=t_f, T_b=t_b, E=energy)
+    for name in RECEIVED_SIGNALS:
+        if name in config.record:
+            if name not in memo:
+                raise UserError(f"signal {name!r} cannot be recorded: channel {type(channel).__name__} does not "
+                                "report what its sides received")
+            values[name] = memo[name]
     record = {name: jnp.where(ok, values[name], nan) for name in config.record if name != "t"}
     return new_state, record
 
 
-def rollout(params: Params, drive: Drive, config: SimConfig, channel: LearnedChannel | None = None):
+def rollout(params: Params, drive: Drive, config: SimConfig, channel=None):
     """A batch of trajectories, un-jitted (jit, vmap over parameters or grad on top of it).
 
-    `drive` has a leading batch axis B on every leaf. Returns ``(records, status)``:
-    `records[name]` of shape (B, n_records), or (n_records, B) with `config.time_major` (`t` is
-    (n_records,)), and `status` (B,) int32, −1 for a healthy rollout and the first diverged step
-    otherwise.
+    `drive` has a leading batch axis B on every leaf; `channel` is any channel value (default: the
+    modified wave channel). Returns ``(records, status)``: `records[name]` of shape
+    (B, n_records), or (n_records, B) with `config.time_major` (`t` is (n_records,)), and `status`
+    (B,) int32, −1 for a healthy rollout and the first diverged step otherwise.
     """
-    if (config.channel == "learned") != (channel is not None):
-        raise ValueError("pass a LearnedChannel exactly when config.channel == 'learned'")
+    channel = default_channel() if channel is None else channel
     dtype = config.dtype
     params = params.astype(dtype)
     drive = jax.tree.map(lambda a: jnp.asarray(a, dtype), drive)
@@ -321,12 +299,87 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel: LearnedCha
 _rollout_jit = jax.jit(rollout, static_argnames=("config",))
 
 
-def simulate(params: Params, drive: Drive, config: SimConfig, channel: LearnedChannel | None = None):
-    """The public jit boundary over `rollout`: only `config` is static, so new parameter, force,
-    delay, noise or learned-channel parameter values reuse the compiled program."""
-    if (config.channel == "learned") != (channel is not None):
-        raise ValueError("pass a LearnedChannel exactly when config.channel == 'learned'")
-    return _rollout_jit(params, drive, config, channel)
+@struct.dataclass
+class Tally:
+    """Per-trajectory statistics accumulated at every step of a rollout, over the steps before it
+    diverged (nothing is recorded, so a long, wide batch costs no memory for its signals)."""
+
+    steps: Any              # healthy steps counted
+    position_sq: Any        # Σ (x_m − x_s)²       [m²]
+    force_sq: Any           # Σ (F_h − F_e)²       [N²]
+    min_energy: Any         # min over steps of the channel energy E [J]
+    max_energy: Any         # max over steps of E [J]
+    final_energy: Any       # E at the last healthy step [J]
+
+
+def tally_rollout(params: Params, drive: Drive, config: SimConfig, channel=None):
+    """Like `rollout`, but returns ``(Tally, status)`` instead of records (`record` and
+    `decimate` are ignored)."""
+    channel = default_channel() if channel is None else channel
+    config = dataclasses.replace(config, record=("x_m", "x_s", "F_h", "F_e", "E"), decimate=1, time_major=True)
+    params = params.astype(config.dtype)
+    drive = jax.tree.map(lambda a: jnp.asarray(a, config.dtype), drive)
+    batch = drive.force.shape[0]
+    force = drive.force.T
+    tables = [(h.values.swapaxes(0, 1), h.hold_steps) for h in (drive.delay_forward, drive.delay_backward, drive.noise)]
+    zero = jnp.zeros((batch,), config.dtype)
+    inf = jnp.full((batch,), jnp.inf, config.dtype)
+    start = (init_state(config, batch, channel), Tally(jnp.zeros((batch,), jnp.int32), zero, zero, inf, -inf, zero))
+
+    def advance(carry, k):
+        state, t = carry
+        held = [values[jnp.minimum(k // hold, values.shape[0] - 1)] for values, hold in tables]
+        state, r = step(config, params, channel, state, k, force[k], *held)
+        ok = jnp.isfinite(r["E"])                  # records are NaN once a trajectory has diverged
+        add = lambda total, x: total + jnp.where(ok, x, 0.0)
+        t = Tally(t.steps + ok, add(t.position_sq, (r["x_m"] - r["x_s"]) ** 2), add(t.force_sq, (r["F_h"] - r["F_e"]) ** 2),
+                  jnp.where(ok, jnp.minimum(t.min_energy, r["E"]), t.min_energy),
+                  jnp.where(ok, jnp.maximum(t.max_energy, r["E"]), t.max_energy),
+                  jnp.where(ok, r["E"], t.final_energy))
+        return (state, t), None
+
+    (final, t), _ = jax.lax.scan(advance, start, jnp.arange(config.n_steps, dtype=jnp.int32))
+    last_bad = (final.diverged_at < 0) & ~final.healthy
+    status = jnp.where(last_bad, config.n_steps - 1, final.diverged_at).astype(jnp.int32)
+    return t, status
+
+
+_tally_jit = jax.jit(tally_rollout, static_argnames=("config",))
+
+
+def check_drive(drive: Drive, config: SimConfig) -> None:
+    """Refuse a drive the loop would silently distort: delays outside [0, max_delay] (a read past
+    the delay line would be cut short, and the recorded delay would not be the applied one), or
+    non-finite values. Skipped for traced drives (inside a user's jit)."""
+    leaves = (drive.force, drive.delay_forward.values, drive.delay_backward.values, drive.noise.values)
+    if any(isinstance(a, jax.core.Tracer) for a in leaves):
+        return
+    for name, held in (("forward", drive.delay_forward), ("backward", drive.delay_backward)):
+        values = np.asarray(held.values)
+        if values.size and not np.isfinite(values).all():
+            raise UserError(f"the {name} delay profile holds non-finite values")
+        if values.size and values.min() < 0:
+            raise UserError(f"the {name} delay goes down to {values.min():.6g} s; delays must be >= 0")
+        if values.size and values.max() > config.max_delay * (1 + 1e-6):
+            raise UserError(f"the {name} delay reaches {values.max():.6g} s, beyond the delay line's capacity "
+                            f"max_delay = {config.max_delay:.6g} s: raise max_delay")
+    for name, a in (("operator force", drive.force), ("noise", drive.noise.values)):
+        if not bool(jnp.isfinite(jnp.asarray(a)).all()):
+            raise UserError(f"the {name} holds non-finite values")
+
+
+def simulate(params: Params, drive: Drive, config: SimConfig, channel=None):
+    """The public jit boundary over `rollout`: only `config` and the channel's static settings fix
+    the program, so new parameter, force, delay, noise or channel-parameter values reuse it. The
+    drive is checked first (`check_drive`)."""
+    check_drive(drive, config)
+    return _rollout_jit(params, drive, config, default_channel() if channel is None else channel)
+
+
+def simulate_tally(params: Params, drive: Drive, config: SimConfig, channel=None):
+    """The jit boundary over `tally_rollout` (the drive is checked first)."""
+    check_drive(drive, config)
+    return _tally_jit(params, drive, config, default_channel() if channel is None else channel)
 
 
 def describe_status(status) -> list[str]:

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
-from .loop import rollout
+from .loop import check_drive, default_channel, rollout
 
 
 @functools.lru_cache(maxsize=None)
@@ -39,6 +39,8 @@ def simulate_sharded(params, drive, config, channel=None, devices=None):
     A batch that does not divide evenly is padded with copies of its last trajectory, which are
     dropped from the result.
     """
+    check_drive(drive, config)
+    channel = default_channel() if channel is None else channel
     devices = tuple(devices or jax.local_devices())
     batch = drive.force.shape[0]
     pad = (-batch) % len(devices)

@@ -39,6 +39,7 @@ import numpy as np
 
 from .lipschitz import (jacobian_spectral_norm, jacobian_spectral_norms, modulus_of_continuity_lower_bound,
                         sampled_lipschitz_lower_bound)
+from .closed_loop import markdown as closed_loop_markdown
 from .passivity import non_expansive_share
 
 PERCENTILES = (5, 25, 50, 75, 95, 99)
@@ -252,10 +253,6 @@ def _f(v, spec=".4g"):
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
 
-def _condition_label(c: dict) -> str:
-    return f"T0 {c['delay']:g} s, jitter {c['jitter_variance']:g} s², noise {c['noise_power']:g}"
-
-
 def markdown(result: dict) -> str:
     r = result
     lines = [f"# Verification of run `{r['run']}`", "",
@@ -301,39 +298,7 @@ def markdown(result: dict) -> str:
               "| part | " + " | ".join(f"ω({d})" for d in DELTAS) + " |", "|---|" + "---|" * len(DELTAS)]
     for k, v in r["modulus"].items():
         lines.append(f"| {k} | " + " | ".join(_f(v["omega"][str(d)]) for d in DELTAS) + " |")
-    cl = r["closed_loop"]
-    lines += ["", "## Closed loop: the stack as the channel", "",
-              f"{cl['n_rollouts']} held-out operator inputs (force seed {cl['force_seed']}, never trained on) × "
-              f"{cl['duration_s']} s at dt = {r['dt']} s per condition; the same drives for every channel. "
-              f"Prophet clock: t = {cl['t_offset']:.6g} s + simulator time. Integral passivity: min over t of "
-              "E(t) = ∫(M1·N1 − M2·N2)dt per rollout (passive: never below −1e-9 J and not diverged). "
-              "PC: Hannaford–Ryu passivity observer / controller at the master port.", "",
-              "| condition | channel | passive | passive within 1 mJ | min E [J] (worst) | diverged | "
-              "position RMS [m] mean / max | force RMS [N] mean / max |", "|---|---|---|---|---|---|---|---|"]
-    for row in cl["conditions"]:
-        cond = _condition_label(row["condition"])
-        for lab, v in row["channels"].items():
-            lines.append(f"| {cond} | {lab} | {100 * v['share_passive']:.0f} % | "
-                         f"{100 * v['share_passive_within_1mJ']:.0f} % | {_f(v['min_energy']['min'], '.3g')} | "
-                         f"{100 * v['share_diverged']:.0f} % | {_f(v['position_rms']['mean'])} / "
-                         f"{_f(v['position_rms']['max'])} | {_f(v['force_rms']['mean'])} / {_f(v['force_rms']['max'])} |")
-    lines += ["", "What the passivity controller costs (Δ tracking RMS, PC − no PC) and buys (Δ share passive):", "",
-              "| condition | channel | Δ passive | Δ passive within 1 mJ | Δ min E [J] | Δ diverged | Δ position RMS [m] | "
-              "Δ force RMS [N] |", "|---|---|---|---|---|---|---|---|"]
-    for row in cl["conditions"]:
-        cond = _condition_label(row["condition"])
-        for lab, v in row["pc_effect"].items():
-            lines.append(f"| {cond} | {lab} | {100 * v['share_passive_gain']:+.0f} pp | "
-                         f"{100 * v['share_passive_within_1mJ_gain']:+.0f} pp | "
-                         f"{_f(v['min_energy_gain'], '+.3g')} | {100 * v['share_diverged_change']:+.0f} pp | "
-                         f"{_f(v['position_rms_cost'], '+.3g')} | {_f(v['force_rms_cost'], '+.3g')} |")
-    if cl.get("free_space"):
-        lines += ["", "Free space (environment stiffness and damping 0) and no operator impedance in these parameters: "
-                      "F_e = 0 and F_h = F_h*, so the force RMS is the RMS of the operator force, the same for every "
-                      "channel; it says nothing about the channel here."]
-    w = cl.get("worst_plot")
-    if w:
-        lines += ["", f"Worst learned rollout: `{w}`."]
+    lines += [""] + closed_loop_markdown(r["closed_loop"])
     lat = r.get("latency")
     if lat:
         lines += ["", f"Streaming latency of one stack evaluation (one window, jitted, this CPU): p50 "

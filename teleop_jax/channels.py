@@ -1,0 +1,63 @@
+"""Channels by name: the one registry the CLI and the configs (simulate, sweep, verify) use.
+
+A name maps to a constructor of a channel value (`teleop_jax.sim.channels` describes the
+protocol). ``NAME+pc`` is any registered channel inside the two-port passivity controller
+(`sim.passivity.PassivityControlled`). A researcher adds a channel with one class and one line:
+``register("my-channel", MyChannel)``.
+
+Constructors take keyword context and ignore what they do not need: the learned channel needs
+``run`` (a training run folder) and ``dt``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from .errors import UserError
+from .sim.channels import DelayLineChannel, modified_wave, original_wave, pure_delay
+from .sim.passivity import PassivityControlled
+
+PC_SUFFIX = "+pc"
+
+
+def _learned(run: str | None = None, dt: float | None = None, **_):
+    if not run:
+        raise UserError("channel 'learned' needs a trained run (--run RUN, or run = \"RUN\" in a config)")
+    from .learned.load import channel_of_run
+
+    return channel_of_run(run, dt)
+
+
+REGISTRY: dict[str, Callable[..., Any]] = {
+    "modified-wave": lambda **_: DelayLineChannel(modified_wave),
+    "wave": lambda **_: DelayLineChannel(original_wave),
+    "pure-delay": lambda **_: DelayLineChannel(pure_delay),
+    "learned": _learned,
+}
+BUILTIN = ("modified-wave", "wave", "pure-delay")   # the analytic laws, needing no context
+
+
+def register(name: str, constructor: Callable[..., Any]) -> None:
+    if name.endswith(PC_SUFFIX):
+        raise UserError(f"channel names may not end in {PC_SUFFIX!r}: that suffix adds the passivity controller")
+    REGISTRY[name] = constructor
+
+
+def check_name(spec: str) -> str:
+    """`spec` if it names a registered channel (optionally with the controller suffix)."""
+    if spec.removesuffix(PC_SUFFIX) not in REGISTRY:
+        raise UserError(f"unknown channel {spec!r}; choose from {', '.join(REGISTRY)} "
+                        f"(append {PC_SUFFIX!r} for the passivity controller)")
+    return spec
+
+
+def needs_run(spec: str) -> bool:
+    return spec.removesuffix(PC_SUFFIX) == "learned"
+
+
+def make(spec: str, **context):
+    """The channel value a name stands for, e.g. ``make("modified-wave+pc")`` or
+    ``make("learned", run="runs/demo/run", dt=1e-3)``."""
+    check_name(spec)
+    channel = REGISTRY[spec.removesuffix(PC_SUFFIX)](**context)
+    return PassivityControlled(channel) if spec.endswith(PC_SUFFIX) else channel

@@ -1,0 +1,203 @@
+"""One evaluation of channels on conditions: what `sweep`, `verify` and the demo all run.
+
+A `Condition` is a nominal delay, a jitter variance, a noise power and a plant (environment and
+operator impedance). `evaluate(channels, conditions, force, params, setup)` rolls every channel
+out under every condition on the same operator inputs with the same random draws — one drive
+builder (`build_drive`, common random numbers: conditions differ only by how far the draws are
+scaled, channels not at all) — and summarises each (channel, condition) with one summary
+(`summarise`). Nothing is recorded: the simulator tallies the statistics at every step
+(`sim.simulate_tally`), so 1 024 rollouts of a minute cost no memory for their signals.
+`records_of` re-simulates chosen rollouts with their signals, for figures.
+
+The definitions, made here and nowhere else:
+
+* **Tracking RMS** (position x_m − x_s [m], force F_h − F_e [N]): the root mean square over every
+  step of every healthy rollout of the condition, pooled. It is the RMS of the error signal of
+  the whole batch, so a long excursion weighs by its duration, not by the rollout it happens in.
+  Diverged rollouts are not averaged in; their share is reported on its own.
+  `*_rms_worst` is the largest per-rollout RMS.
+* **Passive**: a rollout whose channel energy E(t) = ∫₀ᵗ (M1·N1 − M2·N2) dτ stays ≥ −τ at every
+  step, with τ = 1e-6 · max(1 J, max_t |E(t)|): the float32 rounding scale of the running
+  integral, so that a dip below it is rounding, not generated energy. A diverged rollout is not
+  passive. `share_passive` counts over all rollouts.
+* **Delays**: a constant delay is used as given (0 s is an algebraic feedthrough); a jittered one
+  is the paper's ``T = max(T0 + T_d, dt)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .signals import make_drive
+from .sim import Drive, Params, SimConfig, simulate, simulate_tally
+
+PLANT = ("env_damping", "env_stiffness", "operator_damping", "operator_stiffness")
+PASSIVE_RELATIVE = 1e-6   # τ = PASSIVE_RELATIVE · max(1 J, max_t |E|)
+
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """What differs between conditions: the network and the plant around the loop."""
+
+    delay: float                      # nominal one-way delay T0 [s], both directions
+    jitter_variance: float = 0.0      # [s²], the paper's held Gaussian jitter
+    noise_power: float = 0.0          # band-limited noise power on M1 and N2
+    env_damping: float = 0.0          # B_e [N·s/m]
+    env_stiffness: float = 0.0        # K_e [N/m]
+    operator_damping: float = 0.0     # B_h [N·s/m]
+    operator_stiffness: float = 0.0   # K_h [N/m]
+    name: str = ""                    # a label for reports ("training disturbance", ...)
+
+    def plant(self) -> dict:
+        return {k: float(getattr(self, k)) for k in PLANT}
+
+    def describe(self) -> str:
+        parts = [f"T0 {self.delay:g} s", f"jitter var {self.jitter_variance:g} s²", f"noise power {self.noise_power:g}"]
+        parts += [f"{k} {v:g}" for k, v in self.plant().items() if v]
+        return (f"{self.name}: " if self.name else "") + ", ".join(parts)
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """What every condition and channel share: horizon, step, disturbance timing, draws, dtype."""
+
+    duration: float
+    dt: float = 1e-3
+    jitter_sample_time: float = 2.0
+    noise_sample_time: float = 0.1
+    noise_mode: str = "in_loop"
+    seed: int = 0                     # of the delay and noise draws
+    dtype: str = "float32"
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    def max_delay(self, conditions: Sequence[Condition]) -> float:
+        """A delay-line capacity for the conditions: nominal delay + 6.5 σ of jitter (a draw beyond
+        it has probability 1e-10; `check_drive` refuses one), with a step to spare."""
+        return max(c.delay + 6.5 * math.sqrt(c.jitter_variance) for c in conditions) + 2 * self.dt
+
+    def sim_config(self, conditions: Sequence[Condition], **kw) -> SimConfig:
+        return SimConfig(n_steps=self.n_steps, dt=self.dt, max_delay=self.max_delay(conditions),
+                         noise_mode=self.noise_mode, dtype=self.dtype, divergence_threshold=1e6, **kw)
+
+
+def build_drive(force, conditions: Sequence[Condition], setup: Setup) -> Drive:
+    """The one drive builder: conditions × inputs on the batch axis (condition-major), every
+    condition with the same draws (`make_drive` with one key), scaled by its own variance and power."""
+    key = jax.random.PRNGKey(setup.seed)
+    drives = [make_drive(key, force, setup.dt, delay=c.delay, jitter_variance=c.jitter_variance,
+                         jitter_sample_time=setup.jitter_sample_time, noise_power=c.noise_power,
+                         noise_sample_time=setup.noise_sample_time, full_tables=True)
+              for c in conditions]
+    f32 = lambda a: jnp.asarray(a, jnp.float32)        # one dtype (no weak types) for every condition
+    return jax.tree.map(lambda *a: f32(jnp.concatenate(a)), *drives)
+
+
+def passive_tolerance(max_abs_energy):
+    return PASSIVE_RELATIVE * np.maximum(1.0, max_abs_energy)
+
+
+def summarise(tally, status) -> dict:
+    """The summary of one (channel, condition): see the module doc for the definitions.
+    Per-rollout arrays (keys starting with '_') are kept for choosing rollouts to show."""
+    status = np.asarray(status)
+    t = jax.tree.map(lambda a: np.asarray(a, np.float64), tally)
+    ok = status < 0
+    steps = np.maximum(t.steps, 1)
+    per_rollout_pos = np.sqrt(t.position_sq / steps)
+    per_rollout_force = np.sqrt(t.force_sq / steps)
+    pooled = lambda total: float(np.sqrt(total[ok].sum() / t.steps[ok].sum())) if ok.any() else float("nan")
+    worst = lambda per: float(per[ok].max()) if ok.any() else float("nan")
+    min_energy = t.min_energy
+    tolerance = passive_tolerance(np.maximum(np.abs(t.max_energy), np.abs(t.min_energy)))
+    passive = ok & (min_energy >= -tolerance)
+    return {"n": int(status.size),
+            "position_rms_m": pooled(t.position_sq), "position_rms_worst_m": worst(per_rollout_pos),
+            "force_rms_N": pooled(t.force_sq), "force_rms_worst_N": worst(per_rollout_force),
+            "min_energy_J": float(np.min(min_energy)), "median_min_energy_J": float(np.median(min_energy)),
+            "share_passive": float(np.mean(passive)), "share_diverged": float(np.mean(~ok)),
+            "_min_energy": min_energy, "_status": status, "_position_rms": per_rollout_pos}
+
+
+def public(summary: dict) -> dict:
+    return {k: v for k, v in summary.items() if not k.startswith("_")}
+
+
+def worst_rollout(summary: dict) -> int:
+    """The rollout to show for a (channel, condition): the first diverged one, else the one whose
+    energy went lowest."""
+    status, min_energy = summary["_status"], summary["_min_energy"]
+    return int(np.argmin(np.where(status >= 0, -np.inf, min_energy)))
+
+
+def _groups(conditions: Sequence[Condition], n_inputs: int, n_steps: int, max_samples: int):
+    """Indices of conditions that share a plant, in chunks of at most `max_samples` steps in all."""
+    by_plant: dict = {}
+    for i, c in enumerate(conditions):
+        by_plant.setdefault(tuple(c.plant().items()), []).append(i)
+    per_chunk = max(1, max_samples // max(1, n_inputs * n_steps))
+    for indices in by_plant.values():
+        for start in range(0, len(indices), per_chunk):
+            yield indices[start:start + per_chunk]
+
+
+def evaluate(channels: Mapping[str, object], conditions: Sequence[Condition], force, params: Params, setup: Setup,
+             *, progress: Callable[[str], None] | None = None, max_samples: int = 1 << 27) -> list[dict]:
+    """Every channel under every condition on the operator inputs `force` (B, n_steps).
+
+    Returns one row per (channel, condition), condition-major within each channel: the condition's
+    fields, ``channel``, the summary and ``seconds``; per-rollout arrays under '_' keys."""
+    force = jnp.asarray(force, jnp.float32)
+    if force.ndim != 2 or force.shape[1] != setup.n_steps:
+        raise ValueError(f"force must be (inputs, {setup.n_steps}) for {setup.duration:g} s at dt {setup.dt:g}, "
+                         f"got {tuple(force.shape)}")
+    say = progress or (lambda message: None)
+    n_inputs = force.shape[0]
+    config = setup.sim_config(conditions)
+    rows: dict[tuple, dict] = {}
+    for label, channel in channels.items():
+        for indices in _groups(conditions, n_inputs, setup.n_steps, max_samples):
+            chunk = [conditions[i] for i in indices]
+            say(f"{label}: {len(chunk)} condition(s) × {n_inputs} rollouts of {setup.duration:g} s "
+                f"({chunk[0].describe() if len(chunk) == 1 else 'plant ' + str(chunk[0].plant())})")
+            start = time.perf_counter()
+            drive = build_drive(force, chunk, setup)
+            tally, status = simulate_tally(params.replace(**chunk[0].plant()), drive, config, channel)
+            jax.block_until_ready(status)
+            seconds = time.perf_counter() - start
+            for j, i in enumerate(indices):
+                part = slice(j * n_inputs, (j + 1) * n_inputs)
+                summary = summarise(jax.tree.map(lambda a: a[part], tally), status[part])
+                rows[(label, i)] = dict(conditions[i].as_dict(), channel=label, **summary,
+                                        seconds=seconds / len(indices))
+    return [rows[(label, i)] for label in channels for i in range(len(conditions))]
+
+
+def records_of(channels: Mapping[str, object], condition: Condition, force, params: Params, setup: Setup,
+               indices: Sequence[int],
+               record=("t", "x_m", "x_s", "F_h", "F_e", "M1", "M2", "N1", "N2", "T_f", "E")) -> dict:
+    """The signals of rollouts `indices` of `evaluate`'s batch for one condition, for each channel:
+    {label: (records as numpy, status)}, on the very drives `evaluate` used (a rollout's draws
+    depend on its place in the batch, so the whole batch's drive is built and the rows taken)."""
+    config = setup.sim_config([condition], record=record)
+    drive = build_drive(jnp.asarray(force, jnp.float32), [condition], setup)
+    rows = jnp.asarray(np.asarray(indices, np.int64))
+    drive = jax.tree.map(lambda a: a[rows], drive)
+    params = params.replace(**condition.plant())
+    out = {}
+    for label, channel in channels.items():
+        r, status = simulate(params, drive, config, channel)
+        out[label] = ({k: np.asarray(v) for k, v in r.items()}, np.asarray(status))
+    return out

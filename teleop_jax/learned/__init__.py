@@ -1,0 +1,1 @@
+"""Learned channels as simulator channels: the network-causal recipe and the paper's recipe."""

@@ -1,0 +1,85 @@
+"""Figures of the closed-loop evaluation: one rollout under every channel, and tracking per channel."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+STYLES = ("-", "--", "-.", ":")
+COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+
+
+def plot_rollout_per_channel(worst: dict, path, title: str = "") -> None:
+    """One column per channel (small multiples, shared axes): position error, force error and the
+    channel energy of the same rollout (same inputs, same draws). The energy axis is
+    symmetric-log around 0 so that a dip below zero shows next to hundreds of joules; a diverged
+    rollout gets a red line at the step it diverged."""
+    records = worst["records"]
+    labels = list(records)
+    fig, axes = plt.subplots(3, len(labels), figsize=(3.2 * len(labels), 7.5), sharex=True, sharey="row", squeeze=False)
+    for j, label in enumerate(labels):
+        rec, status = records[label]
+        t = np.asarray(rec["t"])
+        colour = COLOURS[j % len(COLOURS)]
+        axes[0, j].plot(t, rec["x_m"] - rec["x_s"], color=colour, linewidth=0.8)
+        axes[1, j].plot(t, rec["F_h"] - rec["F_e"], color=colour, linewidth=0.8)
+        energy = np.asarray(rec["E"], np.float64)
+        axes[2, j].plot(t, energy, color=colour, linewidth=0.8)
+        axes[2, j].axhline(0.0, color="k", linewidth=0.6)
+        below = np.isfinite(energy) & (energy < 0)
+        if below.any():
+            axes[2, j].plot(t[below], energy[below], ".", color="red", markersize=2, label="E < 0")
+            axes[2, j].legend(fontsize=7, loc="lower left")
+        axes[2, j].set_yscale("symlog", linthresh=1e-3)
+        finite = np.isfinite(energy)
+        note = f"min E {np.min(energy[finite]):.3g} J" if finite.any() else "no finite sample"
+        if status >= 0:
+            for ax in axes[:, j]:
+                ax.axvline(t[min(status, t.size - 1)], color="red", linewidth=1.0)
+            note += f", diverged at t = {t[min(status, t.size - 1)]:.2f} s"
+        axes[0, j].set_title(f"{label}\n{note}", fontsize=8)
+        axes[2, j].set_xlabel("time [s]")
+    for ax, ylabel in zip(axes[:, 0], ("position error x_m − x_s [m]", "force error F_h − F_e [N]",
+                                       "channel energy E [J] (symlog)")):
+        ax.set_ylabel(ylabel, fontsize=8)
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_tracking(rows: list[dict], path, title: str = "") -> None:
+    """Position and force tracking RMS per condition, one bar group per condition and one bar per
+    channel; diverged rollouts written on the bar (they are not averaged in)."""
+    conditions = list(dict.fromkeys(r["condition"] for r in rows))
+    channels = list(dict.fromkeys(r["channel"] for r in rows))
+    by = {(r["condition"], r["channel"]): r for r in rows}
+    fig, axes = plt.subplots(1, 2, figsize=(12, 0.55 * len(conditions) * len(channels) / 2 + 2.5), squeeze=False)
+    height = 0.8 / len(channels)
+    for ax, key, xlabel in ((axes[0, 0], "position_rms_m", "position tracking RMS [m]"),
+                            (axes[0, 1], "force_rms_N", "force tracking RMS [N]")):
+        for j, channel in enumerate(channels):
+            ys = np.arange(len(conditions)) + j * height
+            values = [by[(c, channel)][key] if (c, channel) in by else np.nan for c in conditions]
+            ax.barh(ys, values, height=height, color=COLOURS[j % len(COLOURS)], label=channel,
+                    hatch="//" if channel.endswith("+pc") else None, edgecolor="white")
+            for y, c in zip(ys, conditions):
+                r = by.get((c, channel))
+                if r and r["share_diverged"] > 0:
+                    ax.text(0, y, f" {100 * r['share_diverged']:.0f} % diverged", va="center", fontsize=6, color="red")
+        ax.set_yticks(np.arange(len(conditions)) + 0.4 - height / 2, conditions, fontsize=7)
+        ax.invert_yaxis()
+        ax.set_xlabel(xlabel)
+        ax.set_xscale("log")
+        ax.grid(alpha=0.3, axis="x")
+    axes[0, 1].set_yticklabels([])
+    axes[0, 0].legend(fontsize=7, loc="lower right")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

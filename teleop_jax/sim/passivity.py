@@ -1,0 +1,164 @@
+"""The time-domain passivity controller as a wrapper around any channel.
+
+Two-port, network-causal time-domain passivity (the energy-flow form of Ryu, Kwon & Hannaford,
+"Stable teleoperation with time-domain passivity control", IEEE T-RA 2004, and of Artigas, Ryu,
+Preusche & Hirzinger, "Network representation and passivity of delayed teleoperation systems",
+IROS 2011). Each port has an observer and a controller of its own:
+
+* The observer at a port splits the power entering the channel there, ``P_m = M1·N1`` at the
+  master and ``P_s = −M2·N2`` at the slave, into cumulative input and output energies
+  ``W_in = ∫max(P, 0)``, ``W_out = ∫max(−P, 0)``.
+* Each side sends its ``W_in`` to the other over the network, on a delay line of its own with the
+  same delays as the data (read at ``max(T, dt)``: strictly from the past), and keeps the largest
+  value received so far.
+* The controller at a port lets out no more energy than has entered at the other port and has
+  arrived: ``W_out_m(t) ≤ W_in_s(t − T_b)`` and ``W_out_s(t) ≤ W_in_m(t − T_f)``. Then
+  ``E = W_in_m − W_out_m + W_in_s − W_out_s ≥ [W_in_m(t) − W_in_m(t − T_f)] + [W_in_s(t) − W_in_s(t − T_b)] ≥ 0``
+  at every step, whatever the inner channel does, and neither controller needs anything that has
+  not crossed the network: a causal channel stays causal.
+
+How each controller acts, chosen for the four-channel loop's port conventions:
+
+* Master: series damping, ``N1 ← N1 + α·M1`` with α ≥ 0 (at the master ``−N1`` is a force on the
+  device and ``M1 ≈ v_m + x_m``, so this is physical damping).
+* Slave: output scaling, ``M2 ← (1 − γ)·M2`` with γ ∈ [0, 1]. Parallel damping (``M2 − β·N2``,
+  the textbook choice for an admittance port) would push the slave along its own velocity here
+  (``N2 ≈ −v_s`` through C4 = −(1 + 1/s)), i.e. inject mechanical energy, and it makes the
+  implicit step singular for large β; scaling always has a solution (γ = 1 sends no command).
+
+Both are computed in closed form for the step: the loop hands over the implicit step as affine
+expressions (`StepSystem`), so the port power as a function of α (or γ) is a ratio of
+polynomials and the smallest α (γ) that meets the bound is a root of a quadratic, checked and
+nudged so that the bound holds in the arithmetic of the step. For an affine, causal channel the
+two ports' equations are decoupled within a step and the result is exact; for a channel that
+couples them within the step (zero delay, `WindowChannel`) each port is solved with the other
+port's undamped velocity, which is an approximation. α is capped at `max_damping`; a bound
+missed at the cap shows as negative energy in the record.
+
+Cost in tracking is what the closed-loop reports measure: the controller only acts on steps that
+would break a bound, and then by the least amount that keeps it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax.numpy as jnp
+from flax import struct
+
+from . import delay as delay_line
+from .channels import ChannelBase, Lines, Ports, StepSystem, empty_lines, freeze, write_lines
+
+
+@struct.dataclass
+class Energies:
+    """Per port, cumulative input / output energy (J), and the other port's input energy as
+    received (the largest value that has arrived)."""
+
+    in_m: Any
+    out_m: Any
+    in_s: Any
+    out_s: Any
+    received_m: Any   # W_in_s as the master knows it
+    received_s: Any   # W_in_m as the slave knows it
+
+
+@struct.dataclass
+class PCState:
+    inner: Any
+    lines: Lines       # forward: W_in_m, backward: W_in_s
+    energy: Energies
+
+
+def _smallest_root(a2, a1, a0, low, high):
+    """Smallest root in (low, high] of a2·x² + a1·x + a0 with a0 < 0 at x = 0 (elementwise); `high`
+    where there is none. Uses the cancellation-free form of the quadratic formula."""
+    disc = jnp.maximum(a1 * a1 - 4.0 * a2 * a0, 0.0)
+    root = jnp.sqrt(disc)
+    tiny = jnp.finfo(jnp.result_type(a0)).tiny
+    plus = jnp.where(a1 >= 0, -2.0 * a0 / jnp.maximum(a1 + root, tiny), (root - a1) / jnp.where(a2 > 0, 2.0 * a2, 1.0))
+    plus = jnp.where((a1 < 0) & (a2 <= 0), high, plus)      # no positive root: the bound is out of reach
+    return jnp.clip(plus, low, high)
+
+
+def master_damping(a, c, p, q, g, h, budget_rate, max_damping):
+    """Smallest α ≥ 0 with ``M1·(N1 + α M1) ≥ −budget_rate`` at the solution of ``a + c v + α M1(v) = 0``,
+    where ``M1 = p + q v`` and ``N1 = g + h v`` (the master's residual, flow and effort along v_m)."""
+    m0 = p * c - q * a
+    n0 = g * c - h * a
+    k = g * q - h * p + m0
+    f = lambda x: m0 * (n0 + x * k) + budget_rate * (c + x * q) ** 2   # ∝ P(α) + budget, × (c + α q)² > 0
+    violated = f(0.0) < 0
+    alpha = _smallest_root(budget_rate * q * q, m0 * k + 2 * budget_rate * c * q, jnp.where(violated, f(0.0), -1.0),
+                           0.0, max_damping)
+    alpha = jnp.where(f(alpha) < 0, jnp.minimum(alpha * (1 + 1e-5) + 1e-9 * max_damping, max_damping), alpha)
+    alpha = jnp.where(f(alpha) < 0, max_damping, alpha)
+    return jnp.where(violated, alpha, 0.0)
+
+
+def slave_scaling(a, c, p, q, g, h, budget_rate):
+    """Smallest γ ∈ [0, 1] with ``−(1 − γ) M2 · N2 ≥ −budget_rate`` at the solution of
+    ``a + c v + γ M2(v) = 0``, where ``M2 = g + h v`` and ``N2 = p + q v`` (along v_s)."""
+    m0 = g * c - h * a
+    n0 = p * c - q * a
+    el = p * h - q * g
+    f = lambda x: budget_rate * (c + x * h) ** 2 - (1 - x) * m0 * (n0 + x * el)
+    violated = f(0.0) < 0
+    gamma = _smallest_root(budget_rate * h * h + m0 * el, 2 * budget_rate * c * h - m0 * (el - n0),
+                           jnp.where(violated, f(0.0), -1.0), 0.0, 1.0)
+    gamma = jnp.where(f(gamma) < 0, jnp.minimum(gamma * (1 + 1e-5) + 1e-7, 1.0), gamma)
+    gamma = jnp.where(f(gamma) < 0, 1.0, gamma)
+    return jnp.where(violated, gamma, 0.0)
+
+
+@struct.dataclass
+class PassivityControlled(ChannelBase):
+    """`inner` inside the two-port passivity observer / controller (see the module doc)."""
+
+    inner: Any
+    max_damping: float = struct.field(pytree_node=False, default=1e4)   # cap on α [N·s/m]
+
+    @property
+    def affine(self):
+        return self.inner.affine
+
+    @property
+    def causal(self):
+        return self.inner.causal
+
+    def init(self, batch: int, config) -> PCState:
+        zero = jnp.zeros((batch,), config.dtype)
+        return PCState(self.inner.init(batch, config), empty_lines(batch, config), Energies(*([zero] * 6)))
+
+    def outputs(self, params, state: PCState, ports: Ports):
+        n1, m2, memo = self.inner.outputs(params, state.inner, ports)
+        read = lambda line, delay: delay_line.read(line, ports.k, jnp.maximum(delay, ports.dt), ports.dt, 0.0)
+        e = state.energy
+        received_m = jnp.maximum(e.received_m, read(state.lines.backward, ports.t_b))
+        received_s = jnp.maximum(e.received_s, read(state.lines.forward, ports.t_f))
+        shown = {name: memo[name] for name in ("rx_m", "rx_s") if name in memo}
+        return n1, m2, dict(shown, inner=memo, received_m=received_m, received_s=received_s)
+
+    def damping(self, state: PCState, memo, system: StepSystem):
+        from .affine import solve
+
+        e, dt = state.energy, system.dt
+        v_m, v_s = solve(system.master, system.slave)          # undamped, for the other port's velocity
+        along_m = lambda x: (x.c + x.s * v_s, x.a)              # (constant, slope) along v_m
+        along_s = lambda x: (x.c + x.a * v_m, x.s)
+        budget_m = jnp.maximum(memo["received_m"] - e.out_m, 0.0) / dt
+        budget_s = jnp.maximum(memo["received_s"] - e.out_s, 0.0) / dt
+        alpha = master_damping(*along_m(system.master), *along_m(system.m1), *along_m(system.n1), budget_m,
+                               self.max_damping)
+        gamma = slave_scaling(*along_s(system.slave), *along_s(system.n2), *along_s(system.m2), budget_s)
+        return alpha, gamma
+
+    def update(self, params, state: PCState, memo, ports: Ports, keep) -> PCState:
+        e, dt = state.energy, ports.dt
+        p_m, p_s = ports.m1 * ports.n1, -ports.m2 * ports.n2
+        energy = Energies(e.in_m + dt * jnp.maximum(p_m, 0.0), e.out_m + dt * jnp.maximum(-p_m, 0.0),
+                          e.in_s + dt * jnp.maximum(p_s, 0.0), e.out_s + dt * jnp.maximum(-p_s, 0.0),
+                          memo["received_m"], memo["received_s"])
+        energy = freeze(keep, energy, e)
+        lines = write_lines(state.lines, ports.k, energy.in_m, energy.in_s, keep)
+        return PCState(self.inner.update(params, state.inner, memo["inner"], ports, keep), lines, energy)
