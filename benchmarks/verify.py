@@ -1,15 +1,23 @@
-"""Learned-channel benchmark: streaming latency of the whole ensemble and closed-loop throughput.
+"""Learned-channel benchmark: latency of one control step and closed-loop throughput.
 
-    .venv/bin/python benchmarks/verify.py --run RUN --data DATA.h5 [--batches 16,256,1024] [--steps 500]
+    .venv/bin/python benchmarks/verify.py --run RUN [--paper-run RUN] [--batches 1,256,1024] [--steps 2000]
 
-Needs a trained run (`teleop-jax train`). Measures, in one process on this machine:
-* the latency of one jitted stack evaluation on one window (p50 / p99 over 300 calls): the figure
-  that decides whether the channel fits a 1 kHz haptic loop (target p99 < 1 ms);
-* closed-loop trajectory-steps per second with the ensemble as the simulator's channel (the paper's
-  training disturbance, no passivity controller, only E recorded) at each batch, beside the
-  modified wave channel on the same drive, compile apart;
-* from the best learned rate, the time 1 024 rollouts × 60 s at 1 kHz would take: an
-  extrapolation, labelled as such (the issue's target is "minutes").
+Needs a trained run (`teleop-jax train`; the network-causal recipe by default). Measures, in one
+process on this machine, on the run's training disturbance with held-out operator inputs:
+
+* the latency of one loop step with the learned channel for one trajectory (jitted, dispatch
+  included; p50 / p99 over 1 000 calls): the figure for a 1 kHz control loop (target p99 ≤ 200 µs),
+  and the same step's cost inside a compiled rollout (batch 1, amortised);
+* closed-loop trajectory-steps per second (`simulate_tally`: every step's statistics, nothing
+  recorded) at each batch for the learned channel and the modified wave channel, each with and
+  without the passivity controller, compile time apart (targets at batch 1 024: 1e5 without the
+  controller, 3e4 with it);
+* XLA's FLOP count of one batched loop step per trajectory, and how far the best rate is from the
+  machine's matmul rate;
+* from the measured rates, what the full verify (1 024 rollouts × 60 s under the training
+  disturbance, free space and contact, learned ± controller) costs: an extrapolation, labelled so.
+
+With `--paper-run`, the paper recipe's window channel is measured beside it (it is slow).
 Writes benchmarks/results/verify.json.
 """
 
@@ -18,67 +26,111 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import time
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from common import timed, write_results
-from teleop_jax.ensemble import run as runlib
-from teleop_jax.sim import SimConfig, params_from_dict, simulate
-from teleop_jax.verify import closed_loop, report
-from teleop_jax.verify.ensemble_jax import EnsembleJax
+from teleop_jax import channels
+from teleop_jax.evaluate import Setup, build_drive
+from teleop_jax.io.store import load_dataset
+from teleop_jax.learned.load import channel_of_run
+from teleop_jax.sim import PassivityControlled, params_from_dict, simulate_tally
+from teleop_jax.sim.loop import init_state, step
+from teleop_jax.verify import causal as evidence
+from teleop_jax.verify import closed_loop
+
+
+def matmul_rate():
+    a = jnp.ones((1024, 1024), jnp.float32)
+    mm = jax.jit(lambda x: x @ x)
+    _, best = timed(lambda: mm(a))
+    return 2 * 1024 ** 3 / best
+
+
+def step_flops(channel, params, config, batch):
+    state = init_state(config, batch, channel)
+    one = jnp.ones((batch,), config.dtype)
+    args = (state, jnp.int32(5), one, 0.1 * one, 0.1 * one, jnp.zeros((batch, 2), config.dtype))
+    fn = jax.jit(lambda s, k, f, tf, tb, n: step(config, params.astype(config.dtype), channel, s, k, f, tf, tb, n))
+    cost = fn.lower(*args).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost.get("flops", float("nan"))) / batch
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True)
-    parser.add_argument("--data", required=True)
-    parser.add_argument("--batches", default="16,256,1024")
-    parser.add_argument("--steps", type=int, default=500, help="closed-loop steps per rollout (dt of the dataset)")
+    parser.add_argument("--paper-run", default=None, help="a paper-recipe run to measure beside (slow)")
+    parser.add_argument("--batches", default="1,256,1024")
+    parser.add_argument("--steps", type=int, default=2000, help="closed-loop steps per rollout")
     parser.add_argument("--out", default="benchmarks/results/verify.json")
     args = parser.parse_args()
     batches = [int(b) for b in args.batches.split(",")]
 
-    stack, info, _, _ = runlib.read_run(args.run)
-    ds, prep = runlib.load_data(args.data, info["dataset"]["window"], info["dataset"]["stride"])
-    scalers = runlib.Scalers(**info["scalers"])
-    test = runlib.split(ds, prep, "test", scalers)
-    ens = EnsembleJax(stack)
-    cfg = ds.config
-    results = {"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__},
-               "run": str(args.run), "window": int(stack.window), "dt": float(cfg.dt)}
+    learned = channel_of_run(args.run, None)
+    from teleop_jax.learned import run as causal
 
-    lat = report.latency(ens, test.X[0], test.t[0])
-    results["latency"] = lat
-    print(f"latency  one stack call, batch 1: p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms", flush=True)
-
+    manifest = causal.read_manifest(args.run)
+    cfg = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config
     params = params_from_dict(dict(cfg.params))
-    force = closed_loop.held_out_forces(cfg, max(batches), int(cfg.seed) + 20_000, args.steps)
-    drive_all = closed_loop.condition_drive(jax.random.PRNGKey(0), force, cfg.dt, delay=cfg.delay,
-                                            jitter_variance=cfg.jitter_variance,
-                                            jitter_sample_time=cfg.jitter_sample_time, noise_power=cfg.noise_power,
-                                            noise_sample_time=cfg.noise_sample_time)
-    channel = closed_loop.learned_channel(ens, scalers, float(cfg.delay), cfg.dt)
-    max_delay = float(cfg.max_delay)
+    results = {"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
+                           "load_average_start": os.getloadavg()},
+               "run": str(args.run), "recipe": manifest.get("recipe", "paper"), "dt": float(cfg.dt),
+               "steps": args.steps}
+    condition = closed_loop.default_conditions(cfg, True)[0][0]
+    setup = Setup(duration=args.steps * cfg.dt, dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
+                  noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode, seed=1)
+    sim_cfg = setup.sim_config([condition])
+
+    lat = evidence.latency(learned, params, sim_cfg, n_calls=1000)
+    results["latency"] = lat
+    print(f"latency  one loop step, one trajectory: p50 {lat['p50_us']:.0f} µs, p99 {lat['p99_us']:.0f} µs "
+          "(target p99 <= 200 µs)", flush=True)
+
+    force = closed_loop.held_out_forces(cfg, max(batches), int(cfg.seed) + 20_000, setup.n_steps)
+    drive_all = build_drive(force, [condition], setup)
+    compared = {"learned": learned, "learned+pc": PassivityControlled(learned),
+                "modified-wave": channels.make("modified-wave"), "modified-wave+pc": channels.make("modified-wave+pc")}
+    if args.paper_run:
+        compared["paper-recipe window channel"] = channel_of_run(args.paper_run, None)
     loop = {}
     for b in batches:
         drive = jax.tree.map(lambda a: a[:b], drive_all)
         row = {}
-        for name in ("learned", "modified-wave"):
-            sim_cfg = SimConfig(n_steps=args.steps, dt=cfg.dt, max_delay=max_delay, channel=name,
-                                noise_mode=cfg.noise_mode, record=("E",))
-            first, best = timed(lambda: simulate(params, drive, sim_cfg, channel if name == "learned" else None), repeats=2)
-            row[name] = {"compile_and_first_run_s": first, "run_s": best, "steps_per_s": b * args.steps / best}
+        for name, ch in compared.items():
+            if name.startswith("paper") and b > 256:
+                continue
+            first, best = timed(lambda: simulate_tally(params, drive, sim_cfg, ch), repeats=2)
+            row[name] = {"compile_and_first_run_s": first, "run_s": best, "steps_per_s": b * args.steps / best,
+                         "load_average": os.getloadavg()[0]}
         loop[str(b)] = row
-        print(f"closed   batch {b:5d}: learned {row['learned']['steps_per_s']:.3g} trajectory-steps/s, "
-              f"modified wave {row['modified-wave']['steps_per_s']:.3g}", flush=True)
-    results["closed_loop"] = {"steps": args.steps, "by_batch": loop}
-    best_rate = max(r["learned"]["steps_per_s"] for r in loop.values())
-    target_steps = 1024 * 60_000
-    results["extrapolated_1024x60s_s"] = {"value": target_steps / best_rate,
-                                          "note": "1 024 x 60 s at 1 kHz divided by the best measured learned rate; "
-                                                  "an extrapolation, not a measurement"}
-    print(f"extrapolated: 1024 rollouts x 60 s would take {target_steps / best_rate / 60:.1f} min", flush=True)
+        print(f"closed   batch {b:5d}: " + ", ".join(f"{n} {v['steps_per_s']:.3g}" for n, v in row.items())
+              + " trajectory-steps/s", flush=True)
+    results["closed_loop"] = loop
+    results["amortised_step_us_batch_1"] = {n: 1e6 / v["steps_per_s"] for n, v in loop.get("1", {}).items()}
 
+    flops = step_flops(learned, params, sim_cfg, 1024)
+    rate = matmul_rate()
+    best = max(v["learned"]["steps_per_s"] for v in loop.values())
+    results["roofline"] = {"flops_per_trajectory_step": flops, "matmul_flop_per_s": rate,
+                           "compute_ceiling_steps_per_s": rate / flops, "best_learned_steps_per_s": best,
+                           "share_of_ceiling": best * flops / rate}
+    print(f"roofline: XLA counts {flops:.3g} FLOPs per trajectory-step of the learned loop; at the matmul rate "
+          f"{rate / 1e9:.0f} GFLOP/s the compute ceiling is {rate / flops:.3g} steps/s; best measured {best:.3g} "
+          f"({100 * best * flops / rate:.0f} %)", flush=True)
+
+    b = str(max(batches))
+    full = 2 * 1024 * 60_000                         # free space and contact, 1 024 × 60 s each
+    seconds = full * (1 / loop[b]["learned"]["steps_per_s"] + 1 / loop[b]["learned+pc"]["steps_per_s"]
+                      + 1 / loop[b]["modified-wave"]["steps_per_s"] + 1 / loop[b]["modified-wave+pc"]["steps_per_s"])
+    results["extrapolated_full_verify_main_s"] = {
+        "value": seconds, "note": "2 conditions × 1 024 rollouts × 60 s for learned, learned+pc and the modified "
+                                  "wave channel ± pc, at the measured batch-1024 rates: an extrapolation"}
+    print(f"extrapolated: the main conditions of a full verify would take {seconds / 60:.1f} min", flush=True)
+    results["machine"]["load_average_end"] = os.getloadavg()
     write_results(args.out, results)
 
 

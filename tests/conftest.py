@@ -21,3 +21,25 @@ def learn_dataset(tmp_path_factory):
                "--out", str(path), "--no-progress"])
     assert rc == 0
     return path
+
+
+@pytest.fixture(scope="session")
+def causal_dataset(tmp_path_factory):
+    """A small dataset for the network-causal recipe: every step recorded (decimate 1)."""
+    from teleop_jax.cli import main
+
+    path = tmp_path_factory.mktemp("causal") / "small.h5"
+    rc = main(["generate", "--preset", "small", "--set", "window=20", "--set", "stride=10", "--out", str(path),
+               "--no-progress"])
+    assert rc == 0
+    return path
+
+
+@pytest.fixture(scope="session")
+def causal_run(causal_dataset, tmp_path_factory):
+    """One tiny network-causal run per session, shared by the learned-channel, verify and sweep tests."""
+    from teleop_jax.cli import main
+
+    out = tmp_path_factory.mktemp("causal_run") / "run"
+    assert main(["train", "--data", str(causal_dataset), "--out", str(out), "--preset", "tiny", "--quiet"]) == 0
+    return out

@@ -32,29 +32,22 @@ def _diff(a, b, path=""):
 
 
 def run(args) -> int:
-    from ..ensemble import run as runlib
+    from ..learned.load import recipe_of
 
-    stack, info, ridge, stored = runlib.read_run(args.run_dir)
-    ds, prep = runlib.load_data(args.data, info["dataset"]["window"], info["dataset"]["stride"])
-    same_data = ds.meta["content_hash"] == info["dataset"]["content_hash"]
-    scalers = runlib.Scalers(**info["scalers"])
-    test = runlib.split(ds, prep, "test", scalers)
-    report = runlib.score(stack, test, scalers, ridge)
-    metrics = runlib.finite_or_none(runlib.metrics_only(report))
+    return run_causal(args) if recipe_of(args.run_dir) == "causal" else run_paper(args)
+
+
+def _report(args, same_data: bool, metrics: dict, stored: dict, payload: dict, line: str) -> int:
+    """Compare with the stored metrics, write --json, print; an unreproduced run is an error."""
     expected = stored.get("test", {}).get("metrics")
     differ = _diff(metrics, expected) if expected is not None else ["(no stored metrics)"]
     if args.json:
-        from pathlib import Path
+        from ..io.atomic import write_text
 
-        Path(args.json).write_text(json.dumps({"same_dataset": same_data, "reproduced": not differ,
-                                               "test": runlib.finite_or_none(report)}, indent=2, sort_keys=True))
+        write_text(args.json, json.dumps({"same_dataset": same_data, "reproduced": not differ, **payload},
+                                         indent=2, sort_keys=True))
     if not args.quiet:
-        m = metrics
-        r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.6f}" for o in runlib.OUTPUT_NAMES)  # noqa: E731
-        print(f"test ({report['n_rows']} windows) R² (N1/M2): stack {r2('stack')}, "
-              + ", ".join(f"{n} {r2(n)}" for n in stack.learner_names)
-              + f", ridge {r2('ridge_baseline')}, wave channel {r2('wave_baseline')}; "
-              f"stacked inference {1e3 * report['inference_per_window_s']:.4f} ms per window")
+        print(line)
         if not same_data:
             print(f"note: {args.data} is not the run's dataset (content hash differs); scores are new",
                   file=sys.stderr)
@@ -67,3 +60,44 @@ def run(args) -> int:
         raise UserError(f"the test metrics of {args.run_dir} were not reproduced ({len(differ)} differ, "
                         f"e.g. {differ[0]})")
     return 0
+
+
+def run_causal(args) -> int:
+    from ..ensemble import run as runlib
+    from ..io.jsonfile import read_json
+    from ..learned import run as causal
+    from ..learned.data import causal_data
+
+    channel, manifest = causal.load(args.run_dir)
+    stored = read_json(f"{args.run_dir}/{causal.METRICS_JSON}")
+    info = manifest["dataset"]
+    ds, prep = runlib.load_data(args.data, info["window"], info["stride"])
+    same_data = ds.meta["content_hash"] == info["content_hash"]
+    data = causal_data(ds, prep, manifest["config"]["n_folds"])
+    report = causal.score(channel, data, prep.target_scaler)
+    metrics = runlib.finite_or_none(report["metrics"])
+    m = metrics
+    r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.6f}" for o in ("N1", "M2"))  # noqa: E731
+    line = (f"test ({report['n_steps']} steps) R² (N1/M2): stack {r2('stack')}, linear {r2('linear')}, "
+            f"analytic part {r2('analytic')}, wave channel {r2('wave')} (network-causal run)")
+    return _report(args, same_data, metrics, stored, {"metrics": metrics, "n_steps": report["n_steps"]}, line)
+
+
+def run_paper(args) -> int:
+    from ..ensemble import run as runlib
+
+    stack, info, ridge, stored = runlib.read_run(args.run_dir)
+    ds, prep = runlib.load_data(args.data, info["dataset"]["window"], info["dataset"]["stride"])
+    same_data = ds.meta["content_hash"] == info["dataset"]["content_hash"]
+    scalers = runlib.Scalers(**info["scalers"])
+    test = runlib.split(ds, prep, "test", scalers)
+    report = runlib.score(stack, test, scalers, ridge)
+    metrics = runlib.finite_or_none(runlib.metrics_only(report))
+    m = metrics
+    r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.6f}" for o in runlib.OUTPUT_NAMES)  # noqa: E731
+    line = (f"test ({report['n_rows']} windows) R² (N1/M2): stack {r2('stack')}, "
+            + ", ".join(f"{n} {r2(n)}" for n in stack.learner_names)
+            + f", ridge {r2('ridge_baseline')}, wave channel {r2('wave_baseline')}; "
+            f"stacked inference {1e3 * report['inference_per_window_s']:.4f} ms per window "
+            "(paper recipe: not network-causal)")
+    return _report(args, same_data, metrics, stored, {"test": runlib.finite_or_none(report)}, line)

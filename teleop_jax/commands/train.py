@@ -14,10 +14,17 @@ from ..errors import UserError
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("train", help="fit the stacked learned channel (K folds, refit, XGBoost meta) on a dataset",
-                       description="Fit the three base learners (5 contiguous folds + refit each) and the XGBoost "
-                                   "meta-learner, score them and the baselines on the test split, and write the "
-                                   "models, metrics.json and metrics.md into a run folder. See docs/learn.md.")
+    p = sub.add_parser("train", help="fit the learned channel (network-causal by default) on a dataset",
+                       description="Fit the learned channel and write a run folder (models, metrics.json, "
+                                   "metrics.md). Recipe 'causal' (default): two sides fed by the delay lines, each "
+                                   "an exact modified-wave part plus residual members (linear, Prophet-LSTM, "
+                                   "LSTM-KMeans-RF, CNN-LSTM, streaming, trained in sequence mode over every sample) "
+                                   "combined as chosen on the validation slice. Recipe 'paper': the paper's offline "
+                                   "regression from both ports' current windows (not network-causal), 5 contiguous "
+                                   "folds + refit, XGBoost meta-learner. See docs/learn.md.")
+    p.add_argument("--recipe", default="causal", choices=["causal", "paper"],
+                   help="causal (default: a channel each side of which knows only what has arrived) or paper "
+                        "(reproduces the paper's Tables 2 and 3; reads the remote port's current sample)")
     p.add_argument("--data", required=True, metavar="PATH.h5", help="dataset written by `teleop-jax generate`")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder to write (new or empty)")
     p.add_argument("--preset", default="small", choices=["small", "paper", "tiny"],
@@ -26,10 +33,13 @@ def add_parser(sub) -> None:
                    help="parameter overrides (JSON or TOML, e.g. the best parameters written by `tune`)")
     p.add_argument("--learners", default=None, metavar="A,B",
                    help="subset of prophet_lstm,lstm_kmeans_rf,cnn_lstm (default: all three)")
-    p.add_argument("--folds", type=int, default=5, help="contiguous folds for the out-of-fold meta-features")
+    p.add_argument("--folds", type=int, default=5, help="contiguous folds for the out-of-fold predictions (default 5)")
     p.add_argument("--gap", type=int, default=None,
-                   help="rows dropped either side of a held-out fold (default ceil(window / stride) - 1: no shared sample)")
-    p.add_argument("--window", type=int, default=None, help="window length (default: the dataset's)")
+                   help="paper recipe: rows dropped either side of a held-out fold (default ceil(window / stride) - 1: "
+                        "no shared sample); causal recipe: always the side's window of steps")
+    p.add_argument("--window", type=int, default=None,
+                   help="paper recipe: window length; causal recipe: the test windows whose last samples are scored "
+                        "(default: the dataset's)")
     p.add_argument("--stride", type=int, default=None, help="window stride (default: the dataset's)")
     p.add_argument("--seed", type=int, default=0, help="seed of every learner")
     p.add_argument("--quiet", action="store_true", help="no progress bars and no summary")
@@ -106,6 +116,48 @@ def _registry(progress: Progress, configs: dict, n_folds: int):
 
 
 def run(args) -> int:
+    return run_paper(args) if args.recipe == "paper" else run_causal(args)
+
+
+def run_causal(args) -> int:
+    """The network-causal recipe (`teleop_jax.learned`)."""
+    import dataclasses
+
+    from ..ensemble import run as runlib
+    from ..learned import config as causal_config
+    from ..learned import run as causal
+    from ..models import presets
+
+    out = Path(args.out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError(f"{out} exists and is not an empty folder; a run goes to a new or empty folder")
+    cfg = causal_config.preset(args.preset, args.seed)
+    changes = {"n_folds": args.folds}
+    if args.learners is not None:
+        changes["members"] = tuple(s.strip() for s in args.learners.split(",") if s.strip())
+    try:
+        cfg = dataclasses.replace(cfg, **changes)
+    except (TypeError, ValueError) as err:
+        raise UserError(str(err)) from None
+    if args.params:
+        cfg = presets.apply_overrides(cfg, presets.read_params(args.params).get("causal", {}), "causal")
+    ds, prep = runlib.load_data(args.data, args.window, args.stride)
+    start = time.perf_counter()
+
+    def say(message):
+        if not args.quiet:
+            print(f"[train {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
+
+    result = causal.train(ds, prep, cfg, out, preset=args.preset, progress=say)
+    if not args.quiet:
+        m = result["test"]["metrics"]
+        r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.4f}" for o in ("N1", "M2"))  # noqa: E731
+        print(f"wrote {out}: test R² (N1/M2) stack {r2('stack')}, linear {r2('linear')}, analytic part "
+              f"{r2('analytic')}, wave channel {r2('wave')}; trained in {result['train_s']:.1f} s")
+    return 0
+
+
+def run_paper(args) -> int:
     from .. import __version__
     from ..ensemble import run as runlib
     from ..ensemble.stacking import DEFAULT_LEARNERS, StackConfig, fit_stack

@@ -1,5 +1,7 @@
 """A trained run's channel, whichever recipe trained it.
 
+* ``causal`` runs (the default recipe, `learned/`): a `CausalChannel`, two sides fed by the delay
+  lines, each knowing only its own port and what has arrived.
 * ``paper`` runs (the paper's offline recipe, `ensemble/`): the stack maps a window of both ports'
   current samples to (N1, M2). As a channel it is a `WindowChannel` — **not network-causal**: it
   reads the remote port's current sample.
@@ -51,13 +53,27 @@ def paper_window_channel(ensemble, scalers, t0_nominal: float, dt: float, t_offs
     return WindowChannel(params=(), init_state=jnp.int32(0), apply=apply, window=w)
 
 
+def recipe_of(run) -> str:
+    from . import run as causal
+
+    return causal.RECIPE if causal.is_causal(causal.read_manifest(run)) else "paper"
+
+
 @functools.lru_cache(maxsize=4)
 def channel_of_run(run: str, dt: float | None = None):
     """The channel a training run folder holds (cached: loading and rebuilding is slow)."""
     from ..ensemble import run as runlib
     from ..io.store import load_dataset
     from ..verify.ensemble_jax import EnsembleJax
+    from . import run as causal
 
+    if recipe_of(run) == causal.RECIPE:
+        channel, manifest = causal.load(run)
+        sample_time = float(manifest["dataset"]["sample_time"])
+        if dt is not None and abs(sample_time - dt) > 1e-12:
+            raise UserError(f"the learned channel of {run} was trained at a sample time of {sample_time} s; "
+                            f"run it at dt = {sample_time}")
+        return channel
     stack, info, _, _ = runlib.read_run(run)
     sample_time = float(info["dataset"]["sample_time"])
     if dt is not None and abs(sample_time - dt) > 1e-12:

@@ -309,9 +309,12 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def write(result: dict, out_dir) -> None:
+def write(result: dict, out_dir, text: str | None = None) -> None:
+    """verify.json and verify.md (`text`, or the paper recipe's report of `result`)."""
     from pathlib import Path
 
+    from ..io.atomic import write_text
+
     out = Path(out_dir)
-    (out / "verify.json").write_text(json.dumps(to_json(result), indent=2, sort_keys=True))
-    (out / "verify.md").write_text(markdown(result))
+    write_text(out / "verify.json", json.dumps(to_json(result), indent=2, sort_keys=True))
+    write_text(out / "verify.md", markdown(result) if text is None else text)

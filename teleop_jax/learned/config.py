@@ -1,0 +1,76 @@
+"""Settings of the network-causal recipe (`train --recipe causal`), with presets.
+
+The member architectures follow the paper's Table 4 at ``paper`` size; ``small`` is what a
+2-core machine trains on the paper dataset at stride 1 in minutes; ``tiny`` is the tests'.
+Every dataclass is frozen: the network and training settings key the compiled programs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from ..errors import UserError
+from ..models.config import MetaConfig, ProphetConfig
+from .train import SequenceConfig
+
+MEMBERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
+
+
+@dataclasses.dataclass(frozen=True)
+class CausalConfig:
+    window: int = 32                      # feature rows a side keeps (the linear member's history)
+    ridge_alpha: float = 1.0              # on standardised features and targets
+    members: tuple = MEMBERS
+    n_folds: int = 5
+    # networks
+    lstm_units: int = 24                  # LSTM of LSTM-KMeans-RF
+    prophet_lstm_units: int = 16          # residual LSTM of Prophet-LSTM
+    dropout: float = 0.0
+    cnn_filters: int = 16
+    cnn_kernel: int = 5
+    cnn_pool: int = 2
+    cnn_units: int = 24
+    cnn_dense: int = 16
+    # hybrids
+    prophet: ProphetConfig = ProphetConfig(growth="flat", n_changepoints=5)
+    n_clusters: int = 5
+    n_estimators: int = 30
+    max_depth: int = 12
+    tab_lags: int = 1
+    forest_rows: int = 0                  # cap on the forest's training rows (0: all)
+    train: SequenceConfig = SequenceConfig()
+    meta: MetaConfig = MetaConfig(n_estimators=100, learning_rate=0.1, max_depth=4)
+    combinations: tuple = ("select", "blend", "xgboost")
+
+    def __post_init__(self):
+        unknown = [m for m in self.members if m not in MEMBERS]
+        if unknown:
+            raise UserError(f"unknown causal member(s) {unknown}; known: {', '.join(MEMBERS)}")
+        if self.cnn_kernel > self.window or self.tab_lags > self.window:
+            raise UserError(f"cnn_kernel ({self.cnn_kernel}) and tab_lags ({self.tab_lags}) must fit in the "
+                            f"window ({self.window})")
+        if self.n_folds < 2 or self.window < 1:
+            raise UserError("n_folds must be >= 2 and window >= 1")
+        if not set(self.combinations) <= {"select", "blend", "xgboost"} or "select" not in self.combinations:
+            raise UserError("combinations must include 'select' (so the stack is never worse than its best member "
+                            "on the held-out slice) and may add 'blend' and 'xgboost'")
+
+
+def preset(name: str, seed: int = 0) -> CausalConfig:
+    if name == "tiny":
+        return CausalConfig(window=8, lstm_units=6, prophet_lstm_units=4, cnn_filters=4, cnn_kernel=3, cnn_units=6,
+                            cnn_dense=4, prophet=ProphetConfig(growth="flat", n_changepoints=3), n_clusters=3,
+                            n_estimators=5, max_depth=6, forest_rows=4000,
+                            train=SequenceConfig(learning_rate=1e-2, batch_size=8, chunk=64, burn_in=32, max_epochs=3,
+                                                 patience=2, seed=seed),
+                            meta=MetaConfig(n_estimators=10, learning_rate=0.3, max_depth=3, random_state=seed))
+    if name == "small":
+        return CausalConfig(forest_rows=50_000, train=SequenceConfig(max_epochs=20, patience=3, seed=seed),
+                            meta=MetaConfig(n_estimators=100, learning_rate=0.1, max_depth=4, random_state=seed))
+    if name == "paper":
+        return CausalConfig(window=32, lstm_units=64, prophet_lstm_units=64, dropout=0.3, cnn_filters=64, cnn_kernel=5,
+                            cnn_pool=2, cnn_units=100, cnn_dense=50, n_clusters=5, n_estimators=150, max_depth=20,
+                            prophet=ProphetConfig(growth="flat"),
+                            train=SequenceConfig(learning_rate=1e-3, max_epochs=50, patience=5, seed=seed),
+                            meta=MetaConfig(random_state=seed))
+    raise UserError(f"unknown preset {name!r}; choose from tiny, small, paper")

@@ -1,0 +1,145 @@
+"""One side of the network-causal channel as a streaming JAX function: residual members and their combination.
+
+A `Side` holds everything one side learned: the feature and target standardisation, the linear
+member (ridge on the last `window` feature rows), the residual members and the combination.
+`Side.step(params, carry, u, t, local)` is one control step for a batch: the new feature row u
+(B, 5) in raw units goes into the side's ring of the last `window` rows; every member reads the
+ring; the result is the side's residual (B,) in physical units, added by the channel to the exact
+analytic output. The residual is ``local_w · local(k)`` — a learned gain on this step's own port
+sample (M1(k) at the master, N2(k) at the slave: known to that side, and affine, so the loop's
+implicit solve stays exact; it lets the side react to a noise jump in its own port within the
+step) — plus the combination of the members, which depend on the past only. `Side.sequence` is
+the same step scanned over whole trajectories (offline metrics, out-of-fold predictions): the
+offline numbers are those of the streaming function.
+
+Members, each predicting on top of the linear member (so a member whose own part is zero *is*
+the linear member):
+
+* ``prophet_lstm``: Prophet of (t, u(k)) — a per-step function of time and the current
+  features, evaluated exactly as `Prophet.predict` — plus a streaming LSTM on its residual;
+* ``lstm_kmeans_rf``: a streaming LSTM; K-Means on [the last `tab_lags` rows, LSTM output]; a
+  random forest on [those, the cluster] predicts the LSTM's residual;
+* ``cnn_lstm``: the streaming CNN-LSTM.
+
+Combinations (chosen on a held-out slice by `fit.py`): ``select`` one column of [local (the
+local gain alone), linear, members...], ``blend`` (non-negative weights), or ``xgboost`` on the
+columns (the paper's meta). Every column is strictly causal; the local gain is added outside.
+
+Learned parameters that gradients can move (linear weights, network parameters, blend weights)
+are array leaves of `params`; the rest (trees, Prophet, cluster centres, configs) are static.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+COMBINATIONS = ("select", "blend", "xgboost")
+
+
+@dataclasses.dataclass(eq=False)
+class Member:
+    """A residual member's static parts: its network module, and for the hybrids their fitted
+    non-differentiable pieces (JAX evaluators from `verify.ensemble_jax`)."""
+
+    name: str
+    net: Any                       # a streaming linen module (`networks.py`)
+    prophet: Any = None            # `_Prophet` evaluator of (u_std(k), t) (prophet_lstm)
+    centres: Any = None            # (C, D) K-Means centres (lstm_kmeans_rf)
+    forest: Any = None             # `_Forest` evaluator (lstm_kmeans_rf)
+    tab_lags: int = 1
+
+
+@dataclasses.dataclass(eq=False)
+class Side:
+    """The static structure of one side; `params` (a dict of arrays) travels separately."""
+
+    name: str                      # "master" (residual of N1) or "slave" (residual of M2)
+    window: int                    # R feature rows kept
+    members: tuple                 # Member, in column order after the linear member
+    combination: str = "select"
+    choice: int = 0                # column of `select`
+    meta: Any = None               # `_XGBTrees` evaluator (xgboost)
+
+    # ------------------------------------------------------------------ state
+    def init_carry(self, batch: int, params) -> dict:
+        ring = jnp.zeros((batch, self.window, params["mean"].shape[0]), jnp.float32)   # raw zeros: at rest
+        return {"ring": ring, "nets": {m.name: m.net.init_carry(batch) for m in self.members}}
+
+    # ------------------------------------------------------------------ one step
+    def columns(self, params, carry, u, t):
+        """(new carry, columns (B, 2 + J)) in standardised residual units, each strictly causal:
+        [local (nothing beyond the local gain), linear, members...]."""
+        ring = jnp.concatenate([carry["ring"][:, 1:], u[:, None].astype(jnp.float32)], axis=1)
+        window = (ring - params["mean"][None, None]) / params["scale"][None, None]
+        flat = window.reshape(window.shape[0], -1)
+        linear = flat @ params["lin_w"] + params["lin_b"]
+        cols, nets = [jnp.zeros_like(linear), linear], {}
+        for m in self.members:
+            nets[m.name], part = m.net.apply({"params": params["nets"][m.name]}, carry["nets"][m.name], window)
+            if m.prophet is not None:
+                times = jnp.broadcast_to(t, window.shape[:1])
+                part = part + jax.vmap(lambda x, ti: m.prophet(x, ti).astype(jnp.float32))(window[:, -1, :], times)
+            if m.forest is not None:
+                aug = jnp.concatenate([window[:, -m.tab_lags:, :].reshape(window.shape[0], -1), part[:, None]], axis=1)
+                rf_in = jnp.concatenate([aug, cluster_labels(aug, m.centres).astype(jnp.float32)[:, None]], axis=1)
+                part = part + jax.vmap(lambda x: m.forest(x)[0].astype(jnp.float32))(rf_in)
+            cols.append(linear + part)
+        return {"ring": ring, "nets": nets}, jnp.stack(cols, axis=1)
+
+    def combine(self, params, cols):
+        if self.combination == "select":
+            return cols[:, self.choice]
+        if self.combination == "blend":
+            return cols @ params["blend"]
+        return jax.vmap(lambda x: self.meta(x)[0])(cols)
+
+    def local_term(self, params, local):
+        """The learned gain on this step's own port sample, standardised (`local` may be `Affine`)."""
+        return (local - params["local_mean"]) * (params["local_w"] / params["local_scale"])
+
+    def residual(self, params, combined, local):
+        return (self.local_term(params, local) + combined) * params["out_scale"] + params["out_mean"]
+
+    def step(self, params, carry, u, t, local):
+        """(new carry, residual (B,) in physical units; `Affine` when `local` is)."""
+        carry, cols = self.columns(params, carry, u, t)
+        return carry, self.residual(params, self.combine(params, cols), local)
+
+    # ------------------------------------------------------------------ whole trajectories
+    def sequence(self, params, U, local, t0, dt, *, columns: bool = False):
+        """The streaming function over trajectories U (B, N, 5) raw, with the own port's samples
+        `local` (B, N), from k = 0, Prophet's clock at t0 + k·dt (t0 (B,)): the residual (B, N)
+        physical, or with `columns` the standardised columns (B, N, 2 + J)."""
+        U = jnp.asarray(U, jnp.float32)
+        batch, n = U.shape[:2]
+
+        def one(carry, xs):
+            k, u, loc = xs
+            carry, cols = self.columns(params, carry, u, t0 + k * dt)
+            return carry, cols if columns else self.residual(params, self.combine(params, cols), loc)
+
+        xs = (jnp.arange(n), jnp.swapaxes(U, 0, 1), jnp.swapaxes(jnp.asarray(local, jnp.float32), 0, 1))
+        _, out = jax.lax.scan(one, self.init_carry(batch, params), xs)
+        return jnp.swapaxes(out, 0, 1)
+
+
+def cluster_labels(aug, centres):
+    """The nearest K-Means centre of each row (B, D), as scikit-learn's Lloyd labelling ranks
+    them (‖c‖² − 2 x·c); the fit labels its training rows with this same function."""
+    c = jnp.asarray(centres, jnp.float32)
+    return jnp.argmin(jnp.sum(c * c, axis=1)[None] - 2.0 * jnp.dot(aug, c.T, precision="highest"), axis=1)
+
+
+def rest_row(params) -> np.ndarray:
+    """The standardised feature row of the loop at rest (raw zeros)."""
+    return np.asarray((0.0 - params["mean"]) / params["scale"], np.float32)
+
+
+def linear_part(params, U_std_windows):
+    """The linear member on standardised windows (n, R, F) → (n,)."""
+    return U_std_windows.reshape(U_std_windows.shape[0], -1) @ params["lin_w"] + params["lin_b"]

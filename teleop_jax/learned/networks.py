@@ -1,0 +1,85 @@
+"""Streaming Flax (linen) networks of the network-causal channel: one control step at a time.
+
+Every network maps ``(carry, window) -> (carry, y)`` for a batch: `window` is (B, R, F), the last R
+standardised feature rows of its side (newest last, `features.py`), `carry` its own recurrent state
+(and ring of past conv outputs), `y` (B,) one output (the side's residual). The *same* function
+runs the channel in the loop, step by step, and trains in sequence mode over whole trajectories
+(`train.py`): the streaming function is the trained function.
+
+* `LSTMNet`: LSTM(units) on the newest row → dropout → Dense(1). (The residual LSTM of the
+  Prophet-LSTM and the LSTM of LSTM-KMeans-RF.)
+* `CNNLSTMNet`: Conv1D(filters, kernel, 'valid', ReLU) on the newest `kernel` rows → max over the
+  last `pool` conv outputs (a sliding max-pool: the paper's pool of stride `pool` would make the
+  LSTM run at a fraction of the control rate) → LSTM(units) → dropout → Dense(dense, ReLU) → Dense(1).
+
+The LSTM cell is Keras-style (gates i, f, g, o; Glorot input kernel, orthogonal recurrent kernel,
+forget-gate bias 1), as `models/networks.py`.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ..models.networks import _ACT, _forget_bias_one, _orthogonal_blocks
+
+
+class LSTMCell(nn.Module):
+    """One step of the LSTM: (h, c), x (B, F) → (h, c)."""
+
+    units: int
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, carry, x):
+        u = self.units
+        act = _ACT[self.activation]
+        w_in = self.param("kernel", nn.initializers.glorot_uniform(), (x.shape[-1], 4 * u), jnp.float32)
+        w_rec = self.param("recurrent_kernel", _orthogonal_blocks, (u, 4 * u), jnp.float32)
+        bias = self.param("bias", _forget_bias_one, (4 * u,), jnp.float32)
+        h, c = carry
+        z = x @ w_in + h @ w_rec + bias[None]
+        i, f, g, o = jnp.split(z, 4, axis=-1)
+        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * act(g)
+        return jax.nn.sigmoid(o) * act(c), c
+
+
+class LSTMNet(nn.Module):
+    units: int = 24
+    dropout: float = 0.0
+    activation: str = "tanh"
+
+    def init_carry(self, batch: int):
+        zero = jnp.zeros((batch, self.units), jnp.float32)
+        return (zero, zero)
+
+    @nn.compact
+    def __call__(self, carry, window, *, train: bool = False):
+        h, c = LSTMCell(self.units, self.activation)(carry, window[:, -1, :])
+        out = nn.Dropout(self.dropout, deterministic=not train)(h)
+        return (h, c), nn.Dense(1)(out)[:, 0]
+
+
+class CNNLSTMNet(nn.Module):
+    filters: int = 16
+    kernel_size: int = 5
+    pool_size: int = 2
+    units: int = 24
+    dropout: float = 0.0
+    dense_units: int = 16
+
+    def init_carry(self, batch: int):
+        zero = jnp.zeros((batch, self.units), jnp.float32)
+        return (jnp.zeros((batch, self.pool_size - 1, self.filters), jnp.float32), zero, zero)
+
+    @nn.compact
+    def __call__(self, carry, window, *, train: bool = False):
+        pooled_past, h, c = carry
+        conv = nn.Conv(self.filters, (self.kernel_size,), padding="VALID")(window[:, -self.kernel_size:, :])[:, 0]
+        conv = jax.nn.relu(conv)
+        recent = jnp.concatenate([pooled_past, conv[:, None]], axis=1)        # the last `pool` conv outputs
+        h, c = LSTMCell(self.units)((h, c), jnp.max(recent, axis=1))
+        out = nn.Dropout(self.dropout, deterministic=not train)(h)
+        out = jax.nn.relu(nn.Dense(self.dense_units)(out))
+        return (recent[:, 1:], h, c), nn.Dense(1)(out)[:, 0]

@@ -1,0 +1,321 @@
+"""A network-causal training run end to end: dataset → both sides → test metrics → run folder, and back.
+
+The run folder (written under a hidden name and renamed at the end) holds ``manifest.json``
+(format, version, recipe, dataset hash, config, each side's structure, every file's SHA-256) and
+per side: ``{side}.params.npz`` (standardisation, linear member, blend weights),
+``{side}.nets.msgpack`` (the networks), ``{side}.prophet.json`` (the Prophet model),
+``{side}.trees.npz`` (K-Means centres and the forest as arrays), ``{side}.meta.ubj`` (the XGBoost
+combination when chosen); plus ``metrics.json`` and ``metrics.md``. Nothing is pickled; a
+missing or altered file is a one-line error.
+
+Test metrics are those of the streaming channel itself (each side's function scanned over the
+test trajectories from their first step), at the samples the paper recipe scores, beside:
+each column alone (the linear member and the members), the analytic part alone (modified wave
+through playout buffers, no learning), and the dataset channel's own output under the
+disturbance (the wave channel, what the paper recipe calls `wave_baseline`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import UserError
+from . import features as feat
+from .channel import CausalChannel
+from .config import CausalConfig
+from .data import OUTPUTS, CausalData, causal_data
+from .fit import _net, check, fit_side
+from .model import Member, Side
+
+RUN_FORMAT = "teleop-jax.train-run"
+CAUSAL_VERSION = 2
+RECIPE = "causal"
+METRICS_JSON, METRICS_MD = "metrics.json", "metrics.md"
+
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+# --------------------------------------------------------------------------- scoring
+
+def test_predictions(channel: CausalChannel, data: CausalData, columns: bool = True) -> dict:
+    """Physical predictions (n, 2) of (N1, M2) at the test steps: the stack, every column and the
+    baselines, the streaming functions scanned over the test trajectories."""
+    traj = np.unique(data.test_steps[:, 0])
+    where = {t: i for i, t in enumerate(traj)}
+    rows = np.array([where[t] for t in data.test_steps[:, 0]])
+    steps = data.test_steps[:, 1]
+    out = {}
+    per_side = {}
+    for name in feat.SIDES:
+        side: Side = getattr(channel, name)
+        params = channel.params[name]
+        sd = data.sides[name]
+        U, local, t0 = jnp.asarray(sd.U[traj]), jnp.asarray(sd.local[traj]), jnp.asarray(data.t0[traj])
+        residual = np.asarray(side.sequence(params, U, local, t0, data.dt))[rows, steps]
+        cols = np.asarray(side.sequence(params, U, local, t0, data.dt, columns=True))[rows, steps] if columns else None
+        analytic = sd.analytic[traj][rows, steps]
+        local_term = np.asarray(side.local_term(params, sd.local[traj][rows, steps]))
+        per_side[name] = dict(stack=analytic + residual, analytic=analytic, wave=sd.wave[traj][rows, steps],
+                              target=sd.target[traj][rows, steps])
+        if cols is not None:
+            names = ["local", "linear"] + [m.name for m in side.members]
+            for j, n in enumerate(names):
+                per_side[name][n] = analytic + (local_term + cols[:, j]) * float(params["out_scale"]) + \
+                    float(params["out_mean"])
+    for key in per_side["master"]:
+        out[key] = np.stack([per_side["master"][key], per_side["slave"][key]], axis=1)
+    return out
+
+
+def score(channel: CausalChannel, data: CausalData, target_scaler) -> dict:
+    from ..models.metrics import evaluate
+
+    start = time.perf_counter()
+    pred = test_predictions(channel, data)
+    seconds = time.perf_counter() - start
+    y = pred.pop("target")
+    metrics = {k: evaluate(y, v, mean=target_scaler.mean, scale=target_scaler.scale) for k, v in pred.items()}
+    return {"metrics": metrics, "n_steps": int(y.shape[0]), "inference_s": seconds}
+
+
+# --------------------------------------------------------------------------- save / load
+
+def _arrays_bytes(arrays: dict) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    return buf.getvalue()
+
+
+def _side_files(fitted) -> tuple[dict, dict]:
+    """(files name → bytes, structure) of one fitted side."""
+    from flax import serialization
+
+    side: Side = fitted.side
+    p = fitted.params
+    files = {f"{side.name}.params.npz": _arrays_bytes({k: v for k, v in p.items() if k != "nets"}),
+             f"{side.name}.nets.msgpack": serialization.msgpack_serialize(jax.tree.map(np.asarray, p["nets"]))}
+    structure = {"combination": side.combination, "choice": side.choice, "members": [m.name for m in side.members],
+                 "report": fitted.report}
+    for m in side.members:
+        piece = fitted.pieces[m.name]
+        if m.prophet is not None:
+            from prophet.serialize import model_to_json
+
+            files[f"{side.name}.{m.name}.prophet.json"] = model_to_json(piece["prophet_model"]).encode()
+            structure[f"{m.name}.prophet_channels"] = list(piece["prophet_channels"])
+        if m.forest is not None:
+            files[f"{side.name}.{m.name}.trees.npz"] = _arrays_bytes(
+                {"centres": piece["centres"], **{f"forest_{k}": v for k, v in piece["forest"].items()}})
+    if side.combination == "xgboost":
+        files[f"{side.name}.meta.ubj"] = bytes(fitted.xgb.get_booster().save_raw("ubj"))
+    return files, structure
+
+
+def save(out, fitted_sides: dict, info: dict, result: dict) -> Path:
+    out = Path(out)
+    partial = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    files, sides = {}, {}
+    for name, fitted in fitted_sides.items():
+        f, s = _side_files(fitted)
+        files.update(f)
+        sides[name] = s
+    files[METRICS_JSON] = json.dumps(_finite(result), indent=2, sort_keys=True).encode()
+    files[METRICS_MD] = markdown(result).encode()
+    for name, data in files.items():
+        (partial / name).write_bytes(data)
+    manifest = dict(info, format=RUN_FORMAT, version=CAUSAL_VERSION, recipe=RECIPE, sides=sides,
+                    files={n: _sha(d) for n, d in files.items()})
+    (partial / "manifest.json").write_text(json.dumps(_finite(manifest), indent=2, sort_keys=True, default=_json))
+    if out.exists():
+        out.rmdir()
+    os.replace(partial, out)
+    return out
+
+
+def _json(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON: {type(o).__name__}")
+
+
+def _finite(obj):
+    from ..ensemble.run import finite_or_none
+
+    return finite_or_none(json.loads(json.dumps(obj, default=_json)))
+
+
+def read_manifest(path) -> dict:
+    from ..io.jsonfile import read_json
+
+    root = Path(path)
+    if not root.is_dir():
+        raise UserError(f"run folder {root} does not exist")
+    if not (root / "manifest.json").is_file():
+        raise UserError(f"{root} is not a training run (no manifest.json)")
+    return read_json(root / "manifest.json")
+
+
+def is_causal(manifest: dict) -> bool:
+    return manifest.get("recipe") == RECIPE
+
+
+def load(path) -> tuple[CausalChannel, dict]:
+    """(channel, manifest) of a causal run folder; every file's SHA-256 checked first."""
+    from flax import serialization
+
+    from ..io.artifacts import ForestArrays
+    from ..models.learners import _fit_prophet  # noqa: F401  (Prophet installed?)
+    from ..models.presets import config_dict  # noqa: F401
+    from ..verify.ensemble_jax import _Forest, _Prophet, _XGBTrees
+
+    root = Path(path)
+    manifest = read_manifest(root)
+    if not is_causal(manifest) or manifest.get("format") != RUN_FORMAT:
+        raise UserError(f"{root} is not a network-causal training run")
+    if manifest.get("version") != CAUSAL_VERSION:
+        raise UserError(f"{root} was written as causal run version {manifest.get('version')}; this teleop-jax reads "
+                        f"version {CAUSAL_VERSION}")
+    data = {}
+    for name, digest in manifest["files"].items():
+        f = root / name
+        if not f.is_file():
+            raise UserError(f"{root}: file {name} is missing")
+        data[name] = f.read_bytes()
+        if _sha(data[name]) != digest:
+            raise UserError(f"{root}: file {name} does not match its SHA-256 in the manifest")
+    cfg = config_from_dict(manifest["config"])
+    sides = {}
+    params = {}
+    for name in feat.SIDES:
+        s = manifest["sides"][name]
+        with np.load(io.BytesIO(data[f"{name}.params.npz"]), allow_pickle=False) as z:
+            p = {k: jnp.asarray(z[k]) for k in z.files}
+        p["nets"] = jax.tree.map(jnp.asarray, serialization.msgpack_restore(data[f"{name}.nets.msgpack"]))
+        members = []
+        for m in s["members"]:
+            prophet = centres = forest = None
+            if f"{name}.{m}.prophet.json" in data:
+                from prophet.serialize import model_from_json
+
+                from ..models.learners import prophet_quiet
+
+                with prophet_quiet():
+                    pm = model_from_json(data[f"{name}.{m}.prophet.json"].decode())
+                prophet = _Prophet(pm, s[f"{m}.prophet_channels"])
+            if f"{name}.{m}.trees.npz" in data:
+                with np.load(io.BytesIO(data[f"{name}.{m}.trees.npz"]), allow_pickle=False) as z:
+                    centres = z["centres"]
+                    forest = _Forest(ForestArrays(*(z[f"forest_{k}"] for k in ("left", "right", "feature",
+                                                                                  "threshold", "value", "roots"))))
+            members.append(Member(m, _net(m, cfg), prophet=prophet, centres=centres, forest=forest,
+                                  tab_lags=cfg.tab_lags))
+        meta = None
+        if s["combination"] == "xgboost":
+            from xgboost import XGBRegressor
+
+            reg = XGBRegressor()
+            reg.load_model(bytearray(data[f"{name}.meta.ubj"]))
+            meta = _XGBTrees(reg.get_booster(), 1)
+        sides[name] = Side(name, cfg.window, tuple(members), s["combination"], int(s["choice"]), meta)
+        params[name] = p
+    channel = CausalChannel(params, sides["master"], sides["slave"], float(manifest["nominal"]),
+                            float(manifest["t_offset"]))
+    return channel, manifest
+
+
+def config_from_dict(d: dict) -> CausalConfig:
+    from ..models.config import MetaConfig, ProphetConfig
+    from .train import SequenceConfig
+
+    d = dict(d)
+    d["prophet"] = ProphetConfig(**{k: (tuple(tuple(x) for x in v) if k == "seasonalities" else v)
+                                    for k, v in d["prophet"].items()})
+    d["train"] = SequenceConfig(**d["train"])
+    d["meta"] = MetaConfig(**d["meta"])
+    d["members"] = tuple(d["members"])
+    d["combinations"] = tuple(d["combinations"])
+    return CausalConfig(**d)
+
+
+# --------------------------------------------------------------------------- train
+
+def train(ds, prep, cfg: CausalConfig, out, *, preset: str = "", progress=None) -> dict:
+    """Fit both sides on a dataset, score them on the test steps and write the run folder."""
+    from .. import __version__
+    from ..models.presets import config_dict
+
+    say = progress or (lambda message: None)
+    start = time.perf_counter()
+    data = causal_data(ds, prep, cfg.n_folds)
+    fitted, checks = {}, {}
+    for name in feat.SIDES:
+        fitted[name] = fit_side(name, data.sides[name], data, cfg, progress=say)
+        val_traj = np.flatnonzero((data.bands["validation"] & data.usable).any(axis=1))[:4]
+        checks[name] = check(fitted[name], data.sides[name], data, val_traj)
+        say(f"{name}: streaming function reproduces the fitted columns to {checks[name]:.2g} (standardised)")
+    B, N = data.shape
+    t_offset = float(data.t0[-1] + N * data.dt)
+    channel = CausalChannel({n: fitted[n].params for n in feat.SIDES}, fitted["master"].side, fitted["slave"].side,
+                            data.nominal, t_offset)
+    train_s = time.perf_counter() - start
+    say("test scores (the streaming channel over the test trajectories)")
+    report = score(channel, data, prep.target_scaler)
+    dataset = {"path": str(ds.path), "content_hash": ds.meta["content_hash"], "window": prep.splits.window,
+               "stride": prep.splits.stride, "sample_time": ds.config.sample_time,
+               "steps": {"fit": int((data.bands["fit"] & data.usable).sum()),
+                         "validation": int((data.bands["validation"] & data.usable).sum()),
+                         "test": report["n_steps"]}}
+    result = {"recipe": RECIPE, "preset": preset, "dataset": dataset, "train_s": train_s,
+              "sides": {n: fitted[n].report for n in feat.SIDES}, "streaming_check": checks, "test": report}
+    info = {"teleop_jax": __version__, "preset": preset, "dataset": dataset, "config": config_dict(cfg),
+            "nominal": data.nominal, "t_offset": t_offset,
+            "target_scaler": {"mean": prep.target_scaler.mean.tolist(), "scale": prep.target_scaler.scale.tolist()}}
+    save(out, fitted, info, result)
+    return result
+
+
+MODELS = ("stack", "linear", "prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "local", "analytic", "wave")
+LABELS = {"stack": "stack (causal)", "linear": "linear member (ridge on causal inputs)",
+          "local": "analytic part + learned local gain",
+          "analytic": "analytic part alone (modified wave, playout at T0)", "wave": "wave channel (no learning)"}
+
+
+def markdown(result: dict) -> str:
+    test = result["test"]
+    m = test["metrics"]
+    ds = result["dataset"]
+    lines = [f"# Network-causal learned channel: test metrics ({test['n_steps']} steps)", "",
+             f"Dataset `{ds['path']}` (content hash {ds['content_hash'][:12]}…), preset `{result['preset']}`; "
+             f"scored at the last sample of each test window of {ds['window']} (stride {ds['stride']}), the "
+             "samples the paper recipe scores. Every number is the streaming channel's own output.", "",
+             "Combination per side: " + ", ".join(
+                 f"{n} {s['combination']}" + (f" ({s['choice']})" if s["choice"] else "")
+                 for n, s in result["sides"].items()), ""]
+    for units in ("standardised", "physical"):
+        lines += [f"## {units.capitalize()} units", "", "| model | output | RMSE | MAE | R² |", "|---|---|---|---|---|"]
+        for name in MODELS:
+            if name not in m:
+                continue
+            for out in ("N1", "M2"):
+                v = m[name][units][out]
+                lines.append(f"| {LABELS.get(name, name)} | {out} | {v['rmse']:.5g} | {v['mae']:.5g} | {v['r2']:.5f} |")
+        lines.append("")
+    lines += [f"Training: {result['train_s']:.1f} s. Test inference (whole trajectories, streaming): "
+              f"{test['inference_s']:.2f} s.", ""]
+    return "\n".join(lines)

@@ -1,0 +1,114 @@
+"""The network-causal learned channel: causal in the loop, the streaming function is the trained
+function, runs round-trip, and the CLI takes it (one tiny run per session, `causal_run`)."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from teleop_jax import channels
+from teleop_jax.cli import main
+from teleop_jax.learned import features as feat
+from teleop_jax.learned.load import channel_of_run
+from teleop_jax.signals import make_drive
+from teleop_jax.sim import PassivityControlled, RECEIVED_SIGNALS, SIGNALS, SimConfig, paper_params, simulate
+from test_channels import assert_network_causal
+
+
+def _drive(n, batch=2, seed=0):
+    t = jnp.arange(n) * 1e-3
+    from teleop_jax.signals import forces
+
+    force = jax.vmap(lambda k: forces.random_mixture(k, t, 100.0))(jax.random.split(jax.random.PRNGKey(seed), batch))
+    return make_drive(jax.random.PRNGKey(seed + 1), force, 1e-3, delay=0.1, jitter_variance=0.001,
+                      jitter_sample_time=0.3, noise_power=1.0)
+
+
+def test_the_learned_channel_is_network_causal(causal_run):
+    channel = channel_of_run(str(causal_run), 1e-3)
+    assert channel.causal and channel.affine
+    # a delay above the playout delay: what arrives is read as it arrives
+    assert_network_causal(channel, delay=0.12)
+    assert_network_causal(PassivityControlled(channel), delay=0.12)
+
+
+def test_the_loop_runs_the_function_the_training_scored(causal_run):
+    """Closed loop with the learned channel, then offline: replaying the recorded port signals through
+    the channel's lines gives what each side received in the loop, and the trained sides' sequence
+    functions on those features give the N1 and M2 the loop applied."""
+    channel = channel_of_run(str(causal_run), 1e-3)
+    n = 600
+    config = SimConfig(n_steps=n, max_delay=0.3, record=SIGNALS + RECEIVED_SIGNALS)
+    r, status = simulate(paper_params(), _drive(n), config, channel)
+    assert (np.asarray(status) == -1).all()
+    rec = {k: np.asarray(v) for k, v in r.items()}
+    n2_rx, w_rx = feat.replay(rec["M1"], rec["N2"], rec["T_f"], rec["T_b"], b=float(paper_params().b),
+                              nominal=channel.nominal, dt=1e-3, config=config)
+    np.testing.assert_allclose(n2_rx, rec["rx_m"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(w_rx, rec["rx_s"], rtol=1e-5, atol=1e-4)
+    f = feat.from_received(rec["M1"], rec["N2"], n2_rx, w_rx, rec["T_f"], rec["T_b"], b=float(paper_params().b),
+                           nominal=channel.nominal, dt=1e-3)
+    t0 = jnp.full((rec["M1"].shape[0],), channel.t_offset)
+    r_m, r_s = channel.residuals(f["u_master"], rec["M1"], f["u_slave"], rec["N2"], t0, 1e-3)
+    n1 = np.asarray(f["a_master"] + r_m)
+    m2 = np.asarray(f["a_slave"] + r_s)
+    np.testing.assert_allclose(n1, rec["N1"], rtol=1e-4, atol=1e-4 * np.abs(rec["N1"]).max())
+    np.testing.assert_allclose(m2, rec["M2"], rtol=1e-4, atol=1e-4 * np.abs(rec["M2"]).max())
+    assert np.abs(np.asarray(r_m)).max() > 1e-3          # the learned part does act: the check is not vacuous
+
+
+def test_the_controller_keeps_the_learned_channel_passive(causal_run):
+    n = 1_500
+    config = SimConfig(n_steps=n, max_delay=0.3, record=("E",))
+    r, status = simulate(paper_params(), _drive(n, batch=4, seed=3), config,
+                         PassivityControlled(channel_of_run(str(causal_run), 1e-3)))
+    energy = np.asarray(r["E"], np.float64)
+    assert (np.asarray(status) == -1).all()
+    assert energy.min() >= -1e-6 * max(1.0, np.abs(energy).max())
+
+
+def test_predict_reproduces_the_stored_metrics_of_a_causal_run(causal_run, causal_dataset, tmp_path, capsys):
+    out = tmp_path / "scores.json"
+    assert main(["predict", str(causal_run), "--data", str(causal_dataset), "--json", str(out)]) == 0
+    assert "reproduced: every test metric" in capsys.readouterr().out
+    scores = json.loads(out.read_text())
+    stored = json.loads((causal_run / "metrics.json").read_text())["test"]["metrics"]
+    assert scores["metrics"]["stack"] == stored["stack"]
+
+
+def test_a_tampered_causal_run_is_refused(causal_run, tmp_path, capsys):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(causal_run, broken)
+    target = broken / "master.params.npz"
+    target.write_bytes(target.read_bytes()[:-3] + b"xyz")
+    assert main(["simulate", "--channel", "learned", "--run", str(broken), "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "master.params.npz does not match its SHA-256" in err and len(err.strip().splitlines()) == 1
+
+
+def test_simulate_runs_a_trained_channel_with_and_without_the_controller(causal_run, tmp_path):
+    keys = None
+    for extra in ([], ["--passivity-control"]):
+        out = tmp_path / f"learned{len(extra)}.npz"
+        assert main(["simulate", "--channel", "learned", "--run", str(causal_run), "--duration", "0.3",
+                     "--force", "random-mixture:amplitude=100", "--out", str(out)] + extra) == 0
+        with np.load(out) as z:
+            assert keys is None or set(z.files) == keys
+            keys = set(z.files)
+            assert np.isfinite(z["x_s"]).all()
+    with np.load(tmp_path / "learned0.npz") as z:
+        builtin = tmp_path / "wave.npz"
+        assert main(["simulate", "--duration", "0.3", "--out", str(builtin)]) == 0
+        with np.load(builtin) as w:
+            assert set(w.files) == set(z.files)
+
+
+def test_registry_knows_the_learned_channel(causal_run):
+    channel = channels.make("learned+pc", run=str(causal_run), dt=1e-3)
+    assert isinstance(channel, PassivityControlled) and channel.causal
+    with pytest.raises(ValueError, match="sample time"):
+        channels.make("learned", run=str(causal_run), dt=2e-3)
