@@ -124,12 +124,11 @@ class _Forest:
         """Leaf index reached in each tree, (n_trees,), for one float32 input row x (n_features,)."""
         x = x.astype(jnp.float32)
 
-        def down(node, _):
+        node = self.roots
+        for _ in range(max(self.depth, 1)):        # unrolled: one fused body, no loop per level
             inner = self.left[node] != -1
             go_left = x[self.feature[node]] <= self.threshold[node]
-            return jnp.where(inner, jnp.where(go_left, self.left[node], self.right[node]), node), None
-
-        node, _ = jax.lax.scan(down, self.roots, None, length=max(self.depth, 1))
+            node = jnp.where(inner, jnp.where(go_left, self.left[node], self.right[node]), node)
         return node
 
     def __call__(self, x):
@@ -187,13 +186,12 @@ class _XGBTrees:
         """(n_features,) float32 → (n_targets,) float32."""
         x = x.astype(jnp.float32)
 
-        def down(node, _):
+        node = self.roots
+        for _ in range(max(self.depth, 1)):        # unrolled: one fused body, no loop per level
             inner = self.left[node] != -1
             v = x[self.feature[node]]
             go_left = jnp.where(jnp.isnan(v), self.default_left[node], v < self.cond[node])
-            return jnp.where(inner, jnp.where(go_left, self.left[node], self.right[node]), node), None
-
-        node, _ = jax.lax.scan(down, self.roots, None, length=max(self.depth, 1))
+            node = jnp.where(inner, jnp.where(go_left, self.left[node], self.right[node]), node)
         leaf = self.cond[node]                                            # (trees,)
         return self.base_score + jnp.sum(leaf[:, None] * self.onehot, axis=0)
 
