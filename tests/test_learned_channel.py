@@ -112,3 +112,45 @@ def test_registry_knows_the_learned_channel(causal_run):
     assert isinstance(channel, PassivityControlled) and channel.causal
     with pytest.raises(ValueError, match="sample time"):
         channels.make("learned", run=str(causal_run), dt=2e-3)
+
+
+def test_the_stack_is_never_worse_than_its_best_member_on_the_validation_slice():
+    """A member built to overfit: perfect on the out-of-fold rows the combinations are fitted on,
+    noise on the validation slice. Blending and XGBoost trust it; the choice on the held-out slice
+    does not."""
+    from teleop_jax.learned.config import preset
+    from teleop_jax.learned.fit import choose_combination
+
+    rng = np.random.default_rng(0)
+    y_oof, y_val = rng.normal(size=2_000), rng.normal(size=500)
+    honest = lambda y: y + 0.5 * rng.normal(size=y.size)
+    cols_oof = np.stack([np.zeros_like(y_oof), honest(y_oof), y_oof], axis=1).astype(np.float32)   # last: overfit
+    cols_val = np.stack([np.zeros_like(y_val), honest(y_val), rng.normal(size=y_val.size)], axis=1).astype(np.float32)
+    names = ["local", "linear", "overfit"]
+    kind, choice, blend, xgb, scores = choose_combination(cols_oof, y_oof, cols_val, y_val, names, preset("tiny"))
+    best_member = min(scores[f"select:{n}"] for n in names)
+    assert scores["blend"] > best_member and scores["xgboost"] > best_member       # they fell for it
+    assert (kind, names[choice]) == ("select", "linear")
+    assert scores[kind if kind != "select" else f"select:{names[choice]}"] == best_member
+
+
+def test_members_with_their_residual_part_zeroed_are_the_linear_member(causal_run, causal_dataset):
+    import dataclasses
+
+    from teleop_jax.learned import run as causal
+    from teleop_jax.learned.data import causal_data
+    from teleop_jax.io.store import load_dataset
+
+    channel, manifest = causal.load(causal_run)
+    ds = load_dataset(causal_dataset)
+    data = causal_data(ds, ds.prepare(window=manifest["dataset"]["window"], stride=manifest["dataset"]["stride"]))
+    side, params = channel.master, channel.params["master"]
+    zero_head = lambda tree: {k: (jax.tree.map(jnp.zeros_like, v) if k == max(
+        (n for n in tree if n.startswith("Dense_")), key=lambda n: int(n.split("_")[1])) else v) for k, v in tree.items()}
+    params = dict(params, nets={name: zero_head(p) for name, p in params["nets"].items()})
+    side = dataclasses.replace(side, members=tuple(dataclasses.replace(m, prophet=None, forest=None) for m in side.members))
+    sd = data.sides["master"]
+    cols = np.asarray(side.sequence(params, sd.U[:2], sd.local[:2], jnp.zeros(2), data.dt, columns=True))
+    for j in range(2, cols.shape[-1]):
+        np.testing.assert_array_equal(cols[..., j], cols[..., 1])        # member j == the linear member
+    assert np.abs(cols[..., 1]).max() > 0

@@ -157,7 +157,9 @@ def markdown(result: dict) -> str:
              f"window {result['dataset']['window']}, stride {result['dataset']['stride']}, preset "
              f"`{result['preset']}`.", "",
              "Standardised: targets z-scored with the fit part's scaler; the paper's percentages are 100 × these.",
-             ""]
+             "", "**Paper recipe — not network-causal: reads the remote port's current sample.** The model maps "
+             "both ports' current windows to (N1, M2); as a channel it would see what has not crossed the network "
+             "yet. The network-causal recipe is `train --recipe causal` (the default).", ""]
     for units in ("standardised", "physical"):
         lines += [f"## {units.capitalize()} units", "",
                   "| model | output | RMSE | MAE | MSE | R² |", "|---|---|---|---|---|---|"]
