@@ -141,7 +141,7 @@ def test_members_with_their_residual_part_zeroed_are_the_linear_member(causal_ru
     from teleop_jax.learned.data import causal_data
     from teleop_jax.io.store import load_dataset
 
-    channel, manifest = causal.load(causal_run)
+    channel, manifest = causal.load(causal_run, prune=False)
     ds = load_dataset(causal_dataset)
     data = causal_data(ds, ds.prepare(window=manifest["dataset"]["window"], stride=manifest["dataset"]["stride"]))
     side, params = channel.master, channel.params["master"]
@@ -151,6 +151,7 @@ def test_members_with_their_residual_part_zeroed_are_the_linear_member(causal_ru
     side = dataclasses.replace(side, members=tuple(dataclasses.replace(m, prophet=None, forest=None) for m in side.members))
     sd = data.sides["master"]
     cols = np.asarray(side.sequence(params, sd.U[:2], sd.local[:2], jnp.zeros(2), data.dt, columns=True))
+    assert cols.shape[-1] == 2 + 3                                       # every member kept
     for j in range(2, cols.shape[-1]):
         np.testing.assert_array_equal(cols[..., j], cols[..., 1])        # member j == the linear member
     assert np.abs(cols[..., 1]).max() > 0

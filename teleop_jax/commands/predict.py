@@ -68,7 +68,7 @@ def run_causal(args) -> int:
     from ..learned import run as causal
     from ..learned.data import causal_data
 
-    channel, manifest = causal.load(args.run_dir)
+    channel, manifest = causal.load(args.run_dir, prune=False)
     stored = read_json(f"{args.run_dir}/{causal.METRICS_JSON}")
     info = manifest["dataset"]
     ds, prep = runlib.load_data(args.data, info["window"], info["stride"])

@@ -60,6 +60,11 @@ class CausalChannel(ChannelBase):
         received = feat.advance(state.received, ports.k, ports.m1, ports.n2, memo["w"], memo["rx_m"], memo["rx_s"], keep)
         return CausalState(received, freeze(keep, memo["master"], state.master), freeze(keep, memo["slave"], state.slave))
 
+    def pruned(self) -> "CausalChannel":
+        """The same channel without members the combinations ignore (`model.Side.pruned`)."""
+        (master, pm), (slave, ps) = self.master.pruned(self.params["master"]), self.slave.pruned(self.params["slave"])
+        return self.replace(params={"master": pm, "slave": ps}, master=master, slave=slave)
+
     def residuals(self, U_master, m1, U_slave, n2, t0, dt):
         """Offline: both sides' residuals (B, N) over feature sequences and port samples, the same function."""
         return (self.master.sequence(self.params["master"], U_master, m1, t0, dt),

@@ -41,6 +41,10 @@ class CausalConfig:
     train: SequenceConfig = SequenceConfig()
     meta: MetaConfig = MetaConfig(n_estimators=100, learning_rate=0.1, max_depth=4)
     combinations: tuple = ("select", "blend", "xgboost")
+    # A cheaper candidate is taken when its validation MSE is within this fraction of the best and
+    # no worse than the best single member (cost: local < linear < members < blend < xgboost):
+    # XGBoost's trees cost more per control step than all the networks together.
+    tolerance: float = 0.02
 
     def __post_init__(self):
         unknown = [m for m in self.members if m not in MEMBERS]
@@ -51,6 +55,8 @@ class CausalConfig:
                             f"window ({self.window})")
         if self.n_folds < 2 or self.window < 1:
             raise UserError("n_folds must be >= 2 and window >= 1")
+        if not self.tolerance >= 0:
+            raise UserError(f"tolerance must be >= 0, got {self.tolerance}")
         if not set(self.combinations) <= {"select", "blend", "xgboost"} or "select" not in self.combinations:
             raise UserError("combinations must include 'select' (so the stack is never worse than its best member "
                             "on the held-out slice) and may add 'blend' and 'xgboost'")

@@ -166,8 +166,12 @@ def _mse(a, b):
     return float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
 
 
+COST = {"local": 0, "linear": 1, "prophet_lstm": 2, "lstm_kmeans_rf": 3, "cnn_lstm": 4, "blend": 5, "xgboost": 6}
+
+
 def choose_combination(cols_oof, y_oof, cols_val, y_val, names, cfg: CausalConfig):
-    """Candidates fitted on the out-of-fold columns, scored on the validation slice; the best wins.
+    """Candidates fitted on the out-of-fold columns, scored on the validation slice. The best wins,
+    unless a cheaper one is within `cfg.tolerance` of it and no worse than the best single column.
     Returns (kind, choice, blend weights or None, xgboost model or None, scores)."""
     from scipy.optimize import nnls
 
@@ -181,8 +185,11 @@ def choose_combination(cols_oof, y_oof, cols_val, y_val, names, cfg: CausalConfi
 
         xgb = _meta_regressor(cfg.meta).fit(cols_oof, y_oof)
         scores["xgboost"] = _mse(xgb.predict(cols_val), y_val)
-    best = min(scores, key=scores.get)
-    kind, _, column = best.partition(":")
+    best = min(scores.values())
+    best_member = min(v for k, v in scores.items() if k.startswith("select:"))
+    admissible = [k for k, v in scores.items() if v <= best * (1 + cfg.tolerance) and v <= best_member]
+    chosen = min(admissible, key=lambda k: (COST.get(k.partition(":")[2] or k, 9), scores[k]))
+    kind, _, column = chosen.partition(":")
     return kind, (names.index(column) if column else 0), blend, xgb, scores
 
 

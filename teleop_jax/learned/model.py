@@ -110,6 +110,23 @@ class Side:
         carry, cols = self.columns(params, carry, u, t)
         return carry, self.residual(params, self.combine(params, cols), local)
 
+    def pruned(self, params) -> tuple["Side", dict]:
+        """This side without the members its combination ignores (a `select` of one column, a
+        blend's zero weights): the same output, less work per control step."""
+        if self.combination == "xgboost":
+            return self, params
+        if self.combination == "select":
+            used = {self.choice}
+        else:
+            used = {j for j, w in enumerate(np.asarray(params["blend"])) if w != 0}
+        keep = [j for j in range(2 + len(self.members)) if j < 2 or j in used]
+        members = tuple(self.members[j - 2] for j in keep if j >= 2)
+        out = dict(params, nets={m.name: params["nets"][m.name] for m in members})
+        choice = keep.index(self.choice) if self.combination == "select" else 0
+        if self.combination == "blend":
+            out["blend"] = jnp.asarray(np.asarray(params["blend"])[keep])
+        return dataclasses.replace(self, members=members, choice=choice), out
+
     # ------------------------------------------------------------------ whole trajectories
     def sequence(self, params, U, local, t0, dt, *, columns: bool = False):
         """The streaming function over trajectories U (B, N, 5) raw, with the own port's samples

@@ -76,8 +76,13 @@ class CNNLSTMNet(nn.Module):
     @nn.compact
     def __call__(self, carry, window, *, train: bool = False):
         pooled_past, h, c = carry
-        conv = nn.Conv(self.filters, (self.kernel_size,), padding="VALID")(window[:, -self.kernel_size:, :])[:, 0]
-        conv = jax.nn.relu(conv)
+        recent_rows = window[:, -self.kernel_size:, :]
+        kernel = self.param("conv_kernel", nn.initializers.lecun_normal(), (self.kernel_size, recent_rows.shape[-1],
+                                                                             self.filters), jnp.float32)
+        bias = self.param("conv_bias", nn.initializers.zeros, (self.filters,), jnp.float32)
+        # a 'valid' Conv1D over exactly `kernel` rows is one output: a contraction (XLA's convolution
+        # of such tiny shapes is far slower on a CPU than this dot)
+        conv = jax.nn.relu(jnp.einsum("bkf,kfo->bo", recent_rows, kernel) + bias[None])
         recent = jnp.concatenate([pooled_past, conv[:, None]], axis=1)        # the last `pool` conv outputs
         h, c = LSTMCell(self.units)((h, c), jnp.max(recent, axis=1))
         out = nn.Dropout(self.dropout, deterministic=not train)(h)

@@ -175,8 +175,10 @@ def is_causal(manifest: dict) -> bool:
     return manifest.get("recipe") == RECIPE
 
 
-def load(path) -> tuple[CausalChannel, dict]:
-    """(channel, manifest) of a causal run folder; every file's SHA-256 checked first."""
+def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
+    """(channel, manifest) of a causal run folder; every file's SHA-256 checked first. With
+    `prune` (the default, for the loop) members the combinations ignore are left out; without it
+    every member stays (to score each one)."""
     from flax import serialization
 
     from ..io.artifacts import ForestArrays
@@ -236,7 +238,7 @@ def load(path) -> tuple[CausalChannel, dict]:
         params[name] = p
     channel = CausalChannel(params, sides["master"], sides["slave"], float(manifest["nominal"]),
                             float(manifest["t_offset"]))
-    return channel, manifest
+    return (channel.pruned() if prune else channel), manifest
 
 
 def config_from_dict(d: dict) -> CausalConfig:
