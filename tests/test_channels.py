@@ -33,7 +33,7 @@ def _first_difference(a, b):
     return int(np.argmax(differs)) if differs.any() else None
 
 
-def assert_network_causal(channel, delay=0.05, k0=400, n=900):
+def assert_network_causal(channel, delay=0.05, k0=400, n=900, batch=1, dtype="float64", record=None, max_delay=0.2):
     """Change what one side puts in from step k0 on; the other side must not see it before k0 + T.
 
     Master side: the operator force from k0. The slave's M2 and x_s stay bit-identical before
@@ -41,16 +41,17 @@ def assert_network_causal(channel, delay=0.05, k0=400, n=900):
     master's N1 and x_m stay bit-identical before k0 + T_b and differ after.
     """
     lag = int(round(delay / DT))
-    config = SimConfig(n_steps=n, max_delay=0.2, dtype="float64", divergence_threshold=1e12)
-    force = _mixture(n, batch=1, amplitude=20.0)
+    config = SimConfig(n_steps=n, max_delay=max_delay, dtype=dtype, divergence_threshold=1e12,
+                       **({"record": record} if record else {}))
+    force = _mixture(n, batch=batch, amplitude=20.0)
     run = lambda drive: simulate(paper_params(), drive, config, channel)[0]
-    base = run(_constant(force, delay))
-    pushed = run(_constant(force.at[:, k0:].add(5.0), delay))
+    quiet = jnp.zeros((batch, n, 2))                       # per-step tables: one compiled program for all three
+    base = run(_constant(force, delay, quiet))
+    pushed = run(_constant(force.at[:, k0:].add(5.0), delay, quiet))
     for name in ("M2", "x_s"):
         first = _first_difference(base[name], pushed[name])
         assert first is not None and first >= k0 + lag, (name, first, k0 + lag)
-    noise = jnp.zeros((1, n, 2)).at[:, k0:, 1].set(0.5)
-    kicked = run(_constant(force, delay, noise))
+    kicked = run(_constant(force, delay, quiet.at[:, k0:, 1].set(0.5)))
     for name in ("N1", "x_m"):
         first = _first_difference(base[name], kicked[name])
         assert first is not None and first >= k0 + lag, (name, first, k0 + lag)

@@ -17,7 +17,11 @@ from teleop_jax.sim import PassivityControlled, RECEIVED_SIGNALS, SIGNALS, SimCo
 from test_channels import assert_network_causal
 
 
-def _drive(n, batch=2, seed=0):
+N, BATCH = 600, 2          # one shape for every closed loop here: the learned loop compiles twice (± controller)
+RECORD = SIGNALS + RECEIVED_SIGNALS
+
+
+def _drive(n=N, batch=BATCH, seed=0):
     t = jnp.arange(n) * 1e-3
     from teleop_jax.signals import forces
 
@@ -30,8 +34,9 @@ def test_the_learned_channel_is_network_causal(causal_run):
     channel = channel_of_run(str(causal_run), 1e-3)
     assert channel.causal and channel.affine
     # a delay above the playout delay: what arrives is read as it arrives
-    assert_network_causal(channel, delay=0.12)
-    assert_network_causal(PassivityControlled(channel), delay=0.12)
+    for ch in (channel, PassivityControlled(channel)):
+        assert_network_causal(ch, delay=0.12, k0=300, n=N, batch=BATCH, dtype="float32", record=RECORD,
+                              max_delay=0.3)
 
 
 def test_the_loop_runs_the_function_the_training_scored(causal_run):
@@ -39,9 +44,8 @@ def test_the_loop_runs_the_function_the_training_scored(causal_run):
     the channel's lines gives what each side received in the loop, and the trained sides' sequence
     functions on those features give the N1 and M2 the loop applied."""
     channel = channel_of_run(str(causal_run), 1e-3)
-    n = 600
-    config = SimConfig(n_steps=n, max_delay=0.3, record=SIGNALS + RECEIVED_SIGNALS)
-    r, status = simulate(paper_params(), _drive(n), config, channel)
+    config = SimConfig(n_steps=N, max_delay=0.3, divergence_threshold=1e12, record=RECORD)
+    r, status = simulate(paper_params(), _drive(), config, channel)
     assert (np.asarray(status) == -1).all()
     rec = {k: np.asarray(v) for k, v in r.items()}
     n2_rx, w_rx = feat.replay(rec["M1"], rec["N2"], rec["T_f"], rec["T_b"], b=float(paper_params().b),
@@ -60,10 +64,8 @@ def test_the_loop_runs_the_function_the_training_scored(causal_run):
 
 
 def test_the_controller_keeps_the_learned_channel_passive(causal_run):
-    n = 1_500
-    config = SimConfig(n_steps=n, max_delay=0.3, record=("E",))
-    r, status = simulate(paper_params(), _drive(n, batch=4, seed=3), config,
-                         PassivityControlled(channel_of_run(str(causal_run), 1e-3)))
+    config = SimConfig(n_steps=N, max_delay=0.3, divergence_threshold=1e12, record=RECORD)
+    r, status = simulate(paper_params(), _drive(seed=3), config, PassivityControlled(channel_of_run(str(causal_run), 1e-3)))
     energy = np.asarray(r["E"], np.float64)
     assert (np.asarray(status) == -1).all()
     assert energy.min() >= -1e-6 * max(1.0, np.abs(energy).max())

@@ -12,7 +12,7 @@ from teleop_jax.cli import main
 
 optuna = pytest.importorskip("optuna")
 
-TINY = ["--learner", "cnn_lstm", "--preset", "tiny", "--quiet"]
+TINY = ["--learner", "cnn_lstm", "--preset", "tiny", "--quiet", "--recipe", "paper"]   # the storage machinery
 
 
 def _trials(url, study, state=None):
@@ -85,3 +85,24 @@ def test_study_resumes_on_postgres(learn_dataset, tmp_path):
                     "URL it prints)")
     pytest.importorskip("psycopg", reason="PostgreSQL storage needs the psycopg driver (psycopg[binary])")
     _resume(url, learn_dataset, tmp_path)
+
+
+def test_a_causal_study_feeds_a_causal_train(causal_dataset, tmp_path):
+    """`tune --recipe causal` (the default) scores a causal member on both sides; its best parameters
+    are a `causal` table that `train` (the causal recipe) takes."""
+    best = tmp_path / "best.json"
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    assert main(["tune", "--data", str(causal_dataset), "--learner", "cnn_lstm", "--preset", "tiny", "--trials", "1",
+                 "--storage", url, "--out", str(best), "--seed", "0", "--quiet"]) == 0
+    body = json.loads(best.read_text())
+    trial = _trials(url, "teleop-jax-causal-cnn_lstm", optuna.trial.TrialState.COMPLETE)[0]
+    assert body["recipe"] == "causal" and set(body["params"]) == {"causal"}
+    assert body["value"] == pytest.approx(trial.value) and trial.value > 0
+    assert len(trial.intermediate_values) >= 1                        # per-epoch validation MSE reached the pruner
+    from teleop_jax.learned.config import preset
+    from teleop_jax.models import presets
+
+    cfg = presets.apply_overrides(preset("tiny"), presets.read_params(best)["causal"], "causal")
+    assert cfg.cnn_units == body["params"]["causal"]["cnn_units"] and cfg.window == body["params"]["causal"]["window"]
+    assert main(["train", "--data", str(causal_dataset), "--out", str(tmp_path / "paper"), "--recipe", "paper",
+                 "--params", str(best), "--preset", "tiny", "--quiet"]) == 2   # a causal table is not the paper's

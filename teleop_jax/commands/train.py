@@ -140,7 +140,11 @@ def run_causal(args) -> int:
     except (TypeError, ValueError) as err:
         raise UserError(str(err)) from None
     if args.params:
-        cfg = presets.apply_overrides(cfg, presets.read_params(args.params).get("causal", {}), "causal")
+        table = presets.read_params(args.params)
+        if "causal" not in table:
+            raise UserError(f"{args.params} holds no 'causal' table (parameters of the paper recipe? use "
+                            "--recipe paper, or tune with --recipe causal)")
+        cfg = presets.apply_overrides(cfg, table["causal"], "causal")
     ds, prep = runlib.load_data(args.data, args.window, args.stride)
     start = time.perf_counter()
 

@@ -37,7 +37,10 @@ def add_parser(sub) -> None:
                                    "pruner) in a persistent storage; rerun to continue, run several workers on one "
                                    "study to share it. Writes the best parameters for `train --params`.")
     p.add_argument("--data", required=True, metavar="PATH.h5", help="dataset written by `teleop-jax generate`")
-    p.add_argument("--learner", required=True, choices=TUNABLE, help="base learner to tune")
+    p.add_argument("--learner", required=True, choices=TUNABLE, help="base learner (member) to tune")
+    p.add_argument("--recipe", default="causal", choices=["causal", "paper"],
+                   help="causal (default: a member of the network-causal channel, scored on its validation RMSE "
+                        "on both sides; pruned per epoch) or paper (a base learner of the paper's recipe)")
     p.add_argument("--trials", type=int, required=True, help="complete trials the study should hold in the end")
     p.add_argument("--storage", default=None, metavar="URL",
                    help="Optuna storage URL (default sqlite:///optuna.db in the --out folder, e.g. "
@@ -224,11 +227,17 @@ def make_objective(learner: str, preset: str, data, quiet: bool = True):
     return objective
 
 
-def write_best(study, learner: str, preset: str, path: Path, storage_url: str) -> dict:
+def write_best(study, learner: str, preset: str, path: Path, storage_url: str, recipe: str = "paper") -> dict:
     best = study.best_trial
-    body = {"learner": learner, "study": study.study_name, "storage": _safe(storage_url), "preset": preset,
-            "value": best.value, "trial": best.number, "trial_params": best.params,
-            "params": {learner: overrides_from_params(learner, best.params, preset)}}
+    if recipe == "causal":
+        from ..learned.tune import overrides_from_params as causal_overrides
+
+        params = {"causal": causal_overrides(learner, best.params)}
+    else:
+        params = {learner: overrides_from_params(learner, best.params, preset)}
+    body = {"learner": learner, "recipe": recipe, "study": study.study_name, "storage": _safe(storage_url),
+            "preset": preset, "value": best.value, "trial": best.number, "trial_params": best.params,
+            "params": params}
     from ..io.atomic import write_text
 
     write_text(path, _toml(body) if path.suffix == ".toml" else json.dumps(body, indent=2, sort_keys=True))
@@ -280,13 +289,19 @@ def run(args) -> int:
     url = args.storage or f"sqlite:///{out.parent / 'optuna.db'}"
     if url.startswith("sqlite:///"):
         Path(url[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
-    name = args.study or f"teleop-jax-{args.learner}"
+    name = args.study or (f"teleop-jax-causal-{args.learner}" if args.recipe == "causal" else f"teleop-jax-{args.learner}")
 
     ds, prep = runlib.load_data(args.data, args.window, args.stride)
-    scalers = runlib.Scalers.of(prep)
-    fit = runlib.split(ds, prep, "fit", scalers)
-    val = runlib.split(ds, prep, "validation", scalers)
-    objective = make_objective(args.learner, args.preset, (fit.X, fit.y, fit.t, val.X, val.y, val.t))
+    if args.recipe == "causal":
+        from ..learned import config as causal_config
+        from ..learned import tune as causal_tune
+
+        objective = causal_tune.make_objective(args.learner, causal_config.preset(args.preset), ds, prep)
+    else:
+        scalers = runlib.Scalers.of(prep)
+        fit = runlib.split(ds, prep, "fit", scalers)
+        val = runlib.split(ds, prep, "validation", scalers)
+        objective = make_objective(args.learner, args.preset, (fit.X, fit.y, fit.t, val.X, val.y, val.t))
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     storage = open_storage(url, args.heartbeat)
@@ -305,7 +320,7 @@ def run(args) -> int:
     complete = n_complete(study)
     if complete == 0:
         raise UserError(f"study {name!r} holds no complete trial (all pruned or failed)")
-    body = write_best(study, args.learner, args.preset, out, url)
+    body = write_best(study, args.learner, args.preset, out, url, args.recipe)
     if not args.quiet:
         print(f"{complete} complete trial(s); best validation RMSE {body['value']:.5g} (trial {body['trial']}); "
               f"wrote {out} (use: teleop-jax train --params {out})")

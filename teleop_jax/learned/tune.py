@@ -1,0 +1,84 @@
+"""Optuna objective for one member of the network-causal recipe (`teleop-jax tune --recipe causal`).
+
+A trial fits the linear member and the tuned member on both sides with two folds (the out-of-fold
+columns are not needed to score a member; two is the least `fit_side` takes) and returns the mean
+over the sides of the member's validation RMSE on standardised residual targets. The networks'
+epochs run from Python, so the per-epoch validation MSE reaches Optuna's pruner while the trial
+trains, and a pruned trial stops there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+
+from ..errors import UserError
+from ..models.presets import apply_overrides
+from .config import MEMBERS, CausalConfig
+from .data import causal_data
+from .features import SIDES
+from .fit import fit_side
+
+
+def suggest(trial, learner: str) -> dict:
+    """Nested overrides of a `CausalConfig` for one trial (the `train --params` "causal" table)."""
+    common = {"window": trial.suggest_categorical("window", [16, 32, 64]),
+              "train": {"learning_rate": trial.suggest_float("learning_rate", 3e-4, 1e-2, log=True),
+                        "chunk": trial.suggest_categorical("chunk", [128, 256, 512])}}
+    if learner == "cnn_lstm":
+        return dict(common, cnn_units=trial.suggest_int("units", 8, 64, log=True),
+                    cnn_filters=trial.suggest_int("filters", 4, 32, log=True),
+                    cnn_kernel=trial.suggest_categorical("kernel", [3, 5, 7]))
+    if learner == "lstm_kmeans_rf":
+        return dict(common, lstm_units=trial.suggest_int("units", 8, 64, log=True),
+                    n_clusters=trial.suggest_int("n_clusters", 2, 8),
+                    n_estimators=trial.suggest_int("n_estimators", 10, 60, log=True),
+                    max_depth=trial.suggest_int("max_depth", 4, 14))
+    if learner == "prophet_lstm":
+        return dict(common, prophet_lstm_units=trial.suggest_int("units", 8, 64, log=True),
+                    prophet={"changepoint_prior_scale": trial.suggest_float("changepoint_prior_scale", 1e-3, 0.5,
+                                                                            log=True)})
+    raise UserError(f"unknown causal member {learner!r}; choose from {', '.join(MEMBERS)}")
+
+
+def make_objective(learner: str, base: CausalConfig, ds, prep):
+    import optuna
+
+    data = causal_data(ds, prep, 2)
+    base = dataclasses.replace(base, members=(learner,), n_folds=2, combinations=("select",), tolerance=0.0)
+
+    def objective(trial):
+        cfg = apply_overrides(base, suggest(trial, learner), "causal")
+        trial.set_user_attr("worker", f"{os.uname().nodename}:{os.getpid()}")
+        start = time.perf_counter()
+        steps = {"n": 0}
+
+        def report(message):                     # "…: epoch E, validation MSE lo..hi" from the trainer
+            if ": epoch " in message and learner in message:
+                low = float(message.rsplit("MSE ", 1)[1].split("..")[0])
+                trial.report(low, steps["n"])
+                steps["n"] += 1
+                if trial.should_prune():
+                    raise optuna.TrialPruned()
+
+        scores = [fit_side(side, data.sides[side], data, cfg, progress=report).report["validation_mse"]
+                  [f"select:{learner}"] for side in SIDES]
+        rmse = np.sqrt(np.asarray(scores, np.float64))
+        for side, value in zip(SIDES, rmse):
+            trial.set_user_attr(f"rmse_{side}", float(value))
+        trial.set_user_attr("seconds", time.perf_counter() - start)
+        value = float(rmse.mean())
+        if not np.isfinite(value):
+            raise optuna.TrialPruned()
+        return value
+
+    return objective
+
+
+def overrides_from_params(learner: str, params: dict) -> dict:
+    import optuna
+
+    return suggest(optuna.trial.FixedTrial(params), learner)
