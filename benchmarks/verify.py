@@ -14,8 +14,8 @@ process on this machine, on the run's training disturbance with held-out operato
   controller, 3e4 with it);
 * XLA's FLOP count of one batched loop step per trajectory, and how far the best rate is from the
   machine's matmul rate;
-* from the measured rates, what the full verify (1 024 rollouts × 60 s under the training
-  disturbance, free space and contact, learned ± controller) costs: an extrapolation, labelled so.
+* from the measured rates, what the main condition of the full verify (1 024 rollouts × 60 s under
+  the training disturbance, learned ± controller) costs: an extrapolation, labelled so.
 
 With `--paper-run`, the paper recipe's window channel is measured beside it (it is slow).
 Writes benchmarks/results/verify.json.
@@ -123,13 +123,14 @@ def main():
           f"({100 * best * flops / rate:.0f} %)", flush=True)
 
     b = str(max(batches))
-    full = 2 * 1024 * 60_000                         # free space and contact, 1 024 × 60 s each
+    full = 1024 * 60_000                             # the training disturbance, 1 024 × 60 s
     seconds = full * (1 / loop[b]["learned"]["steps_per_s"] + 1 / loop[b]["learned+pc"]["steps_per_s"]
                       + 1 / loop[b]["modified-wave"]["steps_per_s"] + 1 / loop[b]["modified-wave+pc"]["steps_per_s"])
     results["extrapolated_full_verify_main_s"] = {
-        "value": seconds, "note": "2 conditions × 1 024 rollouts × 60 s for learned, learned+pc and the modified "
-                                  "wave channel ± pc, at the measured batch-1024 rates: an extrapolation"}
-    print(f"extrapolated: the main conditions of a full verify would take {seconds / 60:.1f} min", flush=True)
+        "value": seconds, "note": "1 024 rollouts × 60 s for learned, learned+pc and the modified wave channel "
+                                  "± pc, at the measured batch-1024 rates: an extrapolation (the full verify "
+                                  "measures itself)"}
+    print(f"extrapolated: the main condition of a full verify would take {seconds / 60:.1f} min", flush=True)
     results["machine"]["load_average_end"] = os.getloadavg()
     write_results(args.out, results)
 

@@ -24,14 +24,14 @@ def add_parser(sub) -> None:
     p.add_argument("--quick", action="store_true",
                    help="subsample and shorten everything (about a minute on 2 cores)")
     p.add_argument("--rollouts", type=int, default=None,
-                   help="closed-loop rollouts per main condition (training disturbance, free space and contact); "
+                   help="closed-loop rollouts under the training disturbance (with --quick: also in contact); "
                         "default 4 with --quick, 1024 for a causal run, 16 for a paper-recipe run")
     p.add_argument("--duration", type=float, default=None,
                    help="their length in s (default 1 with --quick, 60 for a causal run, the dataset's trajectory "
                         "length for a paper-recipe run)")
     p.add_argument("--extra-rollouts", type=int, default=None,
-                   help="rollouts per other condition (ideal network, twice the delay, ten times the noise, "
-                        "operator impedance); default 128 for a causal run (not run with --quick)")
+                   help="rollouts per other condition (contact, ideal network, twice the delay, ten times the "
+                        "noise, operator impedance); default 128 for a causal run (not run with --quick)")
     p.add_argument("--extra-duration", type=float, default=None, help="their length in s (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling and of the held-out inputs")
     p.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -39,20 +39,22 @@ def held_out_forces(data_config, n: int, seed: int, n_steps: int):
 
 
 def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition], list[Condition]]:
-    """(main, extra) conditions: `main` runs at the full size (the training disturbance, free
-    space and contact), `extra` at a reduced one (see `commands/verify.py`)."""
+    """(main, extra) conditions. `main` — the training disturbance — runs at the full size (1 024
+    rollouts × 60 s for a causal run); `extra` at a reduced one: contact with K_e = 0.19 N/m under
+    the training disturbance, the ideal network, twice the delay, ten times the noise, and an
+    operator impedance. With `quick`, the training disturbance in free space and in contact."""
     t0, jv, npow = data_config.delay, data_config.jitter_variance, data_config.noise_power
     train = dict(delay=t0, jitter_variance=jv, noise_power=npow)
-    main = [Condition(**train, name="training disturbance"),
-            Condition(**train, env_stiffness=CONTACT_STIFFNESS, name="training disturbance, contact")]
+    free = Condition(**train, name="training disturbance")
+    contact = Condition(**train, env_stiffness=CONTACT_STIFFNESS, name="training disturbance, contact")
     if quick:
-        return main, []
-    extra = [Condition(delay=t0, name="ideal network"),
+        return [free, contact], []
+    extra = [contact, Condition(delay=t0, name="ideal network"),
              Condition(delay=2 * t0, jitter_variance=jv, noise_power=npow, name="twice the delay"),
              Condition(delay=t0, jitter_variance=jv, noise_power=10 * npow if npow > 0 else 1.0,
                        name="ten times the noise"),
              Condition(**train, **OPERATOR, name="operator impedance")]
-    return main, extra
+    return [free], extra
 
 
 def compared_channels(learned, label: str = "learned") -> dict:
