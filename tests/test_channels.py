@@ -38,9 +38,12 @@ def assert_network_causal(channel, delay=0.05, k0=400, n=900, batch=1, dtype="fl
 
     Master side: the operator force from k0. The slave's M2 and x_s stay bit-identical before
     k0 + T_f and differ after. Slave side: noise on N2 from k0 (an input at the slave port). The
-    master's N1 and x_m stay bit-identical before k0 + T_b and differ after.
+    master's N1 and x_m stay bit-identical before k0 + T_b and differ after. "Before k0 + T" is
+    before step k0 + ⌊T/dt⌋: the lines are read as Simulink's variable transport delay reads them,
+    by linear interpolation at t − T, whose newer point at a fractional delay is the sample sent
+    ⌊T/dt⌋ steps ago (and T/dt itself is computed in the rollout's float type).
     """
-    lag = int(round(delay / DT))
+    lag = int(np.floor(np.float32(delay) / np.float32(DT))) if dtype == "float32" else int(np.floor(delay / DT))
     config = SimConfig(n_steps=n, max_delay=max_delay, dtype=dtype, divergence_threshold=1e12,
                        **({"record": record} if record else {}))
     force = _mixture(n, batch=batch, amplitude=20.0)
@@ -152,8 +155,9 @@ def test_the_controller_leaves_the_modified_wave_channel_alone_at_constant_delay
     config = SimConfig(n_steps=n, max_delay=0.5, dtype="float64")
     plain, _ = simulate(paper_params(), drive, config, channels.make("modified-wave"))
     controlled, _ = simulate(paper_params(), drive, config, channels.make("modified-wave+pc"))
-    for name in ("x_m", "x_s", "N1", "M2", "E"):
-        np.testing.assert_array_equal(np.asarray(controlled[name]), np.asarray(plain[name]), err_msg=name)
+    for name in ("x_m", "x_s", "N1", "M2", "E"):       # (the two programs may round their last bits apart)
+        np.testing.assert_allclose(np.asarray(controlled[name]), np.asarray(plain[name]), rtol=1e-12, atol=1e-12,
+                                   err_msg=name)
 
 
 def _active_now(params, history, state):

@@ -1,6 +1,6 @@
 """The batched, differentiable four-channel teleoperation simulator (pure JAX)."""
 
-from .channels import (ChannelBase, DelayLineChannel, Ports, StepSystem, WindowChannel, freeze, modified_wave,
+from .channels import (ChannelBase, DelayLineChannel, PortAction, Ports, StepSystem, WindowChannel, freeze, modified_wave,
                        original_wave, pure_delay)
 from .loop import (RECEIVED_SIGNALS, SIGNALS, Drive, Held, SimConfig, check_drive, default_channel, describe_status,
                    Tally, rollout, simulate, simulate_tally, step, tally_rollout)
@@ -8,7 +8,7 @@ from .params import PARAM_NAMES, Params, load_preset, paper_params, params_from_
 from .passivity import PassivityControlled
 from .shard import simulate_sharded
 
-__all__ = ["ChannelBase", "DelayLineChannel", "Ports", "StepSystem", "WindowChannel", "freeze", "modified_wave",
+__all__ = ["ChannelBase", "DelayLineChannel", "PortAction", "Ports", "StepSystem", "WindowChannel", "freeze", "modified_wave",
            "original_wave", "pure_delay", "RECEIVED_SIGNALS", "SIGNALS", "Drive", "Held", "SimConfig", "check_drive",
            "default_channel", "describe_status", "Tally", "rollout", "simulate", "simulate_tally", "step", "tally_rollout", "PARAM_NAMES", "Params",
            "load_preset", "paper_params", "params_from_dict", "params_to_toml", "PassivityControlled",

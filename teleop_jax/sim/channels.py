@@ -18,9 +18,9 @@ the master. Power into the channel is ``M1·N1 − M2·N2``.
 * ``update(params, state, memo, ports, keep) -> state``: the next state; here `ports` carries the
   solved values of this step, outputs `n1`, `m2` included. `keep` (B,) is False for a trajectory
   that has diverged: its state must stay frozen (`freeze`).
-* ``damping(state, memo, system) -> (alpha, gamma)``: the passivity controller's hook
-  (`passivity.PassivityControlled`): this step's outputs become ``N1 + alpha·M1`` and
-  ``(1 − gamma)·M2``. Plain channels return zeros.
+* ``damping(state, memo, system) -> PortAction``: the passivity controller's hook
+  (`passivity.PassivityControlled`): this step's outputs become
+  ``(1 − master_scale)·(N1 + alpha·M1)`` and ``(1 − slave_scale)·M2``. Plain channels do nothing.
 
 `ChannelBase` gives the defaults. The built-in laws are `DelayLineChannel`s: one ring buffer per
 direction, read at the step's delays (`delay.read`), and a law that maps the current inputs and
@@ -58,6 +58,15 @@ class Ports(NamedTuple):
     m2: Any = None
 
 
+class PortAction(NamedTuple):
+    """What the passivity controller does to this step's outputs:
+    ``N1 ← (1 − master_scale)·(N1 + alpha·M1)`` and ``M2 ← (1 − slave_scale)·M2``."""
+
+    alpha: Any = 0.0
+    master_scale: Any = 0.0
+    slave_scale: Any = 0.0
+
+
 class StepSystem(NamedTuple):
     """The implicit step as the passivity controller sees it: the two residuals and the port
     signals as `Affine` expressions in the unknown velocities (exact for an affine channel, the
@@ -90,8 +99,8 @@ class ChannelBase:
     def update(self, params, state, memo, ports: Ports, keep):
         return state
 
-    def damping(self, state, memo, system: StepSystem):
-        return 0.0, 0.0
+    def damping(self, state, memo, system: StepSystem) -> PortAction:
+        return PortAction()
 
 
 # --------------------------------------------------------------------------- delay-line laws

@@ -189,10 +189,12 @@ def _solve_step(config, params, channel, state: LoopState, inputs):
         m1, n1, m2, n2 = sig["M1_port"], sig["N1"], sig["M2"], sig["N2_port"]
     else:
         (master, slave, m1, n1, m2, n2), memo = _linearised(config, params, channel, state, inputs)
-    alpha, gamma = channel.damping(state.channel, memo, StepSystem(master, slave, m1, n1, m2, n2, state.energy,
-                                                                    config.dt))
-    damp = lambda n1, m1, m2: (_plus(n1, alpha, m1), _scaled(m2, gamma))
-    v_m, v_s = solve_affine(_plus(master, alpha, m1), _plus(slave, gamma, m2))
+    act = channel.damping(state.channel, memo, StepSystem(master, slave, m1, n1, m2, n2, state.energy, config.dt))
+    damp = lambda n1, m1, m2: (_scaled(_plus(n1, act.alpha, m1), act.master_scale), _scaled(m2, act.slave_scale))
+    # The master's residual holds +N1 and the slave's −M2 (`_equations`): add what the action changes.
+    damped = _plus(n1, act.alpha, m1)
+    master = _plus(_plus(master, act.alpha, m1), -act.master_scale, damped)
+    v_m, v_s = solve_affine(master, _plus(slave, act.slave_scale, m2))
     if channel.affine:
         n1, m2 = damp(n1, m1, m2)
         at = lambda x: affine_value(x, v_m, v_s)
@@ -202,13 +204,17 @@ def _solve_step(config, params, channel, state: LoopState, inputs):
     return dict(sig, N1=n1, M2=m2), memo
 
 
+def _acts(factor) -> bool:
+    """False for a literal zero: channels without a controller do no extra work at all."""
+    return not (isinstance(factor, float) and factor == 0.0)
+
+
 def _plus(x, factor, y):
-    """x + factor·y, and no work at all for a literal zero factor (channels without a controller)."""
-    return x if isinstance(factor, float) and factor == 0.0 else x + factor * y
+    return x + factor * y if _acts(factor) else x
 
 
 def _scaled(x, gamma):
-    return x if isinstance(gamma, float) and gamma == 0.0 else (1.0 - gamma) * x
+    return (1.0 - gamma) * x if _acts(gamma) else x
 
 
 def _healthy(config: SimConfig, state: LoopState):

@@ -20,16 +20,18 @@ IROS 2011). Each port has an observer and a controller of its own:
 How each controller acts, chosen for the four-channel loop's port conventions:
 
 * Master: series damping, ``N1 ← N1 + α·M1`` with α ≥ 0 (at the master ``−N1`` is a force on the
-  device and ``M1 ≈ v_m + x_m``, so this is physical damping).
+  device and ``M1 ≈ v_m + x_m``, so this is physical damping). Where no damping up to
+  `max_damping` meets the bound (near rest, M1 ≈ 0 leaves damping nothing to act on), the
+  output is scaled instead, ``N1 ← (1 − γ_m)·N1``, which always can (γ_m = 1 sends nothing).
 * Slave: output scaling, ``M2 ← (1 − γ)·M2`` with γ ∈ [0, 1]. Parallel damping (``M2 − β·N2``,
   the textbook choice for an admittance port) would push the slave along its own velocity here
   (``N2 ≈ −v_s`` through C4 = −(1 + 1/s)), i.e. inject mechanical energy, and it makes the
   implicit step singular for large β; scaling always has a solution (γ = 1 sends no command).
 
-Both are computed in closed form for the step: the loop hands over the implicit step as affine
+All are computed in closed form for the step: the loop hands over the implicit step as affine
 expressions (`StepSystem`), so the port power as a function of α (or γ) is a ratio of
-polynomials and the smallest α (γ) that meets the bound is a root of a quadratic, checked and
-nudged so that the bound holds in the arithmetic of the step. For an affine, causal channel the
+polynomials and the smallest α (γ) that meets the bound is a root of a quadratic, taken with a
+relative margin of 1e-6 against rounding. For an affine, causal channel the
 two ports' equations are decoupled within a step and the result is exact; for a channel that
 couples them within the step (zero delay, `WindowChannel`) each port is solved with the other
 port's undamped velocity, which is an approximation. α is capped at `max_damping`; a bound
@@ -47,7 +49,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from . import delay as delay_line
-from .channels import ChannelBase, Lines, Ports, StepSystem, empty_lines, freeze, write_lines
+from .channels import ChannelBase, Lines, PortAction, Ports, StepSystem, empty_lines, freeze, write_lines
 
 
 @struct.dataclass
@@ -70,6 +72,9 @@ class PCState:
     energy: Energies
 
 
+SAFETY = 1e-6    # relative margin on the closed-form roots, against rounding
+
+
 def _smallest_root(a2, a1, a0, low, high):
     """Smallest root in (low, high] of a2·x² + a1·x + a0 with a0 < 0 at x = 0 (elementwise); `high`
     where there is none. Uses the cancellation-free form of the quadratic formula."""
@@ -83,7 +88,9 @@ def _smallest_root(a2, a1, a0, low, high):
 
 def master_damping(a, c, p, q, g, h, budget_rate, max_damping):
     """Smallest α ≥ 0 with ``M1·(N1 + α M1) ≥ −budget_rate`` at the solution of ``a + c v + α M1(v) = 0``,
-    where ``M1 = p + q v`` and ``N1 = g + h v`` (the master's residual, flow and effort along v_m)."""
+    where ``M1 = p + q v`` and ``N1 = g + h v`` (the master's residual, flow and effort along v_m).
+    Returns (α, met): `met` is False where even α = `max_damping` leaves the bound broken (near
+    rest, where M1 ≈ 0 and damping has nothing to act on)."""
     m0 = p * c - q * a
     n0 = g * c - h * a
     k = g * q - h * p + m0
@@ -91,9 +98,12 @@ def master_damping(a, c, p, q, g, h, budget_rate, max_damping):
     violated = f(0.0) < 0
     alpha = _smallest_root(budget_rate * q * q, m0 * k + 2 * budget_rate * c * q, jnp.where(violated, f(0.0), -1.0),
                            0.0, max_damping)
-    alpha = jnp.where(f(alpha) < 0, jnp.minimum(alpha * (1 + 1e-5) + 1e-9 * max_damping, max_damping), alpha)
-    alpha = jnp.where(f(alpha) < 0, max_damping, alpha)
-    return jnp.where(violated, alpha, 0.0)
+    # a margin against rounding, continuous in the root: a threshold here (nudge where f < 0) can
+    # be evaluated differently in two of XLA's fusions of the same step, and the step's energy and
+    # its records would then disagree
+    alpha = jnp.minimum(alpha * (1 + SAFETY), max_damping)
+    met = f(alpha) >= 0
+    return jnp.where(violated, alpha, 0.0), ~violated | met
 
 
 def slave_scaling(a, c, p, q, g, h, budget_rate):
@@ -106,8 +116,7 @@ def slave_scaling(a, c, p, q, g, h, budget_rate):
     violated = f(0.0) < 0
     gamma = _smallest_root(budget_rate * h * h + m0 * el, 2 * budget_rate * c * h - m0 * (el - n0),
                            jnp.where(violated, f(0.0), -1.0), 0.0, 1.0)
-    gamma = jnp.where(f(gamma) < 0, jnp.minimum(gamma * (1 + 1e-5) + 1e-7, 1.0), gamma)
-    gamma = jnp.where(f(gamma) < 0, 1.0, gamma)
+    gamma = jnp.minimum(gamma * (1 + SAFETY) + SAFETY ** 2, 1.0)       # continuous margin (see master_damping)
     return jnp.where(violated, gamma, 0.0)
 
 
@@ -148,10 +157,13 @@ class PassivityControlled(ChannelBase):
         along_s = lambda x: (x.c + x.a * v_m, x.s)
         budget_m = jnp.maximum(memo["received_m"] - e.out_m, 0.0) / dt
         budget_s = jnp.maximum(memo["received_s"] - e.out_s, 0.0) / dt
-        alpha = master_damping(*along_m(system.master), *along_m(system.m1), *along_m(system.n1), budget_m,
-                               self.max_damping)
+        alpha, met = master_damping(*along_m(system.master), *along_m(system.m1), *along_m(system.n1), budget_m,
+                                    self.max_damping)
+        # the fallback: output scaling, the slave's form with (M2, N2) → (−N1, M1) (power M1·(1 − γ)·N1)
+        neg = lambda x: (-x[0], -x[1])
+        gamma_m = slave_scaling(*along_m(system.master), *along_m(system.m1), *neg(along_m(system.n1)), budget_m)
         gamma = slave_scaling(*along_s(system.slave), *along_s(system.n2), *along_s(system.m2), budget_s)
-        return alpha, gamma
+        return PortAction(jnp.where(met, alpha, 0.0), jnp.where(met, 0.0, gamma_m), gamma)
 
     def update(self, params, state: PCState, memo, ports: Ports, keep) -> PCState:
         e, dt = state.energy, ports.dt
