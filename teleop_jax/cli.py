@@ -2,6 +2,9 @@
 
 Each command lives in `teleop_jax/commands/<name>.py` and exposes ``add_parser(subparsers)``, which
 registers its flags and sets ``func`` (a function of the parsed arguments returning an exit code).
+
+Exit codes: 0 success; 2 a user's mistake (`UserError`: one line on stderr); 130 interrupted
+(Ctrl-C); 1 anything else, which is a bug: its traceback is printed with a line asking for a report.
 """
 
 from __future__ import annotations
@@ -10,9 +13,15 @@ import argparse
 import importlib
 import os
 import sys
+import traceback
+
+from .errors import UserError
 
 # Command modules, imported lazily so that `teleop-jax --help` stays fast.
 COMMANDS = ["simulate", "demo", "generate", "data", "design", "sweep", "train", "predict", "tune", "verify", "paper"]
+
+BUG_HINT = ("this is a bug in teleop-jax, not a mistake of yours: please report it with the command line and "
+            "the traceback above")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,22 +36,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if "--x64" in argv:  # must happen before any JAX array exists
-        import jax
-
-        jax.config.update("jax_enable_x64", True)
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    command = next((a for a in argv if a in COMMANDS), None)
+    prefix = f"teleop-jax {command}" if command else "teleop-jax"
     try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, OSError, KeyError) as err:
-        if args.debug or os.environ.get("TELEOP_JAX_DEBUG"):
-            raise
-        message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        print(f"teleop-jax {args.command}: error: {message}", file=sys.stderr)
-        return 2
+        if "--x64" in argv:  # must happen before any JAX array exists
+            import jax
+
+            jax.config.update("jax_enable_x64", True)
+        args = build_parser().parse_args(argv)
+        debug = bool(args.debug or os.environ.get("TELEOP_JAX_DEBUG"))
+        try:
+            return int(args.func(args) or 0)
+        except UserError as err:
+            if debug:
+                raise
+            print(f"{prefix}: error: {_first_line(err)}", file=sys.stderr)
+            return 2
+    except KeyboardInterrupt:
+        print(f"{prefix}: interrupted", file=sys.stderr)
+        return 130
+    except UserError:
+        raise                           # --debug: the traceback of a user error, as asked
+    except Exception:
+        traceback.print_exc()
+        print(f"{prefix}: {BUG_HINT}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

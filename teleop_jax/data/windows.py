@@ -36,6 +36,8 @@ import dataclasses
 
 import numpy as np
 
+from ..errors import UserError
+
 
 @dataclasses.dataclass(frozen=True)
 class Splits:
@@ -105,12 +107,12 @@ def make_splits(n_trajectories: int, n_samples: int, window: int, stride: int = 
     usable window starts (healthy trajectory, no outlier); None keeps every window. With
     `require_windows`, a split left without any window is an error."""
     if window > n_samples:
-        raise ValueError(f"window {window} is longer than a trajectory ({n_samples} samples)")
+        raise UserError(f"window {window} is longer than a trajectory ({n_samples} samples)")
     bands = band_bounds(n_trajectories * n_samples, test_fraction, validation_fraction, n_folds)
     windows = {name: band_windows(*bands[name], n_samples, window, stride, keep) for name in bands}
     for name in ("fit", "validation", "test") + tuple(f"fold{k}" for k in range(n_folds)):
         if require_windows and name in windows and windows[name].shape[0] == 0:
-            raise ValueError(f"split {name!r} holds no window of {window} samples: more or longer "
+            raise UserError(f"split {name!r} holds no window of {window} samples: more or longer "
                              "trajectories, or a shorter window, are needed")
     return Splits(n_trajectories, n_samples, window, stride, bands, windows, keep)
 
@@ -230,7 +232,7 @@ def prepare(inputs: np.ndarray, targets: np.ndarray, healthy: np.ndarray, *, win
     use = healthy[traj]
     fit_x, fit_y = inputs[traj[use], sample[use]], targets[traj[use], sample[use]]
     if fit_x.shape[0] == 0:
-        raise ValueError("no healthy training sample: every trajectory of the fit part diverged")
+        raise UserError("no healthy training sample: every trajectory of the fit part diverged")
     both = np.concatenate([fit_x, fit_y], axis=-1)
     rule = fit_outlier_rule(both, outlier_quantile, outlier_margin, drop_outliers)
     c_in = inputs.shape[-1]

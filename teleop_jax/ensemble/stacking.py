@@ -41,9 +41,9 @@ class StackConfig:
 
     def __post_init__(self):
         if not (isinstance(self.n_folds, int) and self.n_folds >= 2):
-            raise ValueError(f"n_folds must be an integer >= 2, got {self.n_folds!r}")
+            raise UserError(f"n_folds must be an integer >= 2, got {self.n_folds!r}")
         if not (isinstance(self.gap, int) and self.gap >= 0):
-            raise ValueError(f"gap must be an integer >= 0, got {self.gap!r}")
+            raise UserError(f"gap must be an integer >= 0, got {self.gap!r}")
 
 
 @dataclasses.dataclass

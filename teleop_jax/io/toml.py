@@ -5,7 +5,7 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-from ..errors import UserError
+from ..errors import UserError, os_error
 
 
 def read_toml(path, what: str = "config file") -> dict:
@@ -15,6 +15,8 @@ def read_toml(path, what: str = "config file") -> dict:
         raise UserError(f"{what} {path} does not exist")
     try:
         return tomllib.loads(path.read_text())
+    except OSError as err:
+        raise os_error("read", f"{what} {path}", err) from None
     except tomllib.TOMLDecodeError as err:
         raise UserError(f"{what} {path} is not valid TOML: {err}") from None
     except UnicodeDecodeError:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from teleop_jax.errors import UserError
+
 N_INPUTS = 3      # disturbed M1, disturbed N2, delay T_d
 N_OUTPUTS = 2     # ideal N1, ideal M2
 
@@ -29,12 +31,12 @@ def _positive(cfg, *names):
     for name in names:
         value = getattr(cfg, name)
         if not (isinstance(value, int) and value > 0):
-            raise ValueError(f"{type(cfg).__name__}.{name} must be a positive integer, got {value!r}")
+            raise UserError(f"{type(cfg).__name__}.{name} must be a positive integer, got {value!r}")
 
 
 def _dropout(rate):
     if not 0.0 <= rate < 1.0:
-        raise ValueError(f"dropout must be in [0, 1), got {rate}")
+        raise UserError(f"dropout must be in [0, 1), got {rate}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,9 +54,9 @@ class TrainConfig:
     def __post_init__(self):
         _positive(self, "batch_size", "max_epochs", "patience", "eval_batch")
         if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+            raise UserError(f"learning_rate must be > 0, got {self.learning_rate}")
         if self.min_delta < 0:
-            raise ValueError(f"min_delta must be >= 0, got {self.min_delta}")
+            raise UserError(f"min_delta must be >= 0, got {self.min_delta}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +71,7 @@ class LSTMConfig:
         _positive(self, "units")
         _dropout(self.dropout)
         if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
+            raise UserError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,9 +114,9 @@ class ProphetConfig:
     def __post_init__(self):
         for name in ("seasonality_mode",) + (("regressor_mode",) if self.regressor_mode is not None else ()):
             if getattr(self, name) not in ("additive", "multiplicative"):
-                raise ValueError(f"{name} must be 'additive' or 'multiplicative', got {getattr(self, name)!r}")
+                raise UserError(f"{name} must be 'additive' or 'multiplicative', got {getattr(self, name)!r}")
         if self.growth not in ("linear", "flat"):
-            raise ValueError(f"growth must be 'linear' or 'flat', got {self.growth!r}")
+            raise UserError(f"growth must be 'linear' or 'flat', got {self.growth!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,7 +187,7 @@ class MetaConfig:
     def __post_init__(self):
         _positive(self, "n_estimators", "max_depth")
         if not 0 < self.subsample <= 1:
-            raise ValueError(f"subsample must be in (0, 1], got {self.subsample}")
+            raise UserError(f"subsample must be in (0, 1], got {self.subsample}")
 
     @classmethod
     def tiny(cls, seed: int = 0):

@@ -13,6 +13,8 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from ..errors import UserError
+
 
 def step(t, amplitude=1.0, t0=1.0):
     return jnp.where(t >= t0, amplitude, 0.0) * jnp.ones_like(t)
@@ -128,11 +130,11 @@ def parse_force_spec(spec: str) -> Callable:
     for item in filter(None, arg_text.split(",")):
         name, eq, value = item.partition("=")
         if not eq:
-            raise ValueError(f"force spec {spec!r}: expected key=value, got {item!r}")
+            raise UserError(f"force spec {spec!r}: expected key=value, got {item!r}")
         try:
             kwargs[name.strip()] = float(value)
         except ValueError:
-            raise ValueError(f"force spec {spec!r}: {name.strip()} must be a number, got {value!r}") from None
+            raise UserError(f"force spec {spec!r}: {name.strip()} must be a number, got {value!r}") from None
     if kind in DETERMINISTIC:
         fn = DETERMINISTIC[kind]
         _check_kwargs(spec, fn, kwargs)
@@ -142,7 +144,7 @@ def parse_force_spec(spec: str) -> Callable:
         _check_kwargs(spec, fn, kwargs)
         return lambda key, t: fn(key, t, **kwargs)
     known = sorted(DETERMINISTIC) + [f"random-{k}" for k in RANDOM_KINDS]
-    raise ValueError(f"unknown force kind {kind!r} in {spec!r}; choose from {', '.join(known)}")
+    raise UserError(f"unknown force kind {kind!r} in {spec!r}; choose from {', '.join(known)}")
 
 
 def _check_kwargs(spec, fn, kwargs):
@@ -151,4 +153,4 @@ def _check_kwargs(spec, fn, kwargs):
     allowed = [p for p in inspect.signature(fn).parameters if p not in ("t", "key")]
     bad = sorted(set(kwargs) - set(allowed))
     if bad:
-        raise ValueError(f"force spec {spec!r}: unknown argument(s) {bad}; allowed: {', '.join(allowed)}")
+        raise UserError(f"force spec {spec!r}: unknown argument(s) {bad}; allowed: {', '.join(allowed)}")

@@ -7,6 +7,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from ..errors import UserError
 from ..sim.loop import Held
 
 
@@ -18,7 +19,7 @@ def constant_delay(delay: float, n_steps: int) -> Held:
 def _hold_steps(sample_time: float, dt: float) -> int:
     steps = int(round(sample_time / dt))
     if steps < 1:
-        raise ValueError(f"sample time {sample_time} s is shorter than dt = {dt} s")
+        raise UserError(f"sample time {sample_time} s is shorter than dt = {dt} s")
     return steps
 
 

@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 from pathlib import Path
 
 import jax.numpy as jnp
 from flax import struct
+
+from ..errors import UserError
 
 
 @struct.dataclass
@@ -65,38 +68,49 @@ PRESETS = {"paper": paper_params}
 
 
 def params_from_dict(values: dict, base: Params | None = None) -> Params:
-    """Overrides on top of `base` (default: the paper preset); unknown names and non-finite values are errors."""
+    """Overrides on top of `base` (default: the paper preset); unknown names and non-finite values are
+    `UserError`s."""
     base = base or paper_params()
     unknown = sorted(set(values) - set(PARAM_NAMES))
     if unknown:
-        raise ValueError(f"unknown parameter(s) {unknown}; known: {', '.join(PARAM_NAMES)}")
+        raise UserError(f"unknown parameter(s) {unknown}; known: {', '.join(PARAM_NAMES)}")
     merged = base.to_dict()
     for name, value in values.items():
         try:
             value = float(value)
         except (TypeError, ValueError):
-            raise ValueError(f"parameter {name!r} must be a number, got {value!r}") from None
+            raise UserError(f"parameter {name!r} must be a number, got {value!r}") from None
         if not math.isfinite(value):
-            raise ValueError(f"parameter {name!r} must be finite, got {value}")
+            raise UserError(f"parameter {name!r} must be finite, got {value}")
         merged[name] = value
     for name in ("master_mass", "slave_mass"):
         if merged[name] <= 0:
-            raise ValueError(f"parameter {name!r} must be positive, got {merged[name]}")
+            raise UserError(f"parameter {name!r} must be positive, got {merged[name]}")
     if merged["b"] <= 0:
-        raise ValueError(f"wave impedance b must be positive, got {merged['b']}")
+        raise UserError(f"wave impedance b must be positive, got {merged['b']}")
     return Params(**merged)
 
 
 def load_preset(name_or_path: str) -> Params:
-    """A named preset (`paper`) or a TOML file whose `[params]` table (or top level) overrides the paper values."""
+    """A named preset (`paper`) or a TOML file whose `[params]` table (or top level) overrides the paper values.
+
+    The file is parsed with the standard library's `tomllib` here (the simulator does not depend on
+    `teleop_jax.io`); a missing, unreadable or malformed file is a one-line `UserError`."""
     if name_or_path in PRESETS:
         return PRESETS[name_or_path]()
-    from ..io.toml import read_toml
-
-    if not Path(name_or_path).exists():
-        raise ValueError(f"unknown preset {name_or_path!r}: not one of {sorted(PRESETS)} and no such file")
-    table = read_toml(name_or_path, "preset file")
-    return params_from_dict(table.get("params", table))
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise UserError(f"unknown preset {name_or_path!r}: not one of {sorted(PRESETS)} and no such file")
+    try:
+        table = tomllib.loads(path.read_text())
+    except OSError as err:
+        raise UserError(f"cannot read preset file {path}: {err.strerror or err}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise UserError(f"preset file {path} is not valid TOML: {err}") from None
+    params = table.get("params", table)
+    if not isinstance(params, dict):
+        raise UserError(f"preset file {path}: [params] must be a table of name = value")
+    return params_from_dict(params)
 
 
 def params_to_toml(params: Params) -> str:
