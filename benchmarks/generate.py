@@ -42,17 +42,17 @@ def child_paper(folder: Path) -> dict:
     start = time.perf_counter()
     from teleop_jax.commands.data import summarize
     from teleop_jax.data import preset
-    from teleop_jax.io import store
+    from teleop_jax.data import dataset
     import jax
 
     imported = time.perf_counter()
     config = preset("paper")
     cold: dict = {}
-    store.generate(config, folder / "paper.h5", timings=cold)
+    dataset.generate_dataset(config, folder / "paper.h5", timings=cold)
     summary = summarize(folder / "paper.h5")              # what the CLI prints: load, verify, prepare
     end_to_end = time.perf_counter() - start
     warm: dict = {}
-    store.generate(config, folder / "paper_warm.h5", timings=warm)
+    dataset.generate_dataset(config, folder / "paper_warm.h5", timings=warm)
     steps = 2 * config.n_trajectories * config.n_steps
     return {
         "case": "paper", "config": config.to_dict(), "devices": [str(d) for d in jax.local_devices()],
@@ -74,17 +74,17 @@ def child_large(folder: Path, n_trajectories: int, duration: float, chunk: int, 
                 prefetch: bool) -> dict:
     start = time.perf_counter()
     from teleop_jax.data import preset
-    from teleop_jax.io import store
+    from teleop_jax.data import dataset
     import jax
 
     config = preset("paper").replace(n_trajectories=n_trajectories, duration=duration, record="learning",
                                      chunk_trajectories=chunk)
     timings: dict = {}
     target = folder / "large.h5"
-    content_hash = store.generate(config, target, compression=compression, timings=timings, prefetch=prefetch)
+    content_hash = dataset.generate_dataset(config, target, compression=compression, timings=timings, prefetch=prefetch)
     size = target.stat().st_size
     verify_start = time.perf_counter()
-    store.read_header(target)
+    dataset.read_header(target)
     steps = 2 * config.n_trajectories * config.n_steps
     return {
         "case": "large", "n_trajectories": n_trajectories, "duration_s": duration, "chunk_trajectories": chunk,

@@ -127,7 +127,7 @@ def summarise(records, status, n_conditions: int, n_inputs: int) -> list[dict]:
 def learned_channel_of(run: str, dt: float):
     """The stacked ensemble of a trained run as a simulator channel (see `verify.closed_loop`)."""
     from .ensemble import run as runlib
-    from .io.store import load_dataset
+    from .data.dataset import load_dataset
     from .verify.closed_loop import learned_channel
     from .verify.ensemble_jax import EnsembleJax
 

@@ -21,6 +21,7 @@ from teleop_jax.data import (DataConfig, assign_kinds, config_from_dict, gather,
 from teleop_jax.data.generate import SNRAccumulator, learning_arrays
 from teleop_jax.data.windows import band_bounds, prepare
 from teleop_jax.errors import UserError
+from teleop_jax.data import dataset
 from teleop_jax.io import store
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,13 +44,13 @@ def sha(path) -> str:
 @pytest.fixture(scope="module")
 def tiny_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("data") / "tiny.h5"
-    store.generate(tiny(), path)
+    dataset.generate_dataset(tiny(), path)
     return path
 
 
 @pytest.fixture(scope="module")
 def tiny_data(tiny_file):
-    return store.load_dataset(tiny_file)
+    return dataset.load_dataset(tiny_file)
 
 
 # ---- config validation -------------------------------------------------------------------------
@@ -143,10 +144,10 @@ def test_trajectory_does_not_depend_on_its_chunk(tiny_data):
 # ---- store ---------------------------------------------------------------------------------------
 def test_same_config_and_seed_same_bytes(tiny_file, tmp_path):
     again = tmp_path / "again.h5"
-    h = store.generate(tiny(), again)
-    assert sha(again) == sha(tiny_file) and h == store.read_header(tiny_file)[1]["content_hash"]
+    h = dataset.generate_dataset(tiny(), again)
+    assert sha(again) == sha(tiny_file) and h == dataset.read_header(tiny_file)[1]["content_hash"]
     other = tmp_path / "other.h5"
-    assert store.generate(tiny(seed=4), other) != h
+    assert dataset.generate_dataset(tiny(seed=4), other) != h
 
 
 def test_chunked_writing_equals_one_shot(tiny_file, tiny_data, tmp_path):
@@ -155,14 +156,14 @@ def test_chunked_writing_equals_one_shot(tiny_file, tiny_data, tmp_path):
     one = tmp_path / "one_shot.h5"
     h = store.write_dataset(one, c, [(0, everything)], kinds=assign_kinds(c), snr=lambda: tiny_data.meta["snr_db"])
     assert h == tiny_data.meta["content_hash"]
-    loaded = store.load_dataset(one)
+    loaded = dataset.load_dataset(one)
     for name, value in tiny_data.arrays.items():
         np.testing.assert_array_equal(loaded.arrays[name], value)
 
 
 def test_generate_refuses_to_overwrite(tiny_file):
     with pytest.raises(UserError, match="exists"):
-        store.generate(tiny(), tiny_file)
+        dataset.generate_dataset(tiny(), tiny_file)
 
 
 def test_truncated_store_rejected(tiny_file, tmp_path):
@@ -170,7 +171,7 @@ def test_truncated_store_rejected(tiny_file, tmp_path):
     data = tiny_file.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
     with pytest.raises(UserError, match="not a valid teleop-jax dataset"):
-        store.load_dataset(cut)
+        dataset.load_dataset(cut)
 
 
 def test_corrupt_bytes_rejected(tiny_file, tmp_path):
@@ -182,7 +183,7 @@ def test_corrupt_bytes_rejected(tiny_file, tmp_path):
         data[i] ^= 0xFF
     bad.write_bytes(bytes(data))
     with pytest.raises(UserError, match="corrupt|hash"):
-        store.load_dataset(bad)
+        dataset.load_dataset(bad)
 
 
 def test_modified_or_mismatched_store_rejected(tiny_file, tmp_path):
@@ -191,23 +192,23 @@ def test_modified_or_mismatched_store_rejected(tiny_file, tmp_path):
     with h5py.File(edited, "r+") as f:
         f["ideal/N1"][0, 5] = 123.0
     with pytest.raises(UserError, match="content hash mismatch"):
-        store.load_dataset(edited)
-    store.load_dataset(edited, verify=False)  # schema is fine; only the hash check catches it
+        dataset.load_dataset(edited)
+    dataset.load_dataset(edited, verify=False)  # schema is fine; only the hash check catches it
     with h5py.File(edited, "r+") as f:
         del f["ideal/M2"]
     with pytest.raises(UserError, match="'ideal/M2' is missing"):
-        store.load_dataset(edited, verify=False)
+        dataset.load_dataset(edited, verify=False)
     with h5py.File(edited, "r+") as f:
         f.attrs["complete"] = False
     with pytest.raises(UserError, match="incomplete"):
-        store.load_dataset(edited)
+        dataset.load_dataset(edited)
     with pytest.raises(UserError, match="does not exist"):
-        store.load_dataset(tmp_path / "missing.h5")
+        dataset.load_dataset(tmp_path / "missing.h5")
     plain = tmp_path / "plain.h5"
     with h5py.File(plain, "w") as f:
         f["x"] = np.zeros(3)
     with pytest.raises(UserError, match="format"):
-        store.load_dataset(plain)
+        dataset.load_dataset(plain)
 
 
 def test_failed_write_leaves_nothing(tiny_data, tmp_path):
@@ -340,7 +341,7 @@ def test_cli_generate_info_and_plot(tmp_path, capsys):
     assert main(["data", "info", str(out), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["hash_verified"] and info["trajectories"] == 6 and info["windows"]["test"] > 0
-    assert info["content_hash"] == store.read_header(out)[1]["content_hash"]
+    assert info["content_hash"] == dataset.read_header(out)[1]["content_hash"]
     broken = tmp_path / "broken.h5"
     broken.write_bytes(out.read_bytes()[:1000])
     assert main(["data", "info", str(broken)]) == 2
@@ -364,10 +365,10 @@ def test_sharded_generation_equals_one_device(tiny_data, tmp_path):
     script = textwrap.dedent(f"""
         import jax, json, sys
         from teleop_jax.data import config_from_dict
-        from teleop_jax.io import store
+        from teleop_jax.data import dataset
         assert len(jax.local_devices()) == 2, jax.local_devices()
         config = config_from_dict(json.loads({tiny_data.config.to_json()!r}))
-        print(store.generate(config, sys.argv[1]))
+        print(dataset.generate_dataset(config, sys.argv[1]))
     """)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     target = tmp_path / "sharded.h5"
@@ -398,15 +399,6 @@ def test_two_process_distributed_generation_equals_one_process(tiny_data, tmp_pa
     assert [p.returncode for p in procs] == [0, 0], [o[1][-1500:] for o in outputs]
     assert tiny_data.meta["content_hash"] in outputs[0][0] and "content hash" not in outputs[1][0]
     assert sha(target) == sha(tiny_data.path)
-
-
-def test_public_api_names():
-    import teleop_jax.data as data
-
-    for name in data.__all__:
-        assert getattr(data, name) is not None
-    for name in ("generate", "write_dataset", "load_dataset", "read_header", "StoredDataset"):
-        assert callable(getattr(store, name))
 
 
 def test_sweep_with_a_bad_value_fails_before_any_work(tmp_path, capsys):

@@ -165,7 +165,7 @@ def test_stack_rejects_bad_input(stack):
 # ----------------------------------------------------------------------------- artifacts
 
 def test_stack_save_load_round_trip_bit_for_bit(stack, tmp_path):
-    from teleop_jax.io.artifacts import load_stack, save_stack
+    from teleop_jax.ensemble.artifacts import load_stack, save_stack
 
     run = save_stack(stack["model"], tmp_path / "run", extra={"note": "tiny"})
     suffixes = {p.suffix for p in run.rglob("*") if p.is_file()}

@@ -145,7 +145,8 @@ def test_metrics_physical_and_standardised():
 def test_learner_artifact_round_trip_and_bad_folders(kmrf, data, tmp_path):
     import json
 
-    from teleop_jax.io.artifacts import ForestArrays, KMeansArrays, load_learner, load_stack, save_learner
+    from teleop_jax.ensemble.artifacts import load_learner, load_stack, save_learner
+    from teleop_jax.models.trees import ForestArrays, KMeansArrays
 
     _, _, (xt, _) = data
     x_rf = np.random.default_rng(0).standard_normal((200, kmrf.forest.n_features_in_)).astype(np.float32)

@@ -46,7 +46,7 @@ def test_train_writes_models_metrics_and_report(run_dir):
 
 def test_wave_baseline_is_the_disturbed_rollout(run_dir, learn_dataset):
     """The baseline scores the dataset's disturbed N1 / M2 at each test window's last sample."""
-    from teleop_jax.io.store import load_dataset
+    from teleop_jax.data.dataset import load_dataset
     from teleop_jax.models.metrics import per_output
 
     ds = load_dataset(learn_dataset)

@@ -23,7 +23,7 @@ def add_parser(sub) -> None:
 def summarize(path, verify: bool = True) -> dict:
     """Everything `data info` prints, as a dict."""
     from ..data.windows import make_splits
-    from ..io.store import load_dataset
+    from ..data.dataset import load_dataset
 
     ds = load_dataset(path, verify=verify, signals=())
     c, healthy = ds.config, ds.healthy

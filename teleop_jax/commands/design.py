@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -26,9 +25,9 @@ def add_parser(subparsers) -> None:
 
 
 def _write_json(path: Path, data) -> None:
-    from ..design.optimise import _json_default, atomic_write_text
+    from ..io.jsonfile import write_json
 
-    atomic_write_text(path, json.dumps(data, indent=1, default=_json_default))
+    write_json(path, data, indent=1, sort_keys=False)
 
 
 def run(args) -> int:
@@ -39,6 +38,7 @@ def run(args) -> int:
     from ..design.optimise import GradientDesign
     from ..design.report import evaluate_params, responses
     from ..errors import UserError
+    from ..io.atomic import write_text
     from ..sim import params_to_toml
 
     config = load_config(args.config)
@@ -79,11 +79,11 @@ def run(args) -> int:
         final = evaluate_params(problem, designed)
         report["design"] = final
         designs["designed"] = designed
-        (out / "params.toml").write_text(params_to_toml(designed.replace(env_damping=0.0, env_stiffness=0.0)))
+        write_text(out / "params.toml", params_to_toml(designed.replace(env_damping=0.0, env_stiffness=0.0)))
     if baseline is not None and baseline["best"] is not None:
         # The gradient-free search's best feasible design, for comparison (params.toml stays the
         # gradient design's).
-        (out / "baseline-params.toml").write_text(params_to_toml(
+        write_text(out / "baseline-params.toml", params_to_toml(
             problem.params(baseline["best"]["u"]).replace(env_damping=0.0, env_stiffness=0.0)))
     _write_json(out / "history.json", dict(gradient=state["history"],
                                            baseline=None if baseline is None else baseline["history"]))
@@ -96,7 +96,7 @@ def run(args) -> int:
             histories[baseline["sampler"]] = baseline["history"]
         plot_history(histories, out / "history.png")
         plot_responses(responses(problem, designs), out / "responses.png")
-    (out / "report.md").write_text(_markdown(report))
+    write_text(out / "report.md", _markdown(report))
     if best is None:
         print(f"teleop-jax design: no feasible design found in {state['iteration']} iterations; "
               f"see {out / 'report.md'} (no params.toml written)", file=sys.stderr)

@@ -103,7 +103,7 @@ def _progress_bar(config, enabled: bool):
 
 
 def run(args) -> int:
-    from ..io.store import generate
+    from ..data.dataset import generate_dataset
     from .data import format_summary, summarize
 
     configs = build_configs(args)           # every config is validated before any work starts
@@ -125,7 +125,7 @@ def run(args) -> int:
         update, close = _progress_bar(config, writer and not args.no_progress)
         timings: dict = {}
         try:
-            generate(config, out, n_devices=args.devices, compression=args.compression,
+            generate_dataset(config, out, n_devices=args.devices, compression=args.compression,
                      overwrite=args.overwrite, progress=update, timings=timings)
         finally:
             close()
@@ -177,7 +177,7 @@ def _initialize_distributed(args) -> bool:
 
 def write_figures(path: Path, folder: Path) -> list[str]:
     from ..data.windows import band_bounds
-    from ..io.store import load_dataset
+    from ..data.dataset import load_dataset
     from ..plotting.data import plot_overlay, plot_splits
 
     folder.mkdir(parents=True, exist_ok=True)

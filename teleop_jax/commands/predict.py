@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 from ..errors import UserError
@@ -17,6 +16,7 @@ def add_parser(sub) -> None:
     p.add_argument("run_dir", metavar="RUN", help="run folder written by `teleop-jax train`")
     p.add_argument("--data", required=True, metavar="PATH.h5", help="dataset (normally the run's own)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the scores as JSON")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run)
 
@@ -33,21 +33,22 @@ def _diff(a, b, path=""):
 
 def run(args) -> int:
     from ..ensemble import run as runlib
+    from ..io.atomic import check_output
+    from ..io.jsonfile import to_jsonable, write_json
 
+    if args.json:                                   # before the scoring, not after it
+        check_output(args.json, overwrite=args.overwrite, what="--json")
     stack, info, ridge, stored = runlib.read_run(args.run_dir)
     ds, prep = runlib.load_data(args.data, info["dataset"]["window"], info["dataset"]["stride"])
     same_data = ds.meta["content_hash"] == info["dataset"]["content_hash"]
     scalers = runlib.Scalers(**info["scalers"])
     test = runlib.split(ds, prep, "test", scalers)
     report = runlib.score(stack, test, scalers, ridge)
-    metrics = runlib.finite_or_none(runlib.metrics_only(report))
+    metrics = to_jsonable(runlib.metrics_only(report))
     expected = stored.get("test", {}).get("metrics")
     differ = _diff(metrics, expected) if expected is not None else ["(no stored metrics)"]
     if args.json:
-        from pathlib import Path
-
-        Path(args.json).write_text(json.dumps({"same_dataset": same_data, "reproduced": not differ,
-                                               "test": runlib.finite_or_none(report)}, indent=2, sort_keys=True))
+        write_json(args.json, {"same_dataset": same_data, "reproduced": not differ, "test": report})
     if not args.quiet:
         m = metrics
         r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.6f}" for o in runlib.OUTPUT_NAMES)  # noqa: E731

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -109,7 +106,9 @@ def run(args) -> int:
     from .. import __version__
     from ..ensemble import run as runlib
     from ..ensemble.stacking import DEFAULT_LEARNERS, StackConfig, fit_stack
-    from ..io.artifacts import save_stack
+    from ..ensemble.artifacts import save_stack
+    from ..io.atomic import atomic_dir, write_bytes, write_text
+    from ..io.jsonfile import to_jsonable, write_json
     from ..models import presets
 
     out = Path(args.out)
@@ -179,15 +178,11 @@ def run(args) -> int:
               "test": report}
     # Written into a hidden sibling folder and renamed at the end: a killed run leaves no folder
     # that looks like a complete run.
-    partial = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    save_stack(stack, partial, extra={"run": run_info, "test_metrics": runlib.finite_or_none(report["metrics"])})
-    (partial / runlib.BASELINES).write_bytes(ridge_data)
-    (partial / runlib.METRICS_JSON).write_text(json.dumps(runlib.finite_or_none(result), indent=2, sort_keys=True))
-    (partial / runlib.METRICS_MD).write_text(runlib.markdown(result))
-    if out.exists():
-        out.rmdir()   # checked empty above
-    os.replace(partial, out)
+    with atomic_dir(out) as partial:
+        save_stack(stack, partial, extra={"run": run_info, "test_metrics": to_jsonable(report["metrics"])})
+        write_bytes(partial / runlib.BASELINES, ridge_data)
+        write_json(partial / runlib.METRICS_JSON, result)
+        write_text(partial / runlib.METRICS_MD, runlib.markdown(result))
     if not args.quiet:
         m = report["metrics"]
         r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.4f}" for o in runlib.OUTPUT_NAMES)  # noqa: E731

@@ -9,7 +9,7 @@ is along −gradient, or −sign(gradient) for Adam: a descent direction) and th
 accepted step lets it grow back. The answer is the best *feasible* design evaluated; if none was
 feasible there is no answer, only the report of why.
 
-Checkpoints are JSON, written atomically (temporary file + os.replace) every `checkpoint_every`
+Checkpoints are JSON, written atomically (`teleop_jax.io`: temporary file, fsync, rename) every `checkpoint_every`
 iterations and at the end; a rerun with the same configuration continues from the last one.
 """
 
@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 from pathlib import Path
 from typing import Callable
@@ -29,6 +28,7 @@ import numpy as np
 import optax
 
 from ..errors import UserError
+from ..io.jsonfile import write_json
 from .config import DesignConfig, config_to_dict
 from .problem import DesignProblem
 
@@ -55,17 +55,6 @@ def config_hash(config: DesignConfig) -> str:
     table["optimiser"].pop("iterations")
     text = json.dumps(table, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _history_row(kind: str, iteration: int, summary: dict, rollouts: int, wall: float, accepted: bool, lr: float):
@@ -125,7 +114,8 @@ class GradientDesign:
 
     def save(self) -> None:
         if self.checkpoint:
-            atomic_write_text(self.checkpoint, json.dumps(self.state, default=_json_default))
+            # allow_nan: the checkpoint must give back exactly the floats it holds (inf included)
+            write_json(self.checkpoint, self.state, allow_nan=True, indent=None, sort_keys=False)
 
     # the loop ---------------------------------------------------------------------
     def run(self, iterations: int | None = None, rollout_budget: int | None = None,
@@ -191,13 +181,3 @@ class GradientDesign:
         st["done"] = st["iteration"] >= total or (rollout_budget is not None and st["rollouts"] >= rollout_budget)
         self.save()
         return st
-
-
-def _json_default(obj):
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj)}")

@@ -1,7 +1,7 @@
 """A training run end to end: dataset → stack → metrics (Tables 2 and 3) → run folder, and back.
 
 Used by `teleop-jax train` and `teleop-jax predict`. A run folder holds the stack's artifacts
-(`io/artifacts.py`: ``manifest.json`` and the model files), ``baselines.npz`` (the ridge filter's
+(`ensemble/artifacts.py`: ``manifest.json`` and the model files), ``baselines.npz`` (the ridge filter's
 coefficients), ``metrics.json`` and ``metrics.md``. The manifest's ``extra.run`` records what
 `predict` needs to rebuild the same test rows: the dataset's content hash, window, stride, the
 scalers (float32 values, exact in JSON), the presets and configs.
@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import math
 import time
 from pathlib import Path
 
@@ -60,7 +59,7 @@ class Scalers:
 
 def load_data(path, window: int | None = None, stride: int | None = None):
     """(dataset, prepared) with the dataset's own preprocessing, window / stride overridable."""
-    from teleop_jax.io.store import load_dataset
+    from teleop_jax.data.dataset import load_dataset
 
     ds = load_dataset(path)
     overrides = {k: v for k, v in (("window", window), ("stride", stride)) if v is not None}
@@ -185,7 +184,7 @@ def _sha(data: bytes) -> str:
 
 def read_run(path):
     """(stack, run info, ridge, stored metrics) of a run folder; any problem is a one-line UserError."""
-    from teleop_jax.io.artifacts import load_stack
+    from teleop_jax.ensemble.artifacts import load_stack
     from teleop_jax.io.jsonfile import read_json
 
     root = Path(path)
@@ -212,14 +211,3 @@ def read_run(path):
         ridge = (z["ridge_coef"], z["ridge_intercept"])
     stored = read_json(root / METRICS_JSON)
     return stack, run, ridge, stored
-
-
-def finite_or_none(obj):
-    """JSON has no NaN: replace non-finite floats by None."""
-    if isinstance(obj, dict):
-        return {k: finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite_or_none(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj

@@ -19,6 +19,11 @@ and renamed over the target only once it is complete, so a killed run never leav
 the target name. The content hash (SHA-256) covers every array's name, dtype, shape and bytes and
 the canonical config; it does not depend on how the file was chunked, compressed or written.
 No timestamps are stored: the same config and seed give the same file, byte for byte.
+
+This module is the file format only (the bottom `io` layer): it takes the dataset config as an
+object with `to_json()`, `n_trajectories`, `n_records`, `signals`, ... and, when reading, a function
+that builds one from the stored dict. `teleop_jax.data.dataset` loads datasets (`load_dataset`,
+`StoredDataset`) and drives their generation (`generate_dataset`) on top of it.
 """
 
 from __future__ import annotations
@@ -26,14 +31,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
-import os
 from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
 
 from ..errors import UserError
+from .atomic import atomic_path
+from .jsonfile import to_jsonable
 
 FORMAT = "teleop-jax-dataset"
 FORMAT_VERSION = 1
@@ -112,9 +117,7 @@ def write_dataset(path, config, chunks: Iterable[tuple[int, dict]], *, kinds: np
         raise UserError(f"{path} exists; pass overwrite (--overwrite) to replace it")
     if path.is_dir():
         raise UserError(f"{path} is a directory")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.partial"
-    try:
+    with atomic_path(path, suffix=".h5") as tmp:
         w = _create(h5, tmp, config, compression)
         try:
             _write_rows(w, "kind", 0, np.asarray(kinds, np.int8))
@@ -150,22 +153,17 @@ def write_dataset(path, config, chunks: Iterable[tuple[int, dict]], *, kinds: np
             attrs["sample_time"] = config.sample_time
             attrs["kind_names"] = json.dumps(list(config.kind_names()))
             attrs["compression"] = compression
-            attrs["snr_db"] = json.dumps(_jsonable(snr()), sort_keys=True)
+            attrs["snr_db"] = json.dumps(_snr_json(snr()), sort_keys=True)
             attrs["content_hash"] = content_hash
             attrs["complete"] = True
         finally:
             w.file.close()
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        return content_hash
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    return content_hash
 
 
-def _jsonable(snr: dict) -> dict:
-    return {k: (None if (v is None or not math.isfinite(v)) else round(float(v), 6)) for k, v in snr.items()}
+def _snr_json(snr: dict) -> dict:
+    """SNR values rounded to 1e-6 dB (a stable attribute), non-finite ones as None."""
+    return to_jsonable({k: v if v is None else round(float(v), 6) for k, v in snr.items()})
 
 
 def _write_rows(w: _Writer, name: str, first: int, values: np.ndarray) -> None:
@@ -182,50 +180,6 @@ def _write_rows(w: _Writer, name: str, first: int, values: np.ndarray) -> None:
 
 
 # ---- reading ------------------------------------------------------------------------------------
-@dataclasses.dataclass
-class StoredDataset:
-    """A loaded dataset: its config, arrays (numpy, in memory) and metadata."""
-
-    path: Path
-    config: object
-    arrays: dict
-    kind_names: list
-    meta: dict
-
-    @property
-    def kinds(self) -> np.ndarray:
-        return self.arrays["kind"]
-
-    @property
-    def healthy(self) -> np.ndarray:
-        return (self.arrays["status/ideal"] < 0) & (self.arrays["status/disturbed"] < 0)
-
-    def learning_arrays(self):
-        from ..data.generate import learning_arrays
-        return learning_arrays(self.config, self.arrays)
-
-    def prepare(self, **overrides):
-        """Splits, scalers and outlier rule (defaults from the stored config; `overrides` such as
-        window=, stride=, test_fraction=, validation_fraction=, n_folds=, drop_outliers=,
-        outlier_quantile=, outlier_margin=)."""
-        from ..data.windows import prepare
-        c = self.config
-        options = dict(window=c.window, stride=c.stride, test_fraction=c.test_fraction,
-                       validation_fraction=c.validation_fraction, n_folds=c.n_folds, drop_outliers=c.drop_outliers,
-                       outlier_quantile=c.outlier_quantile, outlier_margin=c.outlier_margin)
-        unknown = sorted(set(overrides) - set(options))
-        if unknown:
-            raise UserError(f"unknown preprocessing option(s) {unknown}; known: {', '.join(options)}")
-        options.update(overrides)
-        if options["window"] > c.n_records:
-            raise UserError(f"window {options['window']} is longer than a trajectory ({c.n_records} samples)")
-        inputs, targets, names_in, names_out = self.learning_arrays()
-        try:
-            return prepare(inputs, targets, self.healthy, input_names=names_in, target_names=names_out, **options)
-        except ValueError as err:
-            raise UserError(str(err)) from None
-
-
 def _bad(path, why: str):
     raise UserError(f"{path}: not a valid teleop-jax dataset: {why}")
 
@@ -243,8 +197,7 @@ def _open(path):
         _bad(path, f"the file cannot be opened as HDF5 (truncated or corrupt?): {str(err).splitlines()[0]}")
 
 
-def _read_header(path, f):
-    from ..data.config import config_from_dict
+def _read_header(path, f, parse_config: Callable[[dict], object]):
     attrs = f.attrs
     if attrs.get("format") != FORMAT:
         _bad(path, f"format attribute is {attrs.get('format')!r}, expected {FORMAT!r}")
@@ -254,7 +207,7 @@ def _read_header(path, f):
     if not bool(attrs.get("complete", False)) or "content_hash" not in attrs:
         _bad(path, "the file is incomplete (its writer did not finish)")
     try:
-        config = config_from_dict(json.loads(attrs["config"]))
+        config = parse_config(json.loads(attrs["config"]))
     except (ValueError, KeyError, TypeError) as err:
         _bad(path, f"its stored config is invalid: {err}")
     layout = array_layout(config)
@@ -298,14 +251,17 @@ def _verify(path, f, config, layout, expected: str, keep: set | None):
     return arrays
 
 
-def load_dataset(path, *, verify: bool = True, signals: Iterable[str] | None = None) -> StoredDataset:
-    """Open and validate a dataset: format, version, completeness, config, schema (every array's
-    shape and dtype) and, with `verify`, the content hash over all arrays. `signals` (names such as
-    ``disturbed/M1``, ``force``) limits what is kept in memory; kind and status are always kept."""
+def read_dataset(path, parse_config: Callable[[dict], object], *, verify: bool = True,
+                 signals: Iterable[str] | None = None) -> tuple[object, dict, list, dict]:
+    """Open and validate a dataset file: format, version, completeness, config (`parse_config` of the
+    stored config dict, e.g. `teleop_jax.data.config_from_dict`), schema (every array's shape and
+    dtype) and, with `verify`, the content hash over all arrays. `signals` (names such as
+    ``disturbed/M1``, ``force``) limits what is kept in memory; kind and status are always kept.
+    Returns (config, arrays, kind_names, meta); `teleop_jax.data.load_dataset` wraps it."""
     path = Path(path)
     f = _open(path)
     try:
-        config, layout, meta, kind_names = _read_header(path, f)
+        config, layout, meta, kind_names = _read_header(path, f, parse_config)
         keep = None
         if signals is not None:
             keep = set(signals) | {"kind", "status/ideal", "status/disturbed"}
@@ -326,52 +282,16 @@ def load_dataset(path, *, verify: bool = True, signals: Iterable[str] | None = N
         meta["file_bytes"] = path.stat().st_size
     finally:
         f.close()
-    return StoredDataset(path, config, arrays, kind_names, meta)
+    return config, arrays, kind_names, meta
 
 
-def read_header(path) -> tuple[object, dict, list]:
+def read_header(path, parse_config: Callable[[dict], object]) -> tuple[object, dict, list]:
     """(config, meta, kind_names) after the schema checks, without reading the arrays."""
     f = _open(path)
     try:
-        config, _, meta, kind_names = _read_header(Path(path), f)
+        config, _, meta, kind_names = _read_header(Path(path), f, parse_config)
     finally:
         f.close()
     return config, meta, kind_names
 
 
-def generate(config, path, *, n_devices: int | None = None, compression: str = "gzip", overwrite: bool = False,
-             progress: Callable | None = None, timings: dict | None = None, prefetch: bool = True) -> str | None:
-    """Generate the dataset of `config` and stream it into `path` chunk by chunk; returns the
-    content hash. `progress(n_trajectories, n_simulated_steps)` is called after every chunk;
-    `timings` (a dict) receives simulate_s (waiting for the simulator), write_s and total_s. With
-    `prefetch` the next chunk is simulated while this one is written (two chunks in memory).
-
-    Under ``jax.distributed`` (several processes) every process must call this; they share the
-    simulation, process 0 alone writes the file and returns the hash, the others return None."""
-    import time
-
-    import jax
-
-    from ..data.generate import SNRAccumulator, assign_kinds, generate_chunks
-
-    path = Path(path)
-    writer = jax.process_index() == 0
-    if writer and path.exists() and not overwrite:  # before any work starts
-        raise UserError(f"{path} exists; pass overwrite (--overwrite) to replace it")
-    if compression not in COMPRESSIONS:
-        raise UserError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
-    timings = {} if timings is None else timings
-    start = time.perf_counter()
-    snr = SNRAccumulator(config.signals)
-    chunks = generate_chunks(config, n_devices=n_devices, progress=progress, timings=timings, prefetch=prefetch)
-    if not writer:
-        for _ in chunks:
-            pass
-        timings["total_s"] = time.perf_counter() - start
-        return None
-    content_hash = write_dataset(path, config, chunks, kinds=assign_kinds(config), snr=snr.result,
-                                 compression=compression, overwrite=overwrite,
-                                 on_chunk=lambda first, arrays: snr.update(arrays))
-    timings["total_s"] = time.perf_counter() - start
-    timings["write_s"] = timings["total_s"] - timings.get("simulate_s", 0.0)
-    return content_hash

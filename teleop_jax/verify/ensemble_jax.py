@@ -53,6 +53,7 @@ import numpy as np
 
 from teleop_jax.errors import UserError
 from teleop_jax.models import networks as nets
+from teleop_jax.models.trees import ForestArrays, tree_depth, walk_forest
 
 _DAYS_1970_TO_2000 = 10957          # pd.Timestamp("2000-01-01") − pd.Timestamp("1970-01-01"), days
 
@@ -80,57 +81,25 @@ class _Net:
 
 # --------------------------------------------------------------------------- trees
 
-def _tree_depth(left, right, roots):
-    depth = 0
-    for root in roots:
-        frontier, d = [int(root)], 0
-        while frontier:
-            nxt = []
-            for node in frontier:
-                if left[node] != -1:
-                    nxt += [int(left[node]), int(right[node])]
-            if nxt:
-                d += 1
-            frontier = nxt
-        depth = max(depth, d)
-    return depth
-
-
-def _float32_round_down(threshold64):
-    """Largest float32 ≤ threshold: for float32 x, x <= t32 exactly when x <= threshold64."""
-    t = np.asarray(threshold64, np.float64)
-    t32 = t.astype(np.float32)
-    over = t32.astype(np.float64) > t
-    t32[over] = np.nextafter(t32[over], np.float32(-np.inf))
-    return t32
-
-
 class _Forest:
-    """scikit-learn regression forest (`ForestArrays`): mean over trees of the reached leaf's values."""
+    """scikit-learn regression forest (`ForestArrays`): mean over trees of the reached leaf's values,
+    walked by `teleop_jax.models.trees.walk_forest` (the NumPy predictor's walk, here on jnp arrays)."""
 
     def __init__(self, forest):
-        left, right = np.asarray(forest.left), np.asarray(forest.right)
-        roots = np.asarray(forest.roots)
-        self.depth = _tree_depth(left, right, roots)
-        self.left = jnp.asarray(left, jnp.int32)
-        self.right = jnp.asarray(right, jnp.int32)
-        self.feature = jnp.asarray(np.maximum(np.asarray(forest.feature), 0), jnp.int32)
-        self.threshold = jnp.asarray(_float32_round_down(forest.threshold))
+        forest = ForestArrays.from_sklearn(forest)
+        self.depth = forest.depth
+        self.left = jnp.asarray(forest.left, jnp.int32)
+        self.right = jnp.asarray(forest.right, jnp.int32)
+        self.feature = jnp.asarray(forest.split_feature, jnp.int32)
+        self.threshold = jnp.asarray(forest.threshold32)
         self.value = jnp.asarray(forest.value, _wide())
-        self.roots = jnp.asarray(roots, jnp.int32)
-        self.n_trees = int(roots.shape[0])
+        self.roots = jnp.asarray(forest.roots, jnp.int32)
+        self.n_trees = forest.n_estimators
 
     def leaves(self, x):
         """Leaf index reached in each tree, (n_trees,), for one float32 input row x (n_features,)."""
-        x = x.astype(jnp.float32)
-
-        def down(node, _):
-            inner = self.left[node] != -1
-            go_left = x[self.feature[node]] <= self.threshold[node]
-            return jnp.where(inner, jnp.where(go_left, self.left[node], self.right[node]), node), None
-
-        node, _ = jax.lax.scan(down, self.roots, None, length=max(self.depth, 1))
-        return node
+        return walk_forest(jnp, self.left, self.right, self.feature, self.threshold, self.roots,
+                           x.astype(jnp.float32)[None], self.depth)[0]
 
     def __call__(self, x):
         return jnp.mean(self.value[self.leaves(x)], axis=0)          # (n_outputs,), wide float
@@ -174,7 +143,7 @@ class _XGBTrees:
             if any(s != 0 for s in t.get("split_type", [])):
                 raise UserError("the meta-learner has categorical splits; not supported")
         left, right = np.concatenate(left), np.concatenate(right)
-        self.depth = _tree_depth(left, right, roots)
+        self.depth = tree_depth(left, right, roots)
         self.left, self.right = jnp.asarray(left, jnp.int32), jnp.asarray(right, jnp.int32)
         self.feature = jnp.asarray(np.concatenate(feature), jnp.int32)
         self.cond = jnp.asarray(np.concatenate(cond), jnp.float32)       # leaves: the leaf value

@@ -29,7 +29,6 @@ What each number is (see docs/verify.md):
 
 from __future__ import annotations
 
-import json
 import math
 import time
 
@@ -230,24 +229,6 @@ def latency(ens, window, t, n_calls: int = 300) -> dict:
 
 # --------------------------------------------------------------------------- report assembly
 
-def to_json(obj):
-    """JSON-safe: numpy → Python, non-finite floats → None."""
-    if isinstance(obj, dict):
-        return {str(k): to_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_json(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_json(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    return obj
-
-
 def _f(v, spec=".4g"):
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
@@ -347,6 +328,9 @@ def markdown(result: dict) -> str:
 def write(result: dict, out_dir) -> None:
     from pathlib import Path
 
+    from teleop_jax.io.atomic import write_text
+    from teleop_jax.io.jsonfile import write_json
+
     out = Path(out_dir)
-    (out / "verify.json").write_text(json.dumps(to_json(result), indent=2, sort_keys=True))
-    (out / "verify.md").write_text(markdown(result))
+    write_json(out / "verify.json", result)
+    write_text(out / "verify.md", markdown(result))
