@@ -23,6 +23,7 @@ import numpy as np
 from .errors import UserError
 from .io.toml import read_toml
 from .signals import band_limited_noise, parse_force_spec
+from .signals import forces as force_lib
 from .sim import BUILTIN_CHANNELS, Drive, Held, SimConfig, load_preset, params_from_dict, simulate
 
 PC_SUFFIX = "+pc"  # "modified-wave+pc": the channel inside the passivity observer / controller
@@ -91,8 +92,7 @@ def group_drive(config: SweepConfig, conditions: list[dict]) -> Drive:
     for every condition and channel, so channels are compared on identical disturbances."""
     n = config.n_steps
     t = jnp.arange(n) * config.dt
-    force_keys = jax.random.split(jax.random.PRNGKey(config.seed), config.n_inputs)
-    forces = jax.vmap(lambda k: parse_force_spec(config.force)(k, t))(force_keys)
+    forces = force_lib.draw(parse_force_spec(config.force), jax.random.PRNGKey(config.seed), config.n_inputs, t)
     hold = max(1, int(round(config.jitter_sample_time / config.dt)))
     standard = jax.random.normal(jax.random.PRNGKey(config.seed + 1), (config.n_inputs, math.ceil(n / hold)))
     noise_keys = jax.random.split(jax.random.PRNGKey(config.seed + 2), config.n_inputs)

@@ -8,7 +8,7 @@ import pytest
 from teleop_jax.ensemble import StackConfig, contiguous_folds, fit_stack, meta_features, predict_stack
 from teleop_jax.errors import UserError
 from teleop_jax.models import learners
-from teleop_jax.models.config import CNNLSTMLearnerConfig, LSTMKMRFConfig, MetaConfig, ProphetLSTMConfig
+from teleop_jax.models.presets import learner_configs
 from teleop_jax.models.toy import toy_split
 
 
@@ -64,7 +64,7 @@ def test_no_fold_sees_its_held_out_rows(gap):
     X = rng.standard_normal((n, 8, 3)).astype(np.float32)
     X[:, 0, 2] = np.arange(n)
     y = rng.standard_normal((n, 2)).astype(np.float32)
-    model = fit_stack(X, y, X[:5], y[:5], config=StackConfig(n_folds=3, gap=gap, meta=MetaConfig.tiny()),
+    model = fit_stack(X, y, X[:5], y[:5], config=StackConfig(n_folds=3, gap=gap, meta=learner_configs("tiny")["meta"]),
                       learners=("spy",), registry=SPY, keep_fold_models=True)
     seen_by_own_fold = model.oof[:, 0]
     assert (seen_by_own_fold == 0).all()                               # no OOF row came from a model that saw it
@@ -78,14 +78,14 @@ def test_no_fold_sees_its_held_out_rows(gap):
 
 # ----------------------------------------------------------------------------- the real stack, tiny
 
-CONFIGS = {"prophet_lstm": ProphetLSTMConfig.tiny(), "lstm_kmeans_rf": LSTMKMRFConfig.tiny(),
-           "cnn_lstm": CNNLSTMLearnerConfig.tiny()}
+TINY = learner_configs("tiny")          # the one tiny preset (also `train --preset tiny`)
+CONFIGS = {name: TINY[name] for name in ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")}
 
 
 @pytest.fixture(scope="module")
 def stack():
     (x, y), (xv, yv), (xt, yt) = toy_split()
-    model = fit_stack(x, y, xv, yv, CONFIGS, StackConfig(n_folds=2, meta=MetaConfig.tiny()))
+    model = fit_stack(x, y, xv, yv, CONFIGS, StackConfig(n_folds=2, meta=learner_configs("tiny")["meta"]))
     pred, feats = predict_stack(model, xt, return_base=True)
     return dict(model=model, pred=pred, feats=feats, y=y, yt=yt, xt=xt)
 
@@ -143,11 +143,16 @@ def test_score_stack_tables(stack):
 
     mean, scale = np.array([1.0, -2.0]), np.array([3.0, 0.5])
     scores = score_stack(stack["model"], stack["xt"], stack["yt"], mean=mean, scale=scale)
-    assert set(scores) == {"stack", "prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "inference_s"}
+    metrics = scores["metrics"]
+    assert set(metrics) == {"stack", "prophet_lstm", "lstm_kmeans_rf", "cnn_lstm"}
     z_mse = np.mean((stack["pred"] - stack["yt"]) ** 2, axis=0)
-    assert scores["stack"]["standardised"]["N1"]["mse"] == pytest.approx(z_mse[0], rel=1e-5)
-    assert scores["stack"]["physical"]["M2"]["rmse"] == pytest.approx(np.sqrt(z_mse[1]) * 0.5, rel=1e-5)
-    assert scores["inference_s"]["per_window"] > 0
+    assert metrics["stack"]["standardised"]["N1"]["mse"] == pytest.approx(z_mse[0], rel=1e-5)
+    assert metrics["stack"]["physical"]["M2"]["rmse"] == pytest.approx(np.sqrt(z_mse[1]) * 0.5, rel=1e-5)
+    base_mse = np.mean((stack["feats"][:, 2:4] - stack["yt"]) ** 2, axis=0)      # lstm_kmeans_rf, 2nd learner
+    assert metrics["lstm_kmeans_rf"]["standardised"]["M2"]["mse"] == pytest.approx(base_mse[1], rel=1e-5)
+    assert scores["n_rows"] == stack["xt"].shape[0] and scores["inference_per_window_s"] > 0
+    assert scores["inference_s"]["stack"] == pytest.approx(sum(v for k, v in scores["inference_s"].items()
+                                                               if k != "stack"))
 
 
 def test_stack_rejects_bad_input(stack):

@@ -6,6 +6,9 @@ import pytest
 from teleop_jax.errors import UserError
 from teleop_jax.models import learners, metrics
 from teleop_jax.models.config import CNNLSTMConfig, CNNLSTMLearnerConfig, LSTMConfig, LSTMKMRFConfig, TrainConfig
+from teleop_jax.models.presets import learner_configs
+
+TINY = learner_configs("tiny")          # the one tiny preset (also `train --preset tiny`)
 from teleop_jax.models.toy import toy_split
 
 # the same tiny configs and shapes as test_models_train / test_ensemble_stack: compiles are shared
@@ -19,7 +22,7 @@ def data():
 @pytest.fixture(scope="module")
 def kmrf(data):
     (x, y), (xv, yv), _ = data
-    return learners.lstm_kmeans_rf_fit(x, y, xv, yv, LSTMKMRFConfig.tiny())
+    return learners.lstm_kmeans_rf_fit(x, y, xv, yv, TINY["lstm_kmeans_rf"])
 
 
 def test_lstm_kmeans_rf_fit_beats_the_mean(data, kmrf):
@@ -29,13 +32,14 @@ def test_lstm_kmeans_rf_fit_beats_the_mean(data, kmrf):
     mse = np.mean((pred - yt) ** 2, axis=0)
     mean_mse = np.mean((y.mean(axis=0) - yt) ** 2, axis=0)
     assert (mse < mean_mse).all(), (mse, mean_mse)
-    assert kmrf.forest.n_estimators == 10 and kmrf.kmeans.n_clusters == 3
-    assert 1 <= kmrf.lstm.epochs <= 4
+    cfg = TINY["lstm_kmeans_rf"]
+    assert kmrf.forest.n_estimators == cfg.n_estimators and kmrf.kmeans.n_clusters == cfg.n_clusters
+    assert 1 <= kmrf.lstm.epochs <= cfg.train.max_epochs
 
 
 def test_registry_fit_is_fit_members_with_one_member(data, kmrf):
     (x, y), (xv, yv), (xt, _) = data
-    again = learners.LEARNERS["lstm_kmeans_rf"].fit(x, y, xv, yv, LSTMKMRFConfig.tiny())
+    again = learners.LEARNERS["lstm_kmeans_rf"].fit(x, y, xv, yv, TINY["lstm_kmeans_rf"])
     np.testing.assert_array_equal(learners.lstm_kmeans_rf_predict(again, xt), learners.lstm_kmeans_rf_predict(kmrf, xt))
 
 
@@ -81,9 +85,9 @@ def test_bad_member_masks_rejected(data):
     masks = np.ones((2, x.shape[0]), bool)
     masks[1] = False
     with pytest.raises(UserError, match=r"member\(s\) \[1\] have no training row"):
-        learners.cnn_lstm_fit_members(x, y, masks, xv, yv, CNNLSTMLearnerConfig.tiny())
+        learners.cnn_lstm_fit_members(x, y, masks, xv, yv, TINY["cnn_lstm"])
     with pytest.raises(UserError, match="boolean"):
-        learners.cnn_lstm_fit_members(x, y, masks.astype(int), xv, yv, CNNLSTMLearnerConfig.tiny())
+        learners.cnn_lstm_fit_members(x, y, masks.astype(int), xv, yv, TINY["cnn_lstm"])
 
 
 def test_cnn_window_too_short_rejected(data):

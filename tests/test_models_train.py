@@ -6,11 +6,11 @@ import pytest
 
 from teleop_jax.ensemble import contiguous_folds
 from teleop_jax.models import train
-from teleop_jax.models.config import LSTMKMRFConfig
+from teleop_jax.models.presets import learner_configs
 from teleop_jax.models.toy import toy_split
 
 # the LSTM-KMeans-RF learner's tiny LSTM: the ensemble tests compile the same programs
-CFG = LSTMKMRFConfig.tiny()
+CFG = learner_configs("tiny")["lstm_kmeans_rf"]
 NET, TC = CFG.lstm, CFG.train
 
 

@@ -133,6 +133,7 @@ def _force_array(args) -> np.ndarray:
     import jax
 
     from ..signals import parse_force_spec
+    from ..signals.forces import draw
 
     path = Path(args.force)
     if path.suffix in (".npy", ".csv", ".txt"):
@@ -161,9 +162,8 @@ def _force_array(args) -> np.ndarray:
         generator = parse_force_spec(args.force)
     except ValueError as err:
         raise UserError(str(err)) from None
-    t = np.arange(n_steps) * args.dt
-    keys = jax.random.split(jax.random.PRNGKey(args.seed), batch)
-    force = np.asarray(jax.vmap(lambda k: generator(k, jax.numpy.asarray(t)))(keys), dtype=np.float64)
+    t = jax.numpy.asarray(np.arange(n_steps) * args.dt)
+    force = np.asarray(draw(generator, jax.random.PRNGKey(args.seed), batch, t), dtype=np.float64)
     if not np.all(np.isfinite(force)):
         raise UserError(f"force spec {args.force!r} produced NaN or inf")
     return force

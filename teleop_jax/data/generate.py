@@ -51,20 +51,26 @@ def sim_config(config: DataConfig) -> SimConfig:
                      dtype="float32")
 
 
+def force_generators(config: DataConfig) -> dict:
+    """The generator (`signals.forces.generator`) of every operator-input kind of a dataset config."""
+    a = config.amplitude
+    band = dict(min_frequency=config.min_frequency, max_frequency=config.max_frequency)
+    return {
+        "step": force_lib.generator("random-step", amplitude=a),
+        "sine": force_lib.generator("random-sine", amplitude=a, **band),
+        "multisine": force_lib.generator("random-multisine", amplitude=a, n_tones=3, **band),
+        "chirp": force_lib.generator("random-chirp", amplitude=a, **band),
+        "spline": force_lib.generator("random-spline", amplitude=a, knot_spacing=config.knot_spacing),
+        "mixture": force_lib.generator("random-mixture", amplitude=a),
+    }
+
+
 def _force(config: DataConfig, kind_names, key, kind):
     """F_h*(t) of one trajectory: every kind is drawn (cheap) and the assigned one is selected."""
     # a numpy (concrete) time vector: the spline generator sizes its knots from it
     t = (np.arange(config.n_steps, dtype=np.float64) * config.dt).astype(np.float32)
-    a, f0, f1 = config.amplitude, config.min_frequency, config.max_frequency
-    makers = {
-        "step": lambda k: force_lib.random_step(k, t, a),
-        "sine": lambda k: force_lib.random_sine(k, t, a, f0, f1),
-        "multisine": lambda k: force_lib.random_multisine(k, t, a, 3, f0, f1),
-        "chirp": lambda k: force_lib.random_chirp(k, t, a, f0, f1),
-        "spline": lambda k: force_lib.random_spline(k, t, a, config.knot_spacing),
-        "mixture": lambda k: force_lib.random_mixture(k, t, a),
-    }
-    options = jnp.stack([makers[name](key).astype(jnp.float32) for name in kind_names])
+    makers = force_generators(config)
+    options = jnp.stack([makers[name](key, t).astype(jnp.float32) for name in kind_names])
     return options[kind]
 
 

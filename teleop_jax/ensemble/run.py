@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from teleop_jax.data.windows import Scaler
 from teleop_jax.errors import UserError
 from teleop_jax.models import metrics as metrics_lib
-from teleop_jax.models.config import N_OUTPUTS
 
 RUN_FORMAT = "teleop-jax.train-run"
 RUN_VERSION = 1
@@ -45,13 +45,24 @@ class Split:
 
 
 class Scalers:
+    """The run's two scalers (`teleop_jax.data.Scaler`, fit on the fit part): `inputs` for the
+    windows (M1, N2, T_d), `targets` for (N1, M2). Stored in the run manifest as float32 lists
+    (``in_mean``, ``in_scale``, ``out_mean``, ``out_scale``), exact in JSON."""
+
     def __init__(self, in_mean, in_scale, out_mean, out_scale):
         f = lambda v: np.asarray(v, np.float32)  # noqa: E731
-        self.in_mean, self.in_scale, self.out_mean, self.out_scale = f(in_mean), f(in_scale), f(out_mean), f(out_scale)
+        self.inputs = Scaler(f(in_mean), f(in_scale))
+        self.targets = Scaler(f(out_mean), f(out_scale))
 
     @classmethod
     def of(cls, prep):
         return cls(prep.input_scaler.mean, prep.input_scaler.scale, prep.target_scaler.mean, prep.target_scaler.scale)
+
+    # the four arrays by name (the manifest's keys; the closed loop reads them so)
+    in_mean = property(lambda self: self.inputs.mean)
+    in_scale = property(lambda self: self.inputs.scale)
+    out_mean = property(lambda self: self.targets.mean)
+    out_scale = property(lambda self: self.targets.scale)
 
     def to_dict(self):
         return {k: getattr(self, k).tolist() for k in ("in_mean", "in_scale", "out_mean", "out_scale")}
@@ -80,8 +91,8 @@ def split(ds, prep, name: str, scalers: Scalers) -> Split:
         raise UserError(f"{ds.path}: split {name!r} holds no window")
     w = prep.splits.window
     x, y = gather(prep.inputs, prep.targets, windows, w)
-    X = ((x - scalers.in_mean) / scalers.in_scale).astype(np.float32)
-    yz = ((y - scalers.out_mean) / scalers.out_scale).astype(np.float32)
+    X = scalers.inputs.transform(x).astype(np.float32)
+    yz = scalers.targets.transform(y).astype(np.float32)
     traj, end = windows[:, 0], windows[:, 1] + w - 1
     wave = np.stack([ds.arrays["disturbed/N1"][traj, end], ds.arrays["disturbed/M2"][traj, end]], axis=1)
     t = timeline_times(windows, prep.splits.n_samples, w, ds.config.sample_time)
@@ -111,33 +122,21 @@ def ridge_bytes(coef, intercept) -> bytes:
 # --------------------------------------------------------------------------- scoring
 
 def score(stack, data: Split, scalers: Scalers, ridge, registry=None) -> dict:
-    """Test metrics of the stack, every refit base learner and both baselines, with inference
-    seconds per learner. The same code runs in `train` and `predict`, so the numbers agree."""
-    from teleop_jax.ensemble.stacking import LEARNERS
+    """Test metrics of the stack and every refit base learner (`stacking.score_stack`) and of both
+    baselines, with inference seconds per learner. The same code runs in `train` and `predict`, so
+    the numbers agree."""
+    from teleop_jax.ensemble.stacking import score_stack
 
-    registry = LEARNERS if registry is None else registry
-    ev = lambda pred: metrics_lib.evaluate(data.y, pred, mean=scalers.out_mean, scale=scalers.out_scale,  # noqa: E731
-                                           standardised_input=True)
-    out, inference = {}, {}
-    feats = []
-    for name in stack.learner_names:
-        start = time.perf_counter()
-        pred = registry[name].predict(stack.base_models[name], data.X, t=data.t)
-        inference[name] = time.perf_counter() - start
-        feats.append(np.asarray(pred, np.float32))
-        out[name] = ev(pred)
+    report = score_stack(stack, data.X, data.y, mean=scalers.out_mean, scale=scalers.out_scale, t=data.t,
+                         registry=registry)
+    out, inference = report["metrics"], report["inference_s"]
     start = time.perf_counter()
-    stacked = np.asarray(stack.meta.predict(np.concatenate(feats, axis=1)), np.float32).reshape(-1, N_OUTPUTS)
-    inference["meta"] = time.perf_counter() - start
-    inference["stack"] = sum(inference.values())
-    out["stack"] = ev(stacked)
-    start = time.perf_counter()
-    out["ridge_baseline"] = ev(ridge_predict(*ridge, data.X))
+    out["ridge_baseline"] = metrics_lib.evaluate(data.y, ridge_predict(*ridge, data.X), mean=scalers.out_mean,
+                                                 scale=scalers.out_scale, standardised_input=True)
     inference["ridge_baseline"] = time.perf_counter() - start
     out["wave_baseline"] = metrics_lib.evaluate(data.y_phys, data.y_wave, mean=scalers.out_mean,
                                                 scale=scalers.out_scale)
-    n = data.X.shape[0]
-    return {"metrics": out, "inference_s": inference, "inference_per_window_s": inference["stack"] / n, "n_rows": n}
+    return report
 
 
 def metrics_only(report: dict) -> dict:

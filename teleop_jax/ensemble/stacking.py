@@ -27,7 +27,7 @@ import numpy as np
 from teleop_jax.errors import UserError
 from teleop_jax.models import checks
 from teleop_jax.models.config import N_INPUTS, N_OUTPUTS, MetaConfig
-from teleop_jax.models.learners import LEARNERS
+from teleop_jax.models.learners import LEARNERS, fit_times, predict_times
 
 DEFAULT_LEARNERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
 
@@ -115,11 +115,7 @@ def fit_stack(X, y, X_val, y_val, learner_configs: dict | None = None, config: S
     if unknown or not learners:
         raise UserError(f"unknown learner(s) {unknown}; known: {sorted(registry)}")
     n, n_val, K = X.shape[0], X_val.shape[0], config.n_folds
-    t = np.arange(n, dtype=np.float64) * config.dt if t is None else checks.times(t, n, "t")
-    if t_val is None:
-        t_val = t.max() + config.dt * np.arange(1, n_val + 1, dtype=np.float64)
-    else:
-        t_val = checks.times(t_val, n_val, "t_val")
+    t, t_val = fit_times(t, t_val, n, n_val, config.dt)
     fold_of, masks = contiguous_folds(n, K, config.gap)
     members = np.concatenate([masks, np.ones((1, n), bool)])
     say = progress or (lambda message: None)
@@ -150,17 +146,11 @@ def fit_stack(X, y, X_val, y_val, learner_configs: dict | None = None, config: S
                         X.shape[1], timings, folds if keep_fold_models else None)
 
 
-def _pred_times(model, n, t):
-    if t is None:
-        return model.t_end + model.dt * np.arange(1, n + 1, dtype=np.float64)
-    return checks.times(t, n, "t")
-
-
 def meta_features(model: StackedModel, X, t=None, registry=None) -> np.ndarray:
     """(n, 2 L) predictions of the refit base learners, the meta-learner's inputs."""
     registry = LEARNERS if registry is None else registry
     X = checks.windows(X, "X", n_channels=N_INPUTS, window=model.window)
-    t = _pred_times(model, X.shape[0], t)
+    t = predict_times(model, X.shape[0], t)
     return np.concatenate([registry[name].predict(model.base_models[name], X, t=t) for name in model.learner_names],
                           axis=1).astype(np.float32)
 
@@ -175,19 +165,33 @@ def predict_stack(model: StackedModel, X, t=None, registry=None, *, return_base:
 
 def score_stack(model: StackedModel, X, y, *, mean, scale, standardised_input: bool = True, t=None,
                 registry=None) -> dict:
-    """Tables 2 and 3 for one split: metrics (physical and standardised) of the stacked predictor and
-    of every refit base learner, plus the inference seconds of the whole stacked prediction.
-    `mean` / `scale` are the target scaler's; y (and the predictions) are z-scores when
-    `standardised_input` (the pipeline's default), physical otherwise."""
+    """Tables 2 and 3 for one split, the one scorer (`teleop-jax train` and `predict` use it through
+    `ensemble.run.score`): metrics (physical and standardised) of every refit base learner and of the
+    stacked predictor, and the inference seconds of each learner, of the meta-learner and of the
+    whole stack. `mean` / `scale` are the target scaler's; y (and the predictions) are z-scores when
+    `standardised_input` (the pipeline's default), physical otherwise.
+
+    Returns {"metrics": {learner: ..., "stack": ...}, "inference_s": {learner: s, "meta": s,
+    "stack": s}, "inference_per_window_s", "n_rows"}."""
     from teleop_jax.models.metrics import evaluate
 
+    registry = LEARNERS if registry is None else registry
+    X = checks.windows(X, "X", n_channels=N_INPUTS, window=model.window)
+    y = checks.targets(y, X.shape[0], "y", n_outputs=N_OUTPUTS)
+    t = predict_times(model, X.shape[0], t)
+    score = lambda pred: evaluate(y, pred, mean=mean, scale=scale, standardised_input=standardised_input)  # noqa: E731
+    metrics, inference, feats = {}, {}, []
+    for name in model.learner_names:
+        start = time.perf_counter()
+        pred = registry[name].predict(model.base_models[name], X, t=t)
+        inference[name] = time.perf_counter() - start
+        feats.append(np.asarray(pred, np.float32))
+        metrics[name] = score(pred)
     start = time.perf_counter()
-    pred, feats = predict_stack(model, X, t, registry, return_base=True)
-    seconds = time.perf_counter() - start
-    y = checks.targets(y, pred.shape[0], "y", n_outputs=N_OUTPUTS)
-    out = {"stack": evaluate(y, pred, mean=mean, scale=scale, standardised_input=standardised_input)}
-    for j, name in enumerate(model.learner_names):
-        out[name] = evaluate(y, feats[:, N_OUTPUTS * j:N_OUTPUTS * (j + 1)], mean=mean, scale=scale,
-                             standardised_input=standardised_input)
-    out["inference_s"] = {"stack": seconds, "per_window": seconds / pred.shape[0]}
-    return out
+    stacked = np.asarray(model.meta.predict(np.concatenate(feats, axis=1)), np.float32).reshape(-1, N_OUTPUTS)
+    inference["meta"] = time.perf_counter() - start
+    inference["stack"] = sum(inference.values())
+    metrics["stack"] = score(stacked)
+    n = X.shape[0]
+    return {"metrics": metrics, "inference_s": inference, "inference_per_window_s": inference["stack"] / n,
+            "n_rows": n}

@@ -7,7 +7,7 @@ Keras defaults the paper's TensorFlow code most likely used, and are ours, not t
 
 Every dataclass is frozen (hashable): the network and training configs key the compiled
 training programs, so two fits with equal configs and shapes reuse one compile.
-`tiny()` gives the small configs the tests use.
+Named sets of these configs (`paper`, `small`, and `tiny` for the tests) are in `presets.py`.
 """
 
 from __future__ import annotations
@@ -20,11 +20,6 @@ N_INPUTS = 3      # disturbed M1, disturbed N2, delay T_d
 N_OUTPUTS = 2     # ideal N1, ideal M2
 
 ACTIVATIONS = ("tanh", "relu", "sigmoid", "gelu", "linear")
-
-
-def _tiny_train(seed, max_epochs):
-    return TrainConfig(learning_rate=1e-2, batch_size=32, max_epochs=max_epochs, patience=2,
-                       eval_batch=256, seed=seed)
 
 
 def _positive(cfg, *names):
@@ -128,11 +123,6 @@ class ProphetLSTMConfig:
     train: TrainConfig = TrainConfig()
     dt: float = 1.0              # seconds between consecutive rows when no times are given
 
-    @classmethod
-    def tiny(cls, seed: int = 0, max_epochs: int = 4):
-        return cls(prophet=ProphetConfig(n_changepoints=5), lstm=LSTMConfig(units=16),
-                   train=_tiny_train(seed, max_epochs))
-
 
 @dataclasses.dataclass(frozen=True)
 class LSTMKMRFConfig:
@@ -153,11 +143,6 @@ class LSTMKMRFConfig:
     def __post_init__(self):
         _positive(self, "n_clusters", "n_estimators", "tab_lags")
 
-    @classmethod
-    def tiny(cls, seed: int = 0, max_epochs: int = 4):
-        return cls(lstm=LSTMConfig(units=16), train=_tiny_train(seed, max_epochs), n_clusters=3,
-                   n_estimators=10, max_depth=8, random_state=seed)
-
 
 @dataclasses.dataclass(frozen=True)
 class CNNLSTMLearnerConfig:
@@ -165,11 +150,6 @@ class CNNLSTMLearnerConfig:
 
     net: CNNLSTMConfig = CNNLSTMConfig()
     train: TrainConfig = TrainConfig()
-
-    @classmethod
-    def tiny(cls, seed: int = 0, max_epochs: int = 4):
-        return cls(net=CNNLSTMConfig(filters=8, kernel_size=3, units=16, dense_units=8),
-                   train=_tiny_train(seed, max_epochs))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,7 +168,3 @@ class MetaConfig:
         _positive(self, "n_estimators", "max_depth")
         if not 0 < self.subsample <= 1:
             raise UserError(f"subsample must be in (0, 1], got {self.subsample}")
-
-    @classmethod
-    def tiny(cls, seed: int = 0):
-        return cls(n_estimators=10, learning_rate=0.3, max_depth=3, random_state=seed)

@@ -240,13 +240,23 @@ def _prophet_predict(m, channels, t, x_last):
     return out
 
 
-def _times(t, t_val, n, n_val, dt):
+def times_after(t_last: float, dt: float, n: int) -> np.ndarray:
+    """Times (s) of `n` rows that follow a row at `t_last`, `dt` apart: Prophet's clock for rows given
+    without times (validation rows after the training rows; predictions after the last fit row)."""
+    return t_last + dt * np.arange(1, n + 1, dtype=np.float64)
+
+
+def fit_times(t, t_val, n: int, n_val: int, dt: float):
+    """(t, t_val) of training and validation rows: as given (checked), or row i of the training rows at
+    ``i · dt`` and the validation rows right after them."""
     t = np.arange(n, dtype=np.float64) * dt if t is None else checks.times(t, n, "t")
-    if t_val is None:
-        t_val = t.max() + dt * np.arange(1, n_val + 1, dtype=np.float64)
-    else:
-        t_val = checks.times(t_val, n_val, "t_val")
+    t_val = times_after(t.max(), dt, n_val) if t_val is None else checks.times(t_val, n_val, "t_val")
     return t, t_val
+
+
+def predict_times(model, n: int, t=None) -> np.ndarray:
+    """Times of `n` rows to predict: `t` (checked), or the rows right after the model's last fit row."""
+    return times_after(model.t_end, model.dt, n) if t is None else checks.times(t, n)
 
 
 def prophet_lstm_fit_members(X, y, train_masks, X_val, y_val, config: ProphetLSTMConfig | None = None,
@@ -258,7 +268,7 @@ def prophet_lstm_fit_members(X, y, train_masks, X_val, y_val, config: ProphetLST
     config = config or ProphetLSTMConfig()
     X, y, masks, X_val, y_val = _inputs(X, y, train_masks, X_val, y_val, 1)
     n, n_val, M = X.shape[0], X_val.shape[0], masks.shape[0]
-    t, t_val = _times(t, t_val, n, n_val, config.dt)
+    t, t_val = fit_times(t, t_val, n, n_val, config.dt)
     last, last_val = X[:, -1, :], X_val[:, -1, :]
     prophets, regressors = [], []
     res = np.empty((2 * M, n, 1), np.float32)
@@ -282,7 +292,7 @@ def prophet_lstm_predict(model: ProphetLSTMModel, X, t=None) -> np.ndarray:
     """Σ Prophet + residual LSTM per output. Without `t`, the rows follow the last fit row."""
     X = _check_predict(model, X)
     n = X.shape[0]
-    t = model.t_end + model.dt * np.arange(1, n + 1, dtype=np.float64) if t is None else checks.times(t, n)
+    t = predict_times(model, n, t)
     last = X[:, -1, :]
     out = np.empty((n, N_OUTPUTS), np.float32)
     for d in range(N_OUTPUTS):
@@ -293,8 +303,7 @@ def prophet_lstm_predict(model: ProphetLSTMModel, X, t=None) -> np.ndarray:
 def prophet_only_predict(model: ProphetLSTMModel, X, t=None) -> np.ndarray:
     """Prophet's part alone (diagnostics: how much the residual LSTM adds)."""
     X = _check_predict(model, X)
-    n = X.shape[0]
-    t = model.t_end + model.dt * np.arange(1, n + 1, dtype=np.float64) if t is None else checks.times(t, n)
+    t = predict_times(model, X.shape[0], t)
     return np.stack([_prophet_predict(model.prophets[d], model.regressors[d], t, X[:, -1, :])
                      for d in range(N_OUTPUTS)], axis=1)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from teleop_jax.data.windows import Scaler
 from teleop_jax.errors import UserError
 
 DEFAULT_NAMES = ("N1", "M2")
@@ -60,9 +61,10 @@ def evaluate(y_true, y_pred, *, mean, scale, names=DEFAULT_NAMES, standardised_i
         raise UserError(f"mean and scale need one value per output ({y_true.shape[1]})")
     if not (scale > 0).all():
         raise UserError("scale must be positive")
+    scaler = Scaler(mean, scale)
     if standardised_input:
         z_true, z_pred = y_true, y_pred
-        y_true, y_pred = y_true * scale + mean, y_pred * scale + mean
+        y_true, y_pred = scaler.inverse(y_true), scaler.inverse(y_pred)
     else:
-        z_true, z_pred = (y_true - mean) / scale, (y_pred - mean) / scale
+        z_true, z_pred = scaler.transform(y_true), scaler.transform(y_pred)
     return {"physical": per_output(y_true, y_pred, names), "standardised": per_output(z_true, z_pred, names)}

@@ -110,5 +110,18 @@ def build(net_config, n_out: int) -> nn.Module:
     raise TypeError(f"no network for config {type(net_config).__name__}")
 
 
+def dense_layers(params) -> list[str]:
+    """Names of the Dense layers in a parameter tree, in layer order (``Dense_0``, ``Dense_1``, …, by
+    number: ``Dense_10`` after ``Dense_9``). The last one is the output layer."""
+    return sorted((k for k in params if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
+
+
+def n_outputs(params) -> int:
+    """Output width of a network's parameters: the bias of its last Dense layer."""
+    import numpy as np
+
+    return int(np.shape(params[dense_layers(params)[-1]]["bias"])[-1])
+
+
 def min_window(net_config) -> int:
     return net_config.min_window() if isinstance(net_config, CNNLSTMConfig) else 1

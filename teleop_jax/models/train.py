@@ -220,18 +220,12 @@ def predict(net_config, params, x, *, eval_batch: int = 1024, stacked: bool = Fa
     Rows go through in chunks of `eval_batch` (the last one padded), so one compile serves any n."""
     x = np.asarray(x, np.float32)
     n = x.shape[0]
-    n_out = _n_out(params)
+    n_out = networks.n_outputs(params)
     fn = _apply(net_config, n_out, stacked)
     chunk = min(eval_batch, _bucket(n))
     xp = _pad_rows(x, chunk)
     out = [np.asarray(fn(params, xp[i:i + chunk])) for i in range(0, xp.shape[0], chunk)]
     return np.concatenate(out, axis=-2)[..., :n, :]
-
-
-def _n_out(params) -> int:
-    """Output width: the bias of the last Dense layer (the highest-numbered Dense_i)."""
-    dense = sorted((k for k in params if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
-    return int(np.shape(params[dense[-1]]["bias"])[-1])
 
 
 def _bucket(n: int) -> int:

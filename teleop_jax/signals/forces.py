@@ -119,12 +119,30 @@ RANDOM_KINDS["mixture"] = random_mixture
 DETERMINISTIC = {"step": step, "sine": sine, "chirp": chirp}
 
 
-def parse_force_spec(spec: str) -> Callable:
-    """``kind:key=value,...`` → ``f(key, t) -> force``.
+def kinds() -> list[str]:
+    """Every generator name: the deterministic ones and ``random-<kind>``."""
+    return sorted(DETERMINISTIC) + [f"random-{k}" for k in RANDOM_KINDS]
 
-    Deterministic kinds (step, sine, chirp) ignore the key; ``random-<kind>`` (random-step,
-    random-sine, random-multisine, random-chirp, random-spline, random-mixture) draws one per key.
-    """
+
+def generator(kind: str, **kwargs) -> Callable:
+    """``f(key, t) -> force`` of one generator by name (see `kinds`) with keyword arguments; the one
+    place a force generator is made (CLI specs, the dataset's operator inputs, sweeps).
+
+    Deterministic kinds (step, sine, chirp) ignore the key; ``random-<kind>`` draws one per key.
+    An argument whose default is an integer (``n_tones``) is taken as an integer."""
+    if kind in DETERMINISTIC:
+        fn = DETERMINISTIC[kind]
+        kwargs = _check_kwargs(kind, fn, kwargs)
+        return lambda key, t: fn(t, **kwargs)
+    if kind.startswith("random-") and kind[len("random-"):] in RANDOM_KINDS:
+        fn = RANDOM_KINDS[kind[len("random-"):]]
+        kwargs = _check_kwargs(kind, fn, kwargs)
+        return lambda key, t: fn(key, t, **kwargs)
+    raise UserError(f"unknown force kind {kind!r}; choose from {', '.join(kinds())}")
+
+
+def parse_force_spec(spec: str) -> Callable:
+    """``kind:key=value,...`` (e.g. ``step:amplitude=1,t0=1``) → ``f(key, t) -> force``."""
     kind, _, arg_text = spec.partition(":")
     kwargs: dict[str, float] = {}
     for item in filter(None, arg_text.split(",")):
@@ -135,22 +153,30 @@ def parse_force_spec(spec: str) -> Callable:
             kwargs[name.strip()] = float(value)
         except ValueError:
             raise UserError(f"force spec {spec!r}: {name.strip()} must be a number, got {value!r}") from None
-    if kind in DETERMINISTIC:
-        fn = DETERMINISTIC[kind]
-        _check_kwargs(spec, fn, kwargs)
-        return lambda key, t: fn(t, **kwargs)
-    if kind.startswith("random-") and kind[len("random-"):] in RANDOM_KINDS:
-        fn = RANDOM_KINDS[kind[len("random-"):]]
-        _check_kwargs(spec, fn, kwargs)
-        return lambda key, t: fn(key, t, **kwargs)
-    known = sorted(DETERMINISTIC) + [f"random-{k}" for k in RANDOM_KINDS]
-    raise UserError(f"unknown force kind {kind!r} in {spec!r}; choose from {', '.join(known)}")
+    try:
+        return generator(kind.strip(), **kwargs)
+    except UserError as err:
+        raise UserError(f"force spec {spec!r}: {err}") from None
 
 
-def _check_kwargs(spec, fn, kwargs):
+def draw(gen: Callable, key, batch: int, t):
+    """(batch, len(t)) forces of generator `gen`, one per key of ``split(key, batch)`` (vmapped)."""
+    return jax.vmap(lambda k: gen(k, t))(jax.random.split(key, batch))
+
+
+def _check_kwargs(kind, fn, kwargs) -> dict:
     import inspect
 
-    allowed = [p for p in inspect.signature(fn).parameters if p not in ("t", "key")]
-    bad = sorted(set(kwargs) - set(allowed))
+    params = {name: p for name, p in inspect.signature(fn).parameters.items() if name not in ("t", "key")}
+    bad = sorted(set(kwargs) - set(params))
     if bad:
-        raise UserError(f"force spec {spec!r}: unknown argument(s) {bad}; allowed: {', '.join(allowed)}")
+        raise UserError(f"unknown argument(s) {bad} for {kind}; allowed: {', '.join(params)}")
+    out = {}
+    for name, value in kwargs.items():
+        default = params[name].default
+        if isinstance(default, int) and not isinstance(default, bool):
+            if float(value) != int(value) or int(value) < 1:
+                raise UserError(f"{name} of {kind} must be a positive integer, got {value!r}")
+            value = int(value)
+        out[name] = value
+    return out

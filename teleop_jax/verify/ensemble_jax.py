@@ -51,16 +51,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from teleop_jax.dtypes import wide_float
 from teleop_jax.errors import UserError
 from teleop_jax.models import networks as nets
+from teleop_jax.models.learners import predict_times
 from teleop_jax.models.trees import ForestArrays, tree_depth, walk_forest
 
 _DAYS_1970_TO_2000 = 10957          # pd.Timestamp("2000-01-01") − pd.Timestamp("1970-01-01"), days
-
-
-def _wide():
-    """The widest float JAX has right now (float64 with x64, else float32)."""
-    return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
 
 
 # --------------------------------------------------------------------------- networks
@@ -68,9 +65,7 @@ def _wide():
 class _Net:
     def __init__(self, net_model):
         params = net_model.params
-        dense = sorted((k for k in params if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
-        n_out = int(np.shape(params[dense[-1]]["bias"])[-1])
-        self.module = nets.build(net_model.net, n_out)
+        self.module = nets.build(net_model.net, nets.n_outputs(params))
         self.params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
         self.config = net_model.net
 
@@ -92,7 +87,7 @@ class _Forest:
         self.right = jnp.asarray(forest.right, jnp.int32)
         self.feature = jnp.asarray(forest.split_feature, jnp.int32)
         self.threshold = jnp.asarray(forest.threshold32)
-        self.value = jnp.asarray(forest.value, _wide())
+        self.value = jnp.asarray(forest.value, wide_float())
         self.roots = jnp.asarray(forest.roots, jnp.int32)
         self.n_trees = forest.n_estimators
 
@@ -237,7 +232,7 @@ class _Prophet:
 
     def features(self, x_last, t):
         """The seasonal / regressor feature row (n_features,) at time t (s) with last inputs x_last (3,)."""
-        dt = _wide()
+        dt = wide_float()
         t = jnp.asarray(t, dt)
         if self.reg_mu.size:
             regs = (jnp.stack([x_last[c] for c in self.reg_channel]).astype(dt) - jnp.asarray(self.reg_mu, dt)) \
@@ -250,7 +245,7 @@ class _Prophet:
         return jnp.where(jnp.asarray(self.is_fourier), fourier, reg_col)
 
     def trend(self, t):
-        dt = _wide()
+        dt = wide_float()
         tt = (jnp.asarray(t, dt) - self.start_s) / self.t_scale_s
         if self.growth == "flat":
             base = jnp.asarray(self.m, dt)
@@ -262,7 +257,7 @@ class _Prophet:
 
     def __call__(self, x_last, t):
         """yhat (scalar, wide float) for last-step inputs x_last (3,) at time t."""
-        dt = _wide()
+        dt = wide_float()
         feats = self.features(x_last, t)
         mult = jnp.sum(feats * jnp.asarray(self.beta_mult, dt))
         add = jnp.sum(feats * jnp.asarray(self.beta_add, dt)) * self.y_scale
@@ -270,7 +265,7 @@ class _Prophet:
 
     def gradient(self, t):
         """∂yhat/∂x_last (3,) at time t: Prophet is affine in its regressors, so this is exact."""
-        return jax.grad(lambda x: self(x, t))(jnp.zeros((3,), _wide()))
+        return jax.grad(lambda x: self(x, t))(jnp.zeros((3,), wide_float()))
 
 
 # --------------------------------------------------------------------------- the stack
@@ -323,7 +318,7 @@ class EnsembleJax:
             x = aug.astype(c.dtype)
             label = jnp.argmin(c_norm - 2.0 * jnp.dot(c, x, precision=jax.lax.Precision.HIGHEST))
             rf_in = jnp.concatenate([aug, label.astype(jnp.float32)[None]])
-            return (p.astype(_wide()) + forest(rf_in)).astype(jnp.float32)
+            return (p.astype(wide_float()) + forest(rf_in)).astype(jnp.float32)
         return member
 
     @staticmethod
@@ -358,9 +353,7 @@ class EnsembleJax:
         the rows follow the last fit row (the learners' convention)."""
         X = np.asarray(X, np.float32)
         n = X.shape[0]
-        if t is None:
-            t = self.t_end + self.dt * np.arange(1, n + 1, dtype=np.float64)
-        t = np.asarray(t, np.float64)
+        t = predict_times(self, n, t)
         outs, feats = [], []
         for i in range(0, n, chunk):
             xs, ts = X[i:i + chunk], t[i:i + chunk]
@@ -368,7 +361,7 @@ class EnsembleJax:
             if pad:
                 xs = np.concatenate([xs, np.repeat(xs[-1:], pad, 0)])
                 ts = np.concatenate([ts, np.repeat(ts[-1:], pad, 0)])
-            o, f = self._batch(jnp.asarray(xs), jnp.asarray(ts, _wide()))
+            o, f = self._batch(jnp.asarray(xs), jnp.asarray(ts, wide_float()))
             k = xs.shape[0] - pad
             outs.append(np.asarray(o)[:k])
             feats.append(np.asarray(f)[:k])

@@ -36,6 +36,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from teleop_jax.dtypes import wide_float
+from teleop_jax.models.networks import dense_layers
+
 from .lipschitz import (jacobian_spectral_norm, jacobian_spectral_norms, modulus_of_continuity_lower_bound,
                         sampled_lipschitz_lower_bound)
 from .passivity import non_expansive_share
@@ -55,8 +58,7 @@ def distribution(values) -> dict:
 
 def paper_metrics(meta_predict, meta_features, key, n_pairs: int = 10_000) -> dict:
     """Algorithm 6 on the test meta-features. `meta_predict` maps (n, 2L) → (n, 2) (the library's)."""
-    f = lambda x: jnp.asarray(meta_predict(np.asarray(x, np.float32)), jnp.float64 if jax.config.jax_enable_x64
-                              else jnp.float32).reshape(-1, 2)
+    f = lambda x: jnp.asarray(meta_predict(np.asarray(x, np.float32)), wide_float()).reshape(-1, 2)
     feats = jnp.asarray(meta_features)
     overall, per_output = sampled_lipschitz_lower_bound(f, feats, key, n_pairs)
     per_output = np.asarray(per_output, np.float64)
@@ -100,7 +102,7 @@ def network_bounds(name: str, net, window: int, key) -> dict:
     if "Conv_0" in p:
         factors["Conv_0 (exact norm of the linear map)"] = _conv_norm(p["Conv_0"]["kernel"], window, key)
         factors["ReLU, max-pool"] = 1.0
-    dense = sorted((k for k in p if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
+    dense = dense_layers(p)
     for d in dense:
         factors[f"{d} (‖W‖₂)"] = _spectral(np.asarray(p[d]["kernel"]))
     if len(dense) > 1:
@@ -164,7 +166,7 @@ def jacobian_section(ens, X, t, key, n_iter: int = 50) -> dict:
         out[name] = entry
     if "prophet_lstm" in ens.members:
         member = ens.members["prophet_lstm"]
-        tw = jnp.asarray(t, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+        tw = jnp.asarray(t, wide_float())
         start = time.perf_counter()
         member_norms = jax.jit(lambda pts, k, tt: jax.vmap(
             lambda x, ti, ki: jacobian_spectral_norm(lambda w: member(w, ti), x, ki, n_iter))(
@@ -175,7 +177,7 @@ def jacobian_section(ens, X, t, key, n_iter: int = 50) -> dict:
             "upper_bound_note": "not computed (contains LSTMs)", "gap": None, "seconds": time.perf_counter() - start}
         # Prophet's regression part: exact Jacobian (2 × 3) w.r.t. the last input row, per t
         uniq = np.unique(t)
-        wide = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+        wide = wide_float()
         grad_at = jax.jit(jax.vmap(lambda tt: jnp.stack([pr.gradient(tt) for pr in ens.prophets])))
         grads = np.asarray(grad_at(jnp.asarray(uniq, wide)))                       # (n_t, 2, 3)
         exact = np.asarray([np.linalg.norm(g.astype(np.float64), ord=2) for g in grads])
@@ -189,7 +191,7 @@ def jacobian_section(ens, X, t, key, n_iter: int = 50) -> dict:
 def modulus_section(ens, X, t, meta_features, key, deltas=DELTAS, n_directions: int = 8) -> dict:
     """ω(δ) lower bounds of the piecewise-constant parts."""
     X = jnp.asarray(X, jnp.float32)
-    tw = jnp.asarray(t, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    tw = jnp.asarray(t, wide_float())
     k1, k2, k3 = jax.random.split(key, 3)
     out = {}
     if "lstm_kmeans_rf" in ens.members:
@@ -215,7 +217,7 @@ def latency(ens, window, t, n_calls: int = 300) -> dict:
     """Streaming latency of one call of the whole stack on one window, jitted (seconds)."""
     f = jax.jit(lambda x, tt: ens(x, tt))
     x = jnp.asarray(window, jnp.float32)
-    tt = jnp.asarray(t, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    tt = jnp.asarray(t, wide_float())
     f(x, tt).block_until_ready()
     times = []
     for _ in range(n_calls):
