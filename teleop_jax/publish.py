@@ -1,7 +1,7 @@
 """The paper's tables and figures from our own runs, each of our numbers beside the paper's.
 
 Pure assembly: dictionaries of numbers in, Markdown / LaTeX text and matplotlib figures out. The
-command `teleop-jax paper` (`commands/paper.py`) gathers the inputs (a trained run, its dataset, its
+stage `teleop_jax.pipeline.paper` (`teleop-jax paper`) gathers the inputs (a trained run, its dataset, its
 verification, a sweep) and writes the files.
 
 The paper's numbers are quoted from `beyond-wave-variables.tex` (Tables 2 and 3 and the table
@@ -119,11 +119,14 @@ def stability_table(paper_metrics: dict) -> tuple[str, str]:
 # --------------------------------------------------------------------------- figures
 
 def save_figure(fig, stem) -> list[str]:
+    """`fig` as `stem`.png and `stem`.pdf (through the atomic writer); the two paths."""
     import matplotlib.pyplot as plt
 
+    from .io.atomic import save_figure as save
+
     paths = [f"{stem}.png", f"{stem}.pdf"]
-    fig.savefig(paths[0], dpi=110)
-    fig.savefig(paths[1])
+    save(fig, paths[0], dpi=110)
+    save(fig, paths[1])
     plt.close(fig)
     return paths
 

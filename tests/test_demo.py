@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from teleop_jax.cli import main
-from teleop_jax.commands.paper import QUICK_SWEEP
+from teleop_jax.pipeline import QUICK_SWEEP
 
 STAGES = "data,tune,train,sweep"
 
@@ -109,7 +109,7 @@ def test_paper_rejects_a_missing_run(tmp_path, capsys):
 def test_demo_fallback_sweep_is_the_shipped_small_sweep(tmp_path):
     from pathlib import Path
 
-    from teleop_jax.commands.demo import SMALL_SWEEP
+    from teleop_jax.pipeline import SMALL_SWEEP
     from teleop_jax.sweep import load_sweep_config
 
     (tmp_path / "s.toml").write_text(SMALL_SWEEP)

@@ -112,7 +112,8 @@ def test_predict_rejects_a_folder_that_is_no_run(learn_dataset, tmp_path, capsys
 
 
 def test_train_rejects_bad_requests(run_dir, learn_dataset, tmp_path, capsys):
-    _one_line_error(capsys, ["train", "--data", str(learn_dataset), "--out", str(run_dir), "--quiet"], "not an empty")
+    _one_line_error(capsys, ["train", "--data", str(learn_dataset), "--out", str(run_dir), "--quiet"], "not empty",
+                    "--overwrite")
     params = tmp_path / "p.json"
     params.write_text(json.dumps({"cnn_lstm": {"net": {"unitz": 3}}}))
     _one_line_error(capsys, ["train", "--data", str(learn_dataset), "--out", str(tmp_path / "r"), "--params",

@@ -30,7 +30,8 @@ def _resume(url, data, tmp_path):
     first = {t.number: (t.params, t.value) for t in _trials(url, study, optuna.trial.TrialState.COMPLETE)}
     assert len(first) == 2
     optuna.load_study(study_name=study, storage=url).ask()           # a trial whose worker was killed
-    assert main(base + ["--trials", "4", "--seed", "1"]) == 0
+    assert main(base + ["--trials", "4", "--seed", "1"]) == 2           # best.json exists: not replaced silently
+    assert main(base + ["--trials", "4", "--seed", "1", "--overwrite"]) == 0
     complete = _trials(url, study, optuna.trial.TrialState.COMPLETE)
     assert len(complete) == 4
     for t in complete:                                                # the finished trials are kept as they were

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
-import json
 import sys
-import time
 from pathlib import Path
 
 from ..errors import UserError
+
+
+def field_names_help() -> str:
+    from ..data.config import FIELD_NAMES
+
+    return ", ".join(n for n in FIELD_NAMES if n != "params") + ", params.<parameter> (a plant parameter)"
 
 
 def add_parser(sub) -> None:
@@ -19,7 +23,8 @@ def add_parser(sub) -> None:
     p.add_argument("--preset", default=None, help="small (tests, demo) or paper (the paper's scale); default small")
     p.add_argument("--config", default=None, metavar="FILE.toml", help="TOML dataset config (may name a preset)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override one config field, e.g. --set n_trajectories=64 (repeatable)")
+                   help="override one config field (repeatable), e.g. --set n_trajectories=64 or "
+                        "--set kinds=step:1,sine:2; names: " + field_names_help())
     p.add_argument("--seed", type=int, default=None, help="random seed (overrides the config)")
     p.add_argument("--noise-power", default=None, metavar="P[,P...]",
                    help="noise power; several values sweep it (then --out must contain {noise_power})")
@@ -40,30 +45,10 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _overrides(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        name, eq, value = item.partition("=")
-        if not eq or not name.strip():
-            raise UserError(f"--set expects NAME=VALUE, got {item!r}")
-        name, value = name.strip(), value.strip()
-        if name.startswith("params."):
-            out.setdefault("params", {})[name[len("params."):]] = value
-        elif name == "kinds":  # kinds=step:1,sine:2
-            kinds = {}
-            for part in filter(None, value.split(",")):
-                kind, _, weight = part.partition(":")
-                kinds[kind.strip()] = weight or 1.0
-            out["kinds"] = kinds
-        else:
-            out[name] = value
-    return out
-
-
 def build_configs(args) -> list:
-    from ..data.config import config_from_dict, load_config, preset
+    from ..data.config import config_from_dict, load_config, parse_overrides, preset
 
-    overrides = _overrides(args.set)
+    overrides = parse_overrides(args.set)
     if args.seed is not None:
         overrides["seed"] = args.seed
     if args.config is not None:
@@ -84,27 +69,11 @@ def build_configs(args) -> list:
     return [config.replace(noise_power=p) for p in powers]
 
 
-def _progress_bar(config, enabled: bool):
-    if not enabled:
-        return None, lambda: None
-    from tqdm import tqdm
-
-    bar = tqdm(total=config.n_trajectories, unit="traj", desc="generate", file=sys.stderr, dynamic_ncols=True)
-    start = time.perf_counter()
-    done = {"steps": 0}
-
-    def update(n_traj, n_steps):
-        done["steps"] += n_steps
-        bar.update(n_traj)
-        rate = done["steps"] / max(time.perf_counter() - start, 1e-9)
-        bar.set_postfix_str(f"{rate / 1e6:.2f} M steps/s")
-
-    return update, bar.close
-
-
 def run(args) -> int:
-    from ..data.dataset import generate_dataset
-    from .data import format_summary, summarize
+    from ..data.dataset import format_summary, generate_dataset
+    from ..io.atomic import check_output
+    from ..io.jsonfile import dumps
+    from ..pipeline import generate_data
 
     configs = build_configs(args)           # every config is validated before any work starts
     outs = [Path(args.out.replace("{noise_power}", f"{c.noise_power:g}")) for c in configs]
@@ -113,34 +82,25 @@ def run(args) -> int:
         writer = _initialize_distributed(args)
     elif any(v is not None for v in (args.coordinator, args.num_processes, args.process_id)):
         raise UserError("--coordinator, --num-processes and --process-id need --distributed")
-    for out in outs:
-        if writer and out.exists() and not args.overwrite:
-            raise UserError(f"{out} exists; pass --overwrite to replace it")
+    if writer:
+        for out in outs:
+            check_output(out, overwrite=args.overwrite, what="dataset")
+        if args.plot:
+            check_output(Path(args.plot), overwrite=True, folder=True, what="--plot folder")
     if args.devices is not None:
         import jax
         if not 1 <= args.devices <= len(jax.local_devices()):
             raise UserError(f"--devices must be in 1..{len(jax.local_devices())}, got {args.devices}")
     results = []
     for config, out in zip(configs, outs):
-        update, close = _progress_bar(config, writer and not args.no_progress)
-        timings: dict = {}
-        try:
+        if not writer:                      # another host's process: simulate its share, write nothing
             generate_dataset(config, out, n_devices=args.devices, compression=args.compression,
-                     overwrite=args.overwrite, progress=update, timings=timings)
-        finally:
-            close()
-        if not writer:
+                             overwrite=args.overwrite)
             continue
-        summary = summarize(out)
-        summary["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
-        if args.plot:
-            summary["figures"] = write_figures(out, Path(args.plot))
+        summary = generate_data(config, out, overwrite=args.overwrite, plot_dir=args.plot,
+                                progress=not args.no_progress, devices=args.devices, compression=args.compression)
         results.append(summary)
         diverged = summary["trajectories"] - summary["healthy_trajectories"]
-        if summary["healthy_trajectories"] == 0:
-            raise UserError(f"every one of the {summary['trajectories']} trajectories diverged "
-                            f"(ideal {summary['diverged']['ideal']}, disturbed {summary['diverged']['disturbed']}): "
-                            "the loop is unstable with these parameters; the dataset holds no windows")
         if diverged:
             print(f"teleop-jax generate: warning: {diverged} of {summary['trajectories']} trajectories diverged "
                   f"(ideal {summary['diverged']['ideal']}, disturbed {summary['diverged']['disturbed']}); "
@@ -153,7 +113,7 @@ def run(args) -> int:
             for fig in summary.get("figures", []):
                 print(f"figure       {fig}")
     if args.json and writer:
-        print(json.dumps(results if len(results) > 1 else results[0], indent=2))
+        print(dumps(results if len(results) > 1 else results[0], sort_keys=False))
     return 0
 
 
@@ -173,22 +133,3 @@ def _initialize_distributed(args) -> bool:
     except (RuntimeError, ValueError) as err:
         raise UserError(f"jax.distributed.initialize failed: {str(err).splitlines()[0]}") from None
     return jax.process_index() == 0
-
-
-def write_figures(path: Path, folder: Path) -> list[str]:
-    from ..data.windows import band_bounds
-    from ..data.dataset import load_dataset
-    from ..plotting.data import plot_overlay, plot_splits
-
-    folder.mkdir(parents=True, exist_ok=True)
-    ds = load_dataset(path, verify=False)
-    c = ds.config
-    inputs, targets, names_in, names_out = ds.learning_arrays()
-    bands = band_bounds(c.n_trajectories * c.n_records, c.test_fraction, c.validation_fraction, c.n_folds)
-    stem = path.stem
-    split_png, overlay_png = folder / f"{stem}_splits.png", folder / f"{stem}_overlay.png"
-    plot_splits(inputs, targets, bands, c.sample_time, split_png, names_in, names_out,
-                title=f"{stem}: {c.n_trajectories} trajectories x {c.duration:g} s, noise power {c.noise_power:g}")
-    plot_overlay(ds.arrays, c.sample_time, 0, overlay_png,
-                 title=f"{stem}: trajectory 0 ({ds.kind_names[int(ds.kinds[0])]}), ideal vs disturbed")
-    return [str(split_png), str(overlay_png)]

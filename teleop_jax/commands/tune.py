@@ -1,34 +1,15 @@
 """`teleop-jax tune`: an Optuna TPE study of one base learner's hyperparameters, in a persistent storage.
 
-The objective fits the learner on the dataset's fit part (early stopping on the validation part)
-and returns the validation RMSE on standardised targets (mean over N1 and M2). The study lives in
-an `optuna.storages.RDBStorage` given by URL (SQLite file by default; ``postgresql://...`` for
-several machines), created or loaded by name (``load_if_exists``), so a killed and rerun study
-keeps every finished trial and several worker processes share one study. ``--trials N`` is the
-number of COMPLETE trials the study should hold: a rerun only runs what is missing
-(`optuna.study.MaxTrialsCallback`). With a heartbeat, a trial left RUNNING by a killed worker is
-marked FAIL after the grace period by the next worker and re-queued once with the same parameters
-(`RetryHeartbeatStaleTrialCallback`).
-
-Pruning: the network's validation MSE after every epoch is reported as the trial's intermediate
-value (from inside the compiled training program, through a host callback); Optuna's median pruner
-decides after the network has trained (the epoch loop runs in one XLA program that a callback
-cannot stop), so a pruned trial skips what follows it: scoring, and for LSTM-KMeans-RF the
-K-Means and forest.
+``--trials N`` is the number of COMPLETE trials the study should hold: a rerun only runs what is
+missing (`optuna.study.MaxTrialsCallback`); see `teleop_jax.ensemble.tuning` for the study, its
+storage, pruning and the handling of killed workers.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
-import os
-import sys
-import time
 from pathlib import Path
 
-from ..errors import UserError
-
-TUNABLE = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
+from ..ensemble.tuning import TUNABLE
 
 
 def add_parser(sub) -> None:
@@ -52,261 +33,27 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=None, help="TPE sampler seed (default: random)")
     p.add_argument("--heartbeat", type=int, default=30, metavar="S",
                    help="trial heartbeat interval in seconds (0: off); a trial silent for 4x this is stale")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run)
 
 
-# --------------------------------------------------------------------------- search space
-
-def _net_common(trial, preset):
-    big = preset == "paper"
-    return {"units": trial.suggest_int("units", 8, 128 if big else 64, log=True),
-            "dropout": trial.suggest_float("dropout", 0.0, 0.5)}
-
-
-def _train_common(trial):
-    return {"learning_rate": trial.suggest_float("learning_rate", 1e-4, 3e-2, log=True),
-            "batch_size": trial.suggest_categorical("batch_size", [32, 64, 128, 256])}
-
-
-def suggest(trial, learner: str, preset: str = "small") -> dict:
-    """Nested overrides of one learner's config for a trial (the `train --params` format)."""
-    net = _net_common(trial, preset)
-    tr = _train_common(trial)
-    if learner == "cnn_lstm":
-        net.update(filters=trial.suggest_int("filters", 8, 64, log=True),
-                   kernel_size=trial.suggest_categorical("kernel_size", [3, 5, 7]),
-                   dense_units=trial.suggest_int("dense_units", 8, 64, log=True))
-        return {"net": net, "train": tr}
-    if learner == "lstm_kmeans_rf":
-        return {"lstm": net, "train": tr,
-                "n_clusters": trial.suggest_int("n_clusters", 2, 8),
-                "n_estimators": trial.suggest_int("n_estimators", 10, 150, log=True),
-                "max_depth": trial.suggest_int("max_depth", 4, 20),
-                "tab_lags": trial.suggest_int("tab_lags", 1, 4)}
-    if learner == "prophet_lstm":
-        return {"lstm": net, "train": tr,
-                "prophet": {"changepoint_prior_scale": trial.suggest_float("changepoint_prior_scale", 1e-3, 0.5,
-                                                                           log=True),
-                            "growth": trial.suggest_categorical("growth", ["flat", "linear"]),
-                            "seasonality_mode": trial.suggest_categorical("seasonality_mode",
-                                                                          ["additive", "multiplicative"])}}
-    raise UserError(f"unknown learner {learner!r}; choose from {', '.join(TUNABLE)}")
-
-
-def overrides_from_params(learner: str, params: dict, preset: str = "small") -> dict:
-    """The nested overrides of a finished trial's flat `params` (replays `suggest`)."""
-    import optuna
-
-    return suggest(optuna.trial.FixedTrial(params), learner, preset)
-
-
-# --------------------------------------------------------------------------- storage
-
-_CREATION_RACE = ("already exists", "UNIQUE constraint failed", "duplicate key")
-
-
-@contextlib.contextmanager
-def _creation_lock(url: str):
-    """For a SQLite file, an exclusive lock on a sibling file while the storage opens (and maybe
-    creates its schema), so that workers starting together do not race; a no-op for servers."""
-    path = url[len("sqlite:///"):] if url.startswith("sqlite:///") else ""
-    if not path or path == ":memory:":
-        yield
-        return
-    import fcntl
-
-    lock = Path(path).with_name(Path(path).name + ".lock")
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock, "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-def open_storage(url: str, heartbeat: int = 30):
-    """An RDBStorage for `url`; SQLite waits for locks (several workers) instead of failing."""
-    import warnings
-
-    import optuna
-
-    kwargs = {}
-    if url.startswith("sqlite"):
-        kwargs["engine_kwargs"] = {"connect_args": {"timeout": 120}}
-    attempts = 10
-    for attempt in range(attempts):
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-                if heartbeat and heartbeat > 0:
-                    kwargs.update(heartbeat_interval=heartbeat, grace_period=4 * heartbeat,
-                                  heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
-                                      max_retry=1))
-                with _creation_lock(url):
-                    return optuna.storages.RDBStorage(url, **kwargs)
-        except ImportError as err:
-            hint = " (PostgreSQL needs the psycopg driver: pip install 'psycopg[binary]')" if "postgres" in url else ""
-            raise UserError(f"cannot open storage {_safe(url)}: {err}{hint}") from None
-        except Exception as err:  # sqlalchemy errors: bad URL, server down, unwritable file
-            # Two workers opening a new storage at once race to create its tables; the loser
-            # finds them made by the winner on the next try.
-            if any(m in str(err) for m in _CREATION_RACE) and attempt < attempts - 1:
-                time.sleep(0.2 * (attempt + 1))
-                continue
-            raise UserError(f"cannot open storage {_safe(url)}: {str(err).splitlines()[0]}") from None
-
-
-def _safe(url: str) -> str:
-    """The URL without a password."""
-    import re
-
-    return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", url)
-
-
-def load_or_create(storage, name: str, seed=None):
-    import optuna
-
-    sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=5, constant_liar=True)
-    pruner = optuna.pruners.MedianPruner(n_startup_trials=2, n_warmup_steps=1)
-    return optuna.create_study(storage=storage, study_name=name, direction="minimize", sampler=sampler,
-                               pruner=pruner, load_if_exists=True)
-
-
-def n_complete(study) -> int:
-    from optuna.trial import TrialState
-
-    return len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
-
-
-# --------------------------------------------------------------------------- objective
-
-def make_objective(learner: str, preset: str, data, quiet: bool = True):
-    """Objective of one learner on (fit, validation) `data` = (Xf, yf, tf, Xv, yv, tv)."""
-    import numpy as np
-    import optuna
-
-    from ..models import presets
-    from ..models import train as train_lib
-    from ..models.learners import LEARNERS
-
-    Xf, yf, tf, Xv, yv, tv = data
-    base = presets.learner_configs(preset)[learner]
-
-    def objective(trial):
-        overrides = suggest(trial, learner, preset)
-        config = presets.apply_overrides(base, overrides, learner)
-        trial.set_user_attr("worker", f"{os.uname().nodename}:{os.getpid()}")
-        values: dict = {}
-
-        def hook(epoch, active, value):          # members in order: average them per epoch
-            if active:
-                values.setdefault(epoch, []).append(value)
-
-        start = time.perf_counter()
-        with train_lib.epoch_progress(hook):
-            model = LEARNERS[learner].fit(Xf, yf, Xv, yv, config, t=tf, t_val=tv)
-        for epoch in sorted(values):
-            trial.report(float(np.mean(values[epoch])), epoch)
-        if values and trial.should_prune():
-            raise optuna.TrialPruned()
-        pred = LEARNERS[learner].predict(model, Xv, t=tv)
-        rmse = np.sqrt(np.mean((np.asarray(pred, np.float64) - yv) ** 2, axis=0))
-        trial.set_user_attr("rmse_N1", float(rmse[0]))
-        trial.set_user_attr("rmse_M2", float(rmse[1]))
-        trial.set_user_attr("seconds", time.perf_counter() - start)
-        value = float(rmse.mean())
-        if not np.isfinite(value):
-            raise optuna.TrialPruned()
-        return value
-
-    return objective
-
-
-def write_best(study, learner: str, preset: str, path: Path, storage_url: str) -> dict:
-    best = study.best_trial
-    body = {"learner": learner, "study": study.study_name, "storage": _safe(storage_url), "preset": preset,
-            "value": best.value, "trial": best.number, "trial_params": best.params,
-            "params": {learner: overrides_from_params(learner, best.params, preset)}}
-    from ..io.atomic import write_text
-
-    write_text(path, _toml(body) if path.suffix == ".toml" else json.dumps(body, indent=2, sort_keys=True))
-    return body
-
-
-def _toml(body: dict) -> str:
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        return repr(v)
-
-    lines, tables = [], []
-
-    def walk(prefix, d):
-        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
-        if prefix:
-            tables.append((prefix, scalars))
-        else:
-            lines.extend(f"{k} = {value(v)}" for k, v in scalars.items())
-        for k, v in d.items():
-            if isinstance(v, dict):
-                walk(f"{prefix}.{k}" if prefix else k, v)
-
-    walk("", body)
-    for name, scalars in tables:
-        lines += ["", f"[{name}]"] + [f"{k} = {value(v)}" for k, v in scalars.items()]
-    return "\n".join(lines) + "\n"
+def default_out(learner: str, storage: str | None) -> Path:
+    """best-LEARNER.json next to a SQLite storage (default ./optuna.db), else here."""
+    if storage is None or storage.startswith("sqlite:///"):
+        db = Path(storage[len("sqlite:///"):]) if storage else Path("optuna.db")
+        return db.parent / f"best-{learner}.json"
+    return Path(f"best-{learner}.json")
 
 
 def run(args) -> int:
-    import warnings
+    from ..pipeline import tune
 
-    import optuna
-
-    from ..ensemble import run as runlib
-
-    if args.trials < 1:
-        raise UserError(f"--trials must be >= 1, got {args.trials}")
-    if args.out is not None:
-        out = Path(args.out)
-    elif args.storage is None or args.storage.startswith("sqlite:///"):
-        db = Path(args.storage[len("sqlite:///"):]) if args.storage else Path("optuna.db")
-        out = db.parent / f"best-{args.learner}.json"
-    else:
-        out = Path(f"best-{args.learner}.json")
-    url = args.storage or f"sqlite:///{out.parent / 'optuna.db'}"
-    if url.startswith("sqlite:///"):
-        Path(url[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
-    name = args.study or f"teleop-jax-{args.learner}"
-
-    ds, prep = runlib.load_data(args.data, args.window, args.stride)
-    scalers = runlib.Scalers.of(prep)
-    fit = runlib.split(ds, prep, "fit", scalers)
-    val = runlib.split(ds, prep, "validation", scalers)
-    objective = make_objective(args.learner, args.preset, (fit.X, fit.y, fit.t, val.X, val.y, val.t))
-
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    storage = open_storage(url, args.heartbeat)
-    study = load_or_create(storage, name, args.seed)
-    before = n_complete(study)
-    missing = args.trials - before
+    out = Path(args.out) if args.out is not None else default_out(args.learner, args.storage)
+    body = tune(args.data, out, learner=args.learner, trials=args.trials, preset=args.preset, storage=args.storage,
+                study=args.study, window=args.window, stride=args.stride, seed=args.seed, heartbeat=args.heartbeat,
+                overwrite=args.overwrite, quiet=args.quiet)
     if not args.quiet:
-        print(f"study {name!r} in {_safe(url)}: {before} complete trial(s), target {args.trials}", file=sys.stderr)
-    if missing > 0:
-        callbacks = [optuna.study.MaxTrialsCallback(args.trials, states=(optuna.trial.TrialState.COMPLETE,))]
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            # at most 3 attempts per missing trial (pruned or failed ones do not count as complete)
-            study.optimize(objective, n_trials=3 * missing, callbacks=callbacks, catch=(),
-                           show_progress_bar=not args.quiet, gc_after_trial=False)
-    complete = n_complete(study)
-    if complete == 0:
-        raise UserError(f"study {name!r} holds no complete trial (all pruned or failed)")
-    body = write_best(study, args.learner, args.preset, out, url)
-    if not args.quiet:
-        print(f"{complete} complete trial(s); best validation RMSE {body['value']:.5g} (trial {body['trial']}); "
-              f"wrote {out} (use: teleop-jax train --params {out})")
+        print(f"{body['complete_trials']} complete trial(s); best validation RMSE {body['value']:.5g} "
+              f"(trial {body['trial']}); wrote {out} (use: teleop-jax train --params {out})")
     return 0

@@ -245,6 +245,29 @@ def config_from_dict(values: dict, base: DataConfig | None = None) -> DataConfig
     return DataConfig(**merged)
 
 
+def parse_overrides(items) -> dict:
+    """``NAME=VALUE`` strings (the CLI's ``--set``) as config overrides for `config_from_dict`:
+    ``params.NAME=VALUE`` overrides a plant parameter, ``kinds=step:1,sine:2`` the mix of
+    operator inputs, any other NAME a field of `DataConfig` (see `FIELD_NAMES`)."""
+    out = {}
+    for item in items:
+        name, eq, value = item.partition("=")
+        if not eq or not name.strip():
+            raise UserError(f"--set expects NAME=VALUE, got {item!r}")
+        name, value = name.strip(), value.strip()
+        if name.startswith("params."):
+            out.setdefault("params", {})[name[len("params."):]] = value
+        elif name == "kinds":  # kinds=step:1,sine:2
+            kinds = {}
+            for part in filter(None, value.split(",")):
+                kind, _, weight = part.partition(":")
+                kinds[kind.strip()] = weight or 1.0
+            out["kinds"] = kinds
+        else:
+            out[name] = value
+    return out
+
+
 # ---- presets ------------------------------------------------------------------------------
 # `small`: seconds to generate, for tests and the demo. `paper`: the paper's scale. The paper's test
 # set holds 29 948 windows of 100 samples; with stride 1 that is ~200 000 samples in all at dt = 1 ms.

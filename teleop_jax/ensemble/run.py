@@ -177,7 +177,7 @@ def markdown(result: dict) -> str:
 
 # --------------------------------------------------------------------------- run folder
 
-def _sha(data: bytes) -> str:
+def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
@@ -204,7 +204,7 @@ def read_run(path):
             raise UserError(f"{root}: file {name} is missing")
     stack = load_stack(root)                     # checks format, version and every model file's SHA-256
     data = (root / BASELINES).read_bytes()
-    if _sha(data) != run["baselines_sha256"]:
+    if sha256(data) != run["baselines_sha256"]:
         raise UserError(f"{root}: file {BASELINES} does not match its SHA-256 in the manifest")
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
         ridge = (z["ridge_coef"], z["ridge_intercept"])

@@ -6,7 +6,8 @@ created with the usual permissions, ``0666`` less the process umask (``0644`` un
 
 * `atomic_path(target)`: a context manager yielding a temporary path to write (by any library:
   h5py, numpy, text); on a clean exit it becomes `target`, on an error it is removed.
-* `write_text`, `write_bytes`, `save_npz` (with a progress bar for large arrays) on top of it;
+* `write_text`, `write_bytes`, `save_figure`, `save_npz` (with a progress bar for large arrays) on
+  top of it;
   JSON goes through `teleop_jax.io.jsonfile.write_json`.
 * `atomic_dir(target)`: the same for a folder (a run folder): built under a hidden sibling name and
   renamed at the end.
@@ -94,6 +95,13 @@ def write_text(target, text: str) -> None:
 def write_bytes(target, data: bytes) -> None:
     with atomic_path(target) as tmp:
         tmp.write_bytes(data)
+
+
+def save_figure(fig, target, **savefig_kwargs) -> None:
+    """A matplotlib figure to `target` (format from its suffix: .png, .pdf, .svg), atomically."""
+    fmt = Path(target).suffix.lstrip(".").lower() or "png"
+    with atomic_path(target) as tmp:
+        fig.savefig(tmp, format=fmt, **savefig_kwargs)
 
 
 PROGRESS_BYTES = 256 * 2**20       # save_npz shows a progress bar from this many bytes of arrays on

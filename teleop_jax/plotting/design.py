@@ -11,6 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..io.atomic import save_figure  # noqa: E402
+
 
 def plot_history(histories: dict[str, list[dict]], path: str | Path) -> None:
     """Objective (feasible points) and loss against rollouts and wall time, one line per method."""
@@ -34,7 +36,7 @@ def plot_history(histories: dict[str, list[dict]], path: str | Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -63,5 +65,5 @@ def plot_responses(responses: dict, path: str | Path) -> None:
     for ax in list(axes.flat)[len(scenarios):]:
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)

@@ -8,6 +8,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..io.atomic import save_figure  # noqa: E402
+
 
 def _panel(ax, t, curves, ylabel):
     for label, values, style in curves:
@@ -17,11 +19,20 @@ def _panel(ax, t, curves, ylabel):
     ax.legend(loc="upper right", fontsize=7, ncol=len(curves))
 
 
+def mark_divergence(axes, t_div: float, label: str = "diverged") -> None:
+    """A red dashed line at the first diverged time on every panel, labelled on the first."""
+    for ax in axes:
+        ax.axvline(t_div, color="tab:red", linestyle="--", linewidth=1.0)
+    axes[0].text(t_div, 0.97, f" {label} at t = {t_div:.4g} s", transform=axes[0].get_xaxis_transform(),
+                 color="tab:red", fontsize=8, va="top")
+
+
 def plot_rollout(records: dict, index: int = 0, title: str = "", path=None, compare: dict | None = None,
-                 compare_label: str = "ideal"):
-    """Five stacked panels for trajectory `index`; `compare` overlays a second rollout (dashed)."""
+                 compare_label: str = "ideal", status: int = -1, dt: float | None = None):
+    """Five stacked panels for trajectory `index`; `compare` overlays a second rollout (dashed).
+    `status` (the rollout's first diverged step, −1 when healthy) with `dt` marks a divergence."""
     t = np.asarray(records["t"])
-    get = lambda rec, name: np.asarray(rec[name])[index] if np.ndim(rec[name]) > 1 else np.asarray(rec[name])
+    get = lambda rec, name: np.asarray(rec[name])[index] if np.ndim(rec[name]) > 1 else np.asarray(rec[name])  # noqa: E731
     fig, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
     panels = [
         (("x_m", "master x_m"), ("x_s", "slave x_s"), "position [m]"),
@@ -39,16 +50,19 @@ def plot_rollout(records: dict, index: int = 0, title: str = "", path=None, comp
     if "E" in records:
         ax.plot(t, get(records, "E"), label="channel energy E", color="tab:green", linewidth=1.0)
         ax.axhline(0.0, color="k", linewidth=0.5)
-        ax.set_ylabel("energy [J]")
+        ax.set_ylabel("channel energy E [J]")
     if "T_f" in records:
         twin = ax.twinx()
         twin.plot(t, 1e3 * get(records, "T_f"), color="tab:purple", linewidth=0.8, label="T_f")
         twin.set_ylabel("delay T_f [ms]", color="tab:purple")
     ax.set_xlabel("time [s]")
     ax.grid(alpha=0.3)
+    if status is not None and status >= 0:
+        mark_divergence(axes, status * dt if dt else float(t[min(status, len(t) - 1)]))
+        title = (title or f"trajectory {index}") + f" — DIVERGED at step {status}"
     fig.suptitle(title or f"trajectory {index}")
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=110)
+        save_figure(fig, path, dpi=110)
         plt.close(fig)
     return fig

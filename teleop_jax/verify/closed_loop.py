@@ -217,33 +217,3 @@ def evaluate(ensemble, scalers, data_config, params, *, n_rollouts: int, duratio
     return {"conditions": out, "worst": worst, "free_space": free_space, "seconds": time.perf_counter() - start,
             "n_rollouts": int(n_rollouts), "duration_s": float(duration), "force_seed": force_seed,
             "t_offset": ensemble.t_end + dt}
-
-
-def plot_worst(worst: dict, path) -> None:
-    """Positions, forces and channel energy of the worst learned rollout, with and without PC,
-    next to the modified wave channel under the same drive."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t = worst["t"]
-    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    styles = {"learned": "-", "learned+pc": "--", "modified-wave": ":", "modified-wave+pc": "-."}
-    for lab, rec in worst["records"].items():
-        axes[0].plot(t, rec["x_m"] - rec["x_s"], styles[lab], label=lab, linewidth=1)
-        axes[1].plot(t, rec["F_h"] - rec["F_e"], styles[lab], label=lab, linewidth=1)
-        axes[2].plot(t, rec["E"], styles[lab], label=lab, linewidth=1)
-    for ax, lab in zip(axes, ("x_m − x_s [m]", "F_h − F_e [N]", "channel energy E [J]")):
-        ax.set_ylabel(lab)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=4, loc="upper left")
-    axes[2].axhline(0.0, color="k", linewidth=0.5)
-    axes[2].set_xlabel("t [s]")
-    c = worst["condition"]
-    fig.suptitle(f"worst learned rollout #{worst['index']}: T0 {c['delay']} s, jitter var {c['jitter_variance']}, "
-                 f"noise power {c['noise_power']}; min E {worst['min_energy']:.3g} J"
-                 + (f", diverged at step {worst['status']}" if worst["status"] >= 0 else ""), fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -235,12 +235,15 @@ def _f(v, spec=".4g"):
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
 
-def _condition_label(c: dict) -> str:
+def condition_label(c: dict) -> str:
     return f"T0 {c['delay']:g} s, jitter {c['jitter_variance']:g} s², noise {c['noise_power']:g}"
 
 
-def markdown(result: dict) -> str:
+def markdown(result: dict, figure_names: dict | None = None) -> str:
+    """verify.md of a verification result (as `teleop-jax verify` computes it or verify.json holds
+    it). `figure_names` renames the figures it links (`teleop-jax paper` copies them as fig_*.png)."""
     r = result
+    fig = lambda name: (figure_names or {}).get(name, name)  # noqa: E731
     lines = [f"# Verification of run `{r['run']}`", "",
              f"Dataset `{r['dataset']}`, {r['n_test']} test windows of {r['window']} steps"
              f"{' (subsample of ' + str(r['n_jacobian']) + ' for the Jacobians)' if r['n_jacobian'] < r['n_test'] else ''}; "
@@ -294,7 +297,7 @@ def markdown(result: dict) -> str:
               "| condition | channel | passive | passive within 1 mJ | min E [J] (worst) | diverged | "
               "position RMS [m] mean / max | force RMS [N] mean / max |", "|---|---|---|---|---|---|---|---|"]
     for row in cl["conditions"]:
-        cond = _condition_label(row["condition"])
+        cond = condition_label(row["condition"])
         for lab, v in row["channels"].items():
             lines.append(f"| {cond} | {lab} | {100 * v['share_passive']:.0f} % | "
                          f"{100 * v['share_passive_within_1mJ']:.0f} % | {_f(v['min_energy']['min'], '.3g')} | "
@@ -304,7 +307,7 @@ def markdown(result: dict) -> str:
               "| condition | channel | Δ passive | Δ passive within 1 mJ | Δ min E [J] | Δ diverged | Δ position RMS [m] | "
               "Δ force RMS [N] |", "|---|---|---|---|---|---|---|---|"]
     for row in cl["conditions"]:
-        cond = _condition_label(row["condition"])
+        cond = condition_label(row["condition"])
         for lab, v in row["pc_effect"].items():
             lines.append(f"| {cond} | {lab} | {100 * v['share_passive_gain']:+.0f} pp | "
                          f"{100 * v['share_passive_within_1mJ_gain']:+.0f} pp | "
@@ -316,7 +319,12 @@ def markdown(result: dict) -> str:
                       "channel; it says nothing about the channel here."]
     w = cl.get("worst_plot")
     if w:
-        lines += ["", f"Worst learned rollout: `{w}`."]
+        worst = cl.get("worst") or {}
+        how = (f"diverged at step {worst['status']}" if worst.get("status", -1) >= 0
+               else f"min E {_f(worst.get('min_energy'), '.3g')} J")
+        lines += ["", f"Worst learned rollout (no passivity controller; {how}), beside the other channels on the "
+                      f"same drive: [{fig(w)}]({fig(w)})", "", f"![worst learned rollout]({fig(w)})"]
+    lines += ["", f"Jacobian spectral norms per network: [{fig('verify_jacobians.png')}]({fig('verify_jacobians.png')})"]
     lat = r.get("latency")
     if lat:
         lines += ["", f"Streaming latency of one stack evaluation (one window, jitted, this CPU): p50 "
