@@ -24,6 +24,26 @@ BUG_HINT = ("this is a bug in teleop-jax, not a mistake of yours: please report 
             "the traceback above")
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Appends "(default: X)" to every option whose help does not already say its default."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if ("default" in text.lower() or default is None or default is False or default is argparse.SUPPRESS
+                or default == [] or action.option_strings == [] or isinstance(action, argparse._VersionAction)):
+            return text
+        return f"{text} (default: {default})"
+
+
+def _use_formatter(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = HelpFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _use_formatter(child)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -33,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
         importlib.import_module(f"teleop_jax.commands.{name}").add_parser(sub)
+    _use_formatter(parser)
     return parser
 
 

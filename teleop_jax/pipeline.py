@@ -523,8 +523,8 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
         loop["worst_plot"] = "verify_worst_rollout.png"
         loop["worst"] = {k: worst[k] for k in ("condition", "index", "min_energy", "status")}
         plots.append("verify_worst_rollout.png")
-    plot_jacobians(jac, out / "verify_jacobians.png", title=f"Jacobian spectral norms of the stack's networks, "
-                                                             f"run {Path(run_dir).name}")
+    plot_jacobians(jac, out / "verify_jacobians.png",
+                   title=f"Jacobian spectral norms of the stack's networks, run {run_dir}")
     plots.append("verify_jacobians.png")
 
     say("report")
@@ -610,18 +610,19 @@ def _cell(value, spec: str) -> str:
 
 
 def sweep_markdown(config, rows) -> str:
-    free = all(r["env_stiffness"] == 0 for r in rows)
+    contact = any(r["env_stiffness"] != 0 for r in rows)
     lines = ["# Sweep", "",
              f"{config.n_inputs} operator inputs (`{config.force}`) of {config.duration:g} s per condition, "
              f"noise mode {config.noise_mode}. Position and force tracking are RMS of x_m − x_s and F_h − F_e over "
              "healthy rollouts (– when every rollout diverged); min E is the lowest channel energy over all "
              "rollouts and samples (< 0: not passive); passive is the share of rollouts whose energy never went "
              "negative.", ""]
-    if free or any(r["env_stiffness"] == 0 for r in rows):
+    if any(r["env_stiffness"] == 0 for r in rows):
         lines += ["In free space (K_e = 0, and the paper's operator without impedance) F_e = 0 and F_h = F_h*, "
                   "so the force RMS there is the RMS of the operator's force itself, the same for every channel: "
-                  "it says nothing about the channel. Only the rows with K_e > 0 (contact) compare force "
-                  "tracking.", ""]
+                  "it says nothing about the channel. "
+                  + ("Only the rows with K_e > 0 (contact) compare force tracking." if contact else
+                     "This sweep has no contact rows (K_e > 0), so its force column compares nothing."), ""]
     lines += ["| channel | K_e [N/m] | delay [s] | jitter var [s²] | noise power | position RMS [m] | force RMS [N] "
               "| min E [J] | passive | diverged |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 
 import numpy as np
 
@@ -31,18 +30,21 @@ class Scenario:
     delay_value: float
     jitter: tuple[float, float] | None    # (variance s², sample time s)
     noise: tuple[float, float] | None     # (power, sample time s)
+    warnings: tuple[str, ...] = ()        # what is allowed but doubtful (a coarse dt)
 
 
-def check_dt(dt: float, name: str = "dt") -> None:
-    """A step the loop can be simulated with: (0, MAX_DT] is accepted, above WARN_DT with a warning."""
+def check_dt(dt: float, name: str = "dt") -> str | None:
+    """A step the loop can be simulated with: above MAX_DT an error; above WARN_DT the warning to
+    show (returned); else None."""
     if not (math.isfinite(dt) and dt > 0):
         raise UserError(f"{name} must be > 0, got {dt}")
     if dt > MAX_DT:
         raise UserError(f"{name} {dt:g} s is far too coarse for this loop (its fastest pole is a few ms): "
-                        f"use at most {MAX_DT:g} s, 1e-3 s is the paper's")
+                        f"use at most {MAX_DT:g} s; 1e-3 s is the paper's")
     if dt > WARN_DT:
-        warnings.warn(f"{name} {dt:g} s is coarse for this loop (its fastest pole is a few ms): expect inaccurate "
-                      "responses; 1e-3 s is the paper's", stacklevel=2)
+        return (f"{name} {dt:g} s is coarse for this loop (its fastest pole is a few ms): expect inaccurate "
+                "responses; 1e-3 s is the paper's")
+    return None
 
 
 def params_of(preset: str = "paper", overrides: dict | None = None):
@@ -123,7 +125,7 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
     in messages (e.g. the file it came from)."""
     from .sim import CHANNEL_NAMES, SimConfig
 
-    check_dt(dt)
+    notes = tuple(w for w in (check_dt(dt),) if w)
     if channel not in CHANNEL_NAMES or channel == "learned":
         raise UserError(f"unknown channel {channel!r}; choose from modified-wave, wave, pure-delay")
     if max_delay is not None and not (math.isfinite(max_delay) and max_delay > 0):
@@ -152,7 +154,7 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
                            passivity_control=passivity_control, **({"record": tuple(record)} if record else {}))
     except ValueError as err:               # SimConfig's own checks (record names, noise mode)
         raise UserError(str(err)) from None
-    return Scenario(params, config, values, profile, value, jitter, noise)
+    return Scenario(params, config, values, profile, value, jitter, noise, notes)
 
 
 def _divisor_near(n: int, k: int) -> int:

@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -52,6 +53,9 @@ def test_simulate_from_files_and_x64(tmp_path, capsys):
     (["--channel", "telepathy"], "unknown channel"),
     (["--dt", "0"], "--dt must be > 0"),
     (["--dt=-1e-3"], "--dt must be > 0"),
+    (["--dt", "5"], "far too coarse"),
+    (["--max-delay=-1"], "--max-delay must be a delay-line capacity > 0 s, got -1"),
+    (["--decimate", "7"], "--decimate 7 must divide the number of steps 200"),
     (["--delay", "3.0"], "beyond the delay buffer"),
     (["--delay=-0.1"], "--delay must be"),
     (["--noise=-1"], "--noise"),
@@ -64,7 +68,8 @@ def test_simulate_from_files_and_x64(tmp_path, capsys):
     (["--set", "env_stiffness=0.5", "--duration", "20"], "diverged"),
 ])
 def test_bad_input_is_one_line_and_nonzero(args, message, capsys):
-    base = ["simulate", "--duration", "0.2", "--max-delay", "2"]
+    base = ["simulate", "--duration", "0.2", "--max-delay", "2"] if "--max-delay=-1" not in args else \
+        ["simulate", "--duration", "0.2"]
     code, _, err = run_cli(base + args, capsys)
     assert code == 2
     assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
@@ -77,17 +82,30 @@ def test_bad_files(tmp_path, capsys):
     np.save(tmp_path / "nan.npy", nan)
     np.save(tmp_path / "short.npy", np.full(50, 0.1))
     (tmp_path / "junk.npy").write_bytes(b"not numpy at all")
+    (tmp_path / "empty.csv").write_text("")
+    (tmp_path / "ragged.csv").write_text("1,2,3\n4,5\n")
+    (tmp_path / "words.csv").write_text("1,2,x\n")
+    np.savez(tmp_path / "arrays.npz", force=np.zeros(200))
+    np.save(tmp_path / "objects.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
     cases = [
         (["--force", str(tmp_path / "cube.npy")], "expected (N,) or (B, N)"),
         (["--force", str(tmp_path / "nan.npy")], "NaN or inf"),
-        (["--force", str(tmp_path / "junk.npy")], "could not be read"),
+        (["--force", str(tmp_path / "junk.npy")], "is not a valid .npy file"),
+        (["--force", str(tmp_path / "objects.npy")], "holds Python objects"),
+        (["--force", str(tmp_path / "empty.csv")], "is empty"),
+        (["--force", str(tmp_path / "ragged.csv")], "line 2 has 2 values, the first row has 3"),
+        (["--force", str(tmp_path / "words.csv")], "'x' is not a number"),
+        (["--force", str(tmp_path / "arrays.npz")], ".npz archives are not read"),
         (["--force", str(tmp_path / "missing.npy")], "does not exist"),
         (["--delay", str(tmp_path / "nan.npy")], "NaN or inf"),
         (["--delay", str(tmp_path / "short.npy")], "has 50 steps"),
     ]
     for args, message in cases:
-        code, _, err = run_cli(["simulate", "--duration", "0.2", *args], capsys)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")          # numpy's own warnings must not reach the user
+            code, _, err = run_cli(["simulate", "--duration", "0.2", *args], capsys)
         assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (args, err)
+        assert "numpy" not in err.lower() or "numpy.save" in err, err
 
 
 def test_demo_writes_a_run_folder(tmp_path, capsys):
@@ -99,6 +117,12 @@ def test_demo_writes_a_run_folder(tmp_path, capsys):
     for label in ("step", "sine", "chirp", "spline"):
         assert (tmp_path / "run" / "responses" / f"{label}.png").stat().st_size > 10_000
         assert f"![{label}]({label}.png)" in report
+
+
+def test_coarse_dt_warns_and_the_summary_has_units(capsys):
+    code, out, err = run_cli(["simulate", "--duration", "1", "--dt", "0.02"], capsys)
+    assert code == 0 and "warning: --dt 0.02 s is coarse" in err
+    assert "final mean x_m = " in out and " m," in out and out.strip().endswith(" J")
 
 
 def test_console_script_runs():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -93,7 +94,8 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
 
 
 def _is_file_arg(text: str) -> bool:
-    return Path(text).suffix.lower() in (".npy", ".csv", ".txt", ".npz")
+    """A file name rather than a generator spec: an array suffix, or a path that exists."""
+    return Path(text).suffix.lower() in (".npy", ".csv", ".txt", ".npz") or Path(text).is_file()
 
 
 def scenario_from_args(args):
@@ -149,6 +151,8 @@ def run(args) -> int:
     if args.plot and args.record and "t" not in [s.strip() for s in args.record.split(",")]:
         raise UserError("--plot needs 't' among the recorded signals (--record)")
     scenario = scenario_from_args(args)
+    for note in scenario.warnings:
+        print(f"teleop-jax simulate: warning: --{note}", file=sys.stderr)
     records, status = run_scenario(scenario, args.seed)
     n_traj = status.size
     if args.out:

@@ -31,6 +31,9 @@ from .config import (N_INPUTS, N_OUTPUTS, CNNLSTMLearnerConfig, LSTMKMRFConfig, 
                      ProphetLSTMConfig)
 
 _PROPHET_EPOCH = "2000-01-01"
+# Prophet logs "Importing plotly failed. Interactive plots will not work." at import when plotly is
+# absent; we never plot with it.
+logging.getLogger("prophet.plot").disabled = True
 
 
 # --------------------------------------------------------------------------- networks as models

@@ -23,8 +23,11 @@ def mark_divergence(axes, t_div: float, label: str = "diverged") -> None:
     """A red dashed line at the first diverged time on every panel, labelled on the first."""
     for ax in axes:
         ax.axvline(t_div, color="tab:red", linestyle="--", linewidth=1.0)
-    axes[0].text(t_div, 0.97, f" {label} at t = {t_div:.4g} s", transform=axes[0].get_xaxis_transform(),
-                 color="tab:red", fontsize=8, va="top")
+    lo, hi = axes[0].get_xlim()
+    right = t_div > lo + 0.6 * (hi - lo)                 # label on the side with room
+    axes[0].text(t_div, 0.97, f" {label} at t = {t_div:.4g} s " if not right else f"{label} at t = {t_div:.4g} s ",
+                 transform=axes[0].get_xaxis_transform(), color="tab:red", fontsize=8, va="top",
+                 ha="right" if right else "left")
 
 
 def plot_rollout(records: dict, index: int = 0, title: str = "", path=None, compare: dict | None = None,

@@ -4,8 +4,9 @@ It reads only the summary rows' keys ``channel, env_stiffness, delay, jitter_var
 noise_power, position_rms_m, force_rms_N, min_energy_J, share_passive, share_diverged`` (the rows of
 `sweep.json`; a non-finite number may be None), so any evaluation that writes such rows can use it.
 Within a panel the nominal delay is on the x axis and each combination of the other conditions
-(stiffness, jitter variance, noise power, whichever vary) is one line: colour for the first that
-varies, line style for the second, marker for the third. A condition where some rollouts diverged
+(stiffness, jitter variance, noise power, whichever vary) is one line: colour and marker for the
+first that varies, line style for the second, marker fill for the third; earlier lines are drawn
+wider, so that lines that coincide both show. A condition where some rollouts diverged
 is circled in red; one where all diverged (no tracking error to plot) gets a red cross on the axis.
 """
 
@@ -54,9 +55,14 @@ def plot_sweep(rows: list[dict], paths, title: str = ""):
     values = {k: sorted({r[k] for r in rows}) for k in varying}
 
     def style(combo):
+        # colour and marker by the first varying condition, line style by the second, marker fill by
+        # the third; earlier series wider with larger markers, so that coinciding series stay visible
         pos = [values[k].index(v) for k, v in zip(varying, combo)] + [0, 0, 0]
-        return dict(color=_COLOURS[pos[0] % len(_COLOURS)], linestyle=_STYLES[pos[1] % len(_STYLES)],
-                    marker=_MARKERS[pos[2] % len(_MARKERS)])
+        order = combos.index(combo)
+        colour = _COLOURS[pos[0] % len(_COLOURS)]
+        return dict(color=colour, linestyle=_STYLES[pos[1] % len(_STYLES)], marker=_MARKERS[pos[0] % len(_MARKERS)],
+                    markersize=max(3.0, 7.0 - 1.2 * order), linewidth=max(1.0, 2.6 - 0.5 * order),
+                    markerfacecolor=colour if pos[2] % 2 == 0 else "white")
 
     n_cols = max(1, len(channels))
     fig, axes = plt.subplots(len(MEASURES), n_cols, figsize=(2.9 * n_cols + 1.2, 2.3 * len(MEASURES) + 1.4),
@@ -77,7 +83,7 @@ def plot_sweep(rows: list[dict], paths, title: str = ""):
             for i, (key, _, _) in enumerate(MEASURES):
                 ax = axes[i, j]
                 y = np.array([_num(r[key]) for r in sel]) * (100.0 if key == "share_passive" else 1.0)
-                ax.plot(delay, y, linewidth=1.3, markersize=4, **style(combo))
+                ax.plot(delay, y, **style(combo))
                 if diverged.any():
                     ok = diverged & np.isfinite(y)
                     ax.plot(delay[ok], y[ok], "o", markersize=10, markerfacecolor="none", markeredgecolor="tab:red",
@@ -103,8 +109,7 @@ def plot_sweep(rows: list[dict], paths, title: str = ""):
         axes[i, 0].set_ylabel(label, fontsize=9)
     for j in range(n_cols):
         axes[-1, j].set_xlabel("nominal delay T0 [s]", fontsize=9)
-    handles = [Line2D([], [], linewidth=1.3, markersize=4, label=_label(dict(zip(varying, combo))), **style(combo))
-               for combo in combos]
+    handles = [Line2D([], [], label=_label(dict(zip(varying, combo))), **style(combo)) for combo in combos]
     if any_diverged:
         handles.append(Line2D([], [], linestyle="none", marker="o", markersize=9, markerfacecolor="none",
                               markeredgecolor="tab:red", label="some rollouts diverged (× on the axis: all)"))

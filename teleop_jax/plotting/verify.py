@@ -10,6 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..io.atomic import save_figure  # noqa: E402
+from .rollout import mark_divergence  # noqa: E402
 
 # channel → (colour, line style, width, alpha): the PC variant wide and light under the plain one,
 # so that two identical curves are both seen (the wave channel is passive: its PC never acts).
@@ -25,7 +26,7 @@ _ORDER = ("learned+pc", "modified-wave+pc", "learned", "modified-wave")     # wi
 def plot_jacobians(jac: dict, path, title: str = "Jacobian spectral norms") -> None:
     """σ_max of each network's Jacobian over the sampled windows: bar p5–p95, dot median, cross max."""
     rows = [(k, v["sigma_max"]) for k, v in jac.items()]
-    fig, ax = plt.subplots(figsize=(8, 0.6 * len(rows) + 1.9))
+    fig, ax = plt.subplots(figsize=(9.5, 0.6 * len(rows) + 2.1))
     for i, (_, d) in enumerate(rows):
         ax.plot([d["p5"], d["p95"]], [i, i], "-", color="tab:blue", linewidth=4, alpha=0.5,
                 label="p5 – p95" if i == 0 else None)
@@ -33,7 +34,8 @@ def plot_jacobians(jac: dict, path, title: str = "Jacobian spectral norms") -> N
         ax.plot([d["max"]], [i], "x", color="tab:red", label="max" if i == 0 else None)
     ax.set_yticks(range(len(rows)), [k for k, _ in rows], fontsize=7)
     ax.set_xscale("log")
-    ax.set_xlabel("σ_max of the Jacobian ∂(standardised output) / ∂(standardised window) [dimensionless]")
+    ax.set_xlabel("σ_max of the Jacobian ∂(standardised output) / ∂(standardised window)\n"
+                  "[dimensionless: both sides are z-scores]", fontsize=9)
     ax.set_title(f"{title}\n(local gains at test windows: each is a lower bound on that part's Lipschitz constant)",
                  fontsize=9)
     ax.grid(alpha=0.3, which="both")
@@ -59,23 +61,29 @@ def plot_worst(worst: dict, path, dt: float | None = None) -> None:
     panels = (("position error x_m − x_s [m]", lambda r: r["x_m"] - r["x_s"]),
               ("channel output at the master N1 [N]", lambda r: r["N1"]),
               ("channel energy E = ∫(M1·N1 − M2·N2)dt [J]", lambda r: r["E"]))
+    twins = {}
     for ax, (ylabel, get) in zip(axes, panels):
         seen = {}
         for lab in labels:
             y = np.asarray(get(records[lab]), np.float64)
             colour, ls, width, alpha = _STYLES.get(lab, ("tab:gray", "-", 1.0, 1.0))
             twin = next((other for other, v in seen.items() if _same(v, y)), None)
-            name = lab if twin is None else f"{lab} (= {twin})"
-            ax.plot(t, y, linestyle=ls, color=colour, linewidth=width, alpha=alpha, label=name)
+            twins.setdefault(lab, set()).add(twin)
+            ax.plot(t, y, linestyle=ls, color=colour, linewidth=width, alpha=alpha, label=lab)
             seen[lab] = y
         ax.set_ylabel(ylabel, fontsize=8)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=2, loc="upper left")
+    # one legend for the three panels; a channel whose curves equal another's in every panel says so
+    handles, names = axes[0].get_legend_handles_labels()
+    names = [f"{n} (identical to {next(iter(twins[n]))})" if len(twins[n]) == 1 and None not in twins[n] else n
+             for n in names]
+    fig.legend(handles, names, loc="upper center", ncol=4, fontsize=8, frameon=False, bbox_to_anchor=(0.5, 0.965))
     energy = np.concatenate([np.asarray(r["E"], np.float64) for r in records.values()])
     energy = energy[np.isfinite(energy)]
     dip = float(-energy.min()) if energy.size and energy.min() < 0 else 0.0
-    linthresh = max(1e-4, min(dip, 1.0)) if dip > 0 else 1e-3
-    axes[2].set_yscale("symlog", linthresh=linthresh)
+    # linear near 0 up to the dip's decade: a few mJ below zero shows beside hundreds of J above
+    linthresh = 10.0 ** np.floor(np.log10(dip)) if dip > 0 else 1e-3
+    axes[2].set_yscale("symlog", linthresh=linthresh, linscale=0.6)
     axes[2].axhline(0.0, color="k", linewidth=0.6)
     if dip > 0:
         axes[2].axhspan(-10 * dip, 0.0, color="tab:red", alpha=0.07, lw=0)
@@ -84,15 +92,12 @@ def plot_worst(worst: dict, path, dt: float | None = None) -> None:
     if worst["status"] >= 0:
         step = int(worst["status"])
         t_div = step * dt if dt else (t[min(step, len(t) - 1)] if len(t) else 0.0)
-        for ax in axes:
-            ax.axvline(t_div, color="tab:red", linestyle="--", linewidth=1)
-        axes[0].text(t_div, 0.95, f" learned diverged at t = {t_div:.3g} s", transform=axes[0].get_xaxis_transform(),
-                     color="tab:red", fontsize=8, va="top")
+        mark_divergence(axes, t_div, "learned diverged")
     axes[2].set_xlabel("time [s]")
     c = worst["condition"]
     fig.suptitle(f"Worst learned rollout #{worst['index']} (lowest min E, no PC): T0 {c['delay']:g} s, jitter var "
                  f"{c['jitter_variance']:g} s², noise power {c['noise_power']:g}; min E {worst['min_energy']:.3g} J"
                  + (f", diverged at step {worst['status']}" if worst["status"] >= 0 else ""), fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     save_figure(fig, path, dpi=110)
     plt.close(fig)
