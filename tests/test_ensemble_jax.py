@@ -1,5 +1,6 @@
 """The stacked learned channel as one JAX function agrees with scikit-learn, Prophet and XGBoost."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -40,11 +41,12 @@ def tiny(learn_dataset, tmp_path_factory):
 def test_every_member_and_the_stack_match_the_libraries(tiny):
     stack, test, ref, feats, ens = tiny
     mine, mine_feats = ens.predict(test.X, test.t, return_base=True)
-    assert mine.shape == ref.shape and mine_feats.shape == feats.shape
-    for j, name in enumerate(stack.learner_names):
-        np.testing.assert_allclose(mine_feats[:, 2 * j:2 * j + 2], feats[:, 2 * j:2 * j + 2], rtol=1e-5, atol=2e-6,
-                                   err_msg=name)
-    np.testing.assert_allclose(mine, ref, rtol=1e-5, atol=2e-6)
+    n = test.X.shape[0]
+    chex.assert_shape(mine, (n, 2))
+    chex.assert_shape(mine_feats, (n, 2 * len(stack.learner_names)))
+    per_member = lambda f: {name: f[:, 2 * j:2 * j + 2] for j, name in enumerate(stack.learner_names)}  # noqa: E731
+    chex.assert_trees_all_close(per_member(mine_feats), per_member(feats), rtol=1e-5, atol=2e-6)
+    chex.assert_trees_all_close(mine, ref, rtol=1e-5, atol=2e-6)
 
 
 def test_xgboost_trees_as_arrays_match_xgboost_on_its_own_features(tiny):
@@ -105,9 +107,13 @@ def test_prophet_linear_trend_seasonality_and_mixed_modes_match_prophet():
 
 def test_the_stack_is_jittable_and_differentiable_in_its_window(tiny):
     _, test, _, _, ens = tiny
-    f = jax.jit(lambda w: ens(w, test.t[0]))
+    f = jax.jit(chex.assert_max_traces(lambda w, t: ens(w, t), n=1))     # new windows and times: one trace
+    for i in range(3):
+        got = f(jnp.asarray(test.X[i]), jnp.asarray(test.t[i]))
+        np.testing.assert_allclose(np.asarray(got), ens.predict(test.X[i:i + 1], test.t[i:i + 1])[0], rtol=1e-6,
+                                   atol=1e-6)
+    chex.clear_trace_counter()
     x = jnp.asarray(test.X[0])
-    np.testing.assert_allclose(np.asarray(f(x)), ens.predict(test.X[:1], test.t[:1])[0], rtol=1e-6, atol=1e-6)
     # networks have a finite Jacobian; the tree parts contribute zero almost everywhere
     jac = jax.jacobian(lambda w: ens.members["cnn_lstm"](w, 0.0))(x)
     assert jac.shape == (2,) + x.shape and np.isfinite(np.asarray(jac)).all() and float(jnp.abs(jac).max()) > 0

@@ -46,7 +46,18 @@ def test_verify_quick_writes_the_report_with_finite_numbers(run_dir, tmp_path, c
         assert (out / name).stat().st_size > 0, name
     paper = result["paper_metrics"]
     assert set(paper) == {"lipschitz_estimate", "passivity_ratio"}
-    assert 0.0 <= paper["passivity_ratio"]["value"] <= 1.0
+    # the passivity ratio is the share of test samples whose output is no longer than its input
+    # (meta-features u, the library's meta-learner y = f(u)): recomputed here from the run itself
+    from teleop_jax.ensemble import run as runlib
+    from teleop_jax.ensemble.stacking import predict_stack
+
+    stack, info, _, _ = runlib.read_run(run_dir)
+    ds, prep = runlib.load_data(result["dataset"], info["dataset"]["window"], info["dataset"]["stride"])
+    test = runlib.split(ds, prep, "test", runlib.Scalers(**info["scalers"]))
+    y, u = predict_stack(stack, test.X, test.t, return_base=True)
+    share = np.mean(np.linalg.norm(y.astype(np.float64), axis=1) <= np.linalg.norm(u.astype(np.float64), axis=1))
+    assert paper["passivity_ratio"]["n_samples"] == u.shape[0]
+    assert paper["passivity_ratio"]["value"] == pytest.approx(share, abs=1.0 / u.shape[0])
     L = paper["lipschitz_estimate"]
     assert L["avg"] == pytest.approx((L["N1"] + L["M2"]) / 2) and L["overall_norm"] >= max(L["N1"], L["M2"]) - 1e-9
     for part, v in result["equivalence"].items():
