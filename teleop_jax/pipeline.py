@@ -16,7 +16,6 @@ Stages: `responses`, `generate_data`, `tune`, `train`, `verify`, `sweep`, `paper
 from __future__ import annotations
 
 import math
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -715,7 +714,7 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
     beside the paper's, into `out` (README.md links all of it; paper.json lists it). The inputs are
     read and checked before `out` is created, so a broken run leaves no folder behind."""
     from . import publish
-    from .io.atomic import check_output, write_text
+    from .io.atomic import check_output, copy_file, write_text
     from .io.jsonfile import read_json, write_json
     from .plotting.sweep import plot_sweep
     from .verify import report as verify_report
@@ -765,11 +764,11 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
         plot_sweep(sweep["rows"], [out / "fig_sweep.png", out / "fig_sweep.pdf"],
                    title=f"{c['n_inputs']} operator inputs ({c['force']}) of {c['duration']:g} s per condition")
         written["fig_sweep"] = ["fig_sweep.png", "fig_sweep.pdf"]
-        shutil.copyfile(Path(sweep_dir) / "sweep.md", out / "sweep.md")
+        copy_file(Path(sweep_dir) / "sweep.md", out / "sweep.md")
         written["sweep"] = ["sweep.md"]
     renamed = {}
     for png in sorted(run_dir.glob("verify*.png")):
-        shutil.copyfile(png, out / f"fig_{png.name}")
+        copy_file(png, out / f"fig_{png.name}")
         written.setdefault("fig_verify", []).append(f"fig_{png.name}")
         renamed[png.name] = f"fig_{png.name}"
     if verify_result:

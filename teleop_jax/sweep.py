@@ -63,6 +63,10 @@ class SweepConfig:
                 raise UserError(f"sweep: {field} must be a non-empty list of finite values >= {low}, got {list(values)}")
         if self.n_inputs < 1 or not (self.duration > 0) or not (self.dt > 0):
             raise UserError("sweep: n_inputs >= 1, duration > 0 and dt > 0 are required")
+        if self.noise_mode not in ("in_loop", "measurement"):
+            raise UserError(f"sweep: noise_mode must be 'in_loop' or 'measurement', got {self.noise_mode!r}")
+        if not (isinstance(self.decimate, int) and self.decimate >= 1):
+            raise UserError(f"sweep: decimate must be an integer >= 1, got {self.decimate!r}")
         if round(self.duration / self.dt) % self.decimate:
             raise UserError(f"sweep: decimate={self.decimate} must divide the {round(self.duration / self.dt)} steps")
         parse_force_spec(self.force)  # fails early on a bad spec

@@ -119,6 +119,16 @@ def test_demo_writes_a_run_folder(tmp_path, capsys):
         assert f"![{label}]({label}.png)" in report
 
 
+def test_simulate_does_not_replace_an_existing_output(tmp_path, capsys):
+    out = tmp_path / "r.npz"
+    out.write_bytes(b"mine")
+    code, _, err = run_cli(["simulate", "--duration", "0.05", "--out", str(out)], capsys)
+    assert code == 2 and "--overwrite" in err and out.read_bytes() == b"mine"
+    code, _, err = run_cli(["simulate", "--duration", "0.05", "--out", str(out), "--overwrite"], capsys)
+    assert code == 0, err
+    assert np.load(out)["x_m"].shape == (50,)
+
+
 def test_coarse_dt_warns_and_the_summary_has_units(capsys):
     code, out, err = run_cli(["simulate", "--duration", "1", "--dt", "0.02"], capsys)
     assert code == 0 and "warning: --dt 0.02 s is coarse" in err

@@ -32,7 +32,7 @@ def demo_dir(tmp_path_factory):
 def test_demo_writes_linked_reports(demo_dir):
     out, _ = demo_dir
     report = (out / "report.md").read_text()
-    for link in ("tune/best.json", "run/metrics.md", "sweep/sweep.md"):
+    for link in ("data/report.md", "tune/best.json", "run/metrics.md", "sweep/sweep.md"):
         assert f"]({link})" in report and (out / link).is_file(), link
     assert (out / "data" / "small.h5").is_file()
     # the trained run used the tuned parameters, and its numbers are finite
@@ -44,6 +44,8 @@ def test_demo_writes_linked_reports(demo_dir):
     rows = json.loads((out / "sweep" / "sweep.json").read_text())["rows"]
     assert {r["channel"] for r in rows} == {"wave", "modified-wave", "modified-wave+pc"}
     assert set(json.loads((out / "demo.json").read_text())["stages_s"]) == set(STAGES.split(","))
+    assert not list(out.rglob("*.lock")) and not list(out.rglob(".*.tmp"))   # no debris of the study or writer
+    assert "![small_splits](small_splits.png)" in (out / "data" / "report.md").read_text()
 
 
 def test_demo_rerun_keeps_finished_stages(demo_dir, capsys):
@@ -101,9 +103,18 @@ def test_paper_quick_resumes_a_finished_pipeline(demo_dir, tmp_path):
     assert "](fig_verify" in (paper / "README.md").read_text()
 
 
-def test_paper_rejects_a_missing_run(tmp_path, capsys):
+def test_paper_rejects_a_missing_run_and_leaves_no_folder(tmp_path, capsys):
     assert main(["paper", "--run", str(tmp_path / "nope"), "--out", str(tmp_path / "p")]) == 2
     assert "does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()
+
+
+def test_paper_does_not_replace_an_earlier_output(demo_dir, tmp_path, capsys):
+    out, _ = demo_dir
+    (tmp_path / "p").mkdir()
+    (tmp_path / "p" / "paper.json").write_text("{}")
+    assert main(["paper", "--run", str(out / "run"), "--out", str(tmp_path / "p")]) == 2
+    assert "--overwrite" in capsys.readouterr().err and (tmp_path / "p" / "paper.json").read_text() == "{}"
 
 
 def test_demo_fallback_sweep_is_the_shipped_small_sweep(tmp_path):

@@ -71,6 +71,16 @@ def test_predict_reproduces_the_test_metrics_exactly(run_dir, learn_dataset, tmp
     assert scores["test"]["metrics"] == stored                      # exactly, every float
 
 
+def test_predict_checks_its_json_path_before_scoring(run_dir, learn_dataset, tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    _one_line_error(capsys, ["predict", str(run_dir), "--data", str(learn_dataset), "--json",
+                             str(tmp_path / "file" / "s.json")], "is a file")
+    (tmp_path / "s.json").write_text("{}")
+    _one_line_error(capsys, ["predict", str(run_dir), "--data", str(learn_dataset), "--json", str(tmp_path / "s.json")],
+                    "--overwrite")
+    assert (tmp_path / "s.json").read_text() == "{}"
+
+
 def _copy(run_dir, tmp_path):
     dst = tmp_path / "copy"
     shutil.copytree(run_dir, dst)

@@ -49,6 +49,7 @@ def test_study_resumes_without_losing_trials_and_feeds_train(learn_dataset, tmp_
     from teleop_jax.models import presets
 
     best = _resume(f"sqlite:///{tmp_path / 'optuna.db'}", learn_dataset, tmp_path)
+    assert not (tmp_path / "optuna.db.lock").exists()                # the creation lock is removed on exit
     configs = presets.with_overrides(presets.learner_configs("tiny"), presets.read_params(best))
     params = json.loads(best.read_text())["params"]["cnn_lstm"]
     assert configs["cnn_lstm"].net.units == params["net"]["units"]

@@ -6,8 +6,8 @@ created with the usual permissions, ``0666`` less the process umask (``0644`` un
 
 * `atomic_path(target)`: a context manager yielding a temporary path to write (by any library:
   h5py, numpy, text); on a clean exit it becomes `target`, on an error it is removed.
-* `write_text`, `write_bytes`, `save_figure`, `save_npz` (with a progress bar for large arrays) on
-  top of it;
+* `write_text`, `write_bytes`, `copy_file`, `save_figure`, `save_npz` (with a progress bar for
+  large arrays) on top of it;
   JSON goes through `teleop_jax.io.jsonfile.write_json`.
 * `atomic_dir(target)`: the same for a folder (a run folder): built under a hidden sibling name and
   renamed at the end.
@@ -95,6 +95,15 @@ def write_text(target, text: str) -> None:
 def write_bytes(target, data: bytes) -> None:
     with atomic_path(target) as tmp:
         tmp.write_bytes(data)
+
+
+def copy_file(source, target) -> None:
+    """A copy of `source` at `target`, written like every other file (atomically, usual permissions)."""
+    try:
+        data = Path(source).read_bytes()
+    except OSError as err:
+        raise os_error("read", source, err) from None
+    write_bytes(target, data)
 
 
 def save_figure(fig, target, **savefig_kwargs) -> None:
