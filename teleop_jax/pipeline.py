@@ -439,9 +439,9 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     from .ensemble import run as runlib
     from .ensemble.stacking import predict_stack
     from .io.atomic import check_output
-    from .plotting.verify import plot_jacobians, plot_worst
-    from .sim import params_from_dict
-    from .verify import closed_loop, report
+    from .learned.load import channel_of_run
+    from .plotting.verify import plot_jacobians
+    from .verify import report
     from .verify.ensemble_jax import EnsembleJax
 
     start = time.perf_counter()
@@ -513,15 +513,8 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
 
     n_roll = rollouts or (QUICK_ROLLOUTS if quick else 16)
     duration = duration or (min(QUICK_DURATION_S, cfg.duration) if quick else cfg.duration)
-    loop = closed_loop.evaluate(ens, scalers, cfg, params_from_dict(dict(cfg.params)), n_rollouts=n_roll,
-                                duration=duration, seed=seed, quick=quick, progress=say)
-    worst = loop.pop("worst")
-    plots = []
-    if worst is not None:
-        plot_worst(worst, out / "verify_worst_rollout.png", dt=float(cfg.dt))
-        loop["worst_plot"] = "verify_worst_rollout.png"
-        loop["worst"] = {k: worst[k] for k in ("condition", "index", "min_energy", "status")}
-        plots.append("verify_worst_rollout.png")
+    loop = _closed_loop(cfg, channel_of_run(str(run_dir), cfg.dt), n_roll, duration, quick, seed, say, out)
+    plots = list(loop["plots"])
     plot_jacobians(jac, out / "verify_jacobians.png",
                    title=f"Jacobian spectral norms of the stack's networks, run {run_dir}")
     plots.append("verify_jacobians.png")
@@ -537,17 +530,51 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     return result
 
 
+def _closed_loop(cfg, learned, n_rollouts: int, duration: float, quick: bool, seed: int, say, out: Path) -> dict:
+    """The run's channel beside the modified wave channel, each with and without the controller,
+    under the default conditions, on held-out inputs; the worst learned rollouts plotted."""
+    from .evaluate import Setup
+    from .learned.load import NOT_CAUSAL
+    from .plotting.closed_loop import plot_rollout_per_channel, plot_tracking
+    from .sim import params_from_dict
+    from .verify import closed_loop
+
+    main, extra = closed_loop.default_conditions(cfg, quick)
+    conditions = main + extra
+    setup = Setup(duration=duration, dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
+                  noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode,
+                  seed=int(cfg.seed) + 20_000 + seed)
+    force_seed = int(cfg.seed) + 10_000 + int(seed)
+    force = closed_loop.held_out_forces(cfg, n_rollouts, force_seed, setup.n_steps)
+    channels = closed_loop.compared_channels(learned)
+    loop = closed_loop.run(channels, conditions, force, params_from_dict(dict(cfg.params)), setup, progress=say)
+    for r in loop["rows"]:
+        r["duration_s"] = duration
+    loop["force_seed"] = force_seed
+    loop["notes"] = {} if learned.causal else {"learned": NOT_CAUSAL}
+    plots = []
+    for i, w in enumerate(loop.pop("worst")):
+        name = f"verify_worst_rollout_{i}.png"
+        c = w["condition"]
+        plot_rollout_per_channel(w, out / name, title=f"worst learned rollout (#{w['index']}) under {c.describe()}: "
+                                                       "every channel on its inputs and draws")
+        plots.append(name)
+    plot_tracking(loop["rows"], out / "verify_tracking.png", title=f"closed-loop tracking, {n_rollouts} held-out "
+                                                                     f"rollouts × {duration:g} s per condition")
+    plots.append("verify_tracking.png")
+    loop["plots"] = plots
+    return loop
+
+
 QUICK_ROLLOUTS = 4            # verify --quick: closed-loop rollouts per condition
 QUICK_DURATION_S = 1.0        # verify --quick: closed-loop rollout length (at most the dataset's)
 
 
 def passive_shares_line(result: dict) -> str:
-    """'closed loop: learned channel passive in 50 % of the rollouts at <condition>, ...'"""
-    from .verify.report import condition_label
-
-    parts = [f"{100 * row['channels']['learned']['share_passive']:.0f} % at {condition_label(row['condition'])}"
-             for row in result["closed_loop"]["conditions"]]
-    return "closed loop: the learned channel was passive in " + "; ".join(parts) + " of its rollouts"
+    """'closed loop: the learned channel was passive in 50 % of its rollouts under <condition>; ...'"""
+    parts = [f"{100 * r['share_passive']:.0f} % of its rollouts under {r['condition']}"
+             for r in result["closed_loop"]["rows"] if r["channel"] == "learned"]
+    return "closed loop: the learned channel was passive in " + "; ".join(parts)
 
 
 # =========================================================================== sweep

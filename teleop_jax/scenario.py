@@ -25,6 +25,7 @@ class Scenario:
 
     params: object
     config: object              # SimConfig
+    channel: object             # the channel value (`teleop_jax.channels.make`)
     force: np.ndarray           # (B, N)
     delay: np.ndarray | None    # (B, N) per-step delay profile, or None for a constant
     delay_value: float
@@ -111,7 +112,8 @@ def delay_profile(delay, batch: int, n_steps: int, what: str = "delay"):
 def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, batch: int | None = None,
                    delay=0.1, max_delay: float | None = None, jitter: tuple[float, float] | None = None,
                    noise: tuple[float, float] | None = None, noise_mode: str = "in_loop",
-                   channel: str = "modified-wave", preset: str = "paper", overrides: dict | None = None,
+                   channel: str = "modified-wave", run: str | None = None, preset: str = "paper",
+                   overrides: dict | None = None,
                    record: tuple[str, ...] | None = None, decimate: int = 1, x64: bool = False,
                    passivity_control: bool = False, seed: int = 0, force_name: str = "force",
                    delay_name: str = "delay") -> Scenario:
@@ -120,14 +122,16 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
     `force`: a generator spec (``step:amplitude=1,t0=1``) or an (N,) / (B, N) array at `dt`;
     `delay`: a one-way delay in s (both directions) or an (N,) / (B, N) per-step profile;
     `jitter`: (variance s², sample time s) of held Gaussian delay jitter; `noise`: (power, sample
-    time s) of band-limited white noise on M1 and N2; `max_delay`: the delay-line capacity (default
+    time s) of band-limited white noise on M1 and N2; `channel`: a registered channel name
+    (`teleop_jax.channels`; `learned` needs `run`, a training run folder), inside the passivity
+    controller with `passivity_control`; `max_delay`: the delay-line capacity (default
     2 s or the largest delay given, jitter included). `force_name` / `delay_name` name a given array
     in messages (e.g. the file it came from)."""
-    from .sim import CHANNEL_NAMES, SimConfig
+    from . import channels
+    from .sim import SimConfig
 
     notes = tuple(w for w in (check_dt(dt),) if w)
-    if channel not in CHANNEL_NAMES or channel == "learned":
-        raise UserError(f"unknown channel {channel!r}; choose from modified-wave, wave, pure-delay")
+    spec = channels.check_name(channel + (channels.PC_SUFFIX if passivity_control else ""))
     if max_delay is not None and not (math.isfinite(max_delay) and max_delay > 0):
         raise UserError(f"max_delay must be a delay-line capacity > 0 s, got {max_delay}")
     for name, pair in (("jitter", jitter), ("noise", noise)):
@@ -149,12 +153,12 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
     if (float(np.max(profile)) if profile is not None else value) > capacity:
         raise UserError(f"delay {largest:.6g} s is beyond the delay buffer of {capacity:.6g} s (max_delay)")
     try:
-        config = SimConfig(n_steps=n_steps, dt=dt, max_delay=capacity, channel=channel, noise_mode=noise_mode,
-                           decimate=decimate, dtype="float64" if x64 else "float32",
-                           passivity_control=passivity_control, **({"record": tuple(record)} if record else {}))
+        config = SimConfig(n_steps=n_steps, dt=dt, max_delay=capacity, noise_mode=noise_mode, decimate=decimate,
+                           dtype="float64" if x64 else "float32", **({"record": tuple(record)} if record else {}))
     except ValueError as err:               # SimConfig's own checks (record names, noise mode)
         raise UserError(str(err)) from None
-    return Scenario(params, config, values, profile, value, jitter, noise, notes)
+    value_of_channel = channels.make(spec, run=run, dt=dt)
+    return Scenario(params, config, value_of_channel, values, profile, value, jitter, noise, notes)
 
 
 def _divisor_near(n: int, k: int) -> int:
@@ -195,7 +199,7 @@ def run_scenario(scenario: Scenario, seed: int):
 
     from .sim import simulate
 
-    records, status = simulate(scenario.params, build_drive(scenario, seed), scenario.config)
+    records, status = simulate(scenario.params, build_drive(scenario, seed), scenario.config, scenario.channel)
     return jax.tree.map(np.asarray, records), np.asarray(status)
 
 

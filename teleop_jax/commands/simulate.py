@@ -27,7 +27,10 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override one parameter (repeatable), e.g. --set env_stiffness=0.1; names: "
                         + param_names_help())
-    p.add_argument("--channel", default="modified-wave", help="the channel: modified-wave, wave or pure-delay")
+    p.add_argument("--channel", default="modified-wave",
+                   help="a registered channel: modified-wave, wave, pure-delay, or learned (with --run)")
+    p.add_argument("--run", default=None, metavar="RUN",
+                   help="a folder of `teleop-jax train`: the trained channel for --channel learned")
     p.add_argument("--dt", type=float, default=1e-3,
                    help="time step [s]; at most 0.1 s (the loop's fastest pole is a few ms; above 0.01 s a warning)")
     p.add_argument("--delay", default="0.1",
@@ -123,7 +126,8 @@ def scenario_from_args(args):
     try:
         return build_scenario(force=force, dt=args.dt, duration=args.duration, batch=args.batch, delay=delay,
                               max_delay=args.max_delay, jitter=jitter, noise=noise, noise_mode=mode or "in_loop",
-                              channel=args.channel, preset=args.preset, overrides=parse_overrides(args.set),
+                              channel=args.channel, run=getattr(args, "run", None), preset=args.preset,
+                              overrides=parse_overrides(args.set),
                               record=record, decimate=args.decimate, x64=args.x64,
                               passivity_control=args.passivity_control, seed=args.seed,
                               force_name=f"force file {args.force}", delay_name=f"delay file {args.delay}")
