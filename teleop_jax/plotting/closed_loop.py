@@ -15,19 +15,26 @@ COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:
 
 
 def plot_rollout_per_channel(worst: dict, path, title: str = "") -> None:
-    """One column per channel (small multiples, shared axes): position error, force error and the
-    channel energy of the same rollout (same inputs, same draws). The energy axis is
+    """One column per channel (small multiples, shared axes): position error, force error (or, when
+    that is the same for every channel, as in free space, the channel's output N1) and the channel
+    energy of the same rollout (same inputs, same draws). The energy axis is
     symmetric-log around 0 so that a dip below zero shows next to hundreds of joules; a diverged
     rollout gets a red line at the step it diverged."""
     records = worst["records"]
     labels = list(records)
+    # In free space F_e = 0 and F_h = F_h*: the force error is the operator's force, the same for
+    # every channel. A row that says nothing is replaced by the channel's own output N1.
+    force_errors = [np.asarray(records[k][0]["F_h"] - records[k][0]["F_e"], np.float64) for k in labels]
+    same_force = all(np.allclose(f, force_errors[0], rtol=1e-6, atol=1e-9, equal_nan=True) for f in force_errors)
+    middle = (("channel output at the master N1 [N]", lambda r: r["N1"]) if same_force and "N1" in records[labels[0]][0]
+              else ("force error F_h − F_e [N]", lambda r: r["F_h"] - r["F_e"]))
     fig, axes = plt.subplots(3, len(labels), figsize=(3.2 * len(labels), 7.5), sharex=True, sharey="row", squeeze=False)
     for j, label in enumerate(labels):
         rec, status = records[label]
         t = np.asarray(rec["t"])
         colour = COLOURS[j % len(COLOURS)]
         axes[0, j].plot(t, rec["x_m"] - rec["x_s"], color=colour, linewidth=0.8)
-        axes[1, j].plot(t, rec["F_h"] - rec["F_e"], color=colour, linewidth=0.8)
+        axes[1, j].plot(t, middle[1](rec), color=colour, linewidth=0.8)
         energy = np.asarray(rec["E"], np.float64)
         axes[2, j].plot(t, energy, color=colour, linewidth=0.8)
         axes[2, j].axhline(0.0, color="k", linewidth=0.6)
@@ -44,11 +51,13 @@ def plot_rollout_per_channel(worst: dict, path, title: str = "") -> None:
             note += f", diverged at t = {t[min(status, t.size - 1)]:.2f} s"
         axes[0, j].set_title(f"{label}\n{note}", fontsize=8)
         axes[2, j].set_xlabel("time [s]")
-    for ax, ylabel in zip(axes[:, 0], ("position error x_m − x_s [m]", "force error F_h − F_e [N]",
-                                       "channel energy E [J] (symlog)")):
+    for ax, ylabel in zip(axes[:, 0], ("position error x_m − x_s [m]", middle[0], "channel energy E [J] (symlog)")):
         ax.set_ylabel(ylabel, fontsize=8)
     for ax in axes.flat:
         ax.grid(alpha=0.3)
+    if same_force:
+        title = (title + "\n" if title else "") + ("F_h − F_e is the operator's force for every channel here (free "
+                                                    "space): the middle row shows each channel's output N1 instead")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
@@ -77,7 +86,15 @@ def plot_tracking(rows: list[dict], path, title: str = "") -> None:
         ax.set_yticks(np.arange(len(conditions)) + 0.4 - height / 2, conditions, fontsize=7)
         ax.invert_yaxis()
         ax.set_xlabel(xlabel)
-        ax.set_xscale("log")
+        # bars start at 0 on a linear axis; a log axis (for values spanning decades) starts well
+        # below the smallest bar, so that bar lengths compare
+        values = np.asarray([r[key] for r in rows if r.get(key) is not None], np.float64)
+        values = values[np.isfinite(values) & (values > 0)]
+        if values.size and values.max() / values.min() > 20:
+            ax.set_xscale("log")
+            ax.set_xlim(values.min() / 3, values.max() * 1.5)
+        elif values.size:
+            ax.set_xlim(0, values.max() * 1.08)
         ax.grid(alpha=0.3, axis="x")
     axes[0, 1].set_yticklabels([])
     axes[0, 0].legend(fontsize=7, loc="lower right")
