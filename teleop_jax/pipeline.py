@@ -343,11 +343,55 @@ def _registry(progress: _Progress, configs: dict, n_folds: int):
     return out
 
 
-def train(data, out, *, preset: str = "small", params=None, learners=None, folds: int = 5, gap: int | None = None,
-          window: int | None = None, stride: int | None = None, seed: int = 0, overwrite: bool = False,
-          quiet: bool = False) -> dict:
-    """Fit the stacked channel on `data` and write the run folder `out` atomically (models, manifest,
-    baselines, metrics.json, metrics.md). `params`: a parameter file (JSON / TOML, e.g. tune's)."""
+def train(data, out, *, recipe: str = "causal", preset: str = "small", params=None, learners=None, folds: int = 5,
+          gap: int | None = None, window: int | None = None, stride: int | None = None, seed: int = 0,
+          overwrite: bool = False, quiet: bool = False) -> dict:
+    """Fit the learned channel on `data` and write the run folder `out` atomically (models, manifest,
+    metrics.json, metrics.md). `recipe`: ``causal`` (`teleop_jax.learned`: each side knows only what
+    has arrived) or ``paper`` (the paper's stacked regression on both ports' current windows).
+    `params`: a parameter file (JSON / TOML, e.g. tune's)."""
+    if recipe == "causal":
+        return _train_causal(data, out, preset=preset, params=params, learners=learners, folds=folds, window=window,
+                             stride=stride, seed=seed, overwrite=overwrite, quiet=quiet)
+    if recipe != "paper":
+        raise UserError(f"unknown recipe {recipe!r}; choose causal or paper")
+    return _train_paper(data, out, preset=preset, params=params, learners=learners, folds=folds, gap=gap,
+                        window=window, stride=stride, seed=seed, overwrite=overwrite, quiet=quiet)
+
+
+def _train_causal(data, out, *, preset, params, learners, folds, window, stride, seed, overwrite, quiet) -> dict:
+    """The network-causal recipe (`teleop_jax.learned`)."""
+    import dataclasses
+
+    from .ensemble import run as runlib
+    from .io.atomic import check_output
+    from .learned import config as causal_config
+    from .learned import run as causal
+    from .models import presets
+
+    out = check_output(out, overwrite=overwrite, folder=True, what="run folder")
+    cfg = causal_config.preset(preset, seed)
+    changes = {"n_folds": folds}
+    if learners is not None:
+        changes["members"] = tuple(learners)
+    try:
+        cfg = dataclasses.replace(cfg, **changes)
+    except (TypeError, ValueError) as err:
+        raise UserError(str(err)) from None
+    if params:
+        cfg = presets.apply_overrides(cfg, presets.read_params(params).get("causal", {}), "causal")
+    ds, prep = runlib.load_data(data, window, stride)
+    start = time.perf_counter()
+    note = _say(quiet)
+
+    def say(message):
+        note(f"[train {time.perf_counter() - start:7.1f} s] {message}")
+
+    return causal.train(ds, prep, cfg, out, preset=preset, progress=say)
+
+
+def _train_paper(data, out, *, preset, params, learners, folds, gap, window, stride, seed, overwrite, quiet) -> dict:
+    """The paper recipe: the stacked ensemble of Algorithms 1 to 5 on both ports' current windows."""
     from . import __version__
     from .ensemble import run as runlib
     from .ensemble.artifacts import save_stack
@@ -430,20 +474,44 @@ def train(data, out, *, preset: str = "small", params=None, learners=None, folds
 # =========================================================================== verify
 
 def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int | None = None,
-           duration: float | None = None, seed: int = 0, overwrite: bool = False, quiet: bool = False) -> dict:
-    """Lipschitz and passivity evidence of a run, and its stack in the closed loop; writes
-    verify.json, verify.md, verify_worst_rollout.png and verify_jacobians.png into `out` (default:
-    the run folder)."""
-    import jax
-
-    from .ensemble import run as runlib
-    from .ensemble.stacking import predict_stack
+           duration: float | None = None, extra_rollouts: int | None = None, extra_duration: float | None = None,
+           seed: int = 0, overwrite: bool = False, quiet: bool = False) -> dict:
+    """Evidence about a trained channel, and the channel in the closed loop beside the modified wave
+    channel; writes verify.json, verify.md and the figures into `out` (default: the run folder).
+    `rollouts` × `duration` size the main closed-loop conditions, `extra_rollouts` × `extra_duration`
+    the others (defaults by recipe, see `_sizes`)."""
     from .io.atomic import check_output
-    from .learned.load import channel_of_run
-    from .plotting.verify import plot_jacobians
-    from .verify import report
-    from .verify.ensemble_jax import EnsembleJax
+    from .learned.load import recipe_of
 
+    for n in (rollouts, extra_rollouts):
+        if n is not None and n < 1:
+            raise UserError("--rollouts / --extra-rollouts must be >= 1")
+    for d in (duration, extra_duration):
+        if d is not None and not d > 0:
+            raise UserError("--duration / --extra-duration must be > 0")
+    out_dir = Path(out) if out else Path(run_dir)
+    check_output(out_dir / "verify.json", overwrite=overwrite, what="verification")
+    kw = dict(data=data, out=out_dir, quick=quick, sizes=(rollouts, duration, extra_rollouts, extra_duration),
+              seed=seed, quiet=quiet)
+    return _verify_causal(run_dir, **kw) if recipe_of(run_dir) == "causal" else _verify_paper(run_dir, **kw)
+
+
+def _sizes(sizes, cfg, quick: bool, causal: bool) -> dict:
+    """(rollouts, seconds) of the main and the extra closed-loop conditions."""
+    rollouts, duration, extra_rollouts, extra_duration = sizes
+    if quick:
+        main = (rollouts or QUICK_ROLLOUTS, duration or min(QUICK_DURATION_S, cfg.duration))
+        extra = main
+    elif causal:
+        main = (rollouts or 1024, duration or 60.0)
+        extra = (extra_rollouts or 128, extra_duration or 20.0)
+    else:       # the paper recipe's window channel is slow in the loop (docs/verify.md)
+        main = (rollouts or 16, duration or cfg.duration)
+        extra = (extra_rollouts or main[0], extra_duration or main[1])
+    return {"main": main, "extra": extra}
+
+
+def _stage_timer(quiet: bool):
     start = time.perf_counter()
     stages, last = {}, [start, None]
     note = _say(quiet, "verify: ")
@@ -454,15 +522,72 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
             stages[last[1]] = stages.get(last[1], 0.0) + now - last[0]
         last[0], last[1] = now, message.split(":")[0]
         note(message)
+    return say, stages, start
 
-    if rollouts is not None and rollouts < 1 or duration is not None and not duration > 0:
-        raise UserError("--rollouts must be >= 1 and --duration > 0")
+
+def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, quiet: bool) -> dict:
+    import jax
+
+    from .ensemble import run as runlib
+    from .evaluate import Setup
+    from .learned import run as causal
+    from .learned.data import causal_data
+    from .sim import SimConfig, params_from_dict
+    from .verify import causal as evidence
+    from .verify import closed_loop, report
+
+    say, stages, start = _stage_timer(quiet)
+    channel, manifest = causal.load(run_dir)
+    info = manifest["dataset"]
+    data = Path(data or info["path"])
+    if not data.is_file():
+        raise UserError(f"dataset {data} not found (pass --data: the run's dataset or one like it)")
+    ds, prep = runlib.load_data(data, info["window"], info["stride"])
+    cfg = ds.config
+    sizes = _sizes(sizes, cfg, quick, causal=True)
+    params = params_from_dict(dict(cfg.params))
+    k_paper, k_jac = jax.random.split(jax.random.PRNGKey(seed))
+    cdata = causal_data(ds, prep, manifest["config"]["n_folds"])
+    main, _ = closed_loop.default_conditions(cfg, True)
+    setup = Setup(duration=min(1.0, cfg.duration), dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
+                  noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode, seed=int(cfg.seed) + 30_000)
+    say("equivalence: the channel in the loop against the trained sequence functions")
+    force = closed_loop.held_out_forces(cfg, 4, int(cfg.seed) + 10_000 + int(seed), setup.n_steps)
+    result = {"recipe": "causal", "run": str(run_dir), "dataset": str(data),
+              "same_dataset": ds.meta["content_hash"] == info["content_hash"], "quick": quick, "seed": seed,
+              "dt": float(cfg.dt), "equivalence": evidence.equivalence(channel, force, params, setup, main[0])}
+    say("paper metrics: (Algorithm 6) on the combination of the test columns")
+    result["paper_metrics"] = evidence.paper_metrics(channel, cdata, k_paper, 2_000 if quick else 10_000)
+    say("Jacobians: of the streaming residuals")
+    result["jacobians"] = evidence.jacobians(channel, cdata, k_jac, 16 if quick else 128)
+    say("latency: of one loop step")
+    result["latency"] = evidence.latency(channel, params, SimConfig(n_steps=1, dt=cfg.dt, max_delay=cfg.max_delay))
+    result["closed_loop"] = _closed_loop(cfg, channel, sizes, quick, seed, say, out)
+    say("report")
+    result["stage_s"], result["seconds"] = stages, time.perf_counter() - start
+    result["plots"] = list(result["closed_loop"]["plots"])
+    lines = [f"# Verification of run `{run_dir}` (network-causal recipe)", "",
+             f"Dataset `{data}`; {'quick' if quick else 'full'} mode, seed {seed}, {result['seconds']:.1f} s.", ""]
+    lines += evidence.markdown(result) + [""] + closed_loop.markdown(result["closed_loop"]) + [""]
+    report.write(result, out, "\n".join(lines))
+    return result
+
+
+def _verify_paper(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, quiet: bool) -> dict:
+    import jax
+
+    from .ensemble import run as runlib
+    from .ensemble.stacking import predict_stack
+    from .learned.load import channel_of_run
+    from .plotting.verify import plot_jacobians
+    from .verify import report
+    from .verify.ensemble_jax import EnsembleJax
+
+    say, stages, start = _stage_timer(quiet)
     stack, info, _ridge, _stored = runlib.read_run(run_dir)
     data = Path(data or info["dataset"]["path"])
     if not data.is_file():
         raise UserError(f"dataset {data} not found (pass --data: the run's dataset or one like it)")
-    out = Path(out) if out else Path(run_dir)
-    check_output(out / "verify.json", overwrite=overwrite, what="verification")
     ds, prep = runlib.load_data(data, info["dataset"]["window"], info["dataset"]["stride"])
     cfg = ds.config
     if cfg.decimate != 1:
@@ -511,9 +636,8 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     say("latency: of one stack call")
     lat = report.latency(ens, test.X[0], test.t[0], n_calls=100 if quick else 500)
 
-    n_roll = rollouts or (QUICK_ROLLOUTS if quick else 16)
-    duration = duration or (min(QUICK_DURATION_S, cfg.duration) if quick else cfg.duration)
-    loop = _closed_loop(cfg, channel_of_run(str(run_dir), cfg.dt), n_roll, duration, quick, seed, say, out)
+    loop = _closed_loop(cfg, channel_of_run(str(run_dir), cfg.dt), _sizes(sizes, cfg, quick, False), quick, seed,
+                        say, out)
     plots = list(loop["plots"])
     plot_jacobians(jac, out / "verify_jacobians.png",
                    title=f"Jacobian spectral norms of the stack's networks, run {run_dir}")
@@ -530,39 +654,51 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     return result
 
 
-def _closed_loop(cfg, learned, n_rollouts: int, duration: float, quick: bool, seed: int, say, out: Path) -> dict:
+def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Path) -> dict:
     """The run's channel beside the modified wave channel, each with and without the controller,
-    under the default conditions, on held-out inputs; the worst learned rollouts plotted."""
+    under the default conditions on held-out inputs: the main conditions at ``sizes["main"]``
+    (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted."""
     from .evaluate import Setup
     from .learned.load import NOT_CAUSAL
     from .plotting.closed_loop import plot_rollout_per_channel, plot_tracking
     from .sim import params_from_dict
     from .verify import closed_loop
 
-    main, extra = closed_loop.default_conditions(cfg, quick)
-    conditions = main + extra
-    setup = Setup(duration=duration, dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
-                  noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode,
-                  seed=int(cfg.seed) + 20_000 + seed)
-    force_seed = int(cfg.seed) + 10_000 + int(seed)
-    force = closed_loop.held_out_forces(cfg, n_rollouts, force_seed, setup.n_steps)
+    groups = dict(zip(("main", "extra"), closed_loop.default_conditions(cfg, quick)))
     channels = closed_loop.compared_channels(learned)
-    loop = closed_loop.run(channels, conditions, force, params_from_dict(dict(cfg.params)), setup, progress=say)
-    for r in loop["rows"]:
-        r["duration_s"] = duration
-    loop["force_seed"] = force_seed
-    loop["notes"] = {} if learned.causal else {"learned": NOT_CAUSAL}
-    plots = []
-    for i, w in enumerate(loop.pop("worst")):
-        name = f"verify_worst_rollout_{i}.png"
-        c = w["condition"]
-        plot_rollout_per_channel(w, out / name, title=f"worst learned rollout (#{w['index']}) under {c.describe()}: "
-                                                       "every channel on its inputs and draws")
-        plots.append(name)
-    plot_tracking(loop["rows"], out / "verify_tracking.png", title=f"closed-loop tracking, {n_rollouts} held-out "
-                                                                     f"rollouts × {duration:g} s per condition")
-    plots.append("verify_tracking.png")
-    loop["plots"] = plots
+    params = params_from_dict(dict(cfg.params))
+    force_seed = int(cfg.seed) + 10_000 + int(seed)
+    loop = {"rows": [], "pc_effect": [], "force_seed": force_seed, "sizes": {},
+            "notes": {} if learned.causal else {"learned": NOT_CAUSAL}, "plots": [], "seconds": 0.0}
+    for group, conditions in groups.items():
+        if not conditions:
+            continue
+        n_rollouts, duration = sizes[group]
+        setup = Setup(duration=duration, dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
+                      noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode,
+                      seed=int(cfg.seed) + 20_000 + seed)
+        force = closed_loop.held_out_forces(cfg, n_rollouts, force_seed, setup.n_steps)
+        part = closed_loop.run(channels, conditions, force, params, setup, progress=say)
+        for r in part["rows"]:
+            r["duration_s"] = duration
+        loop["rows"] += part["rows"]
+        loop["pc_effect"] += part["pc_effect"]
+        loop["sizes"][group] = {"rollouts": n_rollouts, "duration_s": duration}
+        loop["seconds"] += part["seconds"]
+        for w in part["worst"]:
+            name = f"verify_worst_rollout_{len(loop['plots'])}.png"
+            plot_rollout_per_channel(w, out / name, title=f"worst learned rollout (#{w['index']} of {n_rollouts}) "
+                                                          f"under {w['condition'].describe()}: every channel on "
+                                                          "its inputs and draws")
+            loop["plots"].append(name)
+    plot_tracking(loop["rows"], out / "verify_tracking.png",
+                  title="closed-loop tracking on held-out inputs (" + "; ".join(
+                      f"{k}: {v['rollouts']} rollouts × {v['duration_s']:g} s" for k, v in loop["sizes"].items()) + ")")
+    loop["plots"].append("verify_tracking.png")
+    if params.env_stiffness == 0 and params.env_damping == 0:
+        loop["free_space_note"] = ("In free space F_e = 0, so the force RMS there is the RMS of the operator force "
+                                   "F_h (equal for every channel without operator impedance); the contact and "
+                                   "operator-impedance conditions tell the channels apart in force.")
     return loop
 
 
@@ -906,8 +1042,9 @@ def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_tria
             tune(data, best, learner="cnn_lstm", preset=learn_preset, trials=tune_trials,
                  storage=f"sqlite:///{db}", seed=seed, overwrite=True, quiet=quiet)
         elif stage == "train":
-            train(data, run_dir, preset=learn_preset, params=best if best.exists() else None, seed=seed,
-                  overwrite=True, quiet=quiet)
+            # the paper recipe: the paper stage's Tables 2 and 3 are about its stacked regression
+            train(data, run_dir, recipe="paper", preset=learn_preset, params=best if best.exists() else None,
+                  seed=seed, overwrite=True, quiet=quiet)
         elif stage == "verify":
             verify(run_dir, data=data, quick=True, seed=seed, overwrite=True, quiet=quiet)
         elif stage == "sweep":

@@ -18,7 +18,8 @@ def tiny_run(dataset, tmp_path_factory):
     key = str(dataset)
     if key not in _RUNS:
         out = tmp_path_factory.mktemp("tiny_run") / "run"
-        assert main(["train", "--data", str(dataset), "--out", str(out), "--preset", "tiny", "--quiet"]) == 0
+        assert main(["train", "--recipe", "paper", "--data", str(dataset), "--out", str(out), "--preset", "tiny",
+                     "--quiet"]) == 0
         _RUNS[key] = out
     return _RUNS[key]
 

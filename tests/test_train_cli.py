@@ -15,7 +15,8 @@ MODELS = ("stack", "prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "ridge_baseline
 @pytest.fixture(scope="module")
 def run_dir(learn_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "run"
-    assert main(["train", "--data", str(learn_dataset), "--out", str(out), "--preset", "tiny", "--quiet"]) == 0
+    assert main(["train", "--recipe", "paper", "--data", str(learn_dataset), "--out", str(out), "--preset", "tiny",
+                 "--quiet"]) == 0
     return out
 
 
@@ -122,13 +123,16 @@ def test_predict_rejects_a_folder_that_is_no_run(learn_dataset, tmp_path, capsys
 
 
 def test_train_rejects_bad_requests(run_dir, learn_dataset, tmp_path, capsys):
-    _one_line_error(capsys, ["train", "--data", str(learn_dataset), "--out", str(run_dir), "--quiet"], "not empty",
+    _one_line_error(capsys, ["train", "--recipe", "paper", "--data", str(learn_dataset), "--out", str(run_dir),
+                             "--quiet"], "not empty",
                     "--overwrite")
     params = tmp_path / "p.json"
     params.write_text(json.dumps({"cnn_lstm": {"net": {"unitz": 3}}}))
-    _one_line_error(capsys, ["train", "--data", str(learn_dataset), "--out", str(tmp_path / "r"), "--params",
+    _one_line_error(capsys, ["train", "--recipe", "paper", "--data", str(learn_dataset), "--out", str(tmp_path / "r"),
+                             "--params",
                              str(params), "--quiet"], "unknown parameter", "cnn_lstm.net.unitz")
-    _one_line_error(capsys, ["train", "--data", str(tmp_path / "none.h5"), "--out", str(tmp_path / "r2"), "--quiet"],
+    _one_line_error(capsys, ["train", "--recipe", "paper", "--data", str(tmp_path / "none.h5"), "--out",
+                             str(tmp_path / "r2"), "--quiet"],
                     "does not exist")
 
 

@@ -6,10 +6,17 @@ from ..errors import UserError
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("train", help="fit the stacked learned channel (K folds, refit, XGBoost meta) on a dataset",
-                       description="Fit the three base learners (5 contiguous folds + refit each) and the XGBoost "
-                                   "meta-learner, score them and the baselines on the test split, and write the "
-                                   "models, metrics.json and metrics.md into a run folder. See docs/learn.md.")
+    p = sub.add_parser("train", help="fit the learned channel (network-causal by default) on a dataset",
+                       description="Fit the learned channel and write a run folder (models, metrics.json, "
+                                   "metrics.md). Recipe 'causal' (default): two sides fed by the delay lines, each "
+                                   "an exact modified-wave part plus residual members (linear, Prophet-LSTM, "
+                                   "LSTM-KMeans-RF, CNN-LSTM, streaming, trained in sequence mode over every sample) "
+                                   "combined as chosen on the validation slice. Recipe 'paper': the paper's offline "
+                                   "regression from both ports' current windows (not network-causal), 5 contiguous "
+                                   "folds + refit, XGBoost meta-learner. See docs/learn.md.")
+    p.add_argument("--recipe", default="causal", choices=["causal", "paper"],
+                   help="causal (a channel each side of which knows only what has arrived) or paper "
+                        "(reproduces the paper's Tables 2 and 3; reads the remote port's current sample)")
     p.add_argument("--data", required=True, metavar="PATH.h5", help="dataset written by `teleop-jax generate`")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder to write (new or empty)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder (once the new one is done)")
@@ -19,10 +26,13 @@ def add_parser(sub) -> None:
                    help="parameter overrides (JSON or TOML, e.g. the best parameters written by `tune`)")
     p.add_argument("--learners", default=None, metavar="A,B",
                    help="subset of prophet_lstm,lstm_kmeans_rf,cnn_lstm (default: all three)")
-    p.add_argument("--folds", type=int, default=5, help="contiguous folds for the out-of-fold meta-features")
+    p.add_argument("--folds", type=int, default=5, help="contiguous folds for the out-of-fold predictions")
     p.add_argument("--gap", type=int, default=None,
-                   help="rows dropped either side of a held-out fold (default ceil(window / stride) - 1: no shared sample)")
-    p.add_argument("--window", type=int, default=None, help="window length (default: the dataset's)")
+                   help="paper recipe: rows dropped either side of a held-out fold (default ceil(window / stride) - 1: "
+                        "no shared sample); causal recipe: always the side's window of steps")
+    p.add_argument("--window", type=int, default=None,
+                   help="paper recipe: window length; causal recipe: the test windows whose last samples are scored "
+                        "(default: the dataset's)")
     p.add_argument("--stride", type=int, default=None, help="window stride (default: the dataset's)")
     p.add_argument("--seed", type=int, default=0, help="seed of every learner")
     p.add_argument("--quiet", action="store_true", help="no progress bars and no summary")
@@ -36,10 +46,15 @@ def run(args) -> int:
     learners = None if args.learners is None else [s.strip() for s in args.learners.split(",") if s.strip()]
     if learners is not None and not learners:
         raise UserError("--learners names no learner")
-    result = train(args.data, args.out, preset=args.preset, params=args.params, learners=learners, folds=args.folds,
-                   gap=args.gap, window=args.window, stride=args.stride, seed=args.seed, overwrite=args.overwrite,
-                   quiet=args.quiet)
-    if not args.quiet:
+    result = train(args.data, args.out, recipe=args.recipe, preset=args.preset, params=args.params, learners=learners,
+                   folds=args.folds, gap=args.gap, window=args.window, stride=args.stride, seed=args.seed,
+                   overwrite=args.overwrite, quiet=args.quiet)
+    if not args.quiet and args.recipe == "causal":
+        m = result["test"]["metrics"]
+        r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.4f}" for o in ("N1", "M2"))  # noqa: E731
+        print(f"wrote {args.out}: test R² (N1/M2) stack {r2('stack')}, linear {r2('linear')}, analytic part "
+              f"{r2('analytic')}, wave channel {r2('wave')}; trained in {result['train_s']:.1f} s")
+    elif not args.quiet:
         m = result["test"]["metrics"]
         r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.4f}" for o in runlib.OUTPUT_NAMES)  # noqa: E731
         names = [n for n in m if n not in ("stack", "ridge_baseline", "wave_baseline")]

@@ -24,10 +24,15 @@ def add_parser(sub) -> None:
                         "condition, 2 conditions, 32 Jacobian windows (about 35 s on 2 cores for a small-preset "
                         "run, most of it compiling)")
     p.add_argument("--rollouts", type=int, default=None,
-                   help=f"closed-loop rollouts per condition (default {QUICK_ROLLOUTS} with --quick, else 16)")
+                   help="closed-loop rollouts per main condition (training disturbance, free space and contact); "
+                        f"default {QUICK_ROLLOUTS} with --quick, 1024 for a causal run, 16 for a paper-recipe run")
     p.add_argument("--duration", type=float, default=None,
-                   help=f"closed-loop rollout length in s (default {QUICK_DURATION_S:g} with --quick, else the "
-                        "dataset's trajectory length)")
+                   help=f"their length in s (default {QUICK_DURATION_S:g} with --quick, 60 for a causal run, the "
+                        "dataset's trajectory length for a paper-recipe run)")
+    p.add_argument("--extra-rollouts", type=int, default=None,
+                   help="rollouts per other condition (ideal network, twice the delay, ten times the noise, "
+                        "operator impedance); default 128 for a causal run (not run with --quick)")
+    p.add_argument("--extra-duration", type=float, default=None, help="their length in s (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling and of the held-out inputs")
     p.add_argument("--overwrite", action="store_true", help="replace an existing verify.json / verify.md in --out")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -38,12 +43,14 @@ def run(args) -> int:
     from ..pipeline import passive_shares_line, verify
 
     result = verify(args.run_dir, data=args.data, out=args.out, quick=args.quick, rollouts=args.rollouts,
-                    duration=args.duration, seed=args.seed, overwrite=args.overwrite, quiet=args.quiet)
+                    duration=args.duration, extra_rollouts=args.extra_rollouts, extra_duration=args.extra_duration,
+                    seed=args.seed, overwrite=args.overwrite, quiet=args.quiet)
     if not args.quiet:
         out = Path(args.out) if args.out else Path(args.run_dir)
-        L, ratio = result["paper_metrics"]["lipschitz_estimate"], result["paper_metrics"]["passivity_ratio"]
         print(f"wrote {out / 'verify.json'} and verify.md in {result['seconds']:.1f} s")
-        print(f"paper's metrics: Avg. Lipschitz {L['avg']:.4g} (sampled: a lower bound); passivity ratio "
-              f"{100 * ratio['value']:.1f} % (share of samples with |y| <= |u|, not passivity)")
+        if result.get("recipe") != "causal":
+            L, ratio = result["paper_metrics"]["lipschitz_estimate"], result["paper_metrics"]["passivity_ratio"]
+            print(f"paper's metrics: Avg. Lipschitz {L['avg']:.4g} (sampled: a lower bound); passivity ratio "
+                  f"{100 * ratio['value']:.1f} % (share of samples with |y| <= |u|, not passivity)")
         print(passive_shares_line(result))
     return 0

@@ -7,8 +7,9 @@ float64). They are what the artifacts store (`teleop_jax.ensemble.artifacts`: ar
 and what the JAX rebuild of the stack reads (`teleop_jax.verify.ensemble_jax`).
 
 `walk_forest` is the tree walk, written once for NumPy and JAX (``xp`` is `numpy` or
-`jax.numpy`): every tree at once, a fixed number of steps (the deepest tree's depth), each step one
-gather of (feature, threshold, children) per row and tree. scikit-learn tests ``x <= threshold``
+`jax.numpy`): every tree at once, a fixed number of steps (the deepest tree's depth, unrolled: in
+JAX one fused body rather than a loop per level), each step one gather of (feature, threshold,
+children) per row and tree. scikit-learn tests ``x <= threshold``
 with float32 inputs against float64 thresholds; the walk uses the thresholds rounded *down* to
 float32 (`float32_round_down`), which gives the same decision for every float32 x and needs no
 float64 (so it also works in JAX without x64).

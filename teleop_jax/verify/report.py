@@ -300,7 +300,8 @@ def markdown(result: dict, figure_names: dict | None = None) -> str:
     return "\n".join(lines)
 
 
-def write(result: dict, out_dir) -> None:
+def write(result: dict, out_dir, text: str | None = None) -> None:
+    """verify.json and verify.md (`text`, or the paper recipe's report of `result`)."""
     from pathlib import Path
 
     from teleop_jax.io.atomic import write_text
@@ -308,4 +309,4 @@ def write(result: dict, out_dir) -> None:
 
     out = Path(out_dir)
     write_json(out / "verify.json", result)
-    write_text(out / "verify.md", markdown(result))
+    write_text(out / "verify.md", markdown(result) if text is None else text)
