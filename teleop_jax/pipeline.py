@@ -205,12 +205,14 @@ def data_figures(path: Path, folder: Path) -> list[str]:
 
 # =========================================================================== tune
 
-def tune(data, out, *, learner: str = "cnn_lstm", trials: int, preset: str = "small", storage: str | None = None,
-         study: str | None = None, window: int | None = None, stride: int | None = None, seed: int | None = None,
-         heartbeat: int = 30, overwrite: bool = False, quiet: bool = False) -> dict:
+def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "causal", preset: str = "small",
+         storage: str | None = None, study: str | None = None, window: int | None = None, stride: int | None = None,
+         seed: int | None = None, heartbeat: int = 30, overwrite: bool = False, quiet: bool = False) -> dict:
     """Run the Optuna study of one learner until it holds `trials` complete trials (a rerun continues
     it) and write the best parameters to `out` (JSON, or TOML for a .toml name) for `train --params`.
-    The storage defaults to ``sqlite:///<out's folder>/optuna.db``."""
+    `recipe`: ``causal`` tunes a member of the network-causal channel (`teleop_jax.learned.tune`),
+    ``paper`` a base learner of the paper's recipe. The storage defaults to
+    ``sqlite:///<out's folder>/optuna.db``."""
     import warnings
 
     import optuna
@@ -221,6 +223,8 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, preset: str = "sm
 
     if learner not in tuning.TUNABLE:
         raise UserError(f"unknown learner {learner!r}; choose from {', '.join(tuning.TUNABLE)}")
+    if recipe not in ("causal", "paper"):
+        raise UserError(f"unknown recipe {recipe!r}; choose causal or paper")
     if trials < 1:
         raise UserError(f"trials must be >= 1, got {trials}")
     out = check_output(out, overwrite=overwrite, what="best-parameters file")
@@ -228,13 +232,19 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, preset: str = "sm
     if url.startswith("sqlite:///"):
         check_output(Path(url[len("sqlite:///"):]), overwrite=True, what="study storage")
         Path(url[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
-    name = study or f"teleop-jax-{learner}"
+    name = study or (f"teleop-jax-causal-{learner}" if recipe == "causal" else f"teleop-jax-{learner}")
 
     ds, prep = runlib.load_data(data, window, stride)
-    scalers = runlib.Scalers.of(prep)
-    fit = runlib.split(ds, prep, "fit", scalers)
-    val = runlib.split(ds, prep, "validation", scalers)
-    objective = tuning.make_objective(learner, preset, (fit.X, fit.y, fit.t, val.X, val.y, val.t))
+    if recipe == "causal":
+        from .learned import config as causal_config
+        from .learned import tune as causal_tune
+
+        objective = causal_tune.make_objective(learner, causal_config.preset(preset), ds, prep)
+    else:
+        scalers = runlib.Scalers.of(prep)
+        fit = runlib.split(ds, prep, "fit", scalers)
+        val = runlib.split(ds, prep, "validation", scalers)
+        objective = tuning.make_objective(learner, preset, (fit.X, fit.y, fit.t, val.X, val.y, val.t))
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     handle = tuning.open_storage(url, heartbeat)
@@ -267,7 +277,7 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, preset: str = "sm
     complete = tuning.n_complete(the_study)
     if complete == 0:
         raise UserError(f"study {name!r} holds no complete trial (all pruned or failed)")
-    body = tuning.write_best(the_study, learner, preset, out, url)
+    body = tuning.write_best(the_study, learner, preset, out, url, recipe)
     body["complete_trials"] = complete
     return body
 
@@ -379,7 +389,11 @@ def _train_causal(data, out, *, preset, params, learners, folds, window, stride,
     except (TypeError, ValueError) as err:
         raise UserError(str(err)) from None
     if params:
-        cfg = presets.apply_overrides(cfg, presets.read_params(params).get("causal", {}), "causal")
+        table = presets.read_params(params)
+        if "causal" not in table:
+            raise UserError(f"{params} holds no 'causal' table (parameters of the paper recipe? use "
+                            "--recipe paper, or tune with --recipe causal)")
+        cfg = presets.apply_overrides(cfg, table["causal"], "causal")
     ds, prep = runlib.load_data(data, window, stride)
     start = time.perf_counter()
     note = _say(quiet)
@@ -1039,7 +1053,7 @@ def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_tria
             db = out / "tune" / "optuna.db"
             if fresh and db.exists():
                 db.unlink()
-            tune(data, best, learner="cnn_lstm", preset=learn_preset, trials=tune_trials,
+            tune(data, best, learner="cnn_lstm", recipe="paper", preset=learn_preset, trials=tune_trials,
                  storage=f"sqlite:///{db}", seed=seed, overwrite=True, quiet=quiet)
         elif stage == "train":
             # the paper recipe: the paper stage's Tables 2 and 3 are about its stacked regression

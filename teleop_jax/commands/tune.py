@@ -18,7 +18,10 @@ def add_parser(sub) -> None:
                                    "pruner) in a persistent storage; rerun to continue, run several workers on one "
                                    "study to share it. Writes the best parameters for `train --params`.")
     p.add_argument("--data", required=True, metavar="PATH.h5", help="dataset written by `teleop-jax generate`")
-    p.add_argument("--learner", required=True, choices=TUNABLE, help="base learner to tune")
+    p.add_argument("--learner", required=True, choices=TUNABLE, help="base learner (member) to tune")
+    p.add_argument("--recipe", default="causal", choices=["causal", "paper"],
+                   help="causal (a member of the network-causal channel, scored on its validation RMSE on both "
+                        "sides; pruned per epoch) or paper (a base learner of the paper's recipe)")
     p.add_argument("--trials", type=int, required=True, help="complete trials the study should hold in the end")
     p.add_argument("--storage", default=None, metavar="URL",
                    help="Optuna storage URL (default sqlite:///optuna.db in the --out folder, e.g. "
@@ -50,9 +53,9 @@ def run(args) -> int:
     from ..pipeline import tune
 
     out = Path(args.out) if args.out is not None else default_out(args.learner, args.storage)
-    body = tune(args.data, out, learner=args.learner, trials=args.trials, preset=args.preset, storage=args.storage,
-                study=args.study, window=args.window, stride=args.stride, seed=args.seed, heartbeat=args.heartbeat,
-                overwrite=args.overwrite, quiet=args.quiet)
+    body = tune(args.data, out, learner=args.learner, trials=args.trials, recipe=args.recipe, preset=args.preset,
+                storage=args.storage, study=args.study, window=args.window, stride=args.stride, seed=args.seed,
+                heartbeat=args.heartbeat, overwrite=args.overwrite, quiet=args.quiet)
     if not args.quiet:
         print(f"{body['complete_trials']} complete trial(s); best validation RMSE {body['value']:.5g} "
               f"(trial {body['trial']}); wrote {out} (use: teleop-jax train --params {out})")

@@ -211,15 +211,22 @@ def make_objective(learner: str, preset: str, data, quiet: bool = True):
     return objective
 
 
-def write_best(study, learner: str, preset: str, path: Path, storage_url: str) -> dict:
-    """The best trial's parameters, in the `train --params` format, to `path` (.json or .toml)."""
+def write_best(study, learner: str, preset: str, path: Path, storage_url: str, recipe: str = "paper") -> dict:
+    """The best trial's parameters, in the `train --params` format, to `path` (.json or .toml): a
+    ``causal`` table for the causal recipe, a table per learner for the paper's."""
     from ..io.atomic import write_text
     from ..io.jsonfile import dumps
 
     best = study.best_trial
-    body = {"learner": learner, "study": study.study_name, "storage": safe_url(storage_url), "preset": preset,
-            "value": best.value, "trial": best.number, "trial_params": best.params,
-            "params": {learner: overrides_from_params(learner, best.params, preset)}}
+    if recipe == "causal":
+        from ..learned.tune import overrides_from_params as causal_overrides
+
+        params = {"causal": causal_overrides(learner, best.params)}
+    else:
+        params = {learner: overrides_from_params(learner, best.params, preset)}
+    body = {"learner": learner, "recipe": recipe, "study": study.study_name, "storage": safe_url(storage_url),
+            "preset": preset, "value": best.value, "trial": best.number, "trial_params": best.params,
+            "params": params}
     write_text(path, _toml(body) if Path(path).suffix == ".toml" else dumps(body))
     return body
 
