@@ -141,7 +141,7 @@ def test_members_with_their_residual_part_zeroed_are_the_linear_member(causal_ru
 
     from teleop_jax.learned import run as causal
     from teleop_jax.learned.data import causal_data
-    from teleop_jax.io.store import load_dataset
+    from teleop_jax.data.dataset import load_dataset
 
     channel, manifest = causal.load(causal_run, prune=False)
     ds = load_dataset(causal_dataset)

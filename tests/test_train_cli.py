@@ -15,7 +15,8 @@ MODELS = ("stack", "prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "ridge_baseline
 @pytest.fixture(scope="module")
 def run_dir(learn_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "run"
-    assert main(["train", "--data", str(learn_dataset), "--out", str(out), "--preset", "tiny", "--quiet"]) == 0
+    assert main(["train", "--recipe", "paper", "--data", str(learn_dataset), "--out", str(out), "--preset", "tiny",
+                 "--quiet"]) == 0
     return out
 
 
@@ -46,7 +47,7 @@ def test_train_writes_models_metrics_and_report(run_dir):
 
 def test_wave_baseline_is_the_disturbed_rollout(run_dir, learn_dataset):
     """The baseline scores the dataset's disturbed N1 / M2 at each test window's last sample."""
-    from teleop_jax.io.store import load_dataset
+    from teleop_jax.data.dataset import load_dataset
     from teleop_jax.models.metrics import per_output
 
     ds = load_dataset(learn_dataset)
@@ -69,6 +70,16 @@ def test_predict_reproduces_the_test_metrics_exactly(run_dir, learn_dataset, tmp
     stored = json.loads((run_dir / "metrics.json").read_text())["test"]["metrics"]
     assert scores["same_dataset"] and scores["reproduced"]
     assert scores["test"]["metrics"] == stored                      # exactly, every float
+
+
+def test_predict_checks_its_json_path_before_scoring(run_dir, learn_dataset, tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    _one_line_error(capsys, ["predict", str(run_dir), "--data", str(learn_dataset), "--json",
+                             str(tmp_path / "file" / "s.json")], "is a file")
+    (tmp_path / "s.json").write_text("{}")
+    _one_line_error(capsys, ["predict", str(run_dir), "--data", str(learn_dataset), "--json", str(tmp_path / "s.json")],
+                    "--overwrite")
+    assert (tmp_path / "s.json").read_text() == "{}"
 
 
 def _copy(run_dir, tmp_path):
@@ -112,12 +123,16 @@ def test_predict_rejects_a_folder_that_is_no_run(learn_dataset, tmp_path, capsys
 
 
 def test_train_rejects_bad_requests(run_dir, learn_dataset, tmp_path, capsys):
-    _one_line_error(capsys, ["train", "--data", str(learn_dataset), "--out", str(run_dir), "--quiet"], "not an empty")
+    _one_line_error(capsys, ["train", "--recipe", "paper", "--data", str(learn_dataset), "--out", str(run_dir),
+                             "--quiet"], "not empty",
+                    "--overwrite")
     params = tmp_path / "p.json"
     params.write_text(json.dumps({"cnn_lstm": {"net": {"unitz": 3}}}))
-    _one_line_error(capsys, ["train", "--data", str(learn_dataset), "--out", str(tmp_path / "r"), "--params",
+    _one_line_error(capsys, ["train", "--recipe", "paper", "--data", str(learn_dataset), "--out", str(tmp_path / "r"),
+                             "--params",
                              str(params), "--quiet"], "unknown parameter", "cnn_lstm.net.unitz")
-    _one_line_error(capsys, ["train", "--data", str(tmp_path / "none.h5"), "--out", str(tmp_path / "r2"), "--quiet"],
+    _one_line_error(capsys, ["train", "--recipe", "paper", "--data", str(tmp_path / "none.h5"), "--out",
+                             str(tmp_path / "r2"), "--quiet"],
                     "does not exist")
 
 

@@ -30,7 +30,8 @@ def _resume(url, data, tmp_path):
     first = {t.number: (t.params, t.value) for t in _trials(url, study, optuna.trial.TrialState.COMPLETE)}
     assert len(first) == 2
     optuna.load_study(study_name=study, storage=url).ask()           # a trial whose worker was killed
-    assert main(base + ["--trials", "4", "--seed", "1"]) == 0
+    assert main(base + ["--trials", "4", "--seed", "1"]) == 2           # best.json exists: not replaced silently
+    assert main(base + ["--trials", "4", "--seed", "1", "--overwrite"]) == 0
     complete = _trials(url, study, optuna.trial.TrialState.COMPLETE)
     assert len(complete) == 4
     for t in complete:                                                # the finished trials are kept as they were
@@ -48,6 +49,7 @@ def test_study_resumes_without_losing_trials_and_feeds_train(learn_dataset, tmp_
     from teleop_jax.models import presets
 
     best = _resume(f"sqlite:///{tmp_path / 'optuna.db'}", learn_dataset, tmp_path)
+    assert not (tmp_path / "optuna.db.lock").exists()                # the creation lock is removed on exit
     configs = presets.with_overrides(presets.learner_configs("tiny"), presets.read_params(best))
     params = json.loads(best.read_text())["params"]["cnn_lstm"]
     assert configs["cnn_lstm"].net.units == params["net"]["units"]

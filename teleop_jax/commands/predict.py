@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 
 from ..errors import UserError
@@ -17,6 +16,7 @@ def add_parser(sub) -> None:
     p.add_argument("run_dir", metavar="RUN", help="run folder written by `teleop-jax train`")
     p.add_argument("--data", required=True, metavar="PATH.h5", help="dataset (normally the run's own)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the scores as JSON")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run)
 
@@ -32,8 +32,11 @@ def _diff(a, b, path=""):
 
 
 def run(args) -> int:
+    from ..io.atomic import check_output
     from ..learned.load import recipe_of
 
+    if args.json:                                   # before the scoring, not after it
+        check_output(args.json, overwrite=args.overwrite, what="--json")
     return run_causal(args) if recipe_of(args.run_dir) == "causal" else run_paper(args)
 
 
@@ -42,10 +45,9 @@ def _report(args, same_data: bool, metrics: dict, stored: dict, payload: dict, l
     expected = stored.get("test", {}).get("metrics")
     differ = _diff(metrics, expected) if expected is not None else ["(no stored metrics)"]
     if args.json:
-        from ..io.atomic import write_text
+        from ..io.jsonfile import write_json
 
-        write_text(args.json, json.dumps({"same_dataset": same_data, "reproduced": not differ, **payload},
-                                         indent=2, sort_keys=True))
+        write_json(args.json, {"same_dataset": same_data, "reproduced": not differ, **payload})
     if not args.quiet:
         print(line)
         if not same_data:
@@ -64,6 +66,7 @@ def _report(args, same_data: bool, metrics: dict, stored: dict, payload: dict, l
 
 def run_causal(args) -> int:
     from ..ensemble import run as runlib
+    from ..io.jsonfile import to_jsonable
     from ..io.jsonfile import read_json
     from ..learned import run as causal
     from ..learned.data import causal_data
@@ -75,7 +78,7 @@ def run_causal(args) -> int:
     same_data = ds.meta["content_hash"] == info["content_hash"]
     data = causal_data(ds, prep, manifest["config"]["n_folds"])
     report = causal.score(channel, data, prep.target_scaler)
-    metrics = runlib.finite_or_none(report["metrics"])
+    metrics = to_jsonable(report["metrics"])
     m = metrics
     r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.6f}" for o in ("N1", "M2"))  # noqa: E731
     line = (f"test ({report['n_steps']} steps) R² (N1/M2): stack {r2('stack')}, linear {r2('linear')}, "
@@ -85,6 +88,7 @@ def run_causal(args) -> int:
 
 def run_paper(args) -> int:
     from ..ensemble import run as runlib
+    from ..io.jsonfile import to_jsonable
 
     stack, info, ridge, stored = runlib.read_run(args.run_dir)
     ds, prep = runlib.load_data(args.data, info["dataset"]["window"], info["dataset"]["stride"])
@@ -92,7 +96,7 @@ def run_paper(args) -> int:
     scalers = runlib.Scalers(**info["scalers"])
     test = runlib.split(ds, prep, "test", scalers)
     report = runlib.score(stack, test, scalers, ridge)
-    metrics = runlib.finite_or_none(runlib.metrics_only(report))
+    metrics = to_jsonable(runlib.metrics_only(report))
     m = metrics
     r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.6f}" for o in runlib.OUTPUT_NAMES)  # noqa: E731
     line = (f"test ({report['n_rows']} windows) R² (N1/M2): stack {r2('stack')}, "
@@ -100,4 +104,4 @@ def run_paper(args) -> int:
             + f", ridge {r2('ridge_baseline')}, wave channel {r2('wave_baseline')}; "
             f"stacked inference {1e3 * report['inference_per_window_s']:.4f} ms per window "
             "(paper recipe: not network-causal)")
-    return _report(args, same_data, metrics, stored, {"test": runlib.finite_or_none(report)}, line)
+    return _report(args, same_data, metrics, stored, {"test": to_jsonable(report)}, line)

@@ -130,7 +130,7 @@ def _trees(cfg: CausalConfig, U_pad, lstm_out, target, masks, shape, seed: int):
     from sklearn.cluster import KMeans
     from sklearn.ensemble import RandomForestRegressor
 
-    from ..io.artifacts import ForestArrays
+    from ..models.trees import ForestArrays
 
     B, N = shape
     traj, step = _rows(np.ones((B, N), bool))

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import functools
 
-import jax
 import jax.numpy as jnp
 
+from ..dtypes import wide_float
 from ..errors import UserError
 from ..sim import WindowChannel
 
@@ -45,7 +45,7 @@ def paper_window_channel(ensemble, scalers, t0_nominal: float, dt: float, t_offs
         n2 = jnp.where(valid, history[:, 1], 0.0)
         x = jnp.stack([m1, n2, t_d], axis=-1).astype(jnp.float32)
         z = (x - in_mean[None, :]) / in_scale[None, :]
-        t = t_offset + k.astype(jnp.float64 if jax.config.jax_enable_x64 else jnp.float32) * dt
+        t = t_offset + k.astype(wide_float()) * dt
         y = ensemble(z, t) * out_scale + out_mean
         y = y.astype(dtype)
         return y[0], y[1], k + 1
@@ -63,7 +63,7 @@ def recipe_of(run) -> str:
 def channel_of_run(run: str, dt: float | None = None):
     """The channel a training run folder holds (cached: loading and rebuilding is slow)."""
     from ..ensemble import run as runlib
-    from ..io.store import load_dataset
+    from ..data.dataset import load_dataset
     from ..verify.ensemble_jax import EnsembleJax
     from . import run as causal
 

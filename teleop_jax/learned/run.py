@@ -19,9 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
-import os
-import shutil
 import time
 from pathlib import Path
 
@@ -124,40 +121,26 @@ def _side_files(fitted) -> tuple[dict, dict]:
 
 
 def save(out, fitted_sides: dict, info: dict, result: dict) -> Path:
+    """The run folder, built under a hidden name and renamed at the end (`io.atomic.atomic_dir`);
+    an existing `out` is replaced (the caller has checked that it may be)."""
+    from ..io.atomic import atomic_dir, write_bytes
+    from ..io.jsonfile import dumps, to_jsonable
+
     out = Path(out)
-    partial = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
     files, sides = {}, {}
     for name, fitted in fitted_sides.items():
         f, s = _side_files(fitted)
         files.update(f)
         sides[name] = s
-    files[METRICS_JSON] = json.dumps(_finite(result), indent=2, sort_keys=True).encode()
+    files[METRICS_JSON] = dumps(result).encode()
     files[METRICS_MD] = markdown(result).encode()
-    for name, data in files.items():
-        (partial / name).write_bytes(data)
     manifest = dict(info, format=RUN_FORMAT, version=CAUSAL_VERSION, recipe=RECIPE, sides=sides,
                     files={n: _sha(d) for n, d in files.items()})
-    (partial / "manifest.json").write_text(json.dumps(_finite(manifest), indent=2, sort_keys=True, default=_json))
-    if out.exists():
-        out.rmdir()
-    os.replace(partial, out)
+    with atomic_dir(out) as partial:
+        for name, data in files.items():
+            write_bytes(partial / name, data)
+        write_bytes(partial / "manifest.json", dumps(to_jsonable(manifest)).encode())
     return out
-
-
-def _json(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(f"not JSON: {type(o).__name__}")
-
-
-def _finite(obj):
-    from ..ensemble.run import finite_or_none
-
-    return finite_or_none(json.loads(json.dumps(obj, default=_json)))
 
 
 def read_manifest(path) -> dict:
@@ -181,8 +164,8 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
     every member stays (to score each one)."""
     from flax import serialization
 
-    from ..io.artifacts import ForestArrays
     from ..models.learners import _fit_prophet  # noqa: F401  (Prophet installed?)
+    from ..models.trees import ForestArrays
     from ..models.presets import config_dict  # noqa: F401
     from ..verify.ensemble_jax import _Forest, _Prophet, _XGBTrees
 

@@ -7,12 +7,14 @@ Keras defaults the paper's TensorFlow code most likely used, and are ours, not t
 
 Every dataclass is frozen (hashable): the network and training configs key the compiled
 training programs, so two fits with equal configs and shapes reuse one compile.
-`tiny()` gives the small configs the tests use.
+Named sets of these configs (`paper`, `small`, and `tiny` for the tests) are in `presets.py`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+
+from teleop_jax.errors import UserError
 
 N_INPUTS = 3      # disturbed M1, disturbed N2, delay T_d
 N_OUTPUTS = 2     # ideal N1, ideal M2
@@ -20,21 +22,16 @@ N_OUTPUTS = 2     # ideal N1, ideal M2
 ACTIVATIONS = ("tanh", "relu", "sigmoid", "gelu", "linear")
 
 
-def _tiny_train(seed, max_epochs):
-    return TrainConfig(learning_rate=1e-2, batch_size=32, max_epochs=max_epochs, patience=2,
-                       eval_batch=256, seed=seed)
-
-
 def _positive(cfg, *names):
     for name in names:
         value = getattr(cfg, name)
         if not (isinstance(value, int) and value > 0):
-            raise ValueError(f"{type(cfg).__name__}.{name} must be a positive integer, got {value!r}")
+            raise UserError(f"{type(cfg).__name__}.{name} must be a positive integer, got {value!r}")
 
 
 def _dropout(rate):
     if not 0.0 <= rate < 1.0:
-        raise ValueError(f"dropout must be in [0, 1), got {rate}")
+        raise UserError(f"dropout must be in [0, 1), got {rate}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,9 +49,9 @@ class TrainConfig:
     def __post_init__(self):
         _positive(self, "batch_size", "max_epochs", "patience", "eval_batch")
         if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+            raise UserError(f"learning_rate must be > 0, got {self.learning_rate}")
         if self.min_delta < 0:
-            raise ValueError(f"min_delta must be >= 0, got {self.min_delta}")
+            raise UserError(f"min_delta must be >= 0, got {self.min_delta}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +66,7 @@ class LSTMConfig:
         _positive(self, "units")
         _dropout(self.dropout)
         if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
+            raise UserError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,9 +109,9 @@ class ProphetConfig:
     def __post_init__(self):
         for name in ("seasonality_mode",) + (("regressor_mode",) if self.regressor_mode is not None else ()):
             if getattr(self, name) not in ("additive", "multiplicative"):
-                raise ValueError(f"{name} must be 'additive' or 'multiplicative', got {getattr(self, name)!r}")
+                raise UserError(f"{name} must be 'additive' or 'multiplicative', got {getattr(self, name)!r}")
         if self.growth not in ("linear", "flat"):
-            raise ValueError(f"growth must be 'linear' or 'flat', got {self.growth!r}")
+            raise UserError(f"growth must be 'linear' or 'flat', got {self.growth!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,11 +122,6 @@ class ProphetLSTMConfig:
     lstm: LSTMConfig = LSTMConfig()
     train: TrainConfig = TrainConfig()
     dt: float = 1.0              # seconds between consecutive rows when no times are given
-
-    @classmethod
-    def tiny(cls, seed: int = 0, max_epochs: int = 4):
-        return cls(prophet=ProphetConfig(n_changepoints=5), lstm=LSTMConfig(units=16),
-                   train=_tiny_train(seed, max_epochs))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,11 +143,6 @@ class LSTMKMRFConfig:
     def __post_init__(self):
         _positive(self, "n_clusters", "n_estimators", "tab_lags")
 
-    @classmethod
-    def tiny(cls, seed: int = 0, max_epochs: int = 4):
-        return cls(lstm=LSTMConfig(units=16), train=_tiny_train(seed, max_epochs), n_clusters=3,
-                   n_estimators=10, max_depth=8, random_state=seed)
-
 
 @dataclasses.dataclass(frozen=True)
 class CNNLSTMLearnerConfig:
@@ -163,11 +150,6 @@ class CNNLSTMLearnerConfig:
 
     net: CNNLSTMConfig = CNNLSTMConfig()
     train: TrainConfig = TrainConfig()
-
-    @classmethod
-    def tiny(cls, seed: int = 0, max_epochs: int = 4):
-        return cls(net=CNNLSTMConfig(filters=8, kernel_size=3, units=16, dense_units=8),
-                   train=_tiny_train(seed, max_epochs))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,8 +167,4 @@ class MetaConfig:
     def __post_init__(self):
         _positive(self, "n_estimators", "max_depth")
         if not 0 < self.subsample <= 1:
-            raise ValueError(f"subsample must be in (0, 1], got {self.subsample}")
-
-    @classmethod
-    def tiny(cls, seed: int = 0):
-        return cls(n_estimators=10, learning_rate=0.3, max_depth=3, random_state=seed)
+            raise UserError(f"subsample must be in (0, 1], got {self.subsample}")

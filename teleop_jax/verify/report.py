@@ -29,13 +29,15 @@ What each number is (see docs/verify.md):
 
 from __future__ import annotations
 
-import json
 import math
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from teleop_jax.dtypes import wide_float
+from teleop_jax.models.networks import dense_layers
 
 from .lipschitz import (jacobian_spectral_norm, jacobian_spectral_norms, modulus_of_continuity_lower_bound,
                         sampled_lipschitz_lower_bound)
@@ -57,8 +59,7 @@ def distribution(values) -> dict:
 
 def paper_metrics(meta_predict, meta_features, key, n_pairs: int = 10_000) -> dict:
     """Algorithm 6 on the test meta-features. `meta_predict` maps (n, 2L) → (n, 2) (the library's)."""
-    f = lambda x: jnp.asarray(meta_predict(np.asarray(x, np.float32)), jnp.float64 if jax.config.jax_enable_x64
-                              else jnp.float32).reshape(-1, 2)
+    f = lambda x: jnp.asarray(meta_predict(np.asarray(x, np.float32)), wide_float()).reshape(-1, 2)
     feats = jnp.asarray(meta_features)
     overall, per_output = sampled_lipschitz_lower_bound(f, feats, key, n_pairs)
     per_output = np.asarray(per_output, np.float64)
@@ -102,7 +103,7 @@ def network_bounds(name: str, net, window: int, key) -> dict:
     if "Conv_0" in p:
         factors["Conv_0 (exact norm of the linear map)"] = _conv_norm(p["Conv_0"]["kernel"], window, key)
         factors["ReLU, max-pool"] = 1.0
-    dense = sorted((k for k in p if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
+    dense = dense_layers(p)
     for d in dense:
         factors[f"{d} (‖W‖₂)"] = _spectral(np.asarray(p[d]["kernel"]))
     if len(dense) > 1:
@@ -166,7 +167,7 @@ def jacobian_section(ens, X, t, key, n_iter: int = 50) -> dict:
         out[name] = entry
     if "prophet_lstm" in ens.members:
         member = ens.members["prophet_lstm"]
-        tw = jnp.asarray(t, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+        tw = jnp.asarray(t, wide_float())
         start = time.perf_counter()
         member_norms = jax.jit(lambda pts, k, tt: jax.vmap(
             lambda x, ti, ki: jacobian_spectral_norm(lambda w: member(w, ti), x, ki, n_iter))(
@@ -177,7 +178,7 @@ def jacobian_section(ens, X, t, key, n_iter: int = 50) -> dict:
             "upper_bound_note": "not computed (contains LSTMs)", "gap": None, "seconds": time.perf_counter() - start}
         # Prophet's regression part: exact Jacobian (2 × 3) w.r.t. the last input row, per t
         uniq = np.unique(t)
-        wide = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+        wide = wide_float()
         grad_at = jax.jit(jax.vmap(lambda tt: jnp.stack([pr.gradient(tt) for pr in ens.prophets])))
         grads = np.asarray(grad_at(jnp.asarray(uniq, wide)))                       # (n_t, 2, 3)
         exact = np.asarray([np.linalg.norm(g.astype(np.float64), ord=2) for g in grads])
@@ -191,7 +192,7 @@ def jacobian_section(ens, X, t, key, n_iter: int = 50) -> dict:
 def modulus_section(ens, X, t, meta_features, key, deltas=DELTAS, n_directions: int = 8) -> dict:
     """ω(δ) lower bounds of the piecewise-constant parts."""
     X = jnp.asarray(X, jnp.float32)
-    tw = jnp.asarray(t, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    tw = jnp.asarray(t, wide_float())
     k1, k2, k3 = jax.random.split(key, 3)
     out = {}
     if "lstm_kmeans_rf" in ens.members:
@@ -217,7 +218,7 @@ def latency(ens, window, t, n_calls: int = 300) -> dict:
     """Streaming latency of one call of the whole stack on one window, jitted (seconds)."""
     f = jax.jit(lambda x, tt: ens(x, tt))
     x = jnp.asarray(window, jnp.float32)
-    tt = jnp.asarray(t, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    tt = jnp.asarray(t, wide_float())
     f(x, tt).block_until_ready()
     times = []
     for _ in range(n_calls):
@@ -231,30 +232,16 @@ def latency(ens, window, t, n_calls: int = 300) -> dict:
 
 # --------------------------------------------------------------------------- report assembly
 
-def to_json(obj):
-    """JSON-safe: numpy → Python, non-finite floats → None."""
-    if isinstance(obj, dict):
-        return {str(k): to_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_json(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_json(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    return obj
-
-
 def _f(v, spec=".4g"):
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
 
-def markdown(result: dict) -> str:
+def markdown(result: dict, figure_names: dict | None = None) -> str:
+    """verify.md of a verification result (as `teleop-jax verify` computes it or verify.json holds
+    it). `figure_names` renames the figures it links (`teleop-jax paper` copies them as fig_*.png)."""
     r = result
+    renamed = figure_names or {}
+    fig = lambda name: renamed.get(name, name)  # noqa: E731
     lines = [f"# Verification of run `{r['run']}`", "",
              f"Dataset `{r['dataset']}`, {r['n_test']} test windows of {r['window']} steps"
              f"{' (subsample of ' + str(r['n_jacobian']) + ' for the Jacobians)' if r['n_jacobian'] < r['n_test'] else ''}; "
@@ -298,7 +285,11 @@ def markdown(result: dict) -> str:
               "| part | " + " | ".join(f"ω({d})" for d in DELTAS) + " |", "|---|" + "---|" * len(DELTAS)]
     for k, v in r["modulus"].items():
         lines.append(f"| {k} | " + " | ".join(_f(v["omega"][str(d)]) for d in DELTAS) + " |")
-    lines += [""] + closed_loop_markdown(r["closed_loop"])
+    loop = closed_loop_markdown(r["closed_loop"])
+    for old, new in renamed.items():                     # the figures as the reader finds them
+        loop = [line.replace(f"]({old})", f"]({new})") for line in loop]
+    lines += [""] + loop
+    lines += ["", f"Jacobian spectral norms per network: [{fig('verify_jacobians.png')}]({fig('verify_jacobians.png')})"]
     lat = r.get("latency")
     if lat:
         lines += ["", f"Streaming latency of one stack evaluation (one window, jitted, this CPU): p50 "
@@ -313,8 +304,9 @@ def write(result: dict, out_dir, text: str | None = None) -> None:
     """verify.json and verify.md (`text`, or the paper recipe's report of `result`)."""
     from pathlib import Path
 
-    from ..io.atomic import write_text
+    from teleop_jax.io.atomic import write_text
+    from teleop_jax.io.jsonfile import write_json
 
     out = Path(out_dir)
-    write_text(out / "verify.json", json.dumps(to_json(result), indent=2, sort_keys=True))
+    write_json(out / "verify.json", result)
     write_text(out / "verify.md", markdown(result) if text is None else text)
