@@ -26,11 +26,9 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from common import timed, write_results
 from teleop_jax import channels

@@ -580,10 +580,7 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, q
     say("report")
     result["stage_s"], result["seconds"] = stages, time.perf_counter() - start
     result["plots"] = list(result["closed_loop"]["plots"])
-    lines = [f"# Verification of run `{run_dir}` (network-causal recipe)", "",
-             f"Dataset `{data}`; {'quick' if quick else 'full'} mode, seed {seed}, {result['seconds']:.1f} s.", ""]
-    lines += evidence.markdown(result) + [""] + closed_loop.markdown(result["closed_loop"]) + [""]
-    report.write(result, out, "\n".join(lines))
+    report.write(result, out)
     return result
 
 
@@ -821,7 +818,10 @@ force = "random-mixture:amplitude=100"
 duration = 2.0
 dt = 0.001
 """
-QUICK_DATA = {"duration": "1.0", "window": "20", "stride": "10"}
+QUICK_DATA = {"n_trajectories": "8", "duration": "1.0", "window": "20", "stride": "10"}
+# The demo's dataset: the small preset with more of it. The causal recipe learns what the noise
+# does to the loop, and 8 trajectories × 2 s (160 noise draws) are too few to generalise from.
+DEMO_DATA = {"n_trajectories": 16, "duration": 4.0}
 
 
 def paper_pipeline(out, *, quick: bool = False, seed: int = 0, quiet: bool = False) -> tuple[Path, Path, Path]:
@@ -841,11 +841,15 @@ def paper_pipeline(out, *, quick: bool = False, seed: int = 0, quiet: bool = Fal
 
 
 def _predictions(run_dir: Path, data_path: Path | None):
-    """Test-split targets, base-learner and stacked predictions, wave-channel outputs, in newtons.
-    The dataset is the run's own (as its manifest records it) unless `data_path` is given."""
+    """Test-split targets, base-learner (member) and stacked predictions, wave-channel outputs, in
+    newtons, of a run of either recipe. The dataset is the run's own (as its manifest records it)
+    unless `data_path` is given."""
     from .ensemble import run as runlib
     from .ensemble.stacking import predict_stack
+    from .learned.load import recipe_of
 
+    if recipe_of(run_dir) == "causal":
+        return _predictions_causal(run_dir, data_path)
     stack, info, _, stored = runlib.read_run(run_dir)
     data_path = Path(data_path or info["dataset"]["path"])
     if not data_path.is_file():
@@ -859,7 +863,31 @@ def _predictions(run_dir: Path, data_path: Path | None):
     phys = scalers.targets.inverse
     base = {name: phys(feats[:, 2 * j:2 * j + 2]) for j, name in enumerate(stack.learner_names)}
     return dict(t=test.t, target=test.y_phys, stack=phys(pred), base=base, wave=test.y_wave, stored=stored, ds=ds,
-                data=data_path, prep=prep)
+                data=data_path, prep=prep, recipe="paper")
+
+
+def _predictions_causal(run_dir: Path, data_path: Path | None):
+    from .ensemble import run as runlib
+    from .io.jsonfile import read_json
+    from .learned import run as causal
+    from .learned.data import causal_data
+
+    channel, manifest = causal.load(run_dir, prune=False)
+    info = manifest["dataset"]
+    data_path = Path(data_path or info["path"])
+    if not data_path.is_file():
+        raise UserError(f"dataset {data_path} not found; pass --data")
+    ds, prep = runlib.load_data(data_path, info["window"], info["stride"])
+    if ds.meta.get("content_hash") != info["content_hash"]:
+        raise UserError(f"{data_path} is not the dataset {run_dir} was trained on (content hash differs)")
+    data = causal_data(ds, prep, manifest["config"]["n_folds"])
+    pred = causal.test_predictions(channel, data)
+    members = [m.name for m in channel.master.members]
+    c = ds.config
+    t = (data.test_steps[:, 0] * c.n_records + data.test_steps[:, 1]) * c.sample_time
+    return dict(t=t, target=pred["target"], stack=pred["stack"], base={n: pred[n] for n in members}, wave=pred["wave"],
+                stored=read_json(Path(run_dir) / causal.METRICS_JSON), ds=ds, data=data_path, prep=prep,
+                recipe="causal")
 
 
 def _split_figure(ds, stem: str) -> list[str]:
@@ -917,8 +945,15 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
         write_text(out / f"{name}.tex", pair[1])
         written[name] = [f"{name}.md", f"{name}.tex"]
 
-    tables("table2", publish.table2(stored["test"]["metrics"]))
-    tables("table3", publish.table3(stored["train_s"], dict(stored["test"]["inference_s"])))
+    recipe = p["recipe"]
+    tables("table2", publish.table2(stored["test"]["metrics"], recipe))
+    if recipe == "causal":
+        train_s = {name: sum(side["timings_s"].get(name, 0.0) for side in stored["sides"].values())
+                   for name in ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")}
+        train_s["total"] = stored["train_s"]
+        tables("table3", publish.table3(train_s, {"stack": stored["test"]["inference_s"]}, recipe))
+    else:
+        tables("table3", publish.table3(stored["train_s"], dict(stored["test"]["inference_s"])))
     stability = _paper_stability(verify_result)
     tables("stability", publish.stability_table(stability))
 
@@ -926,13 +961,14 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
     stem = lambda n: str(out / n)  # noqa: E731
     names = lambda paths: [Path(x).name for x in paths]  # noqa: E731
     written["fig_splits"] = names(_split_figure(p["ds"], stem("fig_splits")))
-    labels = publish.LEARNER_LABELS
+    labels = publish.LEARNER_LABELS if recipe == "paper" else publish.CAUSAL_LABELS
     written["fig_base_predictions"] = names(publish.plot_predictions(
         p["t"], p["target"], {labels[n]: v for n, v in p["base"].items()}, stem("fig_base_predictions"),
         "Base learners on the test set (the meta-learner's features)"))
     written["fig_meta_predictions"] = names(publish.plot_predictions(
         p["t"], p["target"], {labels["stack"]: p["stack"]}, stem("fig_meta_predictions"),
-        "Meta-learner's final predictions on the test set"))
+        "Meta-learner's final predictions on the test set" if recipe == "paper"
+        else "The network-causal channel's outputs on the test set (its streaming function)"))
     written["fig_baseline"] = names(publish.plot_predictions(
         p["t"], p["target"], {"modified wave channel, disturbed": p["wave"]}, stem("fig_baseline"),
         "The modified wave channel's response on the test part against the targets"))
@@ -955,7 +991,8 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
 
     total = time.perf_counter() - start
     lines = ["# The paper's tables and figures, from our runs", "",
-             f"Run `{run_dir}` (dataset `{data_path}`, {p['target'].shape[0]} test windows). "
+             f"Run `{run_dir}` ({'paper recipe, not network-causal: it reads the remote port current sample' if recipe == 'paper' else 'network-causal recipe'}; "
+             f"dataset `{data_path}`, {p['target'].shape[0]} test samples). "
              "Percentages are 100 × the metric on z-scored targets, as the paper's read. "
              "The Lipschitz numbers are sampled ratios, so lower bounds; the passivity ratio is sample-wise "
              "non-expansiveness, not passivity (the closed-loop energy in verify.md is).", ""]
@@ -985,8 +1022,8 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
 REPORTS = {  # stage: (its report in the run folder, what it holds)
     "responses": ("responses/report.md", "ideal vs disturbed closed-loop responses, paper preset"),
     "data": ("data/report.md", "the dataset (HDF5): its summary, split figure and overlay"),
-    "tune": ("tune/best.json", "best CNN-LSTM parameters of the short Optuna study"),
-    "train": ("run/metrics.md", "test metrics of the stack, its base learners and the baselines"),
+    "tune": ("tune/best.json", "best parameters of the causal CNN-LSTM member from a short Optuna study"),
+    "train": ("run/metrics.md", "test metrics of the network-causal channel, its members and the baselines"),
     "verify": ("run/verify.md", "Lipschitz and passivity evidence, closed loop with the learned channel"),
     "sweep": ("sweep/sweep.md", "delay / noise sweep of the built-in channels"),
     "paper": ("paper/README.md", "the paper's tables and figures from this run, beside the paper's"),
@@ -1035,7 +1072,8 @@ def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_tria
                 "tune": best.exists, "train": (run_dir / "metrics.json").exists,
                 "verify": (run_dir / "verify.json").exists,
                 "responses": lambda: responses_done(out / "responses", duration, seed)}
-    data_config = config_from_dict({**preset("small").to_dict(), **dict(data_overrides or {}), "seed": seed})
+    data_config = config_from_dict({**preset("small").to_dict(), **DEMO_DATA, **dict(data_overrides or {}),
+                                    "seed": seed})
     timings = {}
     start = time.perf_counter()
     for index, stage in enumerate(stages):
@@ -1053,11 +1091,10 @@ def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_tria
             db = out / "tune" / "optuna.db"
             if fresh and db.exists():
                 db.unlink()
-            tune(data, best, learner="cnn_lstm", recipe="paper", preset=learn_preset, trials=tune_trials,
+            tune(data, best, learner="cnn_lstm", recipe="causal", preset=learn_preset, trials=tune_trials,
                  storage=f"sqlite:///{db}", seed=seed, overwrite=True, quiet=quiet)
         elif stage == "train":
-            # the paper recipe: the paper stage's Tables 2 and 3 are about its stacked regression
-            train(data, run_dir, recipe="paper", preset=learn_preset, params=best if best.exists() else None,
+            train(data, run_dir, recipe="causal", preset=learn_preset, params=best if best.exists() else None,
                   seed=seed, overwrite=True, quiet=quiet)
         elif stage == "verify":
             verify(run_dir, data=data, quick=True, seed=seed, overwrite=True, quiet=quiet)

@@ -16,7 +16,8 @@ STAGES = "data,tune,train,sweep"
 def _demo(out, sweep):
     # the same sizes as `paper --quick`, so that its pipeline finds these stages finished
     return main(["demo", "--out", str(out), "--stages", STAGES, "--learn-preset", "tiny", "--tune-trials", "1",
-                 "--data-set", "duration=1.0", "--data-set", "window=20", "--data-set", "stride=10",
+                 "--data-set", "n_trajectories=8", "--data-set", "duration=1.0", "--data-set", "window=20",
+                 "--data-set", "stride=10",
                  "--sweep-config", str(sweep)])
 
 
@@ -35,12 +36,14 @@ def test_demo_writes_linked_reports(demo_dir):
     for link in ("data/report.md", "tune/best.json", "run/metrics.md", "sweep/sweep.md"):
         assert f"]({link})" in report and (out / link).is_file(), link
     assert (out / "data" / "small.h5").is_file()
-    # the trained run used the tuned parameters, and its numbers are finite
+    # the trained (network-causal) run used the tuned parameters, and its numbers are finite
     manifest = json.loads((out / "run" / "manifest.json").read_text())
     best = json.loads((out / "tune" / "best.json").read_text())
-    assert manifest["extra"]["run"]["overrides"]["cnn_lstm"] == best["params"]["cnn_lstm"]
+    assert manifest["recipe"] == "causal" and best["recipe"] == "causal"
+    for name in ("cnn_units", "cnn_filters", "window"):
+        assert manifest["config"][name] == best["params"]["causal"][name], name
     metrics = json.loads((out / "run" / "metrics.json").read_text())["test"]["metrics"]
-    assert all(math.isfinite(metrics[m]["standardised"][o]["rmse"]) for m in ("stack", "wave_baseline") for o in ("N1", "M2"))
+    assert all(math.isfinite(metrics[m]["standardised"][o]["rmse"]) for m in ("stack", "wave") for o in ("N1", "M2"))
     rows = json.loads((out / "sweep" / "sweep.json").read_text())["rows"]
     assert {r["channel"] for r in rows} == {"wave", "modified-wave", "modified-wave+pc"}
     assert set(json.loads((out / "demo.json").read_text())["stages_s"]) == set(STAGES.split(","))
@@ -81,9 +84,10 @@ def test_paper_tables_match_the_run(demo_dir, tmp_path):
     rows = [r.strip("|").split("|") for r in (paper / "table2.md").read_text().splitlines()[2:]]
     ours = {r[0].strip(): [c.strip() for c in r[2:]] for r in rows if r[1].strip() == "ours"}
     z = metrics["stack"]["standardised"]
-    assert _pct(ours["Meta Model (XGBoost)"][0]) == pytest.approx(z["N1"]["rmse"], abs=1e-5)
-    assert _pct(ours["Meta Model (XGBoost)"][5]) == pytest.approx(z["M2"]["r2"], abs=1e-5)
-    assert len(ours) == 6 and all(math.isfinite(_pct(c)) for cells in ours.values() for c in cells)
+    assert _pct(ours["Stack (network-causal)"][0]) == pytest.approx(z["N1"]["rmse"], abs=1e-5)
+    assert _pct(ours["Stack (network-causal)"][5]) == pytest.approx(z["M2"]["r2"], abs=1e-5)
+    assert len(ours) == 7 and all(math.isfinite(_pct(c)) for cells in ours.values() for c in cells)
+    assert "paper (its recipe, not causal)" in (paper / "table2.md").read_text()
     readme = (paper / "README.md").read_text()
     assert "lower bound" in readme and "![fig_sweep](fig_sweep.png)" in readme
 

@@ -30,7 +30,7 @@ from ..errors import UserError
 from . import features as feat
 from .channel import CausalChannel
 from .config import CausalConfig
-from .data import OUTPUTS, CausalData, causal_data
+from .data import CausalData, causal_data
 from .fit import _net, check, fit_side
 from .model import Member, Side
 
@@ -164,9 +164,7 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
     every member stays (to score each one)."""
     from flax import serialization
 
-    from ..models.learners import _fit_prophet  # noqa: F401  (Prophet installed?)
     from ..models.trees import ForestArrays
-    from ..models.presets import config_dict  # noqa: F401
     from ..verify.ensemble_jax import _Forest, _Prophet, _XGBTrees
 
     root = Path(path)

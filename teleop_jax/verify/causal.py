@@ -22,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..learned import features as feat
-from ..learned.run import test_predictions  # noqa: F401  (re-exported for the report)
 from . import report as paper_report
 from .lipschitz import jacobian_spectral_norms
 

@@ -95,8 +95,8 @@ def run(channels: dict, conditions, force, params, setup: Setup, *, learned: str
             "worst": worst, "seconds": time.perf_counter() - start}
 
 
-def markdown(cl: dict) -> list[str]:
-    """The closed-loop section of a verify report."""
+def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
+    """The closed-loop section of a verify report (`figure_names` renames the figures it links)."""
     f = lambda v, spec=".4g": "–" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
     notes = cl.get("notes", {})
     lines = ["## Closed loop: the trained channel as the simulator's channel", "",
@@ -126,5 +126,6 @@ def markdown(cl: dict) -> list[str]:
     if cl.get("free_space_note"):
         lines += ["", cl["free_space_note"]]
     for name in cl.get("plots", []):
+        name = (figure_names or {}).get(name, name)
         lines += ["", f"![{name}]({name})"]
     return lines

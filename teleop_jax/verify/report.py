@@ -242,6 +242,14 @@ def markdown(result: dict, figure_names: dict | None = None) -> str:
     r = result
     renamed = figure_names or {}
     fig = lambda name: renamed.get(name, name)  # noqa: E731
+    if r.get("recipe") == "causal":
+        from .causal import markdown as evidence
+
+        lines = [f"# Verification of run `{r['run']}` (network-causal recipe)", "",
+                 f"Dataset `{r['dataset']}`; {'quick' if r['quick'] else 'full'} mode, seed {r['seed']}, "
+                 f"{r['seconds']:.1f} s.", ""]
+        lines += evidence(r) + [""] + closed_loop_markdown(r["closed_loop"], figure_names=renamed) + [""]
+        return "\n".join(lines)
     lines = [f"# Verification of run `{r['run']}`", "",
              f"Dataset `{r['dataset']}`, {r['n_test']} test windows of {r['window']} steps"
              f"{' (subsample of ' + str(r['n_jacobian']) + ' for the Jacobians)' if r['n_jacobian'] < r['n_test'] else ''}; "
@@ -300,8 +308,8 @@ def markdown(result: dict, figure_names: dict | None = None) -> str:
     return "\n".join(lines)
 
 
-def write(result: dict, out_dir, text: str | None = None) -> None:
-    """verify.json and verify.md (`text`, or the paper recipe's report of `result`)."""
+def write(result: dict, out_dir) -> None:
+    """verify.json and verify.md (of either recipe, `markdown`)."""
     from pathlib import Path
 
     from teleop_jax.io.atomic import write_text
@@ -309,4 +317,4 @@ def write(result: dict, out_dir, text: str | None = None) -> None:
 
     out = Path(out_dir)
     write_json(out / "verify.json", result)
-    write_text(out / "verify.md", markdown(result) if text is None else text)
+    write_text(out / "verify.md", markdown(result))
