@@ -67,14 +67,17 @@ class Side:
 
     # ------------------------------------------------------------------ state
     def init_carry(self, batch: int, params) -> dict:
-        ring = jnp.zeros((batch, self.window, params["mean"].shape[0]), jnp.float32)   # raw zeros: at rest
-        return {"ring": ring, "nets": {m.name: m.net.init_carry(batch) for m in self.members}}
+        """At rest (raw zeros), in the dtype of the side's parameters (float32 as trained; float64
+        for the gradient checks of `finetune`)."""
+        dtype = jnp.result_type(params["mean"])
+        ring = jnp.zeros((batch, self.window, params["mean"].shape[0]), dtype)
+        return {"ring": ring, "nets": {m.name: m.net.init_carry(batch, dtype) for m in self.members}}
 
     # ------------------------------------------------------------------ one step
     def columns(self, params, carry, u, t):
         """(new carry, columns (B, 2 + J)) in standardised residual units, each strictly causal:
         [local (nothing beyond the local gain), linear, members...]."""
-        ring = jnp.concatenate([carry["ring"][:, 1:], u[:, None].astype(jnp.float32)], axis=1)
+        ring = jnp.concatenate([carry["ring"][:, 1:], u[:, None].astype(carry["ring"].dtype)], axis=1)
         window = (ring - params["mean"][None, None]) / params["scale"][None, None]
         flat = window.reshape(window.shape[0], -1)
         linear = flat @ params["lin_w"] + params["lin_b"]

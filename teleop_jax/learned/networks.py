@@ -50,8 +50,8 @@ class LSTMNet(nn.Module):
     dropout: float = 0.0
     activation: str = "tanh"
 
-    def init_carry(self, batch: int):
-        zero = jnp.zeros((batch, self.units), jnp.float32)
+    def init_carry(self, batch: int, dtype=jnp.float32):
+        zero = jnp.zeros((batch, self.units), dtype)
         return (zero, zero)
 
     @nn.compact
@@ -69,9 +69,9 @@ class CNNLSTMNet(nn.Module):
     dropout: float = 0.0
     dense_units: int = 16
 
-    def init_carry(self, batch: int):
-        zero = jnp.zeros((batch, self.units), jnp.float32)
-        return (jnp.zeros((batch, self.pool_size - 1, self.filters), jnp.float32), zero, zero)
+    def init_carry(self, batch: int, dtype=jnp.float32):
+        zero = jnp.zeros((batch, self.units), dtype)
+        return (jnp.zeros((batch, self.pool_size - 1, self.filters), dtype), zero, zero)
 
     @nn.compact
     def __call__(self, carry, window, *, train: bool = False):

@@ -98,14 +98,20 @@ def _arrays_bytes(arrays: dict) -> bytes:
     return buf.getvalue()
 
 
-def _side_files(fitted) -> tuple[dict, dict]:
-    """(files name → bytes, structure) of one fitted side."""
+def params_files(name: str, p: dict) -> dict:
+    """The files of one side's array parameters: ``{name}.params.npz`` (everything but the
+    networks) and ``{name}.nets.msgpack`` (the networks), name → bytes."""
     from flax import serialization
 
+    return {f"{name}.params.npz": _arrays_bytes({k: v for k, v in p.items() if k != "nets"}),
+            f"{name}.nets.msgpack": serialization.msgpack_serialize(jax.tree.map(np.asarray, p["nets"]))}
+
+
+def _side_files(fitted) -> tuple[dict, dict]:
+    """(files name → bytes, structure) of one fitted side."""
     side: Side = fitted.side
     p = fitted.params
-    files = {f"{side.name}.params.npz": _arrays_bytes({k: v for k, v in p.items() if k != "nets"}),
-             f"{side.name}.nets.msgpack": serialization.msgpack_serialize(jax.tree.map(np.asarray, p["nets"]))}
+    files = params_files(side.name, p)
     structure = {"combination": side.combination, "choice": side.choice, "members": [m.name for m in side.members],
                  "report": fitted.report}
     for m in side.members:
@@ -139,6 +145,29 @@ def save(out, fitted_sides: dict, info: dict, result: dict) -> Path:
         (partial / name).write_bytes(data)
     manifest = dict(info, format=RUN_FORMAT, version=CAUSAL_VERSION, recipe=RECIPE, sides=sides,
                     files={n: _sha(d) for n, d in files.items()})
+    (partial / "manifest.json").write_text(json.dumps(_finite(manifest), indent=2, sort_keys=True, default=_json))
+    if out.exists():
+        out.rmdir()
+    os.replace(partial, out)
+    return out
+
+
+def save_derived(source, out, files: dict, manifest_updates: dict) -> Path:
+    """A run folder `out` derived from the causal run `source` (e.g. with fine-tuned parameters,
+    `params_files`): the files the source's manifest lists, with `files` (name → bytes) replacing
+    or joining them, every SHA-256 in the manifest recomputed and `manifest_updates` merged into
+    it. Written under a hidden name and renamed at the end, as `save`; `out` must not exist or be
+    empty."""
+    source, out = Path(source), Path(out)
+    manifest = read_manifest(source)
+    data = {name: (source / name).read_bytes() for name in manifest["files"]}
+    data.update(files)
+    partial = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    for name, content in data.items():
+        (partial / name).write_bytes(content)
+    manifest = dict(manifest, **manifest_updates, files={n: _sha(d) for n, d in data.items()})
     (partial / "manifest.json").write_text(json.dumps(_finite(manifest), indent=2, sort_keys=True, default=_json))
     if out.exists():
         out.rmdir()

@@ -1,0 +1,177 @@
+"""`teleop-jax finetune RUN --out NEW_RUN`: fine-tune a network-causal run in closed loop through the simulator."""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from ..errors import UserError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("finetune", help="fine-tune a network-causal run in closed loop (gradients through the simulator)",
+                       description="Start from the offline fit of a network-causal run and minimise a closed-loop "
+                                   "transparency loss (position and force tracking against the ideal, constant-delay "
+                                   "response) with a passivity penalty, by gradients through batched rollouts under "
+                                   "the run's training disturbance (optax Adam, gradient clipping). The iterate best "
+                                   "on a fixed held-out set is kept. Checkpoints after every iteration: rerun the "
+                                   "same command to resume. Writes a new run folder (loadable by verify, sweep, "
+                                   "simulate --channel learned) with finetune.md / finetune.json / finetune.png "
+                                   "comparing offline-only and fine-tuned on the same held-out rollouts beside the "
+                                   "modified wave channel. See docs/learn.md.")
+    p.add_argument("run_dir", metavar="RUN", help="network-causal run folder written by `teleop-jax train`")
+    p.add_argument("--out", required=True, metavar="NEW_RUN", help="run folder to write (new or empty)")
+    p.add_argument("--iterations", type=int, default=20, help="optimiser steps in all (a resumed run tops up to this)")
+    p.add_argument("--batch", type=int, default=8, help="closed-loop rollouts per step (default 8)")
+    p.add_argument("--horizon", type=float, default=3.0, metavar="S", help="seconds per rollout (default 3)")
+    p.add_argument("--learning-rate", type=float, default=1e-3, metavar="LR", help="Adam learning rate (default 1e-3)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the training batches (forces and disturbance draws)")
+    p.add_argument("--eval-rollouts", type=int, default=16,
+                   help="rollouts of the fixed held-out selection set (default 16, of the training horizon)")
+    p.add_argument("--freeze-linear", action="store_true",
+                   help="keep the linear member and the local gain as fitted (only networks and blend weights move)")
+    p.add_argument("--report-rollouts", type=int, default=32,
+                   help="held-out rollouts per condition of the final comparison (default 32)")
+    p.add_argument("--report-duration", type=float, default=10.0, metavar="S",
+                   help="their length in seconds (default 10)")
+    p.add_argument("--data", default=None, metavar="PATH.h5", help="the run's dataset (default: the path it recorded)")
+    p.add_argument("--fresh", action="store_true", help="ignore (and replace) a checkpoint of an earlier attempt")
+    p.add_argument("--quiet", action="store_true", help="no progress lines and no summary")
+    p.set_defaults(func=run)
+
+
+def checkpoint_path(out: Path) -> Path:
+    """Beside the output folder (which is only written at the end)."""
+    return out.with_name(f".{out.name}.finetune-checkpoint.npz")
+
+
+def run(args) -> int:
+    import io
+
+    import jax
+
+    from ..ensemble import run as runlib
+    from ..learned import finetune as ft
+    from ..learned import run as causal
+    from ..learned.data import causal_data
+    from ..learned.load import channel_of_run, recipe_of
+    from ..sim import PassivityControlled, params_from_dict
+
+    source, out = Path(args.run_dir), Path(args.out)
+    if recipe_of(str(source)) != causal.RECIPE:
+        raise UserError(f"{source} is a paper-recipe run (a window of both ports, not network-causal): fine-tuning "
+                        "needs a run of `train --recipe causal`")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError(f"{out} exists and is not an empty folder; a run goes to a new or empty folder")
+    if out.resolve() == source.resolve():
+        raise UserError("--out must differ from RUN")
+    if args.report_rollouts < 1 or not args.report_duration > 0:
+        raise UserError("--report-rollouts must be >= 1 and --report-duration > 0")
+    start = time.perf_counter()
+
+    def say(message):
+        if not args.quiet:
+            print(f"[finetune {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
+
+    # the cached loader: repeated commands in one process (tests) share the compiled programs
+    channel, manifest = channel_of_run(str(source)), causal.read_manifest(source)
+    info = manifest["dataset"]
+    data = args.data or info["path"]
+    if not Path(data).is_file():
+        raise UserError(f"dataset {data} not found: fine-tuning draws the run's training disturbance from it and "
+                        "re-scores its test metrics (pass --data)")
+    ds, prep = runlib.load_data(data, info["window"], info["stride"])
+    if ds.meta["content_hash"] != info["content_hash"]:
+        raise UserError(f"{data} is not the dataset {source} was trained on (content hash differs)")
+    dcfg = ds.config
+    plant = params_from_dict(dict(dcfg.params))
+    learn = tuple(k for k in ft.LEARNABLE if not (args.freeze_linear and k in ("lin_w", "lin_b", "local_w")))
+    cfg = ft.FinetuneConfig(iterations=args.iterations, batch=args.batch, horizon=args.horizon,
+                            learning_rate=args.learning_rate, seed=args.seed, eval_rollouts=args.eval_rollouts,
+                            learn=learn)
+    trainable = ft.trainable_summary(channel, cfg.learn)
+    say("learnable: " + "; ".join(f"{side} ({s['combination']}): {s['learnable']} parameters, gradients reach "
+                                  f"{', '.join(s['in_reach_of_gradients']) or 'none'}" for side, s in trainable.items()))
+    fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
+    ckpt = checkpoint_path(out)
+    result = ft.run(channel, dcfg, plant, cfg, checkpoint=ckpt, fingerprint_=fingerprint, fresh=args.fresh,
+                    progress=say)
+    tuned = channel.replace(params=jax.tree.map(lambda a: a.astype("float32"), result["params"]))
+
+    say(f"comparison: {args.report_rollouts} held-out rollouts × {args.report_duration:g} s per condition")
+    channels = {"offline": channel, "offline+pc": PassivityControlled(channel), "fine-tuned": tuned,
+                "fine-tuned+pc": PassivityControlled(tuned)}
+    from .. import channels as registry
+
+    channels.update({"modified-wave": registry.make("modified-wave"),
+                     "modified-wave+pc": registry.make("modified-wave+pc")})
+    comparison = ft.compare(channels, dcfg, plant, args.report_rollouts, args.report_duration, progress=say)
+
+    say("offline test metrics of the fine-tuned channel")
+    cdata = causal_data(ds, prep, manifest["config"]["n_folds"])
+    rescored = causal.score(tuned, cdata, prep.target_scaler)
+    old_metrics = json.loads((source / causal.METRICS_JSON).read_text())
+    command = _command(args)
+    disturbance = (f"T0 {dcfg.delay:g} s, jitter variance {dcfg.jitter_variance:g} s² held {dcfg.jitter_sample_time:g} "
+                   f"s, noise power {dcfg.noise_power:g} held {dcfg.noise_sample_time:g} s, {dcfg.noise_mode}")
+    history = result["history"]
+    record = {"source": str(source), "source_manifest_sha256": causal._sha((source / "manifest.json").read_bytes()),
+              "config": cfg.as_dict(), "trainable": trainable, "history": history,
+              "best_iteration": result["best_iteration"], "held_out_before": result["before"],
+              "held_out_after": result["after"], "seconds": result["seconds"], "command": command}
+    report = {"source": str(source), "command": command, "config": cfg.as_dict(), "disturbance": disturbance,
+              "eval_seconds": cfg.eval_seconds, "trainable": trainable,
+              "result": {k: v for k, v in result.items() if k != "params"}, "comparison": comparison,
+              "offline_metrics": {"before": old_metrics["test"]["metrics"], "after": rescored["metrics"]}}
+
+    from ..plotting.finetune import plot_history
+
+    with_params = {}
+    for side in ("master", "slave"):
+        with_params.update(causal.params_files(side, tuned.params[side]))
+    metrics = dict(old_metrics, test=rescored, finetune={k: record[k] for k in (
+        "source", "config", "best_iteration", "held_out_before", "held_out_after", "seconds")})
+    md = causal.markdown(metrics).split("\n")
+    md[1:1] = ["", f"Fine-tuned in closed loop (`teleop-jax finetune`, from `{source}`; {cfg.iterations} iterations, "
+                   f"iterate {result['best_iteration']} kept): the metrics below are the fine-tuned channel's. "
+                   f"Offline fit before: stack R² N1 {_r2(old_metrics, 'N1')}, M2 {_r2(old_metrics, 'M2')}. "
+                   "See finetune.md."]
+    png = io.BytesIO()
+    plot_history(history, result["best_iteration"], png,
+                 title=f"closed-loop fine-tuning of {source.name}: {cfg.batch} rollouts × {cfg.horizon:g} s per step",
+                 weights=cfg.weights)
+    files = dict(with_params)
+    files[causal.METRICS_JSON] = json.dumps(causal._finite(metrics), indent=2, sort_keys=True).encode()
+    files[causal.METRICS_MD] = "\n".join(md).encode()
+    files["finetune.json"] = json.dumps(causal._finite(report), indent=2, sort_keys=True).encode()
+    files["finetune.md"] = ft.markdown(report).encode()
+    files["finetune.png"] = png.getvalue()
+    causal.save_derived(source, out, files, {"finetune": record})
+    if ckpt.exists():
+        ckpt.unlink()
+    if not args.quiet:
+        b, a = result["before"], result["after"]
+        row = lambda label, name: next(r for r in comparison["rows"] if r["channel"] == label and r["name"] == name)
+        name = comparison["rows"][0]["name"]
+        print(f"wrote {out}: held-out loss {b['loss']:.4g} -> {a['loss']:.4g} (iteration {result['best_iteration']} "
+              f"kept); position RMS under the {name}: offline {row('offline', name)['position_rms_m']:.4g} m, "
+              f"fine-tuned {row('fine-tuned', name)['position_rms_m']:.4g} m, modified wave "
+              f"{row('modified-wave', name)['position_rms_m']:.4g} m; {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+def _command(args) -> str:
+    """The command line that reproduces this run (every setting spelled out)."""
+    words = ["teleop-jax", "finetune", str(args.run_dir), "--out", str(args.out), "--iterations", str(args.iterations),
+             "--batch", str(args.batch), "--horizon", f"{args.horizon:g}", "--learning-rate", f"{args.learning_rate:g}",
+             "--seed", str(args.seed), "--eval-rollouts", str(args.eval_rollouts), "--report-rollouts",
+             str(args.report_rollouts), "--report-duration", f"{args.report_duration:g}"]
+    words += ["--freeze-linear"] * bool(args.freeze_linear) + (["--data", str(args.data)] if args.data else [])
+    return " ".join(shlex.quote(w) for w in words)
+
+
+def _r2(metrics: dict, output: str) -> str:
+    return f"{metrics['test']['metrics']['stack']['standardised'][output]['r2']:.5f}"

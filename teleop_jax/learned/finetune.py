@@ -1,0 +1,602 @@
+"""Closed-loop fine-tuning of the network-causal learned channel through the differentiable simulator.
+
+The offline recipe fits each side on open-loop data: the port signals the *dataset's* channel
+produced. In the loop the learned channel changes those signals (distribution shift). Fine-tuning
+starts from the offline fit and learns from the channel's own loop: gradients of a closed-loop
+loss with respect to `channel.params`, by `jax.value_and_grad` through `sim.rollout` (the
+channel is affine and causal, so the loop's implicit step is solved exactly and differentiably).
+
+**The loss** of a batch of B rollouts of `horizon` seconds, each under a fresh draw of the
+training disturbance (the dataset's nominal delay, held Gaussian jitter, band-limited in-loop
+noise, its sample times), is measured against the **ideal response**: the same operator force
+and plant under the constant nominal delay T0, without noise, with the modified wave channel
+(the dataset's ideal scenario; simulated once per batch, no gradient):
+
+    loss = w_x · rel(x_m, x_s)  +  w_F · rel(F_h, F_e)  +  w_E · mean(max(−E, 0)) / mean|E*|,
+    rel(a, …) = the mean over those signals of Σ(a − a*)² / Σ a*²
+
+(a signal whose ideal is identically zero over the batch is left out of the mean), summed over
+every healthy step of every rollout (a diverged rollout's frozen tail is left out: its records
+are NaN). The first two terms are relative tracking errors against the ideal; the third is the
+passivity penalty, the time-mean of the negative part of the channel energy
+E(t) = ∫(M1·N1 − M2·N2)dt, relative to the ideal's energy scale. A share `contact_share` of every
+batch is in contact (K_e = 0.19 N/m, the contact that `verify` runs, stable with the paper's
+gains), so the force term is not identically zero. What it can measure is limited by the plant:
+without operator impedance F_h = F* whatever the channel (its error is 0), and F_e = K_e·x_s, so
+the force term is the slave's relative position error over the contact rollouts.
+
+**What moves.** The float leaves named in `FinetuneConfig.learn` (default: the linear member
+`lin_w`, `lin_b`, the local gain `local_w`, the blend weights, every network parameter under
+`nets`); the standardisation constants (`mean`, `scale`, `out_mean`, `out_scale`, `local_mean`,
+`local_scale`) stay fixed, as do the trees, Prophet and the combination kind (static). The linear
+member and the local gain do move by default: in the loop they set most of the channel's dynamics
+(the local gain is a direct feedthrough of the own port sample, so it moves the implicit step's
+pole), and they are where the offline fit is most wrong about a loop it changes. With an
+``xgboost`` combination the columns enter trees (piecewise constant: zero gradient), so only the
+local gain moves on that side; `trainable_summary` says what does.
+
+**Optimiser**: optax Adam after clipping the global gradient norm, on the learnable leaves only
+(`optax.multi_transform`, the rest set to zero updates). A step whose loss or gradient is not
+finite is skipped (counted in the history).
+
+**Selection.** Before the first step and after every step the channel is scored on a fixed
+held-out set (`eval_rollouts` × `eval_horizon`, forces and draws from their own seeds, half in
+contact as in training), with the same loss; the iterate kept is the best on that set, first by
+share of diverged rollouts, then by loss. If no step improves on the offline fit, the offline fit
+is what comes out.
+
+**Seeds** (`data_config.seed` s0 is the dataset's, which drew its forces from PRNGKey(s0)):
+training batch i draws forces and disturbances from ``fold_in(PRNGKey(s0 + 40 000 + seed), i)``;
+the held-out selection set from PRNGKey(s0 + 60 000) (forces) and PRNGKey(s0 + 70 000) (draws),
+fixed whatever `seed`; the final comparison uses `verify`'s held-out forces and draws (s0 + 10 000,
+s0 + 20 000).
+
+**Checkpoints.** `run` writes the optimiser state, the current and best parameters, the iteration
+and the history after every iteration to one `.npz` (atomic: `io.atomic`), with a fingerprint of
+the source run and the configuration (everything but `iterations`); a rerun resumes from it, and a
+checkpoint with another fingerprint is refused. `iterations` is the total wanted, so a rerun with
+a larger number continues.
+
+Pure numerics (`loss_terms`, `train_step`, `draw_batch`) take and return PyTrees; `run` is the
+thin driver (progress through a callback, files only through the checkpoint path given).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ..errors import UserError
+
+LEARNABLE = ("lin_w", "lin_b", "local_w", "blend", "nets")
+FIXED = ("mean", "scale", "out_mean", "out_scale", "local_mean", "local_scale")
+SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")
+CONTACT_STIFFNESS = 0.19          # N/m, as `verify.closed_loop.CONTACT_STIFFNESS`
+CHECKPOINT_FORMAT = "teleop-jax.finetune-checkpoint"
+TRAIN_SEED, EVAL_FORCE_SEED, EVAL_DRAW_SEED = 40_000, 60_000, 70_000
+REPORT_FORCE_SEED, REPORT_DRAW_SEED = 10_000, 20_000      # verify's held-out forces and draws
+
+
+@dataclasses.dataclass(frozen=True)
+class FinetuneConfig:
+    """Settings of a fine-tuning run (see the module doc); all but `iterations` key its checkpoint."""
+
+    iterations: int = 20
+    batch: int = 8                    # rollouts per step
+    horizon: float = 3.0              # s per rollout
+    learning_rate: float = 1e-3
+    clip_norm: float = 1.0            # on the global gradient norm of the learnable leaves
+    seed: int = 0
+    contact_share: float = 0.5        # of every batch (and of the held-out set), in contact
+    position_weight: float = 1.0
+    force_weight: float = 1.0
+    passivity_weight: float = 10.0
+    learn: tuple = LEARNABLE
+    eval_rollouts: int = 16
+    eval_horizon: float = 0.0         # s; 0: the training horizon
+
+    def __post_init__(self):
+        for name in ("iterations", "batch", "eval_rollouts"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= (0 if name == "iterations" else 1)):
+                raise UserError(f"{name} must be an integer >= {0 if name == 'iterations' else 1}, got {value!r}")
+        if not self.horizon > 0 or self.eval_horizon < 0:
+            raise UserError(f"the horizon must be > 0 s, got {self.horizon}")
+        if not (self.learning_rate > 0 and self.clip_norm > 0):
+            raise UserError("learning_rate and clip_norm must be > 0")
+        if not 0.0 <= self.contact_share <= 1.0:
+            raise UserError(f"contact_share must be in [0, 1], got {self.contact_share}")
+        if min(self.position_weight, self.force_weight, self.passivity_weight) < 0:
+            raise UserError("the loss weights must be >= 0")
+        unknown = [k for k in self.learn if k not in LEARNABLE]
+        if unknown:
+            raise UserError(f"cannot learn {unknown}: learnable leaves are {', '.join(LEARNABLE)} (the "
+                            f"standardisation {', '.join(FIXED)} stays fixed)")
+
+    @property
+    def optimiser(self) -> tuple:
+        return (float(self.learning_rate), float(self.clip_norm), tuple(self.learn))
+
+    @property
+    def weights(self) -> tuple:
+        return (float(self.position_weight), float(self.force_weight), float(self.passivity_weight))
+
+    @property
+    def eval_seconds(self) -> float:
+        return self.eval_horizon or self.horizon
+
+    def as_dict(self) -> dict:
+        return dict(dataclasses.asdict(self), learn=list(self.learn))
+
+
+# --------------------------------------------------------------------------- parameters
+
+def labels(params, learn=LEARNABLE):
+    """The pytree of `params` with "train" on the learnable float leaves, "fixed" elsewhere."""
+    def side(p):
+        out = {}
+        for key, value in p.items():
+            wanted = key in learn
+            out[key] = jax.tree.map(lambda a: "train" if wanted and jnp.issubdtype(jnp.result_type(a), jnp.floating)
+                                    else "fixed", value)
+        return out
+    return {name: side(p) for name, p in params.items()}
+
+
+def optimiser(settings: tuple, params):
+    """Adam after global-norm clipping on the learnable leaves, zero updates elsewhere;
+    `settings` = (learning_rate, clip_norm, learn) (`FinetuneConfig.optimiser`)."""
+    import optax
+
+    learning_rate, clip_norm, learn = settings
+    inner = optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate))
+    return optax.multi_transform({"train": inner, "fixed": optax.set_to_zero()}, labels(params, learn))
+
+
+def trainable_summary(channel, learn=LEARNABLE) -> dict:
+    """Per side: learnable parameter count, and the leaves that can get a gradient at all
+    (an ``xgboost`` combination leaves only the local gain in reach)."""
+    out = {}
+    for name, p in channel.params.items():
+        side = getattr(channel, name)
+        lab = labels({name: p}, learn)[name]
+        count = sum(int(np.size(a)) for a, l in zip(jax.tree.leaves(p), jax.tree.leaves(lab)) if l == "train")
+        reach = ["local_w"] if "local_w" in learn else []
+        if side.combination != "xgboost":
+            used = {"local", "linear"} | {m.name for m in side.members}
+            if side.combination == "select":
+                column = (["local", "linear"] + [m.name for m in side.members])[side.choice]
+                used = {column} | ({"linear"} if column != "local" else set())
+            reach += [k for k in ("lin_w", "lin_b") if k in learn and "linear" in used]
+            reach += [f"nets/{m}" for m in p.get("nets", {}) if "nets" in learn and m in used]
+            if side.combination == "blend" and "blend" in learn:
+                reach.append("blend")
+        out[name] = {"combination": side.combination, "learnable": count, "in_reach_of_gradients": reach}
+    return out
+
+
+def cast(params, dtype):
+    """Float leaves of `params` in `dtype` (float64 for gradient checks)."""
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.result_type(a), jnp.floating)
+                        else a, params)
+
+
+# --------------------------------------------------------------------------- batches
+
+@struct.dataclass
+class Batch:
+    """Rollouts under the disturbance and their ideal response (no gradient flows into it)."""
+
+    plant: Any            # sim.Params, env_stiffness (B,): free space or contact per rollout
+    drive: Any            # sim.Drive under the disturbance
+    ideal: dict           # x_m, x_s, F_h, F_e, E (B, N) of the ideal loop
+
+
+def sim_config(data_config, n_steps: int, dtype: str = "float32"):
+    from ..sim import SimConfig
+
+    max_delay = data_config.delay + 6.5 * math.sqrt(data_config.jitter_variance) + 2 * data_config.dt
+    return SimConfig(n_steps=n_steps, dt=data_config.dt, max_delay=max_delay, noise_mode=data_config.noise_mode,
+                     record=SIGNALS, dtype=dtype)
+
+
+def forces(data_config, key, n: int, n_steps: int):
+    """(n, n_steps) operator forces of the dataset's kinds and amplitude (round robin), from `key`."""
+    from ..data.generate import _force
+
+    cfg = data_config.replace(duration=n_steps * data_config.dt)
+    names = cfg.kind_names()
+    kinds = jnp.asarray(np.arange(n) % len(names), jnp.int32)
+    return jax.lax.map(lambda a: _force(cfg, names, *a), (jax.random.split(key, n), kinds))
+
+
+def contact_mask(n: int, share: float) -> np.ndarray:
+    """The last round(n · share) rollouts in contact."""
+    return np.arange(n) >= n - int(round(n * share))
+
+
+def draw_batch(data_config, plant, force, contact, key, config) -> Batch:
+    """The batch of operator forces `force` (B, N) under the training disturbance drawn from `key`
+    (`evaluate.build_drive`'s draws for the same key), the plant `plant` with K_e = 0.19 N/m where
+    `contact`, and the ideal records (constant T0, no noise, modified wave channel)."""
+    from .. import channels as registry
+    from ..signals import make_drive
+    from ..sim import check_drive, simulate
+
+    c = data_config
+    f32 = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree)
+    drive = f32(make_drive(key, force, c.dt, delay=c.delay, jitter_variance=c.jitter_variance,
+                           jitter_sample_time=c.jitter_sample_time, noise_power=c.noise_power,
+                           noise_sample_time=c.noise_sample_time, independent_directions=c.independent_directions,
+                           full_tables=True))
+    ideal_drive = f32(make_drive(key, force, c.dt, delay=c.delay, jitter_sample_time=c.jitter_sample_time,
+                                 noise_sample_time=c.noise_sample_time, full_tables=True))
+    check_drive(drive, config)
+    stiffness = jnp.where(jnp.asarray(contact), CONTACT_STIFFNESS, jnp.asarray(plant.env_stiffness, jnp.float32))
+    plant = plant.replace(env_stiffness=jnp.asarray(stiffness, config.dtype))
+    records, status = simulate(plant, ideal_drive, config, registry.make("modified-wave"))
+    if (np.asarray(status) >= 0).any():
+        raise UserError("the ideal loop (modified wave channel, constant delay, no noise) diverged on a fine-tuning "
+                        "batch; the plant is unstable in contact with these gains")
+    return Batch(plant, drive, {k: records[k] for k in SIGNALS})
+
+
+def training_batch(data_config, plant, cfg: FinetuneConfig, iteration: int, config) -> Batch:
+    """Batch `iteration`: new forces and new disturbance draws every iteration."""
+    key = jax.random.fold_in(jax.random.PRNGKey(int(data_config.seed) + TRAIN_SEED + int(cfg.seed)), iteration)
+    k_force, k_draw = jax.random.split(key)
+    force = forces(data_config, k_force, cfg.batch, config.n_steps)
+    return draw_batch(data_config, plant, force, contact_mask(cfg.batch, cfg.contact_share), k_draw, config)
+
+
+def heldout_batch(data_config, plant, cfg: FinetuneConfig, config) -> Batch:
+    """The fixed selection set (its own seeds, independent of `cfg.seed`)."""
+    s0 = int(data_config.seed)
+    force = forces(data_config, jax.random.PRNGKey(s0 + EVAL_FORCE_SEED), cfg.eval_rollouts, config.n_steps)
+    return draw_batch(data_config, plant, force, contact_mask(cfg.eval_rollouts, cfg.contact_share),
+                      jax.random.PRNGKey(s0 + EVAL_DRAW_SEED), config)
+
+
+# --------------------------------------------------------------------------- the loss
+
+def terms_of(records, status, ideal, weights) -> dict:
+    """The loss and its terms from a rollout's records against the ideal ones (see the module doc);
+    `weights` = (position, force, passivity)."""
+    ok = jnp.isfinite(records["E"])
+    diff = lambda name: jnp.where(ok, records[name] - ideal[name], 0.0)
+    tiny = jnp.finfo(records["E"].dtype).tiny
+
+    def relative(names):
+        """Mean over the signals whose ideal is not identically zero of Σ(x − x*)² / Σ x*²."""
+        power = [jnp.sum(ideal[n] ** 2) for n in names]
+        errors = [jnp.sum(diff(n) ** 2) / jnp.maximum(p, tiny) for n, p in zip(names, power)]
+        count = sum((p > tiny).astype(errors[0].dtype) for p in power)
+        return sum(errors) / jnp.maximum(count, 1.0)
+
+    position = relative(("x_m", "x_s"))
+    force = relative(("F_h", "F_e"))
+    negative = jnp.where(ok, jnp.maximum(-records["E"], 0.0), 0.0)
+    passivity = jnp.mean(negative) / jnp.maximum(jnp.mean(jnp.abs(ideal["E"])), tiny)
+    wx, wf, we = weights
+    loss = wx * position + wf * force + we * passivity
+    return {"loss": loss, "position": position, "force": force, "passivity": passivity,
+            "diverged": jnp.mean((status >= 0).astype(records["E"].dtype))}
+
+
+def loss_terms(params, channel, batch: Batch, config, weights) -> dict:
+    """The closed-loop loss of `channel` with parameters `params` on `batch` (differentiable in `params`)."""
+    from ..sim import rollout
+
+    records, status = rollout(batch.plant, batch.drive, config, channel.replace(params=params))
+    return terms_of(records, status, batch.ideal, weights)
+
+
+def _loss(params, channel, batch, config, weights):
+    terms = loss_terms(params, channel, batch, config, weights)
+    return terms["loss"], terms
+
+
+def train_step(params, opt_state, channel, batch: Batch, config, weights, tx):
+    """One optimiser step: (params, opt_state, terms, finite); a non-finite loss or gradient leaves
+    the parameters and the optimiser state as they were."""
+    import optax
+
+    (_, terms), grads = jax.value_and_grad(_loss, has_aux=True)(params, channel, batch, config, weights)
+    finite = jnp.isfinite(terms["loss"]) & jnp.all(jnp.asarray([jnp.all(jnp.isfinite(g))
+                                                                for g in jax.tree.leaves(grads)]))
+    grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0), grads)
+    updates, new_state = tx.update(grads, opt_state, params)
+    new_params = optax.apply_updates(params, updates)
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+    terms = dict(terms, grad_norm=optax.tree.norm(grads))
+    return keep(new_params, params), keep(new_state, opt_state), terms, finite
+
+
+@functools.partial(jax.jit, static_argnames=("config", "weights", "settings"))
+def jit_step(params, opt_state, channel, batch: Batch, config, weights, settings):
+    """`train_step` compiled (module level: runs with the same static settings share the program)."""
+    return train_step(params, opt_state, channel, batch, config, weights, optimiser(settings, params))
+
+
+@functools.partial(jax.jit, static_argnames=("config", "weights"))
+def jit_score(params, channel, batch: Batch, config, weights):
+    return loss_terms(params, channel, batch, config, weights)
+
+
+# --------------------------------------------------------------------------- the driver
+
+def fingerprint(source_manifest: bytes, cfg: FinetuneConfig) -> str:
+    """What a checkpoint must match: the source run (its manifest, hence every file's SHA-256) and
+    the configuration without `iterations`."""
+    settings = {k: v for k, v in cfg.as_dict().items() if k != "iterations"}
+    return hashlib.sha256(source_manifest + json.dumps(settings, sort_keys=True).encode()).hexdigest()
+
+
+def _save_checkpoint(path, state: dict, meta: dict) -> None:
+    from ..io.atomic import save_npz
+
+    arrays = {}
+    for group in ("params", "opt_state", "best_params"):
+        for i, leaf in enumerate(jax.tree.leaves(state[group])):
+            arrays[f"{group}/{i}"] = np.asarray(leaf)
+    arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
+    save_npz(path, arrays)
+
+
+def read_checkpoint(path) -> tuple[dict, Any]:
+    """(meta, a function of the templates {group: pytree} → the stored pytrees)."""
+    try:
+        z = np.load(path, allow_pickle=False)
+        meta = json.loads(str(z["meta"]))
+    except (OSError, ValueError, KeyError) as err:
+        raise UserError(f"checkpoint {path} cannot be read ({err}); pass --fresh to start over") from None
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise UserError(f"{path} is not a fine-tuning checkpoint; pass --fresh to start over")
+
+    def restore(templates: dict) -> dict:
+        out = {}
+        for group, template in templates.items():
+            leaves, tree = jax.tree.flatten(template)
+            stored = [z[f"{group}/{i}"] for i in range(len(leaves))]
+            if len(stored) != len(leaves) or any(np.shape(a) != np.shape(b) for a, b in zip(stored, leaves)):
+                raise UserError(f"checkpoint {path} does not fit this run's parameters; pass --fresh")
+            out[group] = jax.tree.unflatten(tree, [jnp.asarray(a, jnp.result_type(b)) for a, b in zip(stored, leaves)])
+        return out
+    return meta, restore
+
+
+def _better(a: dict, b: dict | None) -> bool:
+    return b is None or (a["diverged"], a["loss"]) < (b["diverged"], b["loss"])
+
+
+def _floats(terms) -> dict:
+    return {k: float(v) for k, v in terms.items()}
+
+
+def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fingerprint_: str = "",
+        fresh: bool = False, progress: Callable[[str], None] | None = None) -> dict:
+    """Fine-tune `channel` (a `CausalChannel`) under the disturbance of `data_config` (the
+    training dataset's config) on the plant `plant` (`sim.Params`). Returns ``{"params": best,
+    "history": [...], "before": held-out terms of the offline fit, "after": of the best iterate,
+    "best_iteration", "resumed_from", "seconds"}``; with `checkpoint` (a path) it resumes from and
+    writes a checkpoint (see the module doc)."""
+    say = progress or (lambda message: None)
+    start = time.perf_counter()
+    steps = int(round(cfg.horizon / data_config.dt))
+    config = sim_config(data_config, steps)
+    eval_config = sim_config(data_config, int(round(cfg.eval_seconds / data_config.dt)))
+    weights = cfg.weights
+    tx = optimiser(cfg.optimiser, channel.params)
+    step = lambda p, s, b: jit_step(p, s, channel, b, config, weights, cfg.optimiser)
+    score = lambda p, b: jit_score(p, channel, b, eval_config, weights)
+
+    params = channel.params
+    opt_state = tx.init(params)
+    history, best_params, best, best_iteration, done, resumed = [], params, None, 0, 0, None
+    path = Path(checkpoint) if checkpoint else None
+    if path is not None and path.exists() and not fresh:
+        meta, restore = read_checkpoint(path)
+        if meta.get("fingerprint") != fingerprint_:
+            raise UserError(f"checkpoint {path} was written for another source run or configuration "
+                            f"({_describe(meta.get('config', {}), cfg)}); pass --fresh to start over")
+        stored = restore({"params": params, "opt_state": opt_state, "best_params": params})
+        params, opt_state, best_params = stored["params"], stored["opt_state"], stored["best_params"]
+        history, best, best_iteration, done = meta["history"], meta["best"], meta["best_iteration"], meta["iteration"]
+        resumed = done
+        say(f"resumed from {path} after iteration {done} (best held-out {best['loss']:.4g} at iteration "
+            f"{best_iteration})")
+
+    held_out = heldout_batch(data_config, plant, cfg, eval_config)
+    if resumed is None:
+        t0 = time.perf_counter()
+        before = _floats(score(params, held_out))
+        best = before
+        history.append({"iteration": 0, "held_out": before, "seconds": time.perf_counter() - t0})
+        say(f"iteration 0 (offline fit): held-out {_line(before)} ({time.perf_counter() - t0:.1f} s, with compile)")
+        _checkpoint(path, params, opt_state, best_params, 0, history, best, 0, fingerprint_, cfg)
+    for i in range(done, cfg.iterations):
+        t0 = time.perf_counter()
+        batch = training_batch(data_config, plant, cfg, i, config)
+        params, opt_state, terms, finite = step(params, opt_state, batch)
+        evaluated = _floats(score(params, held_out))
+        terms = _floats(terms)
+        seconds = time.perf_counter() - t0
+        if _better(evaluated, best):
+            best, best_params, best_iteration = evaluated, params, i + 1
+        history.append({"iteration": i + 1, "train": terms, "step_taken": bool(finite), "held_out": evaluated,
+                        "seconds": seconds})
+        say(f"iteration {i + 1}/{cfg.iterations}: loss {_line(terms)}{'' if finite else ' (not finite: skipped)'}; "
+            f"held-out {evaluated['loss']:.4g} (best {best['loss']:.4g} at {best_iteration}); {seconds:.1f} s")
+        _checkpoint(path, params, opt_state, best_params, i + 1, history, best, best_iteration, fingerprint_, cfg)
+    return {"params": best_params, "history": history, "before": history[0]["held_out"], "after": best,
+            "best_iteration": best_iteration, "resumed_from": resumed, "seconds": time.perf_counter() - start,
+            "iterations": cfg.iterations}
+
+
+def _line(t: dict) -> str:
+    return (f"{t['loss']:.4g} (position {t['position']:.3g}, force {t['force']:.3g}, passivity "
+            f"{t['passivity']:.3g}, diverged {100 * t['diverged']:.0f} %)")
+
+
+def _describe(stored: dict, cfg: FinetuneConfig) -> str:
+    mine = {k: v for k, v in cfg.as_dict().items() if k != "iterations"}
+    diff = [f"{k} {stored.get(k)!r} there, {v!r} here" for k, v in mine.items() if stored.get(k) != v]
+    return "; ".join(diff) if diff else "the source run differs"
+
+
+def _checkpoint(path, params, opt_state, best_params, iteration, history, best, best_iteration, fp, cfg) -> None:
+    if path is None:
+        return
+    meta = {"format": CHECKPOINT_FORMAT, "fingerprint": fp, "config": cfg.as_dict(), "iteration": iteration,
+            "history": history, "best": best, "best_iteration": best_iteration}
+    _save_checkpoint(path, {"params": params, "opt_state": opt_state, "best_params": best_params}, meta)
+
+
+# --------------------------------------------------------------------------- the comparison
+
+def tally_of(records):
+    """`sim.Tally` of recorded rollouts (B, N): the statistics `sim.tally_rollout` accumulates,
+    over the healthy steps (records are NaN after divergence), for `evaluate.summarise`."""
+    from ..sim import Tally
+
+    r = {k: np.asarray(v, np.float64) for k, v in records.items()}
+    ok = np.isfinite(r["E"])
+    total = lambda x: np.where(ok, x, 0.0).sum(axis=1)
+    energy = np.where(ok, r["E"], np.nan)
+    last = np.where(ok.any(axis=1), ok.shape[1] - 1 - np.argmax(ok[:, ::-1], axis=1), 0)
+    final = np.where(ok.any(axis=1), r["E"][np.arange(ok.shape[0]), last], 0.0)
+    with np.errstate(all="ignore"):
+        return Tally(ok.sum(axis=1), total((r["x_m"] - r["x_s"]) ** 2), total((r["F_h"] - r["F_e"]) ** 2),
+                     np.where(ok.any(axis=1), np.nanmin(energy, axis=1), np.inf),
+                     np.where(ok.any(axis=1), np.nanmax(energy, axis=1), -np.inf), final)
+
+
+def compare(channels: dict, data_config, plant, rollouts: int, duration: float, *, progress=None) -> dict:
+    """Every channel (label → channel) on the same held-out rollouts: `verify`'s held-out forces
+    and draws (`evaluate.build_drive`'s for its seed), under the training disturbance in free
+    space and in contact, summarised by `evaluate.summarise` (tracking RMS, share passive, ...),
+    with each channel's loss terms against the ideal response on those very rollouts; the ideal
+    response itself (the modified wave channel on the ideal network) for reference. One
+    simulation per channel (free space and contact in one batch, recorded)."""
+    from ..evaluate import public, summarise
+    from ..verify.closed_loop import held_out_forces
+
+    say = progress or (lambda message: None)
+    c = data_config
+    s0 = int(c.seed)
+    config = sim_config(c, int(round(duration / c.dt)))
+    force = held_out_forces(c, rollouts, s0 + REPORT_FORCE_SEED, config.n_steps)
+    force = jnp.concatenate([force, force])
+    contact = np.arange(2 * rollouts) >= rollouts
+    batch = draw_batch(c, plant, force, contact, jax.random.PRNGKey(s0 + REPORT_DRAW_SEED), config)
+    names = ("training disturbance", "training disturbance, contact")
+    rows = []
+
+    def add(label, records, status, versus, names=names):
+        for part, name in zip((~contact, contact), names):
+            pick = lambda a: np.asarray(a)[part]
+            r = {k: pick(v) for k, v in records.items()}
+            row = dict(name=name, channel=label, **public(summarise(tally_of(r), pick(status))))
+            if versus:
+                terms = terms_of(r, jnp.asarray(pick(status)), {k: pick(v) for k, v in batch.ideal.items()},
+                                 (1.0, 1.0, 1.0))
+                row["versus_ideal"] = {k: float(terms[k]) for k in ("position", "force", "passivity")}
+            rows.append(row)
+
+    for label, channel in channels.items():
+        start = time.perf_counter()
+        records, status = simulate_records(channel, batch, config)
+        jax.block_until_ready(status)
+        say(f"{label}: {2 * rollouts} held-out rollouts × {duration:g} s (free space and contact), "
+            f"{time.perf_counter() - start:.1f} s")
+        add(label, records, status, True)
+    ideal_rows = len(rows)
+    add("modified-wave", batch.ideal, np.full(2 * rollouts, -1, np.int32), False,
+        ("ideal network (constant T0, no noise)", "ideal network, contact"))
+    return {"rollouts": rollouts, "duration_s": duration, "force_seed": s0 + REPORT_FORCE_SEED,
+            "draw_seed": s0 + REPORT_DRAW_SEED, "rows": rows[:ideal_rows], "ideal_network": rows[ideal_rows:]}
+
+
+def simulate_records(channel, batch: Batch, config):
+    from ..sim import simulate
+
+    return simulate(batch.plant, batch.drive, config, channel)
+
+
+def _f(value, spec: str = ".4g") -> str:
+    return "–" if value is None or (isinstance(value, float) and not math.isfinite(value)) else format(value, spec)
+
+
+def markdown(report: dict) -> str:
+    """finetune.md: what was tuned, the held-out selection before / after, the closed-loop
+    comparison on the same held-out rollouts, the offline test metrics before / after."""
+    f = _f
+    cfg, result, cmp_ = report["config"], report["result"], report["comparison"]
+    before, after = result["before"], result["after"]
+    resumed = result.get("resumed_from")
+    moved = "; ".join(f"{side} ({s['combination']}): {', '.join(s['in_reach_of_gradients']) or 'nothing'}"
+                      for side, s in report["trainable"].items())
+    lines = [f"# Closed-loop fine-tuning of `{report['source']}`", "", f"`{report['command']}`", "",
+             f"{result['iterations']} iterations of {cfg['batch']} rollouts × {cfg['horizon']:g} s under the training "
+             f"disturbance ({report['disturbance']}), {100 * cfg['contact_share']:.0f} % in contact "
+             f"(K_e = {CONTACT_STIFFNESS} N/m); Adam, learning rate {cfg['learning_rate']:g}, gradient norm clipped "
+             f"at {cfg['clip_norm']:g}; loss = {cfg['position_weight']:g}·position + {cfg['force_weight']:g}·force + "
+             f"{cfg['passivity_weight']:g}·passivity; {result['seconds']:.0f} s"
+             + (f" (resumed after iteration {resumed})" if resumed is not None else "") + ".", "",
+             "The loss is measured against the ideal response (the same force and plant at the constant nominal "
+             "delay, no noise, modified wave channel): *position* and *force* are relative squared tracking errors "
+             "(x_m, x_s; F_h, F_e), *passivity* the time-mean of the negative channel energy relative to the "
+             "ideal's energy scale (`teleop_jax/learned/finetune.py`).", "",
+             f"What moved: {moved}. The standardisation constants, trees, Prophet and the combination stay as fitted.",
+             "", f"## Held-out selection set ({cfg['eval_rollouts']} rollouts × {report['eval_seconds']:g} s, own "
+                 "seeds)", "",
+             "| | loss | position | force | passivity | diverged |", "|---|---|---|---|---|---|"]
+    for label, t in (("offline fit (iteration 0)", before), (f"kept: iteration {result['best_iteration']}", after)):
+        lines.append(f"| {label} | {f(t['loss'])} | {f(t['position'])} | {f(t['force'])} | {f(t['passivity'])} | "
+                     f"{100 * t['diverged']:.0f} % |")
+    if result["best_iteration"] > 0:
+        verdict = f"Fine-tuning lowered the held-out loss by {100 * (1 - after['loss'] / before['loss']):.1f} %."
+    else:
+        verdict = "No iterate beat the offline fit on the held-out set: the run keeps the offline parameters."
+    lines += ["", verdict, "", "![loss and held-out score per iteration](finetune.png)", "",
+              f"## Closed loop on the same held-out rollouts ({cmp_['rollouts']} × {cmp_['duration_s']:g} s per "
+              f"condition; verify's forces, seed {cmp_['force_seed']}, and draws, seed {cmp_['draw_seed']})", "",
+              "Tracking RMS pooled over every healthy step (position x_m − x_s, force F_h − F_e; *passive*: min E "
+              "never below float rounding; `teleop_jax/evaluate.py`). *vs ideal*: the loss's terms on these rollouts. "
+              "`+pc`: inside the two-port passivity controller.", "",
+              "| condition | channel | passive | min E [J] | diverged | position RMS [m] | force RMS [N] | "
+              "vs ideal: position | vs ideal: force |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in cmp_["rows"] + cmp_["ideal_network"]:
+        v = r.get("versus_ideal", {})
+        lines.append(f"| {r['name']} | {r['channel']} | {100 * r['share_passive']:.1f} % | "
+                     f"{f(r['min_energy_J'], '.3g')} | {100 * r['share_diverged']:.1f} % | {f(r['position_rms_m'])} | "
+                     f"{f(r['force_rms_N'])} | {f(v.get('position'))} | {f(v.get('force'))} |")
+    by = {(r["name"], r["channel"]): r for r in cmp_["rows"]}
+    lines.append("")
+    for name in dict.fromkeys(r["name"] for r in cmp_["rows"]):
+        o, t, w = (by.get((name, c)) for c in ("offline", "fine-tuned", "modified-wave"))
+        if o and t and w:
+            lines.append(f"* {name}: position RMS {f(o['position_rms_m'])} → {f(t['position_rms_m'])} m (modified "
+                         f"wave {f(w['position_rms_m'])} m); vs ideal {f(o['versus_ideal']['position'])} → "
+                         f"{f(t['versus_ideal']['position'])} (modified wave {f(w['versus_ideal']['position'])}); "
+                         f"passive {100 * o['share_passive']:.1f} → {100 * t['share_passive']:.1f} % without the "
+                         "controller.")
+    r2 = lambda m, o: m["stack"]["standardised"][o]["r2"]
+    rmse = lambda m, o: m["stack"]["standardised"][o]["rmse"]
+    lines += ["", "## Offline test metrics (the stack, standardised; open-loop data of the dataset's channel)", "",
+              "| | R² N1 | R² M2 | RMSE N1 | RMSE M2 |", "|---|---|---|---|---|"]
+    for label, m in (("offline fit", report["offline_metrics"]["before"]),
+                     ("fine-tuned", report["offline_metrics"]["after"])):
+        lines.append(f"| {label} | {r2(m, 'N1'):.5f} | {r2(m, 'M2'):.5f} | {rmse(m, 'N1'):.4g} | {rmse(m, 'M2'):.4g} |")
+    return "\n".join(lines) + "\n"

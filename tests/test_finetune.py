@@ -1,0 +1,165 @@
+"""Closed-loop fine-tuning (`learned/finetune.py`, `teleop-jax finetune`): a step lowers the loss,
+the closed-loop gradients are the finite differences of the loss in float64, and the command
+writes a loadable run, resumes from a checkpoint and refuses what it cannot tune."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from teleop_jax.cli import main
+from teleop_jax.data.config import preset
+from teleop_jax.learned import finetune as ft
+from teleop_jax.learned.channel import CausalChannel
+from teleop_jax.learned.model import Member, Side
+from teleop_jax.learned.networks import CNNLSTMNet
+from teleop_jax.sim import paper_params
+
+WINDOW = 3
+
+
+def tiny_channel(dtype=jnp.float32, seed=0):
+    """Both sides: the linear member plus a 2-unit CNN-LSTM, `select`ing the CNN-LSTM column (so
+    the linear weights, the local gain and every network weight reach the output)."""
+    net = CNNLSTMNet(filters=2, kernel_size=2, pool_size=2, units=2, dense_units=2)
+    sides, params = {}, {}
+    for i, name in enumerate(("master", "slave")):
+        k_net, k_lin = jax.random.split(jax.random.PRNGKey(seed + i))
+        nets = net.init(k_net, net.init_carry(1), jnp.zeros((1, WINDOW, 5)))["params"]
+        params[name] = ft.cast({"mean": jnp.zeros(5), "scale": jnp.array([5.0, 50.0, 0.03, 0.03, 50.0]),
+                                "out_mean": jnp.float32(0.0), "out_scale": jnp.float32(0.5 if i == 0 else 0.01),
+                                "lin_w": 0.1 * jax.random.normal(k_lin, (WINDOW * 5,)), "lin_b": jnp.float32(0.05),
+                                "local_w": jnp.float32(0.1), "local_mean": jnp.float32(0.0),
+                                "local_scale": jnp.float32(1.0), "nets": {"cnn_lstm": nets}}, dtype)
+        sides[name] = Side(name, WINDOW, (Member("cnn_lstm", net),), "select", 2)
+    return CausalChannel(params, sides["master"], sides["slave"], 0.1, 0.0)
+
+
+def tiny_batch(dtype="float32", n=2, seconds=0.3, contact_share=0.5):
+    data_config = preset("small")
+    config = ft.sim_config(data_config, int(round(seconds / data_config.dt)), dtype)
+    force = ft.forces(data_config, jax.random.PRNGKey(5), n, config.n_steps)
+    batch = ft.draw_batch(data_config, paper_params().astype(dtype), force, ft.contact_mask(n, contact_share),
+                          jax.random.PRNGKey(6), config)
+    return batch, config
+
+
+def test_a_fine_tuning_step_lowers_the_loss_on_a_tiny_closed_loop():
+    channel = tiny_channel()
+    batch, config = tiny_batch()
+    cfg = ft.FinetuneConfig(learning_rate=1e-2)
+    weights = cfg.weights
+    before = ft.jit_score(channel.params, channel, batch, config, weights)
+    assert float(before["loss"]) > 0 and float(before["position"]) > 0 and float(before["force"]) > 0
+    opt_state = ft.optimiser(cfg.optimiser, channel.params).init(channel.params)
+    params, _, terms, finite = ft.jit_step(channel.params, opt_state, channel, batch, config, weights, cfg.optimiser)
+    assert bool(finite)
+    np.testing.assert_allclose(float(terms["loss"]), float(before["loss"]), rtol=1e-6)
+    after = ft.jit_score(params, channel, batch, config, weights)
+    assert float(after["loss"]) < float(before["loss"]) * (1 - 1e-4)     # float32 rounding: ~1e-7
+    moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), params, channel.params)
+    assert moved["master"]["local_w"] and moved["master"]["lin_w"] and moved["slave"]["nets"]["cnn_lstm"]["Dense_1"][
+        "kernel"]
+    for name in ft.FIXED:                                     # the standardisation stays as fitted
+        assert not moved["master"][name] and not moved["slave"][name]
+
+
+def test_closed_loop_gradients_match_finite_differences_in_float64():
+    channel = tiny_channel(jnp.float64)
+    batch, config = tiny_batch("float64")
+    weights = (1.0, 1.0, 1.0)
+    loss = lambda p: ft.loss_terms(p, channel, batch, config, weights)["loss"]
+    value, grads = jax.jit(jax.value_and_grad(loss))(channel.params)
+    assert float(value) > 0
+    picks = [("master", "lin_b"), ("master", "local_w"), ("slave", "local_w"),
+             ("master", "nets", "cnn_lstm", "Dense_1", "kernel")]
+    forward = jax.jit(loss)
+
+    def get(tree, path):
+        for p in path:
+            tree = tree[p]
+        return tree
+
+    def shifted(path, h):
+        """The parameters with the first element of the leaf at `path` moved by h."""
+        params = jax.tree.map(lambda a: a, channel.params)      # new dicts, same leaves
+        parent = get(params, path[:-1])
+        leaf = jnp.asarray(parent[path[-1]])
+        parent[path[-1]] = leaf.reshape(-1).at[0].add(h).reshape(leaf.shape)
+        return params
+
+    for path in picks:
+        analytic = float(jnp.asarray(get(grads, path)).reshape(-1)[0])
+        h = 1e-6
+        numeric = (float(forward(shifted(path, h))) - float(forward(shifted(path, -h)))) / (2 * h)
+        assert abs(analytic) > 1e-8, path                       # the leaf does reach the loss
+        np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-9 * abs(float(value)), err_msg=str(path))
+
+
+def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_path, capsys):
+    from teleop_jax.commands.finetune import checkpoint_path
+    from teleop_jax.io.store import load_dataset
+    from teleop_jax.learned import run as causal
+    from teleop_jax.learned.load import channel_of_run
+    from teleop_jax.sim import params_from_dict
+
+    out = tmp_path / "tuned"
+    flags = ["--batch", "2", "--horizon", "0.2", "--eval-rollouts", "2", "--learning-rate", "0.003"]
+    manifest = causal.read_manifest(causal_run)
+    data_config = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config
+    cfg = ft.FinetuneConfig(iterations=1, batch=2, horizon=0.2, eval_rollouts=2, learning_rate=0.003)
+    # a run killed after its first iteration: the checkpoint the command would have left
+    first = ft.run(channel_of_run(str(causal_run)), data_config, params_from_dict(dict(data_config.params)), cfg,
+                   checkpoint=checkpoint_path(out), fingerprint_=ft.fingerprint((causal_run / "manifest.json")
+                                                                                .read_bytes(), cfg))
+    assert checkpoint_path(out).is_file() and len(first["history"]) == 2
+
+    # another configuration is refused, in one line
+    assert main(["finetune", str(causal_run), "--out", str(out), "--iterations", "2", *flags[:-1], "0.01", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "another source run or configuration" in err and "learning_rate" in err and len(err.strip().splitlines()) == 1
+
+    assert main(["finetune", str(causal_run), "--out", str(out), "--iterations", "2", *flags,
+                 "--report-rollouts", "1", "--report-duration", "0.2"]) == 0
+    captured = capsys.readouterr()
+    assert "resumed from" in captured.err and "after iteration 1" in captured.err
+    assert "iteration 2/2" in captured.err and "iteration 1/2" not in captured.err
+    assert not checkpoint_path(out).exists()
+
+    channel, tuned = causal.load(out)                          # every file's SHA-256 checked
+    record = tuned["finetune"]
+    assert [h["iteration"] for h in record["history"]] == [0, 1, 2]
+    assert record["history"][1] == json.loads(json.dumps(first["history"][1]))
+    assert record["source"] == str(causal_run) and record["config"]["learning_rate"] == 0.003
+    for name in ("finetune.md", "finetune.json", "finetune.png"):
+        assert (out / name).is_file() and name in tuned["files"]
+    assert "Fine-tuned in closed loop" in (out / "metrics.md").read_text()
+    report = json.loads((out / "finetune.json").read_text())
+    labels = {r["channel"] for r in report["comparison"]["rows"]}
+    assert {"offline", "fine-tuned", "modified-wave", "offline+pc", "fine-tuned+pc"} <= labels
+    stored = json.loads((out / "metrics.json").read_text())
+    assert stored["finetune"]["best_iteration"] == record["best_iteration"]
+    kept = record["best_iteration"]
+    assert record["held_out_after"] == record["history"][kept]["held_out"]
+    # the run is a run: the registry builds its channel, at the training sample time
+    from teleop_jax import channels
+
+    assert channels.make("learned+pc", run=str(out), dt=1e-3).causal
+
+
+def test_the_command_refuses_a_paper_recipe_run(tmp_path, capsys):
+    paper = tmp_path / "paper-run"
+    paper.mkdir()
+    (paper / "manifest.json").write_text(json.dumps({"format": "teleop-jax.stack", "kind": "stack"}))
+    assert main(["finetune", str(paper), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "paper-recipe run" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("bad", [dict(batch=0), dict(horizon=0.0), dict(learn=("mean",)), dict(contact_share=2.0)])
+def test_bad_settings_are_one_line_errors(bad):
+    with pytest.raises(ValueError):
+        ft.FinetuneConfig(**bad)
