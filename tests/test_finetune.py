@@ -46,19 +46,26 @@ def tiny_batch(dtype="float32", n=2, seconds=0.3, contact_share=0.5):
     return batch, config
 
 
-def test_a_fine_tuning_step_lowers_the_loss_on_a_tiny_closed_loop():
-    channel = tiny_channel()
-    batch, config = tiny_batch()
+@pytest.fixture(scope="module")
+def tiny64():
+    """The tiny channel and a batch in float64: both tests below use them (and share the compiled
+    forward loss, `jit_score`)."""
+    return (tiny_channel(jnp.float64), *tiny_batch("float64"))
+
+
+def test_a_fine_tuning_step_lowers_the_loss_on_a_tiny_closed_loop(tiny64):
+    channel, batch, config = tiny64
     cfg = ft.FinetuneConfig(learning_rate=1e-2)
     weights = cfg.weights
     before = ft.jit_score(channel.params, channel, batch, config, weights)
     assert float(before["loss"]) > 0 and float(before["position"]) > 0 and float(before["force"]) > 0
     opt_state = ft.optimiser(cfg.optimiser, channel.params).init(channel.params)
-    params, _, terms, finite = ft.jit_step(channel.params, opt_state, channel, batch, config, weights, cfg.optimiser)
+    params, _, terms, finite, _ = ft.jit_step(channel.params, opt_state, channel, batch, config, weights,
+                                              cfg.optimiser)
     assert bool(finite)
-    np.testing.assert_allclose(float(terms["loss"]), float(before["loss"]), rtol=1e-6)
+    np.testing.assert_allclose(float(terms["loss"]), float(before["loss"]), rtol=1e-10)
     after = ft.jit_score(params, channel, batch, config, weights)
-    assert float(after["loss"]) < float(before["loss"]) * (1 - 1e-4)     # float32 rounding: ~1e-7
+    assert float(after["loss"]) < float(before["loss"]) * (1 - 1e-4)
     moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), params, channel.params)
     assert moved["master"]["local_w"] and moved["master"]["lin_w"] and moved["slave"]["nets"]["cnn_lstm"]["Dense_1"][
         "kernel"]
@@ -66,16 +73,17 @@ def test_a_fine_tuning_step_lowers_the_loss_on_a_tiny_closed_loop():
         assert not moved["master"][name] and not moved["slave"][name]
 
 
-def test_closed_loop_gradients_match_finite_differences_in_float64():
-    channel = tiny_channel(jnp.float64)
-    batch, config = tiny_batch("float64")
-    weights = (1.0, 1.0, 1.0)
-    loss = lambda p: ft.loss_terms(p, channel, batch, config, weights)["loss"]
-    value, grads = jax.jit(jax.value_and_grad(loss))(channel.params)
+def test_closed_loop_gradients_match_finite_differences_in_float64(tiny64):
+    channel, batch, config = tiny64
+    cfg = ft.FinetuneConfig(learning_rate=1e-2)             # the step test's settings: its compiled step
+    weights = cfg.weights
+    opt_state = ft.optimiser(cfg.optimiser, channel.params).init(channel.params)
+    step = ft.jit_step(channel.params, opt_state, channel, batch, config, weights, cfg.optimiser)
+    value, grads = step.terms["loss"], step.grads           # of the loss at channel.params
     assert float(value) > 0
     picks = [("master", "lin_b"), ("master", "local_w"), ("slave", "local_w"),
              ("master", "nets", "cnn_lstm", "Dense_1", "kernel")]
-    forward = jax.jit(loss)
+    forward = lambda p: ft.jit_score(p, channel, batch, config, weights)["loss"]
 
     def get(tree, path):
         for p in path:
@@ -117,12 +125,14 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     assert checkpoint_path(out).is_file() and len(first["history"]) == 2
 
     # another configuration is refused, in one line
-    assert main(["finetune", str(causal_run), "--out", str(out), "--iterations", "2", *flags[:-1], "0.01", "--quiet"]) == 2
+    other = [*flags[:-1], "0.01", "--quiet"]
+    assert main(["finetune", str(causal_run), "--out", str(out), "--iterations", "2", *other]) == 2
     err = capsys.readouterr().err
-    assert "another source run or configuration" in err and "learning_rate" in err and len(err.strip().splitlines()) == 1
+    assert "another source run or configuration" in err and "learning_rate" in err
+    assert len(err.strip().splitlines()) == 1
 
     assert main(["finetune", str(causal_run), "--out", str(out), "--iterations", "2", *flags,
-                 "--report-rollouts", "1", "--report-duration", "0.2"]) == 0
+                 "--report-rollouts", "1", "--report-duration", "0.2", "--no-controller"]) == 0
     captured = capsys.readouterr()
     assert "resumed from" in captured.err and "after iteration 1" in captured.err
     assert "iteration 2/2" in captured.err and "iteration 1/2" not in captured.err
@@ -138,7 +148,7 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     assert "Fine-tuned in closed loop" in (out / "metrics.md").read_text()
     report = json.loads((out / "finetune.json").read_text())
     labels = {r["channel"] for r in report["comparison"]["rows"]}
-    assert {"offline", "fine-tuned", "modified-wave", "offline+pc", "fine-tuned+pc"} <= labels
+    assert labels == {"offline", "fine-tuned", "modified-wave"}
     stored = json.loads((out / "metrics.json").read_text())
     assert stored["finetune"]["best_iteration"] == record["best_iteration"]
     kept = record["best_iteration"]

@@ -12,7 +12,7 @@ from ..errors import UserError
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("finetune", help="fine-tune a network-causal run in closed loop (gradients through the simulator)",
+    p = sub.add_parser("finetune", help="fine-tune a network-causal run in closed loop (gradients through the loop)",
                        description="Start from the offline fit of a network-causal run and minimise a closed-loop "
                                    "transparency loss (position and force tracking against the ideal, constant-delay "
                                    "response) with a passivity penalty, by gradients through batched rollouts under "
@@ -24,10 +24,12 @@ def add_parser(sub) -> None:
                                    "modified wave channel. See docs/learn.md.")
     p.add_argument("run_dir", metavar="RUN", help="network-causal run folder written by `teleop-jax train`")
     p.add_argument("--out", required=True, metavar="NEW_RUN", help="run folder to write (new or empty)")
-    p.add_argument("--iterations", type=int, default=20, help="optimiser steps in all (a resumed run tops up to this)")
+    p.add_argument("--iterations", type=int, default=40,
+                   help="optimiser steps in all (default 40; a resumed run tops up to this)")
     p.add_argument("--batch", type=int, default=8, help="closed-loop rollouts per step (default 8)")
     p.add_argument("--horizon", type=float, default=3.0, metavar="S", help="seconds per rollout (default 3)")
-    p.add_argument("--learning-rate", type=float, default=1e-3, metavar="LR", help="Adam learning rate (default 1e-3)")
+    p.add_argument("--learning-rate", type=float, default=3e-4, metavar="LR",
+                   help="Adam learning rate (default 3e-4; 1e-3 was unstable on the paper dataset, docs/learn.md)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training batches (forces and disturbance draws)")
     p.add_argument("--eval-rollouts", type=int, default=16,
                    help="rollouts of the fixed held-out selection set (default 16, of the training horizon)")
@@ -37,6 +39,8 @@ def add_parser(sub) -> None:
                    help="held-out rollouts per condition of the final comparison (default 32)")
     p.add_argument("--report-duration", type=float, default=10.0, metavar="S",
                    help="their length in seconds (default 10)")
+    p.add_argument("--no-controller", action="store_true",
+                   help="leave the channels inside the passivity controller (+pc) out of the comparison (faster)")
     p.add_argument("--data", default=None, metavar="PATH.h5", help="the run's dataset (default: the path it recorded)")
     p.add_argument("--fresh", action="store_true", help="ignore (and replace) a checkpoint of an earlier attempt")
     p.add_argument("--quiet", action="store_true", help="no progress lines and no summary")
@@ -49,8 +53,6 @@ def checkpoint_path(out: Path) -> Path:
 
 
 def run(args) -> int:
-    import io
-
     import jax
 
     from ..ensemble import run as runlib
@@ -78,6 +80,14 @@ def run(args) -> int:
 
     # the cached loader: repeated commands in one process (tests) share the compiled programs
     channel, manifest = channel_of_run(str(source)), causal.read_manifest(source)
+    learn = tuple(k for k in ft.LEARNABLE if not (args.freeze_linear and k in ("lin_w", "lin_b", "local_w")))
+    cfg = ft.FinetuneConfig(iterations=args.iterations, batch=args.batch, horizon=args.horizon,
+                            learning_rate=args.learning_rate, seed=args.seed, eval_rollouts=args.eval_rollouts,
+                            learn=learn)
+    fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
+    ckpt = checkpoint_path(out)
+    if ckpt.exists() and not args.fresh:
+        ft.check_checkpoint(ckpt, fingerprint, cfg)          # before the slow part: refused at once
     info = manifest["dataset"]
     data = args.data or info["path"]
     if not Path(data).is_file():
@@ -88,26 +98,22 @@ def run(args) -> int:
         raise UserError(f"{data} is not the dataset {source} was trained on (content hash differs)")
     dcfg = ds.config
     plant = params_from_dict(dict(dcfg.params))
-    learn = tuple(k for k in ft.LEARNABLE if not (args.freeze_linear and k in ("lin_w", "lin_b", "local_w")))
-    cfg = ft.FinetuneConfig(iterations=args.iterations, batch=args.batch, horizon=args.horizon,
-                            learning_rate=args.learning_rate, seed=args.seed, eval_rollouts=args.eval_rollouts,
-                            learn=learn)
     trainable = ft.trainable_summary(channel, cfg.learn)
     say("learnable: " + "; ".join(f"{side} ({s['combination']}): {s['learnable']} parameters, gradients reach "
-                                  f"{', '.join(s['in_reach_of_gradients']) or 'none'}" for side, s in trainable.items()))
-    fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
-    ckpt = checkpoint_path(out)
+                                  f"{', '.join(s['in_reach_of_gradients']) or 'none'}"
+                                  for side, s in trainable.items()))
     result = ft.run(channel, dcfg, plant, cfg, checkpoint=ckpt, fingerprint_=fingerprint, fresh=args.fresh,
                     progress=say)
     tuned = channel.replace(params=jax.tree.map(lambda a: a.astype("float32"), result["params"]))
 
     say(f"comparison: {args.report_rollouts} held-out rollouts × {args.report_duration:g} s per condition")
-    channels = {"offline": channel, "offline+pc": PassivityControlled(channel), "fine-tuned": tuned,
-                "fine-tuned+pc": PassivityControlled(tuned)}
     from .. import channels as registry
 
-    channels.update({"modified-wave": registry.make("modified-wave"),
-                     "modified-wave+pc": registry.make("modified-wave+pc")})
+    channels = {"offline": channel, "fine-tuned": tuned, "modified-wave": registry.make("modified-wave")}
+    if not args.no_controller:
+        channels = {"offline": channel, "offline+pc": PassivityControlled(channel), "fine-tuned": tuned,
+                    "fine-tuned+pc": PassivityControlled(tuned), "modified-wave": channels["modified-wave"],
+                    "modified-wave+pc": registry.make("modified-wave+pc")}
     comparison = ft.compare(channels, dcfg, plant, args.report_rollouts, args.report_duration, progress=say)
 
     say("offline test metrics of the fine-tuned channel")
@@ -115,11 +121,11 @@ def run(args) -> int:
     rescored = causal.score(tuned, cdata, prep.target_scaler)
     old_metrics = json.loads((source / causal.METRICS_JSON).read_text())
     command = _command(args)
-    disturbance = (f"T0 {dcfg.delay:g} s, jitter variance {dcfg.jitter_variance:g} s² held {dcfg.jitter_sample_time:g} "
-                   f"s, noise power {dcfg.noise_power:g} held {dcfg.noise_sample_time:g} s, {dcfg.noise_mode}")
-    history = result["history"]
+    disturbance = (f"T0 {dcfg.delay:g} s, jitter variance {dcfg.jitter_variance:g} s² held "
+                   f"{dcfg.jitter_sample_time:g} s, noise power {dcfg.noise_power:g} held "
+                   f"{dcfg.noise_sample_time:g} s, {dcfg.noise_mode}")
     record = {"source": str(source), "source_manifest_sha256": causal._sha((source / "manifest.json").read_bytes()),
-              "config": cfg.as_dict(), "trainable": trainable, "history": history,
+              "config": cfg.as_dict(), "trainable": trainable, "history": result["history"],
               "best_iteration": result["best_iteration"], "held_out_before": result["before"],
               "held_out_after": result["after"], "seconds": result["seconds"], "command": command}
     report = {"source": str(source), "command": command, "config": cfg.as_dict(), "disturbance": disturbance,
@@ -127,28 +133,7 @@ def run(args) -> int:
               "result": {k: v for k, v in result.items() if k != "params"}, "comparison": comparison,
               "offline_metrics": {"before": old_metrics["test"]["metrics"], "after": rescored["metrics"]}}
 
-    from ..plotting.finetune import plot_history
-
-    with_params = {}
-    for side in ("master", "slave"):
-        with_params.update(causal.params_files(side, tuned.params[side]))
-    metrics = dict(old_metrics, test=rescored, finetune={k: record[k] for k in (
-        "source", "config", "best_iteration", "held_out_before", "held_out_after", "seconds")})
-    md = causal.markdown(metrics).split("\n")
-    md[1:1] = ["", f"Fine-tuned in closed loop (`teleop-jax finetune`, from `{source}`; {cfg.iterations} iterations, "
-                   f"iterate {result['best_iteration']} kept): the metrics below are the fine-tuned channel's. "
-                   f"Offline fit before: stack R² N1 {_r2(old_metrics, 'N1')}, M2 {_r2(old_metrics, 'M2')}. "
-                   "See finetune.md."]
-    png = io.BytesIO()
-    plot_history(history, result["best_iteration"], png,
-                 title=f"closed-loop fine-tuning of {source.name}: {cfg.batch} rollouts × {cfg.horizon:g} s per step",
-                 weights=cfg.weights)
-    files = dict(with_params)
-    files[causal.METRICS_JSON] = json.dumps(causal._finite(metrics), indent=2, sort_keys=True).encode()
-    files[causal.METRICS_MD] = "\n".join(md).encode()
-    files["finetune.json"] = json.dumps(causal._finite(report), indent=2, sort_keys=True).encode()
-    files["finetune.md"] = ft.markdown(report).encode()
-    files["finetune.png"] = png.getvalue()
+    files = _files(source, cfg, tuned, result, report, old_metrics, rescored, record)
     causal.save_derived(source, out, files, {"finetune": record})
     if ckpt.exists():
         ckpt.unlink()
@@ -163,13 +148,45 @@ def run(args) -> int:
     return 0
 
 
+def _files(source, cfg, tuned, result, report, old_metrics, rescored, record) -> dict:
+    """What the new run folder gets beside the source's files: the tuned parameter files, the
+    re-scored metrics (with a line saying the run was fine-tuned) and finetune.json / .md / .png."""
+    import io
+
+    from ..learned import finetune as ft
+    from ..learned import run as causal
+    from ..plotting.finetune import plot_history
+
+    files = {}
+    for side in ("master", "slave"):
+        files.update(causal.params_files(side, tuned.params[side]))
+    metrics = dict(old_metrics, test=rescored, finetune={k: record[k] for k in (
+        "source", "config", "best_iteration", "held_out_before", "held_out_after", "seconds")})
+    md = causal.markdown(metrics).split("\n")
+    md[1:1] = ["", f"Fine-tuned in closed loop (`teleop-jax finetune`, from `{source}`; {cfg.iterations} iterations, "
+                   f"iterate {result['best_iteration']} kept): the metrics below are the fine-tuned channel's. "
+                   f"Offline fit before: stack R² N1 {_r2(old_metrics, 'N1')}, M2 {_r2(old_metrics, 'M2')}. "
+                   "See finetune.md."]
+    png = io.BytesIO()
+    plot_history(result["history"], result["best_iteration"], png,
+                 title=f"closed-loop fine-tuning of {source.name}: {cfg.batch} rollouts × {cfg.horizon:g} s per step",
+                 weights=cfg.weights, reference=result.get("modified_wave"))
+    files[causal.METRICS_JSON] = json.dumps(causal._finite(metrics), indent=2, sort_keys=True).encode()
+    files[causal.METRICS_MD] = "\n".join(md).encode()
+    files["finetune.json"] = json.dumps(causal._finite(report), indent=2, sort_keys=True).encode()
+    files["finetune.md"] = ft.markdown(report).encode()
+    files["finetune.png"] = png.getvalue()
+    return files
+
+
 def _command(args) -> str:
     """The command line that reproduces this run (every setting spelled out)."""
     words = ["teleop-jax", "finetune", str(args.run_dir), "--out", str(args.out), "--iterations", str(args.iterations),
              "--batch", str(args.batch), "--horizon", f"{args.horizon:g}", "--learning-rate", f"{args.learning_rate:g}",
              "--seed", str(args.seed), "--eval-rollouts", str(args.eval_rollouts), "--report-rollouts",
              str(args.report_rollouts), "--report-duration", f"{args.report_duration:g}"]
-    words += ["--freeze-linear"] * bool(args.freeze_linear) + (["--data", str(args.data)] if args.data else [])
+    words += ["--freeze-linear"] * bool(args.freeze_linear) + ["--no-controller"] * bool(args.no_controller)
+    words += ["--data", str(args.data)] if args.data else []
     return " ".join(shlex.quote(w) for w in words)
 
 

@@ -70,7 +70,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -92,10 +92,10 @@ REPORT_FORCE_SEED, REPORT_DRAW_SEED = 10_000, 20_000      # verify's held-out fo
 class FinetuneConfig:
     """Settings of a fine-tuning run (see the module doc); all but `iterations` key its checkpoint."""
 
-    iterations: int = 20
+    iterations: int = 40
     batch: int = 8                    # rollouts per step
     horizon: float = 3.0              # s per rollout
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-4
     clip_norm: float = 1.0            # on the global gradient norm of the learnable leaves
     seed: int = 0
     contact_share: float = 0.5        # of every batch (and of the held-out set), in contact
@@ -211,8 +211,10 @@ def sim_config(data_config, n_steps: int, dtype: str = "float32"):
                      record=SIGNALS, dtype=dtype)
 
 
+@functools.partial(jax.jit, static_argnames=("data_config", "n", "n_steps"))
 def forces(data_config, key, n: int, n_steps: int):
-    """(n, n_steps) operator forces of the dataset's kinds and amplitude (round robin), from `key`."""
+    """(n, n_steps) operator forces of the dataset's kinds and amplitude (round robin), from `key`
+    (compiled once per shape: a new batch every iteration costs no new trace)."""
     from ..data.generate import _force
 
     cfg = data_config.replace(duration=n_steps * data_config.dt)
@@ -231,17 +233,9 @@ def draw_batch(data_config, plant, force, contact, key, config) -> Batch:
     (`evaluate.build_drive`'s draws for the same key), the plant `plant` with K_e = 0.19 N/m where
     `contact`, and the ideal records (constant T0, no noise, modified wave channel)."""
     from .. import channels as registry
-    from ..signals import make_drive
     from ..sim import check_drive, simulate
 
-    c = data_config
-    f32 = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree)
-    drive = f32(make_drive(key, force, c.dt, delay=c.delay, jitter_variance=c.jitter_variance,
-                           jitter_sample_time=c.jitter_sample_time, noise_power=c.noise_power,
-                           noise_sample_time=c.noise_sample_time, independent_directions=c.independent_directions,
-                           full_tables=True))
-    ideal_drive = f32(make_drive(key, force, c.dt, delay=c.delay, jitter_sample_time=c.jitter_sample_time,
-                                 noise_sample_time=c.noise_sample_time, full_tables=True))
+    drive, ideal_drive = _drives(data_config, key, jnp.asarray(force, jnp.float32))
     check_drive(drive, config)
     stiffness = jnp.where(jnp.asarray(contact), CONTACT_STIFFNESS, jnp.asarray(plant.env_stiffness, jnp.float32))
     plant = plant.replace(env_stiffness=jnp.asarray(stiffness, config.dtype))
@@ -250,6 +244,22 @@ def draw_batch(data_config, plant, force, contact, key, config) -> Batch:
         raise UserError("the ideal loop (modified wave channel, constant delay, no noise) diverged on a fine-tuning "
                         "batch; the plant is unstable in contact with these gains")
     return Batch(plant, drive, {k: records[k] for k in SIGNALS})
+
+
+@functools.partial(jax.jit, static_argnames=("data_config",))
+def _drives(data_config, key, force):
+    """(disturbed, ideal) drives of `force` from `key`: `evaluate.build_drive`'s draws, float32."""
+    from ..signals import make_drive
+
+    c = data_config
+    f32 = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree)
+    drive = make_drive(key, force, c.dt, delay=c.delay, jitter_variance=c.jitter_variance,
+                       jitter_sample_time=c.jitter_sample_time, noise_power=c.noise_power,
+                       noise_sample_time=c.noise_sample_time, independent_directions=c.independent_directions,
+                       full_tables=True)
+    ideal = make_drive(key, force, c.dt, delay=c.delay, jitter_sample_time=c.jitter_sample_time,
+                       noise_sample_time=c.noise_sample_time, full_tables=True)
+    return f32(drive), f32(ideal)
 
 
 def training_batch(data_config, plant, cfg: FinetuneConfig, iteration: int, config) -> Batch:
@@ -307,9 +317,17 @@ def _loss(params, channel, batch, config, weights):
     return terms["loss"], terms
 
 
-def train_step(params, opt_state, channel, batch: Batch, config, weights, tx):
-    """One optimiser step: (params, opt_state, terms, finite); a non-finite loss or gradient leaves
-    the parameters and the optimiser state as they were."""
+class Step(NamedTuple):
+    params: Any           # after the step
+    opt_state: Any
+    terms: dict           # the loss and its terms before the step, the gradient norm
+    finite: Any           # bool: the loss and the gradient were finite (else nothing moved)
+    grads: Any            # of the loss before the step, with respect to every leaf of `params`
+
+
+def train_step(params, opt_state, channel, batch: Batch, config, weights, tx) -> Step:
+    """One optimiser step; a non-finite loss or gradient leaves the parameters and the optimiser
+    state as they were."""
     import optax
 
     (_, terms), grads = jax.value_and_grad(_loss, has_aux=True)(params, channel, batch, config, weights)
@@ -320,7 +338,7 @@ def train_step(params, opt_state, channel, batch: Batch, config, weights, tx):
     new_params = optax.apply_updates(params, updates)
     keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
     terms = dict(terms, grad_norm=optax.tree.norm(grads))
-    return keep(new_params, params), keep(new_state, opt_state), terms, finite
+    return Step(keep(new_params, params), keep(new_state, opt_state), terms, finite, grads)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "weights", "settings"))
@@ -376,6 +394,16 @@ def read_checkpoint(path) -> tuple[dict, Any]:
     return meta, restore
 
 
+def check_checkpoint(path, fingerprint_: str, cfg: FinetuneConfig):
+    """`read_checkpoint` of a checkpoint that must have been written for `fingerprint_`; one that
+    was not is a `UserError` naming the settings that differ."""
+    meta, restore = read_checkpoint(path)
+    if meta.get("fingerprint") != fingerprint_:
+        raise UserError(f"checkpoint {path} was written for another source run or configuration "
+                        f"({_describe(meta.get('config', {}), cfg)}); pass --fresh to start over")
+    return meta, restore
+
+
 def _better(a: dict, b: dict | None) -> bool:
     return b is None or (a["diverged"], a["loss"]) < (b["diverged"], b["loss"])
 
@@ -389,8 +417,8 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
     """Fine-tune `channel` (a `CausalChannel`) under the disturbance of `data_config` (the
     training dataset's config) on the plant `plant` (`sim.Params`). Returns ``{"params": best,
     "history": [...], "before": held-out terms of the offline fit, "after": of the best iterate,
-    "best_iteration", "resumed_from", "seconds"}``; with `checkpoint` (a path) it resumes from and
-    writes a checkpoint (see the module doc)."""
+    "best_iteration", "resumed_from", "seconds", "modified_wave": its held-out terms}``; with
+    `checkpoint` (a path) it resumes from and writes a checkpoint (see the module doc)."""
     say = progress or (lambda message: None)
     start = time.perf_counter()
     steps = int(round(cfg.horizon / data_config.dt))
@@ -406,10 +434,7 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
     history, best_params, best, best_iteration, done, resumed = [], params, None, 0, 0, None
     path = Path(checkpoint) if checkpoint else None
     if path is not None and path.exists() and not fresh:
-        meta, restore = read_checkpoint(path)
-        if meta.get("fingerprint") != fingerprint_:
-            raise UserError(f"checkpoint {path} was written for another source run or configuration "
-                            f"({_describe(meta.get('config', {}), cfg)}); pass --fresh to start over")
+        meta, restore = check_checkpoint(path, fingerprint_, cfg)
         stored = restore({"params": params, "opt_state": opt_state, "best_params": params})
         params, opt_state, best_params = stored["params"], stored["opt_state"], stored["best_params"]
         history, best, best_iteration, done = meta["history"], meta["best"], meta["best_iteration"], meta["iteration"]
@@ -418,6 +443,12 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
             f"{best_iteration})")
 
     held_out = heldout_batch(data_config, plant, cfg, eval_config)
+    from .. import channels as registry
+
+    reference = _floats(terms_of(*simulate_records(registry.make("modified-wave"), held_out, eval_config),
+                                 held_out.ideal, weights))
+    say(f"held-out set: {cfg.eval_rollouts} rollouts × {cfg.eval_seconds:g} s; the modified wave channel scores "
+        f"{_line(reference)}")
     if resumed is None:
         t0 = time.perf_counter()
         before = _floats(score(params, held_out))
@@ -428,7 +459,7 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
     for i in range(done, cfg.iterations):
         t0 = time.perf_counter()
         batch = training_batch(data_config, plant, cfg, i, config)
-        params, opt_state, terms, finite = step(params, opt_state, batch)
+        params, opt_state, terms, finite, _ = step(params, opt_state, batch)
         evaluated = _floats(score(params, held_out))
         terms = _floats(terms)
         seconds = time.perf_counter() - t0
@@ -441,7 +472,7 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
         _checkpoint(path, params, opt_state, best_params, i + 1, history, best, best_iteration, fingerprint_, cfg)
     return {"params": best_params, "history": history, "before": history[0]["held_out"], "after": best,
             "best_iteration": best_iteration, "resumed_from": resumed, "seconds": time.perf_counter() - start,
-            "iterations": cfg.iterations}
+            "iterations": cfg.iterations, "modified_wave": reference}
 
 
 def _line(t: dict) -> str:
@@ -562,7 +593,10 @@ def markdown(report: dict) -> str:
              "", f"## Held-out selection set ({cfg['eval_rollouts']} rollouts × {report['eval_seconds']:g} s, own "
                  "seeds)", "",
              "| | loss | position | force | passivity | diverged |", "|---|---|---|---|---|---|"]
-    for label, t in (("offline fit (iteration 0)", before), (f"kept: iteration {result['best_iteration']}", after)):
+    rows = [("offline fit (iteration 0)", before), (f"kept: iteration {result['best_iteration']}", after)]
+    if result.get("modified_wave"):
+        rows.append(("modified wave channel (reference)", result["modified_wave"]))
+    for label, t in rows:
         lines.append(f"| {label} | {f(t['loss'])} | {f(t['position'])} | {f(t['force'])} | {f(t['passivity'])} | "
                      f"{100 * t['diverged']:.0f} % |")
     if result["best_iteration"] > 0:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import matplotlib
 
 matplotlib.use("Agg")
@@ -13,37 +12,51 @@ STYLES = {"loss": ("k", "-", 2.0, "loss (weighted sum)"), "position": ("tab:blue
           "force": ("tab:orange", "-.", 1.2, "force term"), "passivity": ("tab:red", ":", 1.5, "passivity term")}
 
 
-def _curves(ax, iterations, terms: list[dict]) -> None:
-    for name, (color, style, width, label) in STYLES.items():
+def _curves(ax, iterations, terms: list[dict], names=tuple(STYLES), log: bool = True) -> None:
+    for name in names:
+        color, style, width, label = STYLES[name]
         values = np.array([t[name] for t in terms], float)
-        # log axes: a term that is exactly 0 (a passive batch) leaves a gap
-        ax.plot(iterations, np.where(values > 0, values, np.nan), style, color=color, lw=width, marker="o", ms=3,
-                label=label)
+        if log:   # a term that is exactly 0 (a passive batch) leaves a gap
+            values = np.where(values > 0, values, np.nan)
+        ax.plot(iterations, values, style, color=color, lw=width, marker="o", ms=3, label=label)
 
 
-def plot_history(history: list[dict], best_iteration: int, path, title: str = "", weights=None) -> None:
-    """Left: the loss of every training batch and its (unweighted) terms; right: the same on the
-    fixed held-out set, with the offline fit's level and the iterate kept. `path` is a file name
-    or a binary file object (PNG)."""
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
+def plot_history(history: list[dict], best_iteration: int, path, title: str = "", weights=None,
+                 reference: dict | None = None) -> None:
+    """Left: the loss of every training batch and its (unweighted) terms; middle: the same on the
+    fixed held-out set, with the offline fit's level and the iterate kept; right: the held-out
+    tracking terms on a linear scale beside the modified wave channel's (`reference`). `path` is a
+    file name or a binary file object (PNG)."""
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.4))
     train = [h for h in history if "train" in h]
     if train:
         _curves(axes[0], [h["iteration"] for h in train], [h["train"] for h in train])
     axes[0].set_title("training batches (new forces and draws every iteration)", fontsize=9)
-    _curves(axes[1], [h["iteration"] for h in history], [h["held_out"] for h in history])
-    axes[1].axhline(history[0]["held_out"]["loss"], color="tab:gray", ls=(0, (1, 3)), lw=1.5,
-                    label="offline fit's loss (iteration 0)")
+    iterations = [h["iteration"] for h in history]
+    held = [h["held_out"] for h in history]
+    _curves(axes[1], iterations, held)
+    axes[1].axhline(held[0]["loss"], color="tab:gray", ls=(0, (1, 3)), lw=1.5, label="offline fit's loss (iteration 0)")
     kept = [h for h in history if h["iteration"] == best_iteration]
     if kept:
         axes[1].plot([best_iteration], [kept[0]["held_out"]["loss"]], "*", color="tab:green", ms=15,
                      label=f"kept: iteration {best_iteration}")
     axes[1].set_title("fixed held-out set (the iterate kept is the best here)", fontsize=9)
-    for ax in axes:
-        ax.set_xlabel("iteration")
+    axes[1].legend(fontsize=7, loc="best")
+    for ax in axes[:2]:
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
     axes[0].set_ylabel("vs the ideal response (dimensionless)")
-    axes[1].legend(fontsize=8, loc="best")
+    _curves(axes[2], iterations, held, ("position", "force"), log=False)
+    if reference:
+        for name in ("position", "force"):
+            axes[2].axhline(reference[name], color=STYLES[name][0], ls=(0, (5, 3)), lw=1, alpha=0.7,
+                            label=f"modified wave channel: {name}")
+    axes[2].set_ylim(bottom=0)
+    axes[2].set_title("held-out tracking terms (linear scale)", fontsize=9)
+    axes[2].legend(fontsize=7, loc="best")
+    axes[2].grid(alpha=0.3)
+    for ax in axes:
+        ax.set_xlabel("iteration")
     note = "" if weights is None else (f"loss = {weights[0]:g}·position + {weights[1]:g}·force + "
                                        f"{weights[2]:g}·passivity")
     if title or note:
