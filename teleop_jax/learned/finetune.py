@@ -228,14 +228,15 @@ def contact_mask(n: int, share: float) -> np.ndarray:
     return np.arange(n) >= n - int(round(n * share))
 
 
-def draw_batch(data_config, plant, force, contact, key, config) -> Batch:
+def draw_batch(data_config, plant, force, contact, key, config, drives=None) -> Batch:
     """The batch of operator forces `force` (B, N) under the training disturbance drawn from `key`
-    (`evaluate.build_drive`'s draws for the same key), the plant `plant` with K_e = 0.19 N/m where
-    `contact`, and the ideal records (constant T0, no noise, modified wave channel)."""
+    (the draws of `evaluate.build_drive` for the same key, to float rounding), or given as
+    `drives` = (disturbed, ideal); the plant `plant` with K_e = 0.19 N/m where `contact`; and the
+    ideal records (constant T0, no noise, modified wave channel)."""
     from .. import channels as registry
     from ..sim import check_drive, simulate
 
-    drive, ideal_drive = _drives(data_config, key, jnp.asarray(force, jnp.float32))
+    drive, ideal_drive = drives or _drives(data_config, key, jnp.asarray(force, jnp.float32))
     check_drive(drive, config)
     stiffness = jnp.where(jnp.asarray(contact), CONTACT_STIFFNESS, jnp.asarray(plant.env_stiffness, jnp.float32))
     plant = plant.replace(env_stiffness=jnp.asarray(stiffness, config.dtype))
@@ -514,24 +515,29 @@ def tally_of(records):
 
 
 def compare(channels: dict, data_config, plant, rollouts: int, duration: float, *, progress=None) -> dict:
-    """Every channel (label → channel) on the same held-out rollouts: `verify`'s held-out forces
-    and draws (`evaluate.build_drive`'s for its seed), under the training disturbance in free
-    space and in contact, summarised by `evaluate.summarise` (tracking RMS, share passive, ...),
-    with each channel's loss terms against the ideal response on those very rollouts; the ideal
-    response itself (the modified wave channel on the ideal network) for reference. One
+    """Every channel (label → channel) on the same held-out rollouts: those of
+    ``verify --rollouts ROLLOUTS --duration DURATION`` (its held-out forces, and its draws through
+    `evaluate.build_drive`: the same in free space and in contact), under the training disturbance
+    in free space and in contact, summarised by `evaluate.summarise` (tracking RMS, share passive,
+    ...), with each channel's loss terms against the ideal response on those very rollouts, and
+    the ideal response itself (the modified wave channel on the ideal network) for reference. One
     simulation per channel (free space and contact in one batch, recorded)."""
-    from ..evaluate import public, summarise
-    from ..verify.closed_loop import held_out_forces
+    from ..evaluate import Condition, Setup, build_drive, public, summarise
+    from ..verify.closed_loop import default_conditions, held_out_forces
 
     say = progress or (lambda message: None)
     c = data_config
     s0 = int(c.seed)
-    config = sim_config(c, int(round(duration / c.dt)))
+    setup = Setup(duration=duration, dt=c.dt, jitter_sample_time=c.jitter_sample_time,
+                  noise_sample_time=c.noise_sample_time, noise_mode=c.noise_mode, seed=s0 + REPORT_DRAW_SEED)
+    config = sim_config(c, setup.n_steps)
     force = held_out_forces(c, rollouts, s0 + REPORT_FORCE_SEED, config.n_steps)
-    force = jnp.concatenate([force, force])
+    conditions, _ = default_conditions(c, quick=True)          # training disturbance: free space, contact
+    names = tuple(x.name for x in conditions)
+    ideal = [Condition(delay=c.delay)] * 2
+    drives = (build_drive(force, conditions, setup), build_drive(force, ideal, setup))
     contact = np.arange(2 * rollouts) >= rollouts
-    batch = draw_batch(c, plant, force, contact, jax.random.PRNGKey(s0 + REPORT_DRAW_SEED), config)
-    names = ("training disturbance", "training disturbance, contact")
+    batch = draw_batch(c, plant, jnp.concatenate([force, force]), contact, None, config, drives)
     rows = []
 
     def add(label, records, status, versus, names=names):
