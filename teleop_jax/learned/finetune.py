@@ -23,21 +23,21 @@ E(t) = ∫(M1·N1 − M2·N2)dt, relative to the ideal's energy scale. A share `
 batch is in contact (K_e = 0.19 N/m, the contact that `verify` runs, stable with the paper's
 gains), so the force term is not identically zero. What it can measure is limited by the plant:
 without operator impedance F_h = F* whatever the channel (its error is 0), and F_e = K_e·x_s, so
-the force term is the slave's relative position error over the contact rollouts.
+the force term is half the slave's relative position error over the contact rollouts.
 
 **What moves.** The float leaves named in `FinetuneConfig.learn` (default: the linear member
 `lin_w`, `lin_b`, the local gain `local_w`, the blend weights, every network parameter under
 `nets`); the standardisation constants (`mean`, `scale`, `out_mean`, `out_scale`, `local_mean`,
 `local_scale`) stay fixed, as do the trees, Prophet and the combination kind (static). The linear
-member and the local gain do move by default: in the loop they set most of the channel's dynamics
+member and the local gain do move by default: in the loop they set much of the channel's dynamics
 (the local gain is a direct feedthrough of the own port sample, so it moves the implicit step's
-pole), and they are where the offline fit is most wrong about a loop it changes. With an
+pole); `learn` without them keeps them as fitted (`--freeze-linear`). With an
 ``xgboost`` combination the columns enter trees (piecewise constant: zero gradient), so only the
 local gain moves on that side; `trainable_summary` says what does.
 
 **Optimiser**: optax Adam after clipping the global gradient norm, on the learnable leaves only
 (`optax.multi_transform`, the rest set to zero updates). A step whose loss or gradient is not
-finite is skipped (counted in the history).
+finite is skipped (``step_taken`` false in the history).
 
 **Selection.** Before the first step and after every step the channel is scored on a fixed
 held-out set (`eval_rollouts` × `eval_horizon`, forces and draws from their own seeds, half in
@@ -78,11 +78,11 @@ import numpy as np
 from flax import struct
 
 from ..errors import UserError
+from ..verify.closed_loop import CONTACT_STIFFNESS     # 0.19 N/m: the contact verify runs
 
 LEARNABLE = ("lin_w", "lin_b", "local_w", "blend", "nets")
 FIXED = ("mean", "scale", "out_mean", "out_scale", "local_mean", "local_scale")
 SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")
-CONTACT_STIFFNESS = 0.19          # N/m, as `verify.closed_loop.CONTACT_STIFFNESS`
 CHECKPOINT_FORMAT = "teleop-jax.finetune-checkpoint"
 TRAIN_SEED, EVAL_FORCE_SEED, EVAL_DRAW_SEED = 40_000, 60_000, 70_000
 REPORT_FORCE_SEED, REPORT_DRAW_SEED = 10_000, 20_000      # verify's held-out forces and draws
@@ -537,7 +537,8 @@ def compare(channels: dict, data_config, plant, rollouts: int, duration: float, 
     ideal = [Condition(delay=c.delay)] * 2
     drives = (build_drive(force, conditions, setup), build_drive(force, ideal, setup))
     contact = np.arange(2 * rollouts) >= rollouts
-    batch = draw_batch(c, plant, jnp.concatenate([force, force]), contact, None, config, drives)
+    free = plant.replace(**conditions[0].plant())             # verify's plants: free space, then K_e only
+    batch = draw_batch(c, free, jnp.concatenate([force, force]), contact, None, config, drives)
     rows = []
 
     def add(label, records, status, versus, names=names):
