@@ -12,7 +12,8 @@ import os
 import sys
 
 # Command modules, imported lazily so that `teleop-jax --help` stays fast.
-COMMANDS = ["simulate", "demo", "generate", "data", "design", "sweep", "train", "finetune", "predict", "tune", "verify", "paper"]
+COMMANDS = ["simulate", "demo", "generate", "data", "design", "sweep", "train", "finetune", "predict", "tune", "verify",
+            "paper"]
 
 
 def build_parser() -> argparse.ArgumentParser:
