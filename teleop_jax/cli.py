@@ -18,7 +18,8 @@ import traceback
 from .errors import UserError
 
 # Command modules, imported lazily so that `teleop-jax --help` stays fast.
-COMMANDS = ["simulate", "demo", "generate", "data", "design", "sweep", "train", "predict", "tune", "verify", "paper"]
+COMMANDS = ["simulate", "demo", "generate", "data", "design", "sweep", "train", "finetune", "predict", "tune", "verify",
+            "paper"]
 
 BUG_HINT = ("this is a bug in teleop-jax, not a mistake of yours: please report it with the command line and "
             "the traceback above")
