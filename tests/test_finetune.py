@@ -108,7 +108,7 @@ def test_closed_loop_gradients_match_finite_differences_in_float64(tiny64):
 
 def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_path, capsys):
     from teleop_jax.commands.finetune import checkpoint_path
-    from teleop_jax.io.store import load_dataset
+    from teleop_jax.data import load_dataset
     from teleop_jax.learned import run as causal
     from teleop_jax.learned.load import channel_of_run
     from teleop_jax.sim import params_from_dict

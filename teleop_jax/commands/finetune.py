@@ -153,6 +153,7 @@ def _files(source, cfg, tuned, result, report, old_metrics, rescored, record) ->
     re-scored metrics (with a line saying the run was fine-tuned) and finetune.json / .md / .png."""
     import io
 
+    from ..io.jsonfile import dumps, to_jsonable
     from ..learned import finetune as ft
     from ..learned import run as causal
     from ..plotting.finetune import plot_history
@@ -171,9 +172,9 @@ def _files(source, cfg, tuned, result, report, old_metrics, rescored, record) ->
     plot_history(result["history"], result["best_iteration"], png,
                  title=f"closed-loop fine-tuning of {source.name}: {cfg.batch} rollouts × {cfg.horizon:g} s per step",
                  weights=cfg.weights, reference=result.get("modified_wave"))
-    files[causal.METRICS_JSON] = json.dumps(causal._finite(metrics), indent=2, sort_keys=True).encode()
+    files[causal.METRICS_JSON] = dumps(to_jsonable(metrics)).encode()
     files[causal.METRICS_MD] = "\n".join(md).encode()
-    files["finetune.json"] = json.dumps(causal._finite(report), indent=2, sort_keys=True).encode()
+    files["finetune.json"] = dumps(to_jsonable(report)).encode()
     files["finetune.md"] = ft.markdown(report).encode()
     files["finetune.png"] = png.getvalue()
     return files

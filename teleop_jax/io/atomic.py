@@ -121,7 +121,9 @@ def save_npz(target, arrays: dict, *, compress: bool = True, progress: bool | No
     """`numpy.savez_compressed` (or `savez`), atomically, written array by array in blocks so that a
     large file shows a progress bar on stderr (`progress=None`: when the arrays hold more than
     `PROGRESS_BYTES` and stderr is a terminal). The file loads with `numpy.load`."""
-    arrays = {name: np.ascontiguousarray(value) for name, value in arrays.items()}
+    # np.ascontiguousarray would make a 0-d array 1-d; a 0-d array is contiguous already
+    arrays = {name: (a if a.flags.c_contiguous else np.ascontiguousarray(a))
+              for name, a in ((name, np.asarray(value)) for name, value in arrays.items())}
     total = sum(a.nbytes for a in arrays.values())
     show = (total > PROGRESS_BYTES and sys.stderr.isatty()) if progress is None else progress
     bar = None
