@@ -27,6 +27,7 @@ import numpy as np
 from flax import struct
 
 from ..errors import UserError
+from . import block as block_path
 from . import delay as delay_line
 from .affine import Affine
 from .affine import solve as solve_affine
@@ -56,6 +57,9 @@ class SimConfig:
     divergence_threshold: float = 1e6
     dtype: str = "float32"
     time_major: bool = False  # records (n_records, B) instead of (B, n_records): skips a transpose
+    # Steps per block for the delay-line channels (`block.py`: the same numbers, far fewer, larger
+    # steps); 0 steps one at a time. Other channels always step one at a time.
+    block: int = 0
 
     def __post_init__(self):
         if not (self.dt > 0):
@@ -71,6 +75,8 @@ class SimConfig:
             raise UserError(f"unknown signal(s) {unknown} to record; known: {', '.join(SIGNALS + RECEIVED_SIGNALS)}")
         if self.decimate < 1 or self.n_steps % self.decimate:
             raise UserError(f"decimate must be >= 1 and divide n_steps={self.n_steps}, got {self.decimate}")
+        if self.block < 0 or (self.block and self.block % self.decimate):
+            raise UserError(f"block must be 0 or a multiple of decimate={self.decimate}, got {self.block}")
         if self.dtype not in ("float32", "float64"):
             raise UserError(f"dtype must be float32 or float64, got {self.dtype!r}")
         if self.dtype == "float64" and not jax.config.jax_enable_x64:
@@ -264,6 +270,8 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel=None):
     (B,) int32, −1 for a healthy rollout and the first diverged step otherwise.
     """
     channel = default_channel() if channel is None else channel
+    if config.block and block_path.supports(channel):
+        return block_path.block_rollout(params, drive, config, channel)
     dtype = config.dtype
     params = params.astype(dtype)
     drive = jax.tree.map(lambda a: jnp.asarray(a, dtype), drive)
