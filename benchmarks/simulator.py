@@ -2,10 +2,15 @@
 
 Scenario (the paper's disturbed case): modified wave channel, Gaussian delay jitter held 2 s,
 in-loop band-limited noise, every signal recorded, dt = 1 ms. Measured at batch 1, 256 and 4096,
-compile time apart, against the batched NumPy loop of `teleop_jax.reference` in the same process.
-Also: the cost of one step counted by XLA (FLOPs, bytes), this machine's measured copy bandwidth,
-what that implies as a ceiling, the two-device (two-core) sharded rollout, and peak memory of a
-4096 × 60 s rollout with decimated recording.
+compile time apart, in one process: the step loop (batch-first, time-major, sharded over two
+devices), the block path (`SimConfig.block`; all signals batch-first and time-major, and E only),
+the compiled per-trajectory loop of `benchmarks/compiled.py` (Numba, parallel over the batch; its
+column is skipped with a note when numba is not installed) and the batched NumPy loop of
+`teleop_jax.reference`. The compiled loop and the block path are checked against the step loop
+(largest difference printed). Also: FLOPs per trajectory-step (XLA's count and our own), bytes,
+this machine's copy bandwidth and matmul rate as ceilings, and peak memory of a 4096 × 60 s
+rollout with decimated recording. Every result carries the load average when it was taken: the
+machine is shared, so runs with a load above ~1.5 are slower than the machine is.
 
     python benchmarks/simulator.py                 # full run, writes benchmarks/results/simulator.json
     python benchmarks/simulator.py --quick         # small sizes, for a smoke check
@@ -21,16 +26,21 @@ import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's teleop_jax, not an installed one
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+import compiled  # noqa: E402
 from common import timed, write_results  # noqa: E402
 from teleop_jax.reference import simulate_numpy  # noqa: E402
 from teleop_jax.signals import forces, make_drive  # noqa: E402
-from teleop_jax.sim import SIGNALS, SimConfig, paper_params, simulate, simulate_sharded  # noqa: E402
+from teleop_jax.sim import SIGNALS, SimConfig, paper_params, rollout, simulate, simulate_sharded  # noqa: E402
 from teleop_jax.sim.loop import default_channel, init_state, step  # noqa: E402
 
 DT = 1e-3
@@ -91,43 +101,117 @@ def peak_rss_gib():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
+def block_flops(config, batch=256):
+    """XLA's count of FLOPs of one block of the block path, per trajectory-step (it counts every branch
+    of the per-block choice, the step-loop fallbacks included, so it is an upper bound of the fast path)."""
+    one = dataclasses.replace(config, n_steps=config.block)
+    drive = drive_for(batch, config.block)
+    compiled_ = jax.jit(lambda d: rollout(paper_params(), d, one)).lower(drive).compile()
+    cost = compiled_.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost.get("flops", float("nan"))) / (batch * config.block)
+
+
+def own_block_flops(block: int, sub: int) -> dict:
+    """Our count of the block path's fast path per trajectory-step (multiply and add count one each)."""
+    count = dict(line_reads=2 * 3,                        # interpolation of two windows
+                 residual_constants=20,                   # the loop equations at zero state
+                 recurrence=2 * (4 + 2 * sub) * 4,        # [s, r_0..r_{l-1}] @ W per sub-block of l steps
+                 signals=45,                              # the loop equations at the solved states
+                 power=3, energy=2 * block,               # running sum as a triangular matmul
+                 divergence=10 + 2 * block)               # thresholds, then a strict-prefix matmul
+    count["total"] = sum(count.values())
+    return count
+
+
+def load():
+    return os.getloadavg()[0]
+
+
+def rate(fn, steps, repeats=3):
+    first, best = timed(fn, repeats)
+    return dict(compile_and_first_run_s=first, run_s=best, steps_per_s=steps / best, load=load())
+
+
+def max_relative_difference(a: dict, b: dict, names) -> dict:
+    out = {}
+    for name in names:
+        x, y = np.asarray(a[name], np.float64), np.asarray(b[name], np.float64)
+        scale = np.nanmax(np.abs(y)) or 1.0
+        out[name] = float(np.nanmax(np.abs(x - y)) / scale)
+    return out
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes (smoke check)")
+    parser.add_argument("--block", type=int, default=50, help="SimConfig.block for the block path")
     parser.add_argument("--out", default="benchmarks/results/simulator.json")
     args = parser.parse_args()
 
     n_steps = 200 if args.quick else 2_000
     batches = [1, 64] if args.quick else [1, 256, 4096]
-    numpy_batches = [1, 64] if args.quick else [1, 256, 4096]
     numpy_steps = 100 if args.quick else 300
     params = paper_params()
     config = SimConfig(n_steps=n_steps, dt=DT, max_delay=0.5, record=SIGNALS)
+    blocks = dataclasses.replace(config, block=args.block)
     results = {
         "machine": dict(platform=platform.platform(), processor=platform.processor() or platform.machine(),
-                        cpu_count=os.cpu_count(), jax=jax.__version__, devices=[str(d) for d in jax.devices()]),
+                        cpu_count=os.cpu_count(), jax=jax.__version__, devices=[str(d) for d in jax.devices()],
+                        gpu="none (CPU only)", load_at_start=os.getloadavg()),
         "scenario": "modified-wave, delay 0.1 s + N(0, 0.001 s^2) held 2 s, in-loop noise P=1 Ts=0.1 s, "
                     f"all {len(SIGNALS)} signals recorded, float32, dt=1 ms, {n_steps} steps",
-        "jax": {}, "jax_time_major": {}, "jax_sharded_2_devices": {}, "numpy": {},
+        "block": args.block,
+        "jax": {}, "jax_time_major": {}, "jax_sharded_2_devices": {}, "jax_block": {}, "jax_block_time_major": {},
+        "jax_block_E_only": {}, "jax_E_only": {}, "compiled_numba": {}, "numpy": {},
     }
+    if not compiled.available():
+        print("numba is not installed (pip install 'teleop-jax[bench]'): the compiled-loop column is skipped", flush=True)
+    e_only, e_only_blocks = (dataclasses.replace(c, record=("E",)) for c in (config, blocks))
     for batch in batches:
         drive = drive_for(batch, n_steps)
-        first, best = timed(lambda: simulate(params, drive, config))
-        results["jax"][batch] = dict(compile_and_first_run_s=first, run_s=best, steps_per_s=batch * n_steps / best)
-        tm_config = dataclasses.replace(config, time_major=True)
-        first, best = timed(lambda: simulate(params, drive, tm_config))
-        results["jax_time_major"][batch] = dict(compile_and_first_run_s=first, run_s=best, steps_per_s=batch * n_steps / best)
+        steps = batch * n_steps
+        row = lambda kind: results[kind][batch]
+        results["jax"][batch] = rate(lambda: simulate(params, drive, config), steps)
+        results["jax_time_major"][batch] = rate(lambda: simulate(params, drive, dataclasses.replace(config, time_major=True)), steps)
         if batch % len(jax.devices()) == 0 and len(jax.devices()) > 1:
-            first, best = timed(lambda: simulate_sharded(params, drive, config))
-            results["jax_sharded_2_devices"][batch] = dict(compile_and_first_run_s=first, run_s=best,
-                                                           steps_per_s=batch * n_steps / best)
-        print(f"jax    batch {batch:>5}: {results['jax'][batch]['steps_per_s']:.3g} trajectory-steps/s "
-              f"(compile+first {results['jax'][batch]['compile_and_first_run_s']:.2f} s)"
-              + f", time-major records {results['jax_time_major'][batch]['steps_per_s']:.3g}/s"
-              + (f", sharded over {len(jax.devices())} devices {results['jax_sharded_2_devices'][batch]['steps_per_s']:.3g}/s"
-                 if batch in results["jax_sharded_2_devices"] else ""), flush=True)
+            results["jax_sharded_2_devices"][batch] = rate(lambda: simulate_sharded(params, drive, config), steps)
+        results["jax_block"][batch] = rate(lambda: simulate(params, drive, blocks), steps)
+        results["jax_block_time_major"][batch] = rate(
+            lambda: simulate(params, drive, dataclasses.replace(blocks, time_major=True)), steps)
+        results["jax_E_only"][batch] = rate(lambda: simulate(params, drive, e_only), steps)
+        results["jax_block_E_only"][batch] = rate(lambda: simulate(params, drive, e_only_blocks), steps)
+        line = (f"batch {batch:>5}: step loop {row('jax')['steps_per_s']:.3g}, time-major {row('jax_time_major')['steps_per_s']:.3g}"
+                + (f", sharded {row('jax_sharded_2_devices')['steps_per_s']:.3g}" if batch in results["jax_sharded_2_devices"] else "")
+                + f"; block {row('jax_block')['steps_per_s']:.3g}, block time-major {row('jax_block_time_major')['steps_per_s']:.3g}"
+                + f"; E only: step {row('jax_E_only')['steps_per_s']:.3g}, block {row('jax_block_E_only')['steps_per_s']:.3g}")
+        if compiled.available():
+            inputs = compiled.prepare(params, drive, DT, config.buffer_length)
+            results["compiled_numba"][batch] = rate(lambda: compiled.simulate_compiled(inputs)[0]["E"], steps)
+            line += f"; compiled (numba) {row('compiled_numba')['steps_per_s']:.3g}"
+            for kind in ("jax", "jax_time_major", "jax_block", "jax_block_time_major", "jax_sharded_2_devices"):
+                if batch in results[kind]:
+                    results[kind][batch]["ratio_to_compiled"] = (results[kind][batch]["steps_per_s"]
+                                                                 / row("compiled_numba")["steps_per_s"])
+        print(line + f"  trajectory-steps/s (load {load():.2f})", flush=True)
+        if batch == batches[1]:   # the checks, side by side
+            reference, status = simulate(params, drive, config)
+            got, got_status = simulate(params, drive, blocks)
+            results["check_block_vs_step"] = dict(max_relative_difference=max_relative_difference(got, reference, SIGNALS[1:]),
+                                                  same_status=bool((np.asarray(got_status) == np.asarray(status)).all()))
+            print(f"check  block vs step loop (float32): largest relative difference "
+                  f"{max(results['check_block_vs_step']['max_relative_difference'].values()):.2e}, same status "
+                  f"{results['check_block_vs_step']['same_status']}", flush=True)
+            if compiled.available():
+                got, got_status = compiled.simulate_compiled(compiled.prepare(params, drive, DT, config.buffer_length))
+                results["check_compiled_vs_step"] = dict(
+                    max_relative_difference=max_relative_difference(got, reference, compiled.SIGNALS),
+                    same_status=bool((got_status == np.asarray(status)).all()))
+                print(f"check  compiled loop (float64 arithmetic, float32 records) vs step loop: largest relative "
+                      f"difference {max(results['check_compiled_vs_step']['max_relative_difference'].values()):.2e}, "
+                      f"same status {results['check_compiled_vs_step']['same_status']}", flush=True)
 
-    for batch in numpy_batches:
+    for batch in batches:
         drive = drive_for(batch, numpy_steps)
         per_step = lambda h: np.asarray(h.values)[:, np.minimum(np.arange(numpy_steps) // h.hold_steps, h.values.shape[1] - 1)]
         inputs = (params.to_dict(), np.asarray(drive.force), per_step(drive.delay_forward),
@@ -135,31 +219,38 @@ def main():
         start = time.perf_counter()
         simulate_numpy(*inputs)
         elapsed = time.perf_counter() - start
-        results["numpy"][batch] = dict(run_s=elapsed, steps=numpy_steps, steps_per_s=batch * numpy_steps / elapsed)
-        speedup = results["jax"][batch]["steps_per_s"] / results["numpy"][batch]["steps_per_s"]
-        results["jax"][batch]["speedup_vs_numpy"] = speedup
-        print(f"numpy  batch {batch:>5}: {results['numpy'][batch]['steps_per_s']:.3g} trajectory-steps/s "
-              f"-> jax is {speedup:.1f}x", flush=True)
+        results["numpy"][batch] = dict(run_s=elapsed, steps=numpy_steps, steps_per_s=batch * numpy_steps / elapsed, load=load())
+        for kind in ("jax", "jax_block"):
+            results[kind][batch]["speedup_vs_numpy"] = results[kind][batch]["steps_per_s"] / results["numpy"][batch]["steps_per_s"]
+        print(f"numpy  batch {batch:>5}: {results['numpy'][batch]['steps_per_s']:.3g} trajectory-steps/s", flush=True)
 
     top = max(batches)
     flops = step_flops(top, config)
+    flops_block = block_flops(blocks)
+    from teleop_jax.sim.block import SUB, TILE
+    own = own_block_flops(args.block, max(d for d in range(1, min(SUB, args.block) + 1) if args.block % d == 0))
     bytes_ = bytes_per_step(len(SIGNALS) - 1)
+    # Block path, batch-first: force read, two windows read, the doubled line writes, the records (no transpose).
+    bytes_block = 4 * (1 + 2 * (args.block + 1) / args.block + 4 + (len(SIGNALS) - 1))
     bandwidth = copy_bandwidth()
     peak = matmul_flops()
     memory_ceiling, compute_ceiling = bandwidth / bytes_, peak / flops
     achieved = max(results[kind].get(top, {}).get("steps_per_s", 0)
-                   for kind in ("jax", "jax_time_major", "jax_sharded_2_devices"))
+                   for kind in ("jax", "jax_time_major", "jax_sharded_2_devices", "jax_block", "jax_block_time_major"))
     results["limits"] = dict(
         flops_per_trajectory_step=flops, bytes_per_trajectory_step=bytes_,
         bytes_per_trajectory_step_time_major=bytes_per_step(len(SIGNALS) - 1, transpose=False),
+        block_flops_per_trajectory_step_xla=flops_block, block_flops_per_trajectory_step_own=own,
+        block_bytes_per_trajectory_step=bytes_block,
         copy_bandwidth_bytes_per_s=bandwidth, matmul_flops_per_s=peak,
         memory_ceiling_steps_per_s=memory_ceiling, compute_ceiling_steps_per_s=compute_ceiling,
+        block_memory_ceiling_steps_per_s=bandwidth / bytes_block,
         achieved_steps_per_s=achieved, achieved_fraction_of_ceiling=achieved / min(memory_ceiling, compute_ceiling),
     )
-    print(f"limit  per trajectory-step {flops:.0f} FLOPs (XLA count) and {bytes_} bytes; copy bandwidth "
-          f"{bandwidth / 1e9:.1f} GB/s -> {memory_ceiling:.3g} steps/s; matmul {peak / 1e9:.0f} GFLOP/s -> "
-          f"{compute_ceiling:.3g} steps/s; best achieved {achieved:.3g} = "
-          f"{achieved / min(memory_ceiling, compute_ceiling):.0%} of the lower ceiling", flush=True)
+    print(f"limit  step loop: {flops:.0f} FLOPs (XLA count), {bytes_} bytes per trajectory-step; block path: "
+          f"{flops_block:.0f} FLOPs (XLA, every branch), {own['total']} FLOPs (own count of the fast path), "
+          f"{bytes_block:.0f} bytes; copy bandwidth {bandwidth / 1e9:.1f} GB/s, matmul {peak / 1e9:.0f} GFLOP/s; "
+          f"best achieved {achieved:.3g}", flush=True)
 
     long_steps = 6_000 if args.quick else 60_000
     long_batch = 256 if args.quick else 4096
@@ -172,10 +263,10 @@ def main():
     results["long_rollout"] = dict(batch=long_batch, seconds_simulated=long_steps * DT, decimate=10,
                                    signals=list(long_config.record), wall_s=elapsed,
                                    steps_per_s=long_batch * long_steps / elapsed,
-                                   healthy=int((np.asarray(status) < 0).sum()), peak_rss_gib=peak_rss_gib())
+                                   healthy=int((np.asarray(status) < 0).sum()), peak_rss_gib=peak_rss_gib(), load=load())
     print(f"long   {long_batch} x {long_steps * DT:g} s, decimated 10, 4 signals: {elapsed:.1f} s, "
           f"peak RSS {peak_rss_gib():.2f} GiB", flush=True)
-
+    results["machine"]["load_at_end"] = os.getloadavg()
     write_results(args.out, results)
 
 

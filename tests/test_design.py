@@ -20,7 +20,9 @@ from teleop_jax.sim import load_preset, paper_params
 TINY = {
     "problem": {"duration": 4.0, "quiet_fraction": 0.5, "environments": [[0.0, 0.0], [0.0, 1.0]],
                 "conditions_per_environment": 2, "jitter_variances": [0.0], "forces": ["step", "sine"]},
-    "constraints": {"min_decay_rate": 0.05},
+    # A loose steady-state tolerance: the default 1 % is a thin slab in the gains, which finite
+    # differences of the tiny problem's size would step across.
+    "constraints": {"min_decay_rate": 0.05, "steady_state_tolerance": 0.2},
     "optimiser": {"iterations": 12, "checkpoint_every": 2},
 }
 
@@ -192,3 +194,18 @@ def test_transmitted_impedance_limits():
     z_t, _, _ = transmitted_impedance(p, 0.0, 0.0, 0.1, jnp.asarray([1e-3]))
     stiffness = float(jnp.real(z_t[0] * 1j * 1e-3))
     assert stiffness == pytest.approx(1.0 / 0.01614, rel=0.05)
+
+
+def test_steady_state_positions_match_the_paper_step_response():
+    from teleop_jax.design.problem import steady_state_positions
+    from teleop_jax.sim.channels import modified_wave, original_wave
+
+    p = paper_params()
+    x_m, x_s = np.asarray(steady_state_positions(p, modified_wave, 0.0, 0.0))
+    expected = (1 + p.c6 - p.b * p.c3) / p.b                 # the spec's 0.01614 m per N (test_sim_physics)
+    assert x_m == pytest.approx(expected, rel=2e-3) and x_s == pytest.approx(expected, rel=3e-3)
+    # Gains that halve C1's integral part: the slave settles at about half the master's position.
+    x_m, x_s = np.asarray(steady_state_positions(p.replace(c1_i=0.5), modified_wave, 0.0, 0.0))
+    assert x_s / x_m == pytest.approx(0.5, rel=0.05)
+    # The original wave law at steady state: N1 = N2, M2 = M1 (no b·M1 feedback): finite as well.
+    assert np.all(np.isfinite(np.asarray(steady_state_positions(p, original_wave, 0.0, 1.0))))

@@ -116,8 +116,8 @@ def _markdown(report: dict) -> str:
     rows = [("start", report["start"])]
     if "design" in report:
         rows.append(("designed", report["design"]))
-    keys = ["feasible", "objective", "loss", "position_nmse", "force_nmse", "impedance", "diverged",
-            "passivity_margin", "decay_rate", "decay_margin", "bound_margin"]
+    keys = ["feasible", "objective", "loss", "position_nmse", "force_nmse", "impedance", "steady_state", "diverged",
+            "passivity_margin", "decay_rate", "decay_margin", "steady_state_margin", "bound_margin"]
     lines += ["| design | " + " | ".join(keys) + " |", "|" + " --- |" * (len(keys) + 1)]
     for name, s in rows:
         lines.append(f"| {name} | " + " | ".join(_fmt(s[k]) for k in keys) + " |")

@@ -80,6 +80,7 @@ class ProblemConfig:
     dtype: str = "float32"               # "float64" needs x64 (the CLI's --x64)
     decimate: int = 1                    # score on every r-th step (the loop still steps at dt)
     chunk: int = 0                       # conditions per environment per gradient chunk (0: all at once)
+    block: int = 0                       # SimConfig.block: steps per block of the simulator (0: one at a time)
     seed: int = 0
 
     @property
@@ -98,6 +99,7 @@ class ObjectiveConfig:
     position: float = 1.0       # normalised mean-square x_m − x_s
     force: float = 1.0          # normalised mean-square F_h − F_e (contact conditions only)
     impedance: float = 0.5      # Lawrence: relative |Z_t − Z_e|² over a frequency grid, nominal delays
+    steady_state: float = 1.0   # log(1 + (x_m − x_s)² / x_m²) at steady state under a constant force, mean over environments
     frequency_min: float = 0.05 # Hz
     frequency_max: float = 5.0
     n_frequencies: int = 16
@@ -112,6 +114,7 @@ class ConstraintConfig:
     decay_scale: float = 0.2             # 1/s: a decay-rate shortfall of this size costs one penalty
     penalty: float = 10.0                # per rollout: penalty·(tanh(passivity violation) + decay shortfall / decay_scale)
     divergence_penalty: float = 5.0      # per diverged rollout
+    steady_state_tolerance: float = 0.01 # |x_m − x_s| / |x_m| at steady state under a constant force, environments without stiffness
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,6 +163,8 @@ class DesignConfig:
             raise UserError("problem.conditions_per_environment must be >= 1")
         if p.chunk and p.conditions_per_environment % p.chunk:
             raise UserError(f"problem.chunk={p.chunk} must divide conditions_per_environment={p.conditions_per_environment}")
+        if p.block < 0 or (p.block and p.block % p.decimate):
+            raise UserError(f"problem.block={p.block} must be 0 or a multiple of decimate={p.decimate}")
         if p.decimate < 1 or p.n_steps % p.decimate:
             raise UserError(f"problem.decimate={p.decimate} must be >= 1 and divide n_steps={p.n_steps}")
         if not p.delays or min(p.delays) < 0:
@@ -177,12 +182,13 @@ class DesignConfig:
         if int(p.quiet_fraction * p.n_steps) // p.decimate < 40:
             raise UserError("problem: the quiet tail must be at least 40 steps to measure the decay")
         o = self.objective
-        if min(o.position, o.force, o.impedance) < 0 or o.position + o.force + o.impedance <= 0:
+        if min(o.position, o.force, o.impedance, o.steady_state) < 0 or o.position + o.force + o.impedance <= 0:
             raise UserError("objective weights must be >= 0 and not all zero")
         if not 0 < o.frequency_min < o.frequency_max or o.n_frequencies < 1:
             raise UserError("objective: need 0 < frequency_min < frequency_max and n_frequencies >= 1")
         c = self.constraints
-        if c.passivity_tolerance < 0 or c.min_decay_rate < 0 or c.penalty < 0 or c.divergence_penalty < 0 or c.decay_scale <= 0:
+        if (c.passivity_tolerance < 0 or c.min_decay_rate < 0 or c.penalty < 0 or c.divergence_penalty < 0
+                or c.decay_scale <= 0 or c.steady_state_tolerance <= 0):
             raise UserError("constraints: tolerances, rates and penalties must be >= 0")
         opt = self.optimiser
         if opt.method not in ("adam", "normalized-gd"):

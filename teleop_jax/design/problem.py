@@ -11,12 +11,17 @@ transparency (the objective J, all terms dimensionless; NMSE = normalised mean-s
   impedance Lawrence's transparency Z_t = Z_e: mean over a log frequency grid, environments and
             nominal delays of |Z_t − Z_e|² / (|Z_t| + |Z_e| + |Z_m|)², with Z_t(jω) = F_h/V_h solved
             exactly from the loop equations at constant delay (e^{−jωT})
+  steady state log(1 + (x_m − x_s)² / x_m²) at steady state under a constant operator force, solved
+            exactly from the loop equations (all velocities zero, delays constant: every line read
+            returns what was sent), mean over the environments
 constraints (margins >= 0 is feasible)
   divergence   no rollout diverges (status == −1)
   passivity    min_t E(t) + tolerance >= 0 on every rollout
   decay        once the operator force stops, v_m, v_s and x_m − x_s decay at a rate >= min_decay_rate:
                σ = −log(rms over the last quarter of the tail / max(rms while forced, rms over its first quarter)) / t_late
                (noise-free conditions; a signal below decay_floor of its peak counts as decayed)
+  steady state |x_m − x_s| / |x_m| <= steady_state_tolerance at steady state in the environments
+               without stiffness
   bounds       by construction (the unit box)
 The optimised loss is J plus penalties, linear in the violations (exact-penalty style): the relative
 passivity violation (through tanh), the decay-rate shortfall (for a diverged rollout, its growth
@@ -176,7 +181,7 @@ def build_conditions(config: DesignConfig) -> tuple[Conditions, list[dict]]:
 def sim_config(config: DesignConfig) -> SimConfig:
     p = config.problem
     return SimConfig(n_steps=p.n_steps, dt=p.dt, max_delay=p.max_delay, noise_mode=p.noise_mode, record=RECORD, decimate=p.decimate,
-                     divergence_threshold=p.divergence_threshold, dtype=p.dtype)
+                     divergence_threshold=p.divergence_threshold, dtype=p.dtype, block=p.block)
 
 
 def base_params(config: DesignConfig) -> Params:
@@ -196,8 +201,11 @@ def _simulate_groups(params: Params, conditions: Conditions, sim: SimConfig, cha
                       Held(noise, conditions.noise_hold))
         return rollout(params.replace(env_damping=be, env_stiffness=ke), drive, sim, channel)
 
-    return jax.vmap(group)(conditions.env_damping, conditions.env_stiffness, conditions.force,
-                           conditions.delay_forward, conditions.delay_backward, conditions.noise)
+    args = (conditions.env_damping, conditions.env_stiffness, conditions.force, conditions.delay_forward,
+            conditions.delay_backward, conditions.noise)
+    if sim.block:   # the block path's per-block choice is a lax.switch, which vmap would turn into a select
+        return jax.lax.map(lambda a: group(*a), args)
+    return jax.vmap(group)(*args)
 
 
 def _nmse(error, reference):
@@ -352,9 +360,55 @@ def _chunk_loss(u, conditions: Conditions, base: Params, config: DesignConfig, n
     return total, dict(metrics, transparency=transparency, penalty=penalty)
 
 
+def steady_state_positions(params: Params, law, env_damping, env_stiffness):
+    """(x_m, x_s) at steady state under a unit constant operator force: the loop equations with every
+    velocity zero and constant delays (each line read returns the value sent), solved exactly (they
+    are affine in the two positions)."""
+    p = params.replace(env_damping=env_damping, env_stiffness=env_stiffness)
+
+    def residuals(x):
+        x_m, x_s = x[0], x[1]
+        f_h = 1.0 - p.operator_stiffness * x_m
+        f_e = p.env_stiffness * x_s
+        m1 = p.c3 * f_h + p.c1_i * x_m
+        n2 = p.c2 * f_e + p.c4_i * x_s
+        n1, m2, _, _ = law(p.b, m1, n2, lambda current: current, lambda current: current)
+        return jnp.stack([-(1.0 + p.c6) * f_h + p.cm_i * x_m + n1, -m2 + (1.0 + p.c5) * f_e + p.cs_i * x_s])
+
+    zero = jnp.zeros((2,), jnp.result_type(p.b, jnp.float32))
+    return jnp.linalg.solve(jax.jacfwd(residuals)(zero), -residuals(zero))
+
+
+def steady_state_mismatch(params: Params, config: DesignConfig):
+    """Per environment, |x_m − x_s| / |x_m| at steady state (`steady_state_positions`)."""
+    law = design_channel(config).law
+    values = []
+    for be, ke in config.problem.environments:
+        x = steady_state_positions(params, law, be, ke)
+        values.append(jnp.abs(x[0] - x[1]) / (jnp.abs(x[0]) + _TINY))
+    return jnp.stack(values)
+
+
+def _static_terms(params: Params, config: DesignConfig):
+    """The parameter-only terms: impedance objective, steady-state objective and its penalty."""
+    o, c = config.objective, config.constraints
+    mismatch = steady_state_mismatch(params, config)
+    objective = o.impedance * impedance_mismatch(params, config) + o.steady_state * jnp.mean(jnp.log1p(mismatch**2))
+    # Exact-penalty style, from 90 % of the tolerance on (smooth there), so iterates stay feasible;
+    # the constraint holds in the environments without stiffness (where a constant force has a
+    # steady state to track).
+    excess = 0.05 * jax.nn.softplus((mismatch / c.steady_state_tolerance - 0.9) / 0.05)
+    return objective, c.penalty * jnp.sum(jnp.where(_free(config), excess, 0.0)), mismatch
+
+
+def _free(config: DesignConfig):
+    return jnp.asarray([ke == 0 for _, ke in config.problem.environments])
+
+
 def _impedance_loss(u, base: Params, config: DesignConfig):
     params = Space.from_config(config).apply(base, u)
-    return config.objective.impedance * impedance_mismatch(params, config)
+    objective, penalty, _ = _static_terms(params, config)
+    return objective + penalty, (objective, penalty)
 
 
 # Module-level jits with the (hashable, frozen) configuration static: a new DesignProblem with the
@@ -363,7 +417,7 @@ _STATIC = ("config", "n_conditions")
 _chunk_value = jax.jit(_chunk_loss, static_argnames=_STATIC)
 _chunk_value_and_grad = jax.jit(jax.value_and_grad(_chunk_loss, has_aux=True), static_argnames=_STATIC)
 _impedance_value = jax.jit(_impedance_loss, static_argnames=("config",))
-_impedance_value_and_grad = jax.jit(jax.value_and_grad(_impedance_loss), static_argnames=("config",))
+_impedance_value_and_grad = jax.jit(jax.value_and_grad(_impedance_loss, has_aux=True), static_argnames=("config",))
 
 
 class DesignProblem:
@@ -404,13 +458,14 @@ class DesignProblem:
             total = total + value
             parts.append(jax.device_get(aux))
         if with_grad:
-            imp, g = _impedance_value_and_grad(u, self.base, self._key)
+            (static, (imp, steady_penalty)), g = _impedance_value_and_grad(u, self.base, self._key)
             grad = grad + g
         else:
-            imp = _impedance_value(u, self.base, self._key)
-        loss = float(total + imp)
+            static, (imp, steady_penalty) = _impedance_value(u, self.base, self._key)
+        loss = float(total + static)
         metrics = {k: np.concatenate([np.asarray(p_[k]) for p_ in parts], axis=1) for k in parts[0]}
-        summary = summarise(metrics, float(imp), loss, self.space, u, self.config)
+        mismatch = np.asarray(steady_state_mismatch(self.params(u), self.config))
+        summary = summarise(metrics, float(imp), loss, self.space, u, self.config, mismatch, float(steady_penalty))
         return loss, (np.asarray(grad, np.float64) if with_grad else None), summary
 
     def value_and_grad(self, u):
@@ -425,7 +480,8 @@ class DesignProblem:
         return self.space.to_unit(self.space.values_of(self.base))
 
 
-def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, config: DesignConfig) -> dict:
+def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, config: DesignConfig,
+              steady_mismatch=None, steady_penalty: float = 0.0) -> dict:
     """Scalars for the history and report. `objective` is J (transparency only), NaN if any rollout diverged."""
     u = np.asarray(u, np.float64)
     values = np.asarray(space.to_values(jnp.asarray(u, jnp.float32)), np.float64)
@@ -443,7 +499,13 @@ def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, con
     decay_margin = float(np.min(decay)) if np.isfinite(decay).any() else float("inf")
     bound_margin = float(min(space.bound_margins(values).values()))
     n_div = int(diverged.sum())
-    feasible = bool(n_div == 0 and pass_margin >= 0 and decay_margin >= 0 and in_box)
+    # `impedance` arrives as all the parameter-only objective terms: split off the steady-state one.
+    mismatch = np.zeros(len(config.problem.environments)) if steady_mismatch is None else np.asarray(steady_mismatch)
+    steady = float(config.objective.steady_state * np.mean(np.log1p(mismatch**2)))
+    impedance = impedance - steady
+    free = np.asarray(_free(config))
+    steady_margin = float(config.constraints.steady_state_tolerance - np.max(mismatch[free])) if free.any() else float("inf")
+    feasible = bool(n_div == 0 and pass_margin >= 0 and decay_margin >= 0 and in_box and steady_margin >= 0)
     reasons = []
     if n_div:
         reasons.append(f"{n_div}/{n} rollouts diverged")
@@ -453,11 +515,15 @@ def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, con
         reasons.append(f"decay rate below the minimum by {-decay_margin:.3g} 1/s")
     if not in_box:
         reasons.append("parameters outside their bounds")
+    if steady_margin < 0:
+        reasons.append(f"steady-state position mismatch {np.max(mismatch[free]):.3g} (free space) above the tolerance "
+                       f"{config.constraints.steady_state_tolerance:g}")
     return dict(
         loss=loss,
-        objective=(transparency + impedance) if n_div == 0 else float("nan"),
-        transparency=transparency, impedance=impedance, position_nmse=pos, force_nmse=frc,
-        penalty=float(np.sum(metrics["penalty"]) / n),
+        objective=(transparency + impedance + steady) if n_div == 0 else float("nan"),
+        transparency=transparency, impedance=impedance, steady_state=steady, position_nmse=pos, force_nmse=frc,
+        steady_state_mismatch=[float(m) for m in mismatch], steady_state_margin=steady_margin,
+        penalty=float(np.sum(metrics["penalty"]) / n) + steady_penalty,
         feasible=feasible, infeasible_reasons=reasons, diverged=n_div, rollouts=n,
         passivity_margin=pass_margin, decay_margin=decay_margin, bound_margin=bound_margin,
         decay_rate=float(np.min(np.where(healthy, metrics["decay_rate"], np.inf))) if healthy.any() else float("nan"),
