@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -30,6 +32,7 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=64, help="conditions per environment per gradient chunk")
     ap.add_argument("--decimate", type=int, default=10)
     ap.add_argument("--sampler", default="cmaes", choices=["cmaes", "tpe"])
+    ap.add_argument("--block", type=int, default=0, help="SimConfig.block for the rollouts (0: the step loop)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "design.json"))
     args = ap.parse_args(argv)
 
@@ -44,7 +47,7 @@ def main(argv=None) -> int:
                     "environments": [[0.0, 0.0], [0.0, 0.5], [0.0, 1.0], [0.5, 10.0]],
                     "conditions_per_environment": args.per_env, "chunk": min(args.chunk, args.per_env),
                     "delays": [0.1], "jitter_variances": [0.0, 0.001], "noise_powers": [0.0, 1e-6],
-                    "quiet_fraction": 0.3, "seed": 0},
+                    "quiet_fraction": 0.3, "seed": 0, "block": args.block},
         "optimiser": {"iterations": args.iterations, "checkpoint_every": 1000},
     }
     config = config_from_dict(table)
@@ -77,6 +80,28 @@ def main(argv=None) -> int:
                             objective=r["objective"], feasible=r["feasible"], best_feasible=best))
         return out
 
+    def step_check(best):
+        """A 100 N step from t = 0.5 s, 20 s at the nominal delay: final x_m, x_s in free space, and the
+        status in every environment of the problem (the issue's check of the designed gains)."""
+        if best is None:
+            return None
+        import jax
+        from teleop_jax.signals import forces, make_drive
+        from teleop_jax.sim import SimConfig, simulate
+
+        params = problem.space.apply(problem.base, np.asarray(best["u"], np.float32))
+        n = 20_000
+        force = forces.step(jax.numpy.arange(n) * 1e-3, 100.0, 0.5)[None]
+        drive = make_drive(jax.random.PRNGKey(0), force, 1e-3, delay=0.1)
+        cfg = SimConfig(n_steps=n, max_delay=0.5, record=("x_m", "x_s"))
+        out = {}
+        for be, ke in config.problem.environments:
+            rec, status = simulate(params.replace(env_damping=be, env_stiffness=ke), drive, cfg)
+            x_m, x_s = float(rec["x_m"][0, -1]), float(rec["x_s"][0, -1])
+            out[f"B_e={be:g}, K_e={ke:g}"] = dict(x_m=x_m, x_s=x_s, status=int(status[0]),
+                                                  relative_mismatch=abs(x_m - x_s) / max(abs(x_m), 1e-12))
+        return out
+
     g_curve, b_curve = best_curve(grad["history"]), best_curve(base["history"])
     target = base["best"]["objective"] if base["best"] else None
     reach = None
@@ -93,6 +118,10 @@ def main(argv=None) -> int:
         gradient=dict(best=grad["best"], rollouts=grad["rollouts"], wall_time=grad["wall_time"], curve=g_curve),
         baseline=dict(best=base["best"], rollouts=base["rollouts"], wall_time=base["wall_time"], curve=b_curve),
         gradient_rollouts_to_reach_baseline_best=reach,
+        gradient_wall_time_to_reach_baseline_best=None if target is None else next(
+            (r["wall_time"] for r in g_curve if r["best_feasible"] <= target), None),
+        step_100N=dict(gradient=step_check(grad["best"]), baseline=step_check(base["best"])),
+        load=os.getloadavg(),
         fraction_of_baseline_rollouts=None if reach is None else reach / base["rollouts"],
     )
     out = Path(args.out)
@@ -107,6 +136,11 @@ def main(argv=None) -> int:
         f"{base['rollouts']} rollouts  {base['wall_time']:.1f} s")
     say(f"gradient reaches the baseline's best after {reach} rollouts"
         + ("" if reach is None else f" ({reach / base['rollouts']:.0%} of the baseline's)"))
+    for who in ("gradient", "baseline"):
+        check = result["step_100N"][who]
+        if check:
+            say(f"{who}: 100 N step, 20 s: " + "; ".join(f"{k}: x_m {v['x_m']:.4g} m, x_s {v['x_s']:.4g} m, "
+                                                          f"{'ok' if v['status'] < 0 else 'diverged'}" for k, v in check.items()))
     say(f"wrote {out}")
     return 0
 

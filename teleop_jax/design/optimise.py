@@ -156,7 +156,8 @@ class GradientDesign:
             if summary["feasible"] and (st["best"] is None or summary["objective"] < st["best"]["objective"]):
                 st["best"] = dict(u=u.tolist(), iteration=st["iteration"], rollouts=st["rollouts"],
                                   wall_time=st["wall_time"], **{k: summary[k] for k in (
-                                      "loss", "objective", "params", "passivity_margin", "decay_margin")})
+                                      "loss", "objective", "params", "passivity_margin", "decay_margin",
+                                      "steady_state_mismatch")})
             st["history"].append(_history_row(self.config.optimiser.method, st["iteration"], summary, st["rollouts"], st["wall_time"],
                                               bool(improved), st["step_scale"]))
             self.progress(

@@ -1,0 +1,72 @@
+"""Reverse mode against the forward rollout: time and compile time of `jax.value_and_grad` of a
+tracking loss through a 20 s rollout, step loop and block path side by side.
+
+Scenario: the simulator benchmark's disturbed case (modified wave, jittered delay, in-loop noise),
+batch 256 × 20 s at dt = 1 ms, the design's seven signals recorded every 10th step, float32.
+
+    python benchmarks/gradient.py                  # writes benchmarks/results/gradient.json
+    python benchmarks/gradient.py --batch 64 --seconds 5 --out /tmp/gradient.json   # smaller
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from common import write_results  # noqa: E402
+from simulator import drive_for  # noqa: E402
+from teleop_jax.sim import SimConfig, paper_params, rollout  # noqa: E402
+
+RECORD = ("x_m", "x_s", "v_m", "v_s", "F_h", "F_e", "E")
+
+
+def loss(params, drive, config):
+    r, _ = rollout(params, drive, config)
+    return jnp.mean((r["x_m"] - r["x_s"]) ** 2) + 1e-3 * jnp.mean((r["F_h"] - r["F_e"]) ** 2) + 1e-3 * jnp.mean(r["E"])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--blocks", type=int, nargs="+", default=[0, 50], help="SimConfig.block values (0: step loop)")
+    ap.add_argument("--out", default="benchmarks/results/gradient.json")
+    args = ap.parse_args()
+    n = int(round(args.seconds / 1e-3))
+    drive = drive_for(args.batch, n)
+    params = paper_params()
+    results = dict(machine=dict(platform=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__, gpu="none"),
+                   batch=args.batch, seconds=args.seconds, record=list(RECORD), decimate=10, runs={})
+    for block in args.blocks:
+        config = SimConfig(n_steps=n, max_delay=0.5, block=block, decimate=10, record=RECORD)
+        forward = jax.jit(loss, static_argnames="config")
+        both = jax.jit(jax.value_and_grad(loss), static_argnames="config")
+        t = time.perf_counter(); jax.block_until_ready(forward(params, drive, config)); forward_first = time.perf_counter() - t
+        t = time.perf_counter(); jax.block_until_ready(both(params, drive, config)); grad_first = time.perf_counter() - t
+        best_f = best_g = float("inf")
+        for _ in range(2):
+            t = time.perf_counter(); jax.block_until_ready(forward(params, drive, config)); best_f = min(best_f, time.perf_counter() - t)
+            t = time.perf_counter(); jax.block_until_ready(both(params, drive, config)); best_g = min(best_g, time.perf_counter() - t)
+        row = dict(forward_s=best_f, value_and_grad_s=best_g, ratio=best_g / best_f,
+                   forward_compile_and_first_s=forward_first, gradient_compile_and_first_s=grad_first,
+                   gradient_compile_s=grad_first - best_g, peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+                   load=os.getloadavg()[0])
+        results["runs"][block] = row
+        print(f"block {block}: forward {best_f:.2f} s, value_and_grad {best_g:.2f} s ({best_g / best_f:.1f}x), "
+              f"gradient compile ~{row['gradient_compile_s']:.0f} s, peak RSS {row['peak_rss_gib']:.2f} GiB "
+              f"(load {row['load']:.2f})", flush=True)
+    write_results(args.out, results)
+
+
+if __name__ == "__main__":
+    main()
