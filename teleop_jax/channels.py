@@ -28,6 +28,12 @@ def _learned(run: str | None = None, dt: float | None = None, **_):
     return channel_of_run(run, dt)
 
 
+def _fir_wave(**_):
+    from .design.fir import FIRWaveChannel, identity_taps
+
+    return FIRWaveChannel(identity_taps(32))
+
+
 REGISTRY: dict[str, Callable[..., Any]] = {
     "modified-wave": lambda **_: DelayLineChannel(modified_wave),
     "wave": lambda **_: DelayLineChannel(original_wave),
@@ -41,6 +47,9 @@ def register(name: str, constructor: Callable[..., Any]) -> None:
     if name.endswith(PC_SUFFIX):
         raise UserError(f"channel names may not end in {PC_SUFFIX!r}: that suffix adds the passivity controller")
     REGISTRY[name] = constructor
+
+
+register("fir-wave", _fir_wave)   # the modified wave with a 32-tap shaping filter at the slave (teleop_jax.design.fir)
 
 
 def check_name(spec: str) -> str:

@@ -209,3 +209,36 @@ def test_steady_state_positions_match_the_paper_step_response():
     assert x_s / x_m == pytest.approx(0.5, rel=0.05)
     # The original wave law at steady state: N1 = N2, M2 = M1 (no b·M1 feedback): finite as well.
     assert np.all(np.isfinite(np.asarray(steady_state_positions(p, original_wave, 0.0, 1.0))))
+
+
+def test_fir_channel_with_the_identity_filter_is_the_modified_wave_and_causal():
+    import jax
+
+    from teleop_jax import channels
+    from teleop_jax.design.fir import FIRWaveChannel, identity_taps
+    from teleop_jax.signals import forces, make_drive
+    from teleop_jax.sim import SimConfig, simulate
+    from test_channels import assert_network_causal
+
+    t = jnp.arange(600) * 1e-3
+    drive = make_drive(jax.random.PRNGKey(0), jnp.stack([forces.sine(t, 10.0, 0.7)] * 2), 1e-3, delay=0.05,
+                       jitter_variance=0.0005, jitter_sample_time=0.1, noise_power=0.5)
+    config = SimConfig(n_steps=600, max_delay=0.3, dtype="float64", record=("x_m", "x_s", "E"))
+    fir, _ = simulate(paper_params(), drive, config, FIRWaveChannel(identity_taps(8, jnp.float64)))
+    plain, _ = simulate(paper_params(), drive, config, channels.make("modified-wave"))
+    for name in plain:
+        np.testing.assert_allclose(np.asarray(fir[name]), np.asarray(plain[name]), rtol=1e-12, atol=1e-14)
+    taps = identity_taps(8, jnp.float64).at[:3].set(jnp.asarray([0.5, 0.3, 0.2]))
+    assert_network_causal(FIRWaveChannel(taps))
+    assert channels.make("fir-wave").taps.shape == (32,)
+
+
+def test_a_fir_design_problem_has_a_finite_gradient_for_every_tap(config):
+    table = {**TINY, "design": {"fir_taps": 4}}
+    problem = DesignProblem(config_from_dict(table))
+    assert problem.space.dim == 9 + 4 and problem.space.names[-1] == "fir_3"
+    u = np.clip(problem.start(), 0.05, 0.95)
+    u[problem.space.names.index("c5")] = 0.6
+    loss, grad, summary = problem.value_and_grad(u)
+    assert np.isfinite(loss) and np.all(np.isfinite(grad)) and np.any(grad[9:] != 0)
+    assert set(summary["params"]) >= {"fir_0", "fir_3"}

@@ -56,6 +56,9 @@ class Bound:
             raise UserError(f"a log-scaled bound needs low > 0, got {self.low}")
 
 
+TAP_BOUND = Bound(-1.0, 1.5)   # every FIR tap (the identity filter h = (1, 0, …) lies inside)
+
+
 @dataclasses.dataclass(frozen=True)
 class ProblemConfig:
     """The batch of conditions every design is scored on (the robust-design expectation)."""
@@ -141,8 +144,15 @@ class DesignConfig:
     baseline: BaselineConfig = BaselineConfig()
     params: tuple[str, ...] = CONTROLLER_PARAMS
     bounds: tuple[tuple[str, Bound], ...] = ()
+    fir_taps: int = 0          # > 0: also design a K-tap FIR filter on the slave's received wave (design.fir)
+
+    @property
+    def tap_names(self) -> tuple[str, ...]:
+        return tuple(f"fir_{k}" for k in range(self.fir_taps))
 
     def bound(self, name: str) -> Bound:
+        if name.startswith("fir_"):
+            return TAP_BOUND
         return dict(self.bounds)[name]
 
     def validate(self) -> "DesignConfig":
@@ -197,6 +207,9 @@ class DesignConfig:
             raise UserError("optimiser: need iterations >= 0, learning_rate > 0, checkpoint_every >= 1")
         if self.baseline.sampler not in ("cmaes", "tpe"):
             raise UserError(f"baseline.sampler must be 'cmaes' or 'tpe', got {self.baseline.sampler!r}")
+        if self.fir_taps < 0 or (self.fir_taps and p.channel != "modified-wave"):
+            raise UserError("design.fir_taps must be >= 0, and the FIR filter shapes the modified-wave channel "
+                            f"(problem.channel = 'modified-wave', got {p.channel!r})")
         bad = sorted(set(self.params) - set(DESIGNABLE))
         if bad or not self.params or len(set(self.params)) != len(self.params):
             raise UserError(f"design params: unknown or repeated {bad or list(self.params)}; designable: {', '.join(DESIGNABLE)}")
@@ -240,9 +253,9 @@ def config_from_dict(table: dict) -> DesignConfig:
         raise UserError(f"design config: unknown table(s) {unknown}; known: {', '.join([*_SECTIONS, 'design', 'bounds'])}")
     sections = {name: _section(cls, table.get(name, {}), name) for name, cls in _SECTIONS.items()}
     design = dict(table.get("design", {}))
-    bad = sorted(set(design) - {"params", "local_controllers"})
+    bad = sorted(set(design) - {"params", "local_controllers", "fir_taps"})
     if bad:
-        raise UserError(f"[design]: unknown key(s) {bad}; known: params, local_controllers")
+        raise UserError(f"[design]: unknown key(s) {bad}; known: params, local_controllers, fir_taps")
     params = tuple(design.get("params", CONTROLLER_PARAMS))
     if design.get("local_controllers", False):
         params = params + tuple(n for n in LOCAL_PARAMS if n not in params)
@@ -257,7 +270,8 @@ def config_from_dict(table: dict) -> DesignConfig:
                 bounds[name] = Bound(float(value[0]), float(value[1]), str(value[2]) if len(value) > 2 else "linear")
         except (KeyError, IndexError, TypeError, ValueError) as err:
             raise UserError(f"[bounds] {name}: expected [low, high] or [low, high, 'log'], got {value!r} ({err})") from None
-    return DesignConfig(**sections, params=params, bounds=tuple(bounds.items())).validate()
+    return DesignConfig(**sections, params=params, bounds=tuple(bounds.items()),
+                        fir_taps=int(design.get("fir_taps", 0))).validate()
 
 
 def load_config(path: str | Path | None) -> DesignConfig:
@@ -269,7 +283,7 @@ def load_config(path: str | Path | None) -> DesignConfig:
 def config_to_dict(config: DesignConfig) -> dict:
     """A plain dict (JSON-able) of the whole configuration, for reports and checkpoints."""
     out = {name: dataclasses.asdict(getattr(config, name)) for name in _SECTIONS}
-    out["design"] = {"params": list(config.params)}
+    out["design"] = {"params": list(config.params), "fir_taps": config.fir_taps}
     out["bounds"] = {name: [b.low, b.high, b.scale] for name, b in config.bounds}
     return out
 

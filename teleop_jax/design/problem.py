@@ -61,8 +61,9 @@ class Space:
 
     @classmethod
     def from_config(cls, config: DesignConfig) -> "Space":
-        bounds = [config.bound(n) for n in config.params]
-        return cls(tuple(config.params), tuple(b.low for b in bounds), tuple(b.high for b in bounds),
+        names = tuple(config.params) + config.tap_names
+        bounds = [config.bound(n) for n in names]
+        return cls(names, tuple(b.low for b in bounds), tuple(b.high for b in bounds),
                    tuple(b.scale == "log" for b in bounds))
 
     @property
@@ -87,11 +88,19 @@ class Space:
         return np.where(lg, logged, (v - lo) / (hi - lo))
 
     def values_of(self, params: Params) -> np.ndarray:
-        return np.array([float(getattr(params, n)) for n in self.names])
+        """The parameters' values; FIR taps (not parameters) at the identity filter (1, 0, …, 0)."""
+        return np.array([float(getattr(params, n)) if not n.startswith("fir_") else float(n == "fir_0")
+                         for n in self.names])
 
     def apply(self, base: Params, u) -> Params:
         values = self.to_values(u)
-        return base.replace(**{n: values[i] for i, n in enumerate(self.names)})
+        return base.replace(**{n: values[i] for i, n in enumerate(self.names) if not n.startswith("fir_")})
+
+    def taps(self, u):
+        """The FIR taps of the design (empty when the problem has none)."""
+        values = self.to_values(u)
+        return jnp.stack([values[i] for i, n in enumerate(self.names) if n.startswith("fir_")]) if any(
+            n.startswith("fir_") for n in self.names) else None
 
     def bound_margins(self, values) -> dict[str, float]:
         """Per parameter min(value − low, high − value) (>= 0 inside the box)."""
@@ -190,8 +199,14 @@ def base_params(config: DesignConfig) -> Params:
 
 
 # ----------------------------------------------------------------------------- metrics
-def design_channel(config: DesignConfig):
-    """The channel the design is for (a registry name in the config)."""
+def design_channel(config: DesignConfig, u=None):
+    """The channel the design is for (a registry name in the config); with `design.fir_taps`, the
+    modified wave channel with the design's FIR taps (`design.fir`)."""
+    if config.fir_taps:
+        from .fir import FIRWaveChannel, identity_taps
+
+        taps = identity_taps(config.fir_taps) if u is None else Space.from_config(config).taps(u)
+        return FIRWaveChannel(taps)
     return channels.make(config.problem.channel)
 
 
@@ -353,7 +368,7 @@ def impedance_mismatch(params: Params, config: DesignConfig):
 def _chunk_loss(u, conditions: Conditions, base: Params, config: DesignConfig, n_conditions: int):
     """Sum over a chunk of conditions of the per-condition loss terms, / the number of all conditions."""
     params = Space.from_config(config).apply(base, u)
-    records, status = _simulate_groups(params, conditions, sim_config(config), design_channel(config))
+    records, status = _simulate_groups(params, conditions, sim_config(config), design_channel(config, u))
     metrics = rollout_metrics(records, status, conditions, config)
     transparency, penalty = loss_terms(metrics, conditions, config)
     total = jnp.sum(transparency + penalty) / n_conditions
@@ -379,9 +394,10 @@ def steady_state_positions(params: Params, law, env_damping, env_stiffness):
     return jnp.linalg.solve(jax.jacfwd(residuals)(zero), -residuals(zero))
 
 
-def steady_state_mismatch(params: Params, config: DesignConfig):
+def steady_state_mismatch(params: Params, config: DesignConfig, u=None):
     """Per environment, |x_m − x_s| / |x_m| at steady state (`steady_state_positions`)."""
-    law = design_channel(config).law
+    channel = design_channel(config, u)
+    law = channel.steady_law() if hasattr(channel, "steady_law") else channel.law
     values = []
     for be, ke in config.problem.environments:
         x = steady_state_positions(params, law, be, ke)
@@ -389,10 +405,10 @@ def steady_state_mismatch(params: Params, config: DesignConfig):
     return jnp.stack(values)
 
 
-def _static_terms(params: Params, config: DesignConfig):
+def _static_terms(params: Params, config: DesignConfig, u=None):
     """The parameter-only terms: impedance objective, steady-state objective and its penalty."""
     o, c = config.objective, config.constraints
-    mismatch = steady_state_mismatch(params, config)
+    mismatch = steady_state_mismatch(params, config, u)
     objective = o.impedance * impedance_mismatch(params, config) + o.steady_state * jnp.mean(jnp.log1p(mismatch**2))
     # Exact-penalty style, from 90 % of the tolerance on (smooth there), so iterates stay feasible;
     # the constraint holds in the environments without stiffness (where a constant force has a
@@ -407,7 +423,7 @@ def _free(config: DesignConfig):
 
 def _impedance_loss(u, base: Params, config: DesignConfig):
     params = Space.from_config(config).apply(base, u)
-    objective, penalty, _ = _static_terms(params, config)
+    objective, penalty, _ = _static_terms(params, config, u)
     return objective + penalty, (objective, penalty)
 
 
@@ -464,7 +480,7 @@ class DesignProblem:
             static, (imp, steady_penalty) = _impedance_value(u, self.base, self._key)
         loss = float(total + static)
         metrics = {k: np.concatenate([np.asarray(p_[k]) for p_ in parts], axis=1) for k in parts[0]}
-        mismatch = np.asarray(steady_state_mismatch(self.params(u), self.config))
+        mismatch = np.asarray(steady_state_mismatch(self.params(u), self.config, jnp.asarray(u, jnp.float32)))
         summary = summarise(metrics, float(imp), loss, self.space, u, self.config, mismatch, float(steady_penalty))
         return loss, (np.asarray(grad, np.float64) if with_grad else None), summary
 
