@@ -33,6 +33,8 @@ def main(argv=None) -> int:
     ap.add_argument("--decimate", type=int, default=10)
     ap.add_argument("--sampler", default="cmaes", choices=["cmaes", "tpe"])
     ap.add_argument("--block", type=int, default=0, help="SimConfig.block for the rollouts (0: the step loop)")
+    ap.add_argument("--tracking", default="exact", choices=["exact", "penalty"],
+                    help="steady-state tracking: c1_i solved from the other gains, or a penalised constraint")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "design.json"))
     args = ap.parse_args(argv)
 
@@ -49,6 +51,7 @@ def main(argv=None) -> int:
                     "delays": [0.1], "jitter_variances": [0.0, 0.001], "noise_powers": [0.0, 1e-6],
                     "quiet_fraction": 0.3, "seed": 0, "block": args.block},
         "optimiser": {"iterations": args.iterations, "checkpoint_every": 1000},
+        "design": {"tracking": args.tracking},
     }
     config = config_from_dict(table)
     t0 = time.perf_counter()
@@ -89,7 +92,7 @@ def main(argv=None) -> int:
         from teleop_jax.signals import forces, make_drive
         from teleop_jax.sim import SimConfig, simulate
 
-        params = problem.space.apply(problem.base, np.asarray(best["u"], np.float32))
+        params = problem.params(np.asarray(best["u"], np.float32))
         n = 20_000
         force = forces.step(jax.numpy.arange(n) * 1e-3, 100.0, 0.5)[None]
         drive = make_drive(jax.random.PRNGKey(0), force, 1e-3, delay=0.1)

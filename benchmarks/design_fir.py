@@ -40,7 +40,7 @@ def main(argv=None) -> int:
                          "environments": [[0.0, 0.0], [0.0, 1.0]], "conditions_per_environment": args.per_env,
                          "delays": [0.1], "jitter_variances": [0.0, 0.001], "seed": 0},
              "optimiser": {"iterations": args.iterations, "checkpoint_every": 1000},
-             "design": {"fir_taps": args.fir_taps}}
+             "design": {"fir_taps": args.fir_taps, "tracking": "exact"}}
     config = config_from_dict(table)
     problem = DesignProblem(config)
     say = lambda line: print(line, flush=True)

@@ -242,3 +242,20 @@ def test_a_fir_design_problem_has_a_finite_gradient_for_every_tap(config):
     loss, grad, summary = problem.value_and_grad(u)
     assert np.isfinite(loss) and np.all(np.isfinite(grad)) and np.any(grad[9:] != 0)
     assert set(summary["params"]) >= {"fir_0", "fir_3"}
+
+
+def test_exact_tracking_solves_c1_i_for_zero_steady_state_mismatch():
+    import jax
+
+    from teleop_jax.design.problem import _impedance_loss, design_params, steady_state_mismatch
+
+    cfg = config_from_dict({**TINY, "design": {"tracking": "exact"}})
+    assert "c1_i" not in cfg.params
+    base = paper_params().replace(c5=0.5)
+    space_dim = len(cfg.params)
+    u = jnp.full((space_dim,), 0.4, jnp.float32)
+    params = design_params(base, u, cfg)
+    mismatch = np.asarray(steady_state_mismatch(params, cfg))
+    assert mismatch[0] < 1e-5                                # free space: exact to float32 rounding
+    value_grad = jax.grad(lambda v: _impedance_loss(v, base, cfg)[0])(u)
+    assert np.all(np.isfinite(np.asarray(value_grad)))

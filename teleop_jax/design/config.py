@@ -102,7 +102,7 @@ class ObjectiveConfig:
     position: float = 1.0       # normalised mean-square x_m − x_s
     force: float = 1.0          # normalised mean-square F_h − F_e (contact conditions only)
     impedance: float = 0.5      # Lawrence: relative |Z_t − Z_e|² over a frequency grid, nominal delays
-    steady_state: float = 1.0   # log(1 + (x_m − x_s)² / x_m²) at steady state under a constant force, mean over environments
+    steady_state: float = 1.0   # log(1 + (x_m − x_s)² / x_m²) at steady state under a constant force, mean over environments without stiffness
     frequency_min: float = 0.05 # Hz
     frequency_max: float = 5.0
     n_frequencies: int = 16
@@ -145,6 +145,7 @@ class DesignConfig:
     params: tuple[str, ...] = CONTROLLER_PARAMS
     bounds: tuple[tuple[str, Bound], ...] = ()
     fir_taps: int = 0          # > 0: also design a K-tap FIR filter on the slave's received wave (design.fir)
+    tracking: str = "penalty"  # "exact": C1's integral gain solved so that x_s = x_m at steady state in free space
 
     @property
     def tap_names(self) -> tuple[str, ...]:
@@ -253,12 +254,17 @@ def config_from_dict(table: dict) -> DesignConfig:
         raise UserError(f"design config: unknown table(s) {unknown}; known: {', '.join([*_SECTIONS, 'design', 'bounds'])}")
     sections = {name: _section(cls, table.get(name, {}), name) for name, cls in _SECTIONS.items()}
     design = dict(table.get("design", {}))
-    bad = sorted(set(design) - {"params", "local_controllers", "fir_taps"})
+    bad = sorted(set(design) - {"params", "local_controllers", "fir_taps", "tracking"})
     if bad:
-        raise UserError(f"[design]: unknown key(s) {bad}; known: params, local_controllers, fir_taps")
+        raise UserError(f"[design]: unknown key(s) {bad}; known: params, local_controllers, fir_taps, tracking")
+    tracking = str(design.get("tracking", "penalty"))
+    if tracking not in ("penalty", "exact"):
+        raise UserError(f"[design] tracking must be 'penalty' or 'exact', got {tracking!r}")
     params = tuple(design.get("params", CONTROLLER_PARAMS))
     if design.get("local_controllers", False):
         params = params + tuple(n for n in LOCAL_PARAMS if n not in params)
+    if tracking == "exact":    # c1_i follows from the others
+        params = tuple(n for n in params if n != "c1_i")
     bounds = {name: Bound(*DEFAULT_BOUNDS[name]) for name in DESIGNABLE}
     for name, value in table.get("bounds", {}).items():
         if name not in DESIGNABLE:
@@ -271,7 +277,7 @@ def config_from_dict(table: dict) -> DesignConfig:
         except (KeyError, IndexError, TypeError, ValueError) as err:
             raise UserError(f"[bounds] {name}: expected [low, high] or [low, high, 'log'], got {value!r} ({err})") from None
     return DesignConfig(**sections, params=params, bounds=tuple(bounds.items()),
-                        fir_taps=int(design.get("fir_taps", 0))).validate()
+                        fir_taps=int(design.get("fir_taps", 0)), tracking=tracking).validate()
 
 
 def load_config(path: str | Path | None) -> DesignConfig:
@@ -283,7 +289,7 @@ def load_config(path: str | Path | None) -> DesignConfig:
 def config_to_dict(config: DesignConfig) -> dict:
     """A plain dict (JSON-able) of the whole configuration, for reports and checkpoints."""
     out = {name: dataclasses.asdict(getattr(config, name)) for name in _SECTIONS}
-    out["design"] = {"params": list(config.params), "fir_taps": config.fir_taps}
+    out["design"] = {"params": list(config.params), "fir_taps": config.fir_taps, "tracking": config.tracking}
     out["bounds"] = {name: [b.low, b.high, b.scale] for name, b in config.bounds}
     return out
 

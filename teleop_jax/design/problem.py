@@ -13,7 +13,7 @@ transparency (the objective J, all terms dimensionless; NMSE = normalised mean-s
             exactly from the loop equations at constant delay (e^{−jωT})
   steady state log(1 + (x_m − x_s)² / x_m²) at steady state under a constant operator force, solved
             exactly from the loop equations (all velocities zero, delays constant: every line read
-            returns what was sent), mean over the environments
+            returns what was sent), mean over the environments without stiffness
 constraints (margins >= 0 is feasible)
   divergence   no rollout diverges (status == −1)
   passivity    min_t E(t) + tolerance >= 0 on every rollout
@@ -367,7 +367,7 @@ def impedance_mismatch(params: Params, config: DesignConfig):
 # ----------------------------------------------------------------------------- the problem
 def _chunk_loss(u, conditions: Conditions, base: Params, config: DesignConfig, n_conditions: int):
     """Sum over a chunk of conditions of the per-condition loss terms, / the number of all conditions."""
-    params = Space.from_config(config).apply(base, u)
+    params = design_params(base, u, config)
     records, status = _simulate_groups(params, conditions, sim_config(config), design_channel(config, u))
     metrics = rollout_metrics(records, status, conditions, config)
     transparency, penalty = loss_terms(metrics, conditions, config)
@@ -394,6 +394,26 @@ def steady_state_positions(params: Params, law, env_damping, env_stiffness):
     return jnp.linalg.solve(jax.jacfwd(residuals)(zero), -residuals(zero))
 
 
+def design_params(base: Params, u, config: DesignConfig) -> Params:
+    """The parameters of design u; with ``design.tracking = "exact"``, C1's integral gain c1_i is
+    solved (Newton, unrolled, so gradients flow) so that x_s = x_m at steady state in free space."""
+    params = Space.from_config(config).apply(base, u)
+    if config.tracking != "exact":
+        return params
+    channel = design_channel(config, u)
+    law = channel.steady_law() if hasattr(channel, "steady_law") else channel.law
+
+    def gap(c1_i):
+        x = steady_state_positions(params.replace(c1_i=c1_i), law, 0.0, 0.0)
+        return (x[1] - x[0]) / x[0]
+
+    c1_i = jnp.asarray(params.c1_i, jnp.float32)
+    for _ in range(8):
+        value, slope = jax.value_and_grad(gap)(c1_i)
+        c1_i = c1_i - value / slope
+    return params.replace(c1_i=c1_i)
+
+
 def steady_state_mismatch(params: Params, config: DesignConfig, u=None):
     """Per environment, |x_m − x_s| / |x_m| at steady state (`steady_state_positions`)."""
     channel = design_channel(config, u)
@@ -409,7 +429,9 @@ def _static_terms(params: Params, config: DesignConfig, u=None):
     """The parameter-only terms: impedance objective, steady-state objective and its penalty."""
     o, c = config.objective, config.constraints
     mismatch = steady_state_mismatch(params, config, u)
-    objective = o.impedance * impedance_mismatch(params, config) + o.steady_state * jnp.mean(jnp.log1p(mismatch**2))
+    free = _free(config)
+    steady = jnp.sum(jnp.where(free, jnp.log1p(mismatch**2), 0.0)) / jnp.maximum(jnp.sum(free), 1)
+    objective = o.impedance * impedance_mismatch(params, config) + o.steady_state * steady
     # Exact-penalty style, from 90 % of the tolerance on (smooth there), so iterates stay feasible;
     # the constraint holds in the environments without stiffness (where a constant force has a
     # steady state to track).
@@ -422,7 +444,7 @@ def _free(config: DesignConfig):
 
 
 def _impedance_loss(u, base: Params, config: DesignConfig):
-    params = Space.from_config(config).apply(base, u)
+    params = design_params(base, u, config)
     objective, penalty, _ = _static_terms(params, config, u)
     return objective + penalty, (objective, penalty)
 
@@ -458,7 +480,7 @@ class DesignProblem:
 
     # pure pieces -------------------------------------------------------------
     def params(self, u) -> Params:
-        return self.space.apply(self.base, jnp.asarray(u, jnp.float32))
+        return design_params(self.base, jnp.asarray(u, jnp.float32), self.config)
 
     # evaluators --------------------------------------------------------------
     def _evaluate(self, u, with_grad: bool):
@@ -482,6 +504,8 @@ class DesignProblem:
         metrics = {k: np.concatenate([np.asarray(p_[k]) for p_ in parts], axis=1) for k in parts[0]}
         mismatch = np.asarray(steady_state_mismatch(self.params(u), self.config, jnp.asarray(u, jnp.float32)))
         summary = summarise(metrics, float(imp), loss, self.space, u, self.config, mismatch, float(steady_penalty))
+        if self.config.tracking == "exact":
+            summary["params"]["c1_i"] = float(self.params(u).c1_i)
         return loss, (np.asarray(grad, np.float64) if with_grad else None), summary
 
     def value_and_grad(self, u):
@@ -517,9 +541,9 @@ def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, con
     n_div = int(diverged.sum())
     # `impedance` arrives as all the parameter-only objective terms: split off the steady-state one.
     mismatch = np.zeros(len(config.problem.environments)) if steady_mismatch is None else np.asarray(steady_mismatch)
-    steady = float(config.objective.steady_state * np.mean(np.log1p(mismatch**2)))
-    impedance = impedance - steady
     free = np.asarray(_free(config))
+    steady = float(config.objective.steady_state * np.sum(np.where(free, np.log1p(mismatch**2), 0.0)) / max(free.sum(), 1))
+    impedance = impedance - steady
     steady_margin = float(config.constraints.steady_state_tolerance - np.max(mismatch[free])) if free.any() else float("inf")
     feasible = bool(n_div == 0 and pass_margin >= 0 and decay_margin >= 0 and in_box and steady_margin >= 0)
     reasons = []
