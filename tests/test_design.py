@@ -20,7 +20,9 @@ from teleop_jax.sim import load_preset, paper_params
 TINY = {
     "problem": {"duration": 4.0, "quiet_fraction": 0.5, "environments": [[0.0, 0.0], [0.0, 1.0]],
                 "conditions_per_environment": 2, "jitter_variances": [0.0], "forces": ["step", "sine"]},
-    "constraints": {"min_decay_rate": 0.05},
+    # A loose steady-state tolerance: the default 1 % is a thin slab in the gains, which finite
+    # differences of the tiny problem's size would step across.
+    "constraints": {"min_decay_rate": 0.05, "steady_state_tolerance": 0.2},
     "optimiser": {"iterations": 12, "checkpoint_every": 2},
 }
 
@@ -192,3 +194,68 @@ def test_transmitted_impedance_limits():
     z_t, _, _ = transmitted_impedance(p, 0.0, 0.0, 0.1, jnp.asarray([1e-3]))
     stiffness = float(jnp.real(z_t[0] * 1j * 1e-3))
     assert stiffness == pytest.approx(1.0 / 0.01614, rel=0.05)
+
+
+def test_steady_state_positions_match_the_paper_step_response():
+    from teleop_jax.design.problem import steady_state_positions
+    from teleop_jax.sim.channels import modified_wave, original_wave
+
+    p = paper_params()
+    x_m, x_s = np.asarray(steady_state_positions(p, modified_wave, 0.0, 0.0))
+    expected = (1 + p.c6 - p.b * p.c3) / p.b                 # the spec's 0.01614 m per N (test_sim_physics)
+    assert x_m == pytest.approx(expected, rel=2e-3) and x_s == pytest.approx(expected, rel=3e-3)
+    # Gains that halve C1's integral part: the slave settles at about half the master's position.
+    x_m, x_s = np.asarray(steady_state_positions(p.replace(c1_i=0.5), modified_wave, 0.0, 0.0))
+    assert x_s / x_m == pytest.approx(0.5, rel=0.05)
+    # The original wave law at steady state: N1 = N2, M2 = M1 (no b·M1 feedback): finite as well.
+    assert np.all(np.isfinite(np.asarray(steady_state_positions(p, original_wave, 0.0, 1.0))))
+
+
+def test_fir_channel_with_the_identity_filter_is_the_modified_wave_and_causal():
+    import jax
+
+    from teleop_jax import channels
+    from teleop_jax.design.fir import FIRWaveChannel, identity_taps
+    from teleop_jax.signals import forces, make_drive
+    from teleop_jax.sim import SimConfig, simulate
+    from test_channels import assert_network_causal
+
+    t = jnp.arange(600) * 1e-3
+    drive = make_drive(jax.random.PRNGKey(0), jnp.stack([forces.sine(t, 10.0, 0.7)] * 2), 1e-3, delay=0.05,
+                       jitter_variance=0.0005, jitter_sample_time=0.1, noise_power=0.5)
+    config = SimConfig(n_steps=600, max_delay=0.3, dtype="float64", record=("x_m", "x_s", "E"))
+    fir, _ = simulate(paper_params(), drive, config, FIRWaveChannel(identity_taps(8, jnp.float64)))
+    plain, _ = simulate(paper_params(), drive, config, channels.make("modified-wave"))
+    for name in plain:
+        np.testing.assert_allclose(np.asarray(fir[name]), np.asarray(plain[name]), rtol=1e-12, atol=1e-14)
+    taps = identity_taps(8, jnp.float64).at[:3].set(jnp.asarray([0.5, 0.3, 0.2]))
+    assert_network_causal(FIRWaveChannel(taps))
+    assert channels.make("fir-wave").taps.shape == (32,)
+
+
+def test_a_fir_design_problem_has_a_finite_gradient_for_every_tap(config):
+    table = {**TINY, "design": {"fir_taps": 4}}
+    problem = DesignProblem(config_from_dict(table))
+    assert problem.space.dim == 9 + 4 and problem.space.names[-1] == "fir_3"
+    u = np.clip(problem.start(), 0.05, 0.95)
+    u[problem.space.names.index("c5")] = 0.6
+    loss, grad, summary = problem.value_and_grad(u)
+    assert np.isfinite(loss) and np.all(np.isfinite(grad)) and np.any(grad[9:] != 0)
+    assert set(summary["params"]) >= {"fir_0", "fir_3"}
+
+
+def test_exact_tracking_solves_c1_i_for_zero_steady_state_mismatch():
+    import jax
+
+    from teleop_jax.design.problem import _impedance_loss, design_params, steady_state_mismatch
+
+    cfg = config_from_dict({**TINY, "design": {"tracking": "exact"}})
+    assert "c1_i" not in cfg.params
+    base = paper_params().replace(c5=0.5)
+    space_dim = len(cfg.params)
+    u = jnp.full((space_dim,), 0.4, jnp.float32)
+    params = design_params(base, u, cfg)
+    mismatch = np.asarray(steady_state_mismatch(params, cfg))
+    assert mismatch[0] < 1e-5                                # free space: exact to float32 rounding
+    value_grad = jax.grad(lambda v: _impedance_loss(v, base, cfg)[0])(u)
+    assert np.all(np.isfinite(np.asarray(value_grad)))

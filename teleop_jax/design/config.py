@@ -56,6 +56,9 @@ class Bound:
             raise UserError(f"a log-scaled bound needs low > 0, got {self.low}")
 
 
+TAP_BOUND = Bound(-1.0, 1.5)   # every FIR tap (the identity filter h = (1, 0, …) lies inside)
+
+
 @dataclasses.dataclass(frozen=True)
 class ProblemConfig:
     """The batch of conditions every design is scored on (the robust-design expectation)."""
@@ -80,6 +83,7 @@ class ProblemConfig:
     dtype: str = "float32"               # "float64" needs x64 (the CLI's --x64)
     decimate: int = 1                    # score on every r-th step (the loop still steps at dt)
     chunk: int = 0                       # conditions per environment per gradient chunk (0: all at once)
+    block: int = 0                       # SimConfig.block: steps per block of the simulator (0: one at a time)
     seed: int = 0
 
     @property
@@ -98,6 +102,7 @@ class ObjectiveConfig:
     position: float = 1.0       # normalised mean-square x_m − x_s
     force: float = 1.0          # normalised mean-square F_h − F_e (contact conditions only)
     impedance: float = 0.5      # Lawrence: relative |Z_t − Z_e|² over a frequency grid, nominal delays
+    steady_state: float = 1.0   # log(1 + (x_m − x_s)² / x_m²) at steady state under a constant force, mean over environments without stiffness
     frequency_min: float = 0.05 # Hz
     frequency_max: float = 5.0
     n_frequencies: int = 16
@@ -112,6 +117,7 @@ class ConstraintConfig:
     decay_scale: float = 0.2             # 1/s: a decay-rate shortfall of this size costs one penalty
     penalty: float = 10.0                # per rollout: penalty·(tanh(passivity violation) + decay shortfall / decay_scale)
     divergence_penalty: float = 5.0      # per diverged rollout
+    steady_state_tolerance: float = 0.01 # |x_m − x_s| / |x_m| at steady state under a constant force, environments without stiffness
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,8 +144,16 @@ class DesignConfig:
     baseline: BaselineConfig = BaselineConfig()
     params: tuple[str, ...] = CONTROLLER_PARAMS
     bounds: tuple[tuple[str, Bound], ...] = ()
+    fir_taps: int = 0          # > 0: also design a K-tap FIR filter on the slave's received wave (design.fir)
+    tracking: str = "penalty"  # "exact": C1's integral gain solved so that x_s = x_m at steady state in free space
+
+    @property
+    def tap_names(self) -> tuple[str, ...]:
+        return tuple(f"fir_{k}" for k in range(self.fir_taps))
 
     def bound(self, name: str) -> Bound:
+        if name.startswith("fir_"):
+            return TAP_BOUND
         return dict(self.bounds)[name]
 
     def validate(self) -> "DesignConfig":
@@ -160,6 +174,8 @@ class DesignConfig:
             raise UserError("problem.conditions_per_environment must be >= 1")
         if p.chunk and p.conditions_per_environment % p.chunk:
             raise UserError(f"problem.chunk={p.chunk} must divide conditions_per_environment={p.conditions_per_environment}")
+        if p.block < 0 or (p.block and p.block % p.decimate):
+            raise UserError(f"problem.block={p.block} must be 0 or a multiple of decimate={p.decimate}")
         if p.decimate < 1 or p.n_steps % p.decimate:
             raise UserError(f"problem.decimate={p.decimate} must be >= 1 and divide n_steps={p.n_steps}")
         if not p.delays or min(p.delays) < 0:
@@ -177,12 +193,13 @@ class DesignConfig:
         if int(p.quiet_fraction * p.n_steps) // p.decimate < 40:
             raise UserError("problem: the quiet tail must be at least 40 steps to measure the decay")
         o = self.objective
-        if min(o.position, o.force, o.impedance) < 0 or o.position + o.force + o.impedance <= 0:
+        if min(o.position, o.force, o.impedance, o.steady_state) < 0 or o.position + o.force + o.impedance <= 0:
             raise UserError("objective weights must be >= 0 and not all zero")
         if not 0 < o.frequency_min < o.frequency_max or o.n_frequencies < 1:
             raise UserError("objective: need 0 < frequency_min < frequency_max and n_frequencies >= 1")
         c = self.constraints
-        if c.passivity_tolerance < 0 or c.min_decay_rate < 0 or c.penalty < 0 or c.divergence_penalty < 0 or c.decay_scale <= 0:
+        if (c.passivity_tolerance < 0 or c.min_decay_rate < 0 or c.penalty < 0 or c.divergence_penalty < 0
+                or c.decay_scale <= 0 or c.steady_state_tolerance <= 0):
             raise UserError("constraints: tolerances, rates and penalties must be >= 0")
         opt = self.optimiser
         if opt.method not in ("adam", "normalized-gd"):
@@ -191,6 +208,9 @@ class DesignConfig:
             raise UserError("optimiser: need iterations >= 0, learning_rate > 0, checkpoint_every >= 1")
         if self.baseline.sampler not in ("cmaes", "tpe"):
             raise UserError(f"baseline.sampler must be 'cmaes' or 'tpe', got {self.baseline.sampler!r}")
+        if self.fir_taps < 0 or (self.fir_taps and p.channel != "modified-wave"):
+            raise UserError("design.fir_taps must be >= 0, and the FIR filter shapes the modified-wave channel "
+                            f"(problem.channel = 'modified-wave', got {p.channel!r})")
         bad = sorted(set(self.params) - set(DESIGNABLE))
         if bad or not self.params or len(set(self.params)) != len(self.params):
             raise UserError(f"design params: unknown or repeated {bad or list(self.params)}; designable: {', '.join(DESIGNABLE)}")
@@ -234,12 +254,17 @@ def config_from_dict(table: dict) -> DesignConfig:
         raise UserError(f"design config: unknown table(s) {unknown}; known: {', '.join([*_SECTIONS, 'design', 'bounds'])}")
     sections = {name: _section(cls, table.get(name, {}), name) for name, cls in _SECTIONS.items()}
     design = dict(table.get("design", {}))
-    bad = sorted(set(design) - {"params", "local_controllers"})
+    bad = sorted(set(design) - {"params", "local_controllers", "fir_taps", "tracking"})
     if bad:
-        raise UserError(f"[design]: unknown key(s) {bad}; known: params, local_controllers")
+        raise UserError(f"[design]: unknown key(s) {bad}; known: params, local_controllers, fir_taps, tracking")
+    tracking = str(design.get("tracking", "penalty"))
+    if tracking not in ("penalty", "exact"):
+        raise UserError(f"[design] tracking must be 'penalty' or 'exact', got {tracking!r}")
     params = tuple(design.get("params", CONTROLLER_PARAMS))
     if design.get("local_controllers", False):
         params = params + tuple(n for n in LOCAL_PARAMS if n not in params)
+    if tracking == "exact":    # c1_i follows from the others
+        params = tuple(n for n in params if n != "c1_i")
     bounds = {name: Bound(*DEFAULT_BOUNDS[name]) for name in DESIGNABLE}
     for name, value in table.get("bounds", {}).items():
         if name not in DESIGNABLE:
@@ -251,7 +276,8 @@ def config_from_dict(table: dict) -> DesignConfig:
                 bounds[name] = Bound(float(value[0]), float(value[1]), str(value[2]) if len(value) > 2 else "linear")
         except (KeyError, IndexError, TypeError, ValueError) as err:
             raise UserError(f"[bounds] {name}: expected [low, high] or [low, high, 'log'], got {value!r} ({err})") from None
-    return DesignConfig(**sections, params=params, bounds=tuple(bounds.items())).validate()
+    return DesignConfig(**sections, params=params, bounds=tuple(bounds.items()),
+                        fir_taps=int(design.get("fir_taps", 0)), tracking=tracking).validate()
 
 
 def load_config(path: str | Path | None) -> DesignConfig:
@@ -263,7 +289,7 @@ def load_config(path: str | Path | None) -> DesignConfig:
 def config_to_dict(config: DesignConfig) -> dict:
     """A plain dict (JSON-able) of the whole configuration, for reports and checkpoints."""
     out = {name: dataclasses.asdict(getattr(config, name)) for name in _SECTIONS}
-    out["design"] = {"params": list(config.params)}
+    out["design"] = {"params": list(config.params), "fir_taps": config.fir_taps, "tracking": config.tracking}
     out["bounds"] = {name: [b.low, b.high, b.scale] for name, b in config.bounds}
     return out
 

@@ -11,12 +11,17 @@ transparency (the objective J, all terms dimensionless; NMSE = normalised mean-s
   impedance Lawrence's transparency Z_t = Z_e: mean over a log frequency grid, environments and
             nominal delays of |Z_t − Z_e|² / (|Z_t| + |Z_e| + |Z_m|)², with Z_t(jω) = F_h/V_h solved
             exactly from the loop equations at constant delay (e^{−jωT})
+  steady state log(1 + (x_m − x_s)² / x_m²) at steady state under a constant operator force, solved
+            exactly from the loop equations (all velocities zero, delays constant: every line read
+            returns what was sent), mean over the environments without stiffness
 constraints (margins >= 0 is feasible)
   divergence   no rollout diverges (status == −1)
   passivity    min_t E(t) + tolerance >= 0 on every rollout
   decay        once the operator force stops, v_m, v_s and x_m − x_s decay at a rate >= min_decay_rate:
                σ = −log(rms over the last quarter of the tail / max(rms while forced, rms over its first quarter)) / t_late
                (noise-free conditions; a signal below decay_floor of its peak counts as decayed)
+  steady state |x_m − x_s| / |x_m| <= steady_state_tolerance at steady state in the environments
+               without stiffness
   bounds       by construction (the unit box)
 The optimised loss is J plus penalties, linear in the violations (exact-penalty style): the relative
 passivity violation (through tanh), the decay-rate shortfall (for a diverged rollout, its growth
@@ -56,8 +61,9 @@ class Space:
 
     @classmethod
     def from_config(cls, config: DesignConfig) -> "Space":
-        bounds = [config.bound(n) for n in config.params]
-        return cls(tuple(config.params), tuple(b.low for b in bounds), tuple(b.high for b in bounds),
+        names = tuple(config.params) + config.tap_names
+        bounds = [config.bound(n) for n in names]
+        return cls(names, tuple(b.low for b in bounds), tuple(b.high for b in bounds),
                    tuple(b.scale == "log" for b in bounds))
 
     @property
@@ -82,11 +88,19 @@ class Space:
         return np.where(lg, logged, (v - lo) / (hi - lo))
 
     def values_of(self, params: Params) -> np.ndarray:
-        return np.array([float(getattr(params, n)) for n in self.names])
+        """The parameters' values; FIR taps (not parameters) at the identity filter (1, 0, …, 0)."""
+        return np.array([float(getattr(params, n)) if not n.startswith("fir_") else float(n == "fir_0")
+                         for n in self.names])
 
     def apply(self, base: Params, u) -> Params:
         values = self.to_values(u)
-        return base.replace(**{n: values[i] for i, n in enumerate(self.names)})
+        return base.replace(**{n: values[i] for i, n in enumerate(self.names) if not n.startswith("fir_")})
+
+    def taps(self, u):
+        """The FIR taps of the design (empty when the problem has none)."""
+        values = self.to_values(u)
+        return jnp.stack([values[i] for i, n in enumerate(self.names) if n.startswith("fir_")]) if any(
+            n.startswith("fir_") for n in self.names) else None
 
     def bound_margins(self, values) -> dict[str, float]:
         """Per parameter min(value − low, high − value) (>= 0 inside the box)."""
@@ -176,7 +190,7 @@ def build_conditions(config: DesignConfig) -> tuple[Conditions, list[dict]]:
 def sim_config(config: DesignConfig) -> SimConfig:
     p = config.problem
     return SimConfig(n_steps=p.n_steps, dt=p.dt, max_delay=p.max_delay, noise_mode=p.noise_mode, record=RECORD, decimate=p.decimate,
-                     divergence_threshold=p.divergence_threshold, dtype=p.dtype)
+                     divergence_threshold=p.divergence_threshold, dtype=p.dtype, block=p.block)
 
 
 def base_params(config: DesignConfig) -> Params:
@@ -185,8 +199,14 @@ def base_params(config: DesignConfig) -> Params:
 
 
 # ----------------------------------------------------------------------------- metrics
-def design_channel(config: DesignConfig):
-    """The channel the design is for (a registry name in the config)."""
+def design_channel(config: DesignConfig, u=None):
+    """The channel the design is for (a registry name in the config); with `design.fir_taps`, the
+    modified wave channel with the design's FIR taps (`design.fir`)."""
+    if config.fir_taps:
+        from .fir import FIRWaveChannel, identity_taps
+
+        taps = identity_taps(config.fir_taps) if u is None else Space.from_config(config).taps(u)
+        return FIRWaveChannel(taps)
     return channels.make(config.problem.channel)
 
 
@@ -196,8 +216,11 @@ def _simulate_groups(params: Params, conditions: Conditions, sim: SimConfig, cha
                       Held(noise, conditions.noise_hold))
         return rollout(params.replace(env_damping=be, env_stiffness=ke), drive, sim, channel)
 
-    return jax.vmap(group)(conditions.env_damping, conditions.env_stiffness, conditions.force,
-                           conditions.delay_forward, conditions.delay_backward, conditions.noise)
+    args = (conditions.env_damping, conditions.env_stiffness, conditions.force, conditions.delay_forward,
+            conditions.delay_backward, conditions.noise)
+    if sim.block:   # the block path's per-block choice is a lax.switch, which vmap would turn into a select
+        return jax.lax.map(lambda a: group(*a), args)
+    return jax.vmap(group)(*args)
 
 
 def _nmse(error, reference):
@@ -344,17 +367,86 @@ def impedance_mismatch(params: Params, config: DesignConfig):
 # ----------------------------------------------------------------------------- the problem
 def _chunk_loss(u, conditions: Conditions, base: Params, config: DesignConfig, n_conditions: int):
     """Sum over a chunk of conditions of the per-condition loss terms, / the number of all conditions."""
-    params = Space.from_config(config).apply(base, u)
-    records, status = _simulate_groups(params, conditions, sim_config(config), design_channel(config))
+    params = design_params(base, u, config)
+    records, status = _simulate_groups(params, conditions, sim_config(config), design_channel(config, u))
     metrics = rollout_metrics(records, status, conditions, config)
     transparency, penalty = loss_terms(metrics, conditions, config)
     total = jnp.sum(transparency + penalty) / n_conditions
     return total, dict(metrics, transparency=transparency, penalty=penalty)
 
 
-def _impedance_loss(u, base: Params, config: DesignConfig):
+def steady_state_positions(params: Params, law, env_damping, env_stiffness):
+    """(x_m, x_s) at steady state under a unit constant operator force: the loop equations with every
+    velocity zero and constant delays (each line read returns the value sent), solved exactly (they
+    are affine in the two positions)."""
+    p = params.replace(env_damping=env_damping, env_stiffness=env_stiffness)
+
+    def residuals(x):
+        x_m, x_s = x[0], x[1]
+        f_h = 1.0 - p.operator_stiffness * x_m
+        f_e = p.env_stiffness * x_s
+        m1 = p.c3 * f_h + p.c1_i * x_m
+        n2 = p.c2 * f_e + p.c4_i * x_s
+        n1, m2, _, _ = law(p.b, m1, n2, lambda current: current, lambda current: current)
+        return jnp.stack([-(1.0 + p.c6) * f_h + p.cm_i * x_m + n1, -m2 + (1.0 + p.c5) * f_e + p.cs_i * x_s])
+
+    zero = jnp.zeros((2,), jnp.result_type(p.b, jnp.float32))
+    return jnp.linalg.solve(jax.jacfwd(residuals)(zero), -residuals(zero))
+
+
+def design_params(base: Params, u, config: DesignConfig) -> Params:
+    """The parameters of design u; with ``design.tracking = "exact"``, C1's integral gain c1_i is
+    solved (Newton, unrolled, so gradients flow) so that x_s = x_m at steady state in free space."""
     params = Space.from_config(config).apply(base, u)
-    return config.objective.impedance * impedance_mismatch(params, config)
+    if config.tracking != "exact":
+        return params
+    channel = design_channel(config, u)
+    law = channel.steady_law() if hasattr(channel, "steady_law") else channel.law
+
+    def gap(c1_i):
+        x = steady_state_positions(params.replace(c1_i=c1_i), law, 0.0, 0.0)
+        return (x[1] - x[0]) / x[0]
+
+    c1_i = jnp.asarray(params.c1_i, jnp.float32)
+    for _ in range(8):
+        value, slope = jax.value_and_grad(gap)(c1_i)
+        c1_i = c1_i - value / slope
+    return params.replace(c1_i=c1_i)
+
+
+def steady_state_mismatch(params: Params, config: DesignConfig, u=None):
+    """Per environment, |x_m − x_s| / |x_m| at steady state (`steady_state_positions`)."""
+    channel = design_channel(config, u)
+    law = channel.steady_law() if hasattr(channel, "steady_law") else channel.law
+    values = []
+    for be, ke in config.problem.environments:
+        x = steady_state_positions(params, law, be, ke)
+        values.append(jnp.abs(x[0] - x[1]) / (jnp.abs(x[0]) + _TINY))
+    return jnp.stack(values)
+
+
+def _static_terms(params: Params, config: DesignConfig, u=None):
+    """The parameter-only terms: impedance objective, steady-state objective and its penalty."""
+    o, c = config.objective, config.constraints
+    mismatch = steady_state_mismatch(params, config, u)
+    free = _free(config)
+    steady = jnp.sum(jnp.where(free, jnp.log1p(mismatch**2), 0.0)) / jnp.maximum(jnp.sum(free), 1)
+    objective = o.impedance * impedance_mismatch(params, config) + o.steady_state * steady
+    # Exact-penalty style, from 90 % of the tolerance on (smooth there), so iterates stay feasible;
+    # the constraint holds in the environments without stiffness (where a constant force has a
+    # steady state to track).
+    excess = 0.05 * jax.nn.softplus((mismatch / c.steady_state_tolerance - 0.9) / 0.05)
+    return objective, c.penalty * jnp.sum(jnp.where(_free(config), excess, 0.0)), mismatch
+
+
+def _free(config: DesignConfig):
+    return jnp.asarray([ke == 0 for _, ke in config.problem.environments])
+
+
+def _impedance_loss(u, base: Params, config: DesignConfig):
+    params = design_params(base, u, config)
+    objective, penalty, _ = _static_terms(params, config, u)
+    return objective + penalty, (objective, penalty)
 
 
 # Module-level jits with the (hashable, frozen) configuration static: a new DesignProblem with the
@@ -363,7 +455,7 @@ _STATIC = ("config", "n_conditions")
 _chunk_value = jax.jit(_chunk_loss, static_argnames=_STATIC)
 _chunk_value_and_grad = jax.jit(jax.value_and_grad(_chunk_loss, has_aux=True), static_argnames=_STATIC)
 _impedance_value = jax.jit(_impedance_loss, static_argnames=("config",))
-_impedance_value_and_grad = jax.jit(jax.value_and_grad(_impedance_loss), static_argnames=("config",))
+_impedance_value_and_grad = jax.jit(jax.value_and_grad(_impedance_loss, has_aux=True), static_argnames=("config",))
 
 
 class DesignProblem:
@@ -388,7 +480,7 @@ class DesignProblem:
 
     # pure pieces -------------------------------------------------------------
     def params(self, u) -> Params:
-        return self.space.apply(self.base, jnp.asarray(u, jnp.float32))
+        return design_params(self.base, jnp.asarray(u, jnp.float32), self.config)
 
     # evaluators --------------------------------------------------------------
     def _evaluate(self, u, with_grad: bool):
@@ -404,13 +496,16 @@ class DesignProblem:
             total = total + value
             parts.append(jax.device_get(aux))
         if with_grad:
-            imp, g = _impedance_value_and_grad(u, self.base, self._key)
+            (static, (imp, steady_penalty)), g = _impedance_value_and_grad(u, self.base, self._key)
             grad = grad + g
         else:
-            imp = _impedance_value(u, self.base, self._key)
-        loss = float(total + imp)
+            static, (imp, steady_penalty) = _impedance_value(u, self.base, self._key)
+        loss = float(total + static)
         metrics = {k: np.concatenate([np.asarray(p_[k]) for p_ in parts], axis=1) for k in parts[0]}
-        summary = summarise(metrics, float(imp), loss, self.space, u, self.config)
+        mismatch = np.asarray(steady_state_mismatch(self.params(u), self.config, jnp.asarray(u, jnp.float32)))
+        summary = summarise(metrics, float(imp), loss, self.space, u, self.config, mismatch, float(steady_penalty))
+        if self.config.tracking == "exact":
+            summary["params"]["c1_i"] = float(self.params(u).c1_i)
         return loss, (np.asarray(grad, np.float64) if with_grad else None), summary
 
     def value_and_grad(self, u):
@@ -425,7 +520,8 @@ class DesignProblem:
         return self.space.to_unit(self.space.values_of(self.base))
 
 
-def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, config: DesignConfig) -> dict:
+def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, config: DesignConfig,
+              steady_mismatch=None, steady_penalty: float = 0.0) -> dict:
     """Scalars for the history and report. `objective` is J (transparency only), NaN if any rollout diverged."""
     u = np.asarray(u, np.float64)
     values = np.asarray(space.to_values(jnp.asarray(u, jnp.float32)), np.float64)
@@ -443,7 +539,13 @@ def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, con
     decay_margin = float(np.min(decay)) if np.isfinite(decay).any() else float("inf")
     bound_margin = float(min(space.bound_margins(values).values()))
     n_div = int(diverged.sum())
-    feasible = bool(n_div == 0 and pass_margin >= 0 and decay_margin >= 0 and in_box)
+    # `impedance` arrives as all the parameter-only objective terms: split off the steady-state one.
+    mismatch = np.zeros(len(config.problem.environments)) if steady_mismatch is None else np.asarray(steady_mismatch)
+    free = np.asarray(_free(config))
+    steady = float(config.objective.steady_state * np.sum(np.where(free, np.log1p(mismatch**2), 0.0)) / max(free.sum(), 1))
+    impedance = impedance - steady
+    steady_margin = float(config.constraints.steady_state_tolerance - np.max(mismatch[free])) if free.any() else float("inf")
+    feasible = bool(n_div == 0 and pass_margin >= 0 and decay_margin >= 0 and in_box and steady_margin >= 0)
     reasons = []
     if n_div:
         reasons.append(f"{n_div}/{n} rollouts diverged")
@@ -453,11 +555,15 @@ def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, con
         reasons.append(f"decay rate below the minimum by {-decay_margin:.3g} 1/s")
     if not in_box:
         reasons.append("parameters outside their bounds")
+    if steady_margin < 0:
+        reasons.append(f"steady-state position mismatch {np.max(mismatch[free]):.3g} (free space) above the tolerance "
+                       f"{config.constraints.steady_state_tolerance:g}")
     return dict(
         loss=loss,
-        objective=(transparency + impedance) if n_div == 0 else float("nan"),
-        transparency=transparency, impedance=impedance, position_nmse=pos, force_nmse=frc,
-        penalty=float(np.sum(metrics["penalty"]) / n),
+        objective=(transparency + impedance + steady) if n_div == 0 else float("nan"),
+        transparency=transparency, impedance=impedance, steady_state=steady, position_nmse=pos, force_nmse=frc,
+        steady_state_mismatch=[float(m) for m in mismatch], steady_state_margin=steady_margin,
+        penalty=float(np.sum(metrics["penalty"]) / n) + steady_penalty,
         feasible=feasible, infeasible_reasons=reasons, diverged=n_div, rollouts=n,
         passivity_margin=pass_margin, decay_margin=decay_margin, bound_margin=bound_margin,
         decay_rate=float(np.min(np.where(healthy, metrics["decay_rate"], np.inf))) if healthy.any() else float("nan"),
