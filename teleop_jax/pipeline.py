@@ -215,6 +215,7 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
     ``sqlite:///<out's folder>/optuna.db``."""
     import warnings
 
+    import jax
     import optuna
 
     from .ensemble import run as runlib
@@ -260,6 +261,10 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
             bar = tqdm(total=missing, unit="trial", desc="tune: complete trials", file=sys.stderr, dynamic_ncols=True)
 
         def count(study_, trial):
+            # Each trial compiles its own programs, and every XLA:CPU executable keeps about ten
+            # memory mappings; a long study would reach the kernel's limit (vm.max_map_count, 65 530
+            # by default) and crash in LLVM. The next trial's shapes differ anyway: drop them.
+            jax.clear_caches()
             if bar is not None and trial.state == optuna.trial.TrialState.COMPLETE:
                 bar.update(1)
                 bar.set_postfix_str(f"best {study_.best_value:.4g}")

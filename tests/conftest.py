@@ -11,6 +11,16 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _free_compiled_programs():
+    """Drop every compiled program after each test module. Each XLA:CPU executable keeps about ten
+    memory mappings until it is freed, and the whole suite in one process compiles enough of them to
+    pass the kernel's limit (vm.max_map_count, 65 530 by default), where LLVM crashes with a
+    segmentation fault in the middle of a later compile."""
+    yield
+    jax.clear_caches()
+
+
 @pytest.fixture(scope="session")
 def learn_dataset(tmp_path_factory):
     """A small generated dataset for the train / predict / tune CLI tests (windows of 20, stride 10)."""

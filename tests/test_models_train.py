@@ -64,3 +64,26 @@ def test_early_stopping_per_member(runs):
     pred = train.predict(NET, s.member(2), runs["xv"])
     (_, _), (_, yv), _ = toy_split()
     assert np.mean((pred - (-3.0 * yv)) ** 2) == pytest.approx(float(s.best_val[2]), rel=1e-4)
+
+
+def test_member_initialisation_makes_no_lapack_call():
+    """The vmapped initialisation of every network holds no LAPACK custom call: jaxlib runs a batched
+    one on XLA:CPU's intra-op pool from inside a pool thread, and two at once hang a 2-core machine
+    (models/networks._orthogonal). The orthogonal init it uses instead is Flax's, to rounding."""
+    import flax.linen as nn
+    import jax.numpy as jnp
+
+    from teleop_jax.learned.networks import CNNLSTMNet, LSTMNet
+    from teleop_jax.models.networks import _orthogonal, build
+
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    window = jnp.zeros((1, 8, 2), jnp.float32)
+    inits = [lambda k, net=build(NET, 1): net.init(k, window)]
+    for net in (LSTMNet(units=4), CNNLSTMNet(filters=2, kernel_size=3, units=4, dense_units=2)):
+        inits.append(lambda k, net=net: net.init(k, net.init_carry(1), window))
+    for init in inits:
+        hlo = jax.jit(jax.vmap(init)).lower(keys).as_text()
+        assert "lapack" not in hlo.lower()
+    q = np.asarray(_orthogonal(keys[0], 16, jnp.float32))
+    np.testing.assert_allclose(q.T @ q, np.eye(16), atol=1e-5)
+    np.testing.assert_allclose(q, nn.initializers.orthogonal()(keys[0], (16, 16), jnp.float32), atol=1e-5)

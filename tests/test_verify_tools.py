@@ -24,7 +24,7 @@ def test_power_iteration_matches_svd_of_the_explicit_jacobian():
     weights, f = small_network(jax.random.PRNGKey(0))
     points = jax.random.normal(jax.random.PRNGKey(1), (20, 6))
     norms = jacobian_spectral_norms(f, points, jax.random.PRNGKey(2), n_iter=100)
-    exact = jnp.stack([jnp.linalg.svd(jax.jacobian(f)(x), compute_uv=False)[0] for x in points])
+    exact = np.stack([np.linalg.svd(np.asarray(jax.jacobian(f)(x), np.float64), compute_uv=False)[0] for x in points])
     np.testing.assert_allclose(norms, exact, rtol=1e-6)
     upper = product_of_norms_upper_bound(weights)
     lower, _ = sampled_lipschitz_lower_bound(jax.vmap(f), points, jax.random.PRNGKey(3), n_pairs=2_000)

@@ -391,7 +391,12 @@ def steady_state_positions(params: Params, law, env_damping, env_stiffness):
         return jnp.stack([-(1.0 + p.c6) * f_h + p.cm_i * x_m + n1, -m2 + (1.0 + p.c5) * f_e + p.cs_i * x_s])
 
     zero = jnp.zeros((2,), jnp.result_type(p.b, jnp.float32))
-    return jnp.linalg.solve(jax.jacfwd(residuals)(zero), -residuals(zero))
+    (a, b), (c, d) = jax.jacfwd(residuals)(zero)
+    r = -residuals(zero)
+    # Cramer's rule, not jnp.linalg.solve: a batched LAPACK call under vmap can deadlock XLA:CPU's
+    # intra-op pool (see models/networks._orthogonal)
+    det = a * d - b * c
+    return jnp.stack([d * r[0] - b * r[1], a * r[1] - c * r[0]]) / det
 
 
 def design_params(base: Params, u, config: DesignConfig) -> Params:

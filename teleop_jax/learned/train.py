@@ -155,6 +155,17 @@ def _programs(net, cfg: SequenceConfig, window: int, n_batches: int):
             jax.jit(jax.vmap(lambda p, U, rest: stream(net, p, U, rest, window), in_axes=(0, None, None))))
 
 
+@jax.jit
+def _keep(flag, new, old):
+    """`new` for the members where `flag` (M,), else `old`, leaf by leaf (member axis first)."""
+    return jax.tree.map(lambda x, y: jnp.where(flag.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), new, old)
+
+
+@jax.jit
+def _epoch_keys(keys, epoch):
+    return jax.vmap(lambda k: jax.random.fold_in(k, epoch))(keys)
+
+
 @dataclasses.dataclass
 class SequenceResult:
     params: dict                 # stacked, member axis first
@@ -203,17 +214,13 @@ def train_members(net, cfg: SequenceConfig, U, Y, W, val_rows, W_val, rest, wind
     history = np.full((M, cfg.max_epochs), np.nan)
     epochs = np.zeros(M, int)
     for e in range(cfg.max_epochs):
-        ekeys = jax.vmap(lambda k: jax.random.fold_in(k, e))(keys)
-        new_params, new_opt = epoch(params, opt, ekeys, U_pad, traj_of, start_of, Y, W)
-        mask = jnp.asarray(active)
-        sel = lambda a, b: jax.tree.map(lambda x, y: jnp.where(mask.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), a, b)
-        params, opt = sel(new_params, params), sel(new_opt, opt)
+        new_params, new_opt = epoch(params, opt, _epoch_keys(keys, e), U_pad, traj_of, start_of, Y, W)
+        params, opt = _keep(jnp.asarray(active), (new_params, new_opt), (params, opt))
         vl = np.asarray(val_mse(params, U_val, Y_val, W_val, rest), np.float64)
         history[active, e] = vl[active]
         epochs[active] += 1
         improved = active & (vl < best_val - cfg.min_delta)
-        imp = jnp.asarray(improved)
-        best = jax.tree.map(lambda x, y: jnp.where(imp.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), params, best)
+        best = _keep(jnp.asarray(improved), params, best)
         best_val = np.where(improved, vl, best_val)
         best_epoch = np.where(improved, e, best_epoch)
         wait = np.where(improved, 0, wait + active)

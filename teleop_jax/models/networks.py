@@ -51,10 +51,28 @@ class LSTM(nn.Module):
         return h
 
 
+def _orthogonal(key, u: int, dtype):
+    """A Haar-random orthogonal (u, u) matrix: the Q of a Gaussian matrix's QR with R's diagonal
+    positive (Flax's `orthogonal()` up to rounding), by Gram–Schmidt with one re-orthogonalisation.
+
+    Not `jnp.linalg.qr`: under `vmap` (the K folds, the members) that is one batched LAPACK call,
+    which jaxlib parallelises on XLA:CPU's intra-op pool from inside a pool thread and waits for;
+    two such calls running at once on a 2-thread pool wait for each other forever (seen here in
+    gdb: both pool threads in `ParallelBatchMap` → `BlockingCounter::Wait`)."""
+    a = jax.random.normal(key, (u, u), dtype)
+    def column(j, q):
+        v = a[:, j]
+        for _ in range(2):                        # the columns of q from j on are still zero
+            v = v - q @ (q.T @ v)
+        return q.at[:, j].set(v / jnp.linalg.norm(v))
+
+    return jax.lax.fori_loop(0, u, column, jnp.zeros((u, u), dtype))
+
+
 def _orthogonal_blocks(key, shape, dtype):
     u = shape[0]
     keys = jax.random.split(key, 4)
-    return jnp.concatenate([nn.initializers.orthogonal()(k, (u, u), dtype) for k in keys], axis=-1)
+    return jnp.concatenate([_orthogonal(k, u, dtype) for k in keys], axis=-1)
 
 
 def _forget_bias_one(key, shape, dtype):

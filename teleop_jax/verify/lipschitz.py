@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def sampled_lipschitz_lower_bound(f, inputs, key, n_pairs: int = 10_000):
@@ -61,7 +62,9 @@ def jacobian_spectral_norms(f, points, key, n_iter: int = 50):
 
 def product_of_norms_upper_bound(matrices) -> jax.Array:
     """Π ‖W_i‖₂ for a chain x ↦ W_L σ(… σ(W_1 x)) with 1-Lipschitz σ: an upper bound."""
-    return jnp.prod(jnp.stack([jnp.linalg.norm(w, ord=2) for w in matrices]))
+    # on the host: an SVD on XLA:CPU is a LAPACK call that can deadlock its intra-op pool when two
+    # run at once (see models/networks._orthogonal)
+    return jnp.asarray(np.prod([np.linalg.norm(np.asarray(w, np.float64), ord=2) for w in matrices]))
 
 
 def modulus_of_continuity_lower_bound(f, inputs, deltas, key, n_directions: int = 8):
