@@ -5,9 +5,11 @@
 Needs a trained run (`teleop-jax train`; the network-causal recipe by default). Measures, in one
 process on this machine, on the run's training disturbance with held-out operator inputs:
 
-* the latency of one loop step with the learned channel for one trajectory (jitted, dispatch
-  included; p50 / p99 over 1 000 calls): the figure for a 1 kHz control loop (target p99 ≤ 200 µs),
-  and the same step's cost inside a compiled rollout (batch 1, amortised);
+* the latency of one loop step with the learned channel for one trajectory, as a controller calls
+  it (`sim.realtime.Stepper`: jitted, dispatch included; p50 / p99 over 2 000 calls), in a fresh
+  process started on one core as a real-time loop runs (`--one-core`) and in this one on every
+  core: the figure for a 1 kHz control loop (target p99 ≤ 200 µs); and the same step's cost inside
+  a compiled rollout (batch 1, amortised);
 * closed-loop trajectory-steps per second (`simulate_tally`: every step's statistics, nothing
   recorded) at each batch for the learned channel and the modified wave channel, each with and
   without the passivity controller, compile time apart (targets at batch 1 024: 1e5 without the
@@ -24,8 +26,17 @@ Writes benchmarks/results/verify.json.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import subprocess
+import sys
+import tempfile
+
+if "--one-core" in sys.argv:                   # before JAX starts: XLA sizes its pools from the cores
+    from teleop_jax.sim.realtime import use_one_core
+
+    use_one_core()
 
 import jax
 import jax.numpy as jnp
@@ -65,6 +76,8 @@ def main():
     parser.add_argument("--batches", default="1,256,1024")
     parser.add_argument("--steps", type=int, default=2000, help="closed-loop steps per rollout")
     parser.add_argument("--out", default="benchmarks/results/verify.json")
+    parser.add_argument("--latency-only", action="store_true", help="only the latency, as JSON to --out")
+    parser.add_argument("--one-core", action="store_true", help="run this process on one core (a real-time loop's)")
     args = parser.parse_args()
     batches = [int(b) for b in args.batches.split(",")]
 
@@ -83,10 +96,20 @@ def main():
                   noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode, seed=1)
     sim_cfg = setup.sim_config([condition])
 
-    lat = evidence.latency(learned, params, sim_cfg, n_calls=1000)
-    results["latency"] = lat
-    print(f"latency  one loop step, one trajectory: p50 {lat['p50_us']:.0f} µs, p99 {lat['p99_us']:.0f} µs "
-          "(target p99 <= 200 µs)", flush=True)
+    lat = evidence.latency(learned, params, sim_cfg, n_calls=2000)
+    if args.latency_only:
+        write_results(args.out, lat)
+        return
+    # the real-time figure: a fresh process started on one core, beside this one's on every core
+    with tempfile.TemporaryDirectory() as tmp:
+        child = [sys.executable, __file__, "--run", args.run, "--steps", str(args.steps), "--latency-only",
+                 "--one-core", "--out", os.path.join(tmp, "latency.json")]
+        subprocess.run(child, check=True)
+        one_core = json.loads(open(os.path.join(tmp, "latency.json")).read())
+    results["latency"] = {"one_core": one_core, "all_cores": lat}
+    for name, v in results["latency"].items():
+        print(f"latency  one loop step, one trajectory, process on {v['cores']} core(s): p50 {v['p50_us']:.0f} µs, "
+              f"p99 {v['p99_us']:.0f} µs (target p99 <= 200 µs)", flush=True)
 
     force = closed_loop.held_out_forces(cfg, max(batches), int(cfg.seed) + 20_000, setup.n_steps)
     drive_all = build_drive(force, [condition], setup)

@@ -230,3 +230,29 @@ def test_time_major_records_and_sharding_agree_with_the_default():
     np.testing.assert_allclose(sharded["t"], base["t"])
 
 
+
+
+def test_the_real_time_stepper_is_the_rollout_step_by_step():
+    """`Stepper` (flat donated buffers, one call per control period) gives the rollout's numbers,
+    here with the two-port controller and a jittered, noisy drive, and its state unpacks to the
+    rollout's final state."""
+    n = 300
+    drive = make_drive(jax.random.PRNGKey(3), sine_drive(0.1, n, batch=2).force, DT, delay=0.1,
+                       jitter_variance=0.001, noise_power=1.0)
+    config = SimConfig(n_steps=n, dt=DT, max_delay=0.5, record=("x_m", "x_s", "E"), dtype="float64")
+    channel = channels.make("modified-wave+pc")
+    params = paper_params()
+    records, _ = simulate(params, drive, config, channel)
+    stepper = sim.Stepper(config, params, channel, batch=2)
+    assert stepper.signals == ("x_m", "x_s", "E")
+    state, rows = stepper.init(), []
+    held = lambda h, k: jnp.asarray(h.values)[:, min(k // h.hold_steps, h.values.shape[1] - 1)]
+    for k in range(n):
+        state, y = stepper(state, k, jnp.asarray(drive.force)[:, k], held(drive.delay_forward, k),
+                           held(drive.delay_backward, k), held(drive.noise, k))
+        rows.append(np.asarray(y))
+    stepped = np.stack(rows, axis=-1)                                # (signals, B, n)
+    for i, name in enumerate(stepper.signals):
+        np.testing.assert_allclose(stepped[i], np.asarray(records[name]), rtol=1e-12, atol=1e-12, err_msg=name)
+    final = stepper.unpack(state)
+    np.testing.assert_allclose(np.asarray(final.energy), np.asarray(records["E"])[:, -1], rtol=1e-12)

@@ -9,13 +9,16 @@ from ..pipeline import QUICK_DURATION_S, QUICK_ROLLOUTS
 
 def add_parser(sub) -> None:
     p = sub.add_parser("verify", help="Lipschitz / passivity evidence of a training run, and its stack in the loop",
-                       description="Rebuild the run's stacked predictor as one JAX function (checked against the "
-                                   "libraries' own predictions), compute the paper's Lipschitz estimate and "
-                                   "passivity ratio on the test meta-features, Jacobian spectral norms of the "
-                                   "networks, ω(δ) of the tree models, and roll the stack out as the channel of the "
-                                   "simulator on held-out operator inputs (with and without the passivity "
-                                   "controller, next to the modified wave channel). Writes verify.json, verify.md "
-                                   "and PNG plots. See docs/verify.md.")
+                       description="Evidence about a trained channel of either recipe. Both: the paper's Lipschitz "
+                                   "estimate (a lower bound) and passivity ratio (sample-wise non-expansiveness), "
+                                   "Jacobian spectral norms by power iteration, and the closed loop: the run's "
+                                   "channel as the simulator's channel on held-out operator inputs, beside the "
+                                   "modified wave channel, each with and without the two-port passivity "
+                                   "controller (integral passivity of every rollout, tracking). A causal run also "
+                                   "gets the check that the loop runs the trained function and the latency of one "
+                                   "loop step; a paper-recipe run (not network-causal) the check of its JAX "
+                                   "rebuild against the libraries and ω(δ) of its trees. Writes verify.json, "
+                                   "verify.md and PNG plots. See docs/verify.md.")
     p.add_argument("run_dir", metavar="RUN", help="run folder written by `teleop-jax train`")
     p.add_argument("--data", default=None, metavar="PATH.h5", help="dataset (default: the run's own, as recorded)")
     p.add_argument("--out", default=None, metavar="DIR", help="where the report goes (default: RUN)")

@@ -6,10 +6,12 @@ from .loop import (RECEIVED_SIGNALS, SIGNALS, Drive, Held, SimConfig, check_driv
                    Tally, rollout, simulate, simulate_tally, step, tally_rollout)
 from .params import PARAM_NAMES, Params, load_preset, paper_params, params_from_dict, params_to_toml
 from .passivity import PassivityControlled
+from .realtime import Stepper, use_one_core
 from .shard import simulate_sharded
 
 __all__ = ["ChannelBase", "DelayLineChannel", "PortAction", "Ports", "StepSystem", "WindowChannel", "freeze", "modified_wave",
            "original_wave", "pure_delay", "RECEIVED_SIGNALS", "SIGNALS", "Drive", "Held", "SimConfig", "check_drive",
            "default_channel", "describe_status", "Tally", "rollout", "simulate", "simulate_tally", "step", "tally_rollout", "PARAM_NAMES", "Params",
-           "load_preset", "paper_params", "params_from_dict", "params_to_toml", "PassivityControlled",
+           "load_preset", "paper_params", "params_from_dict", "params_to_toml", "PassivityControlled", "Stepper",
+           "use_one_core",
            "simulate_sharded"]

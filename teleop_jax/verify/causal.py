@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
@@ -103,25 +104,30 @@ def jacobians(channel, data, key, n_points: int, horizon: int = 64, n_iter: int 
 
 
 def latency(channel, params, config, n_calls: int = 500) -> dict:
-    """One loop step (the channel's outputs, the implicit solve, the update) for one trajectory."""
-    from ..sim.loop import init_state, step
+    """One loop step (the channel's outputs, the implicit solve, the update) for one trajectory, as a
+    controller calls it (`sim.realtime.Stepper`), on the cores this process may use."""
+    import os
 
-    state = init_state(config, 1, channel)
+    from ..sim.realtime import Stepper
+
+    stepper = Stepper(dataclasses.replace(config, record=("N1", "M2")), params, channel)
     one = jnp.ones((1,), config.dtype)
-    args = (jnp.int32(5), 10.0 * one, 0.1 * one, 0.1 * one, jnp.zeros((1, 2), config.dtype))
-    f = jax.jit(lambda s, k, *rest: step(config, params.astype(config.dtype), channel, s, k, *rest)[0])
-    s = f(state, *args)
-    jax.block_until_ready(s)
-    times = []
+    inputs = (10.0 * one, 0.1 * one, 0.1 * one, jnp.zeros((1, 2), config.dtype))
+    state = stepper.init()
+    state, y = stepper(state, 5, *inputs)
+    jax.block_until_ready(y)
+    times = np.empty(n_calls)
     for i in range(n_calls):
         t = time.perf_counter()
-        s = f(s, jnp.int32(6 + i), *args[1:])
-        jax.block_until_ready(s)
-        times.append(time.perf_counter() - t)
-    times = np.asarray(times)
+        state, y = stepper(state, 6 + i, *inputs)
+        jax.block_until_ready(y)
+        times[i] = time.perf_counter() - t
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return {"p50_us": 1e6 * float(np.percentile(times, 50)), "p99_us": 1e6 * float(np.percentile(times, 99)),
-            "n_calls": int(n_calls), "note": "one loop step with the learned channel, batch 1, jitted, dispatch "
-                                             "included, host CPU"}
+            "n_calls": int(n_calls), "cores": cores,
+            "note": f"one loop step with the learned channel, batch 1, jitted (sim.realtime.Stepper), dispatch "
+                    f"included, host CPU, {cores} core(s); a process started on one core is faster "
+                    "(sim.realtime.use_one_core, benchmarks/verify.py)"}
 
 
 def markdown(r: dict) -> list[str]:
