@@ -128,8 +128,10 @@ def main(argv=None) -> int:
         fraction_of_baseline_rollouts=None if reach is None else reach / base["rollouts"],
     )
     out = Path(args.out)
+    from teleop_jax.io.atomic import write_text
+
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1, default=float))
+    write_text(out, json.dumps(result, indent=1, default=float))
     gb, bb = grad["best"], base["best"]
     say("")
     say(f"paper gains      objective {paper['objective']:.5g}  {'feasible' if paper['feasible'] else 'INFEASIBLE'}")

@@ -162,8 +162,10 @@ def main() -> int:
     out = Path(args.out)
     previous = json.loads(out.read_text()) if out.exists() else {}
     previous.update(results)
+    from teleop_jax.io.atomic import write_text
+
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(previous, indent=2) + "\n")
+    write_text(out, json.dumps(previous, indent=2) + "\n")
     print(f"wrote {out}")
     return 0
 

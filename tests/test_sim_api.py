@@ -11,7 +11,7 @@ import teleop_jax.sim as sim
 from teleop_jax.errors import UserError
 from teleop_jax.signals import band_limited_noise, forces, jitter_delay, make_drive
 from teleop_jax import channels
-from teleop_jax.sim import Drive, Held, SimConfig, WindowChannel, paper_params, rollout, simulate
+from teleop_jax.sim import SimConfig, WindowChannel, paper_params, rollout, simulate
 from teleop_jax.sim.loop import _rollout_jit
 
 DT = 1e-3
@@ -214,7 +214,8 @@ def test_public_api():
         assert hasattr(sim, name), name
     assert set(sim.SIGNALS) == {"t", "x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "M1", "M2", "N1", "N2", "T_f", "T_b", "E"}
     assert sim.load_preset("paper") == paper_params()
-    assert isinstance(sim.Held(jnp.zeros(3), 2), Held) and Drive is sim.Drive
+    held = sim.Held(jnp.zeros(3), 2)                      # hold_steps is static: not a leaf
+    assert len(jax.tree.leaves(held)) == 1 and jax.tree.map(lambda a: a + 1, held).hold_steps == 2
 
 
 def test_time_major_records_and_sharding_agree_with_the_default():

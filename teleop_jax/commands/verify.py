@@ -24,8 +24,8 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default=None, metavar="DIR", help="where the report goes (default: RUN)")
     p.add_argument("--quick", action="store_true",
                    help=f"subsample and shorten everything: {QUICK_ROLLOUTS} rollouts of {QUICK_DURATION_S:g} s per "
-                        "condition, 2 conditions, 32 Jacobian windows (about 35 s on 2 cores for a small-preset "
-                        "run, most of it compiling)")
+                        "condition, 2 conditions (free space and contact), fewer Jacobian windows (about a minute on 2 "
+                        "cores, most of it compiling)")
     p.add_argument("--rollouts", type=int, default=None,
                    help="closed-loop rollouts under the training disturbance (with --quick: also in contact); "
                         f"default {QUICK_ROLLOUTS} with --quick, 1024 for a causal run, 16 for a paper-recipe run")

@@ -7,6 +7,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from ..io.atomic import save_figure  # noqa: E402
 
 STYLES = {"loss": ("k", "-", 2.0, "loss (weighted sum)"), "position": ("tab:blue", "--", 1.2, "position term"),
           "force": ("tab:orange", "-.", 1.2, "force term"), "passivity": ("tab:red", ":", 1.5, "passivity term")}
@@ -62,5 +63,5 @@ def plot_history(history: list[dict], best_iteration: int, path, title: str = ""
     if title or note:
         fig.suptitle("\n".join(x for x in (title, note) if x), fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110, format="png")
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
