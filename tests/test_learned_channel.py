@@ -157,3 +157,35 @@ def test_members_with_their_residual_part_zeroed_are_the_linear_member(causal_ru
     for j in range(2, cols.shape[-1]):
         np.testing.assert_array_equal(cols[..., j], cols[..., 1])        # member j == the linear member
     assert np.abs(cols[..., 1]).max() > 0
+
+
+def test_the_paper_metrics_take_sides_that_keep_different_members(causal_run, causal_dataset):
+    """The loop's channel drops the members each side's combination ignores, so the two sides can
+    have different numbers of columns (the demo once had 5 at the master and 4 at the slave): each
+    side's combination must get its own columns."""
+    import dataclasses
+
+    from teleop_jax.data.dataset import load_dataset
+    from teleop_jax.learned import run as causal
+    from teleop_jax.learned.data import causal_data
+    from teleop_jax.verify import causal as evidence
+
+    channel, manifest = causal.load(causal_run, prune=False)
+    ds = load_dataset(causal_dataset)
+    data = causal_data(ds, ds.prepare(window=manifest["dataset"]["window"], stride=manifest["dataset"]["stride"]))
+
+    def blend_all(name):                        # every column, equal weights: needs all 2 + 3 of them
+        side = dataclasses.replace(getattr(channel, name), combination="blend")
+        return side, dict(channel.params[name], blend=jnp.full((5,), 0.2, jnp.float32))
+
+    def linear_only(name):                      # pruned to the local and linear columns
+        side = dataclasses.replace(getattr(channel, name), combination="select", choice=1)
+        return side.pruned(channel.params[name])
+
+    for short, long in (("master", "slave"), ("slave", "master")):
+        (s_side, s_params), (l_side, l_params) = linear_only(short), blend_all(long)
+        assert len(s_side.members) == 0 and len(l_side.members) == 3
+        odd = channel.replace(**{short: s_side, long: l_side}, params={short: s_params, long: l_params})
+        out = evidence.paper_metrics(odd, data, jax.random.PRNGKey(0), 50)
+        assert np.isfinite(out["lipschitz_estimate"]["avg"])
+        assert f"{short}: local, linear;" in out["inputs"] or out["inputs"].endswith(f"{short}: local, linear")

@@ -67,7 +67,8 @@ def paper_metrics(channel, data, key, n_pairs: int) -> dict:
     rows = np.array([where[t] for t in data.test_steps[:, 0]])
     cols = _columns(channel, data, traj)
     feats = np.concatenate([np.asarray(cols[n])[rows, data.test_steps[:, 1]] for n in feat.SIDES], axis=1)
-    width = feats.shape[1] // 2
+    # the sides may keep different members (the loop's channel drops those its combination ignores)
+    width = np.asarray(cols["master"]).shape[-1]
 
     def combined(x):
         x = jnp.asarray(x, jnp.float32)
@@ -75,8 +76,9 @@ def paper_metrics(channel, data, key, n_pairs: int) -> dict:
                           channel.slave.combine(channel.params["slave"], x[:, width:])], axis=1)
 
     out = paper_report.paper_metrics(combined, feats, key, n_pairs)
-    out["inputs"] = "both sides' test columns (standardised): " + ", ".join(
-        ["local", "linear"] + [m.name for m in channel.master.members])
+    out["inputs"] = "both sides' test columns (standardised): " + "; ".join(
+        f"{name}: " + ", ".join(["local", "linear"] + [m.name for m in getattr(channel, name).members])
+        for name in feat.SIDES)
     return out
 
 
