@@ -791,10 +791,11 @@ def sweep_markdown(config, rows) -> str:
     contact = any(r["env_stiffness"] != 0 for r in rows)
     lines = ["# Sweep", "",
              f"{config.n_inputs} operator inputs (`{config.force}`) of {config.duration:g} s per condition, "
-             f"noise mode {config.noise_mode}. Position and force tracking are RMS of x_m − x_s and F_h − F_e over "
-             "healthy rollouts (– when every rollout diverged); min E is the lowest channel energy over all "
-             "rollouts and samples (< 0: not passive); passive is the share of rollouts whose energy never went "
-             "negative.", ""]
+             f"noise mode {config.noise_mode}. Position and force tracking are RMS of x_m − x_s and F_h − F_e, "
+             "pooled over every step of the healthy rollouts (– when every rollout diverged); min E is the lowest "
+             "channel energy over all rollouts and samples; passive is the share of rollouts whose energy never "
+             "went below −10⁻⁶·max(1 J, max|E|) (float rounding) and that did not diverge "
+             "(`teleop_jax/evaluate.py`, the definitions verify uses).", ""]
     if any(r["env_stiffness"] == 0 for r in rows):
         lines += ["In free space (K_e = 0, and the paper's operator without impedance) F_e = 0 and F_h = F_h*, "
                   "so the force RMS there is the RMS of the operator's force itself, the same for every channel: "
