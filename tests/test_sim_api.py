@@ -231,8 +231,6 @@ def test_time_major_records_and_sharding_agree_with_the_default():
     np.testing.assert_allclose(sharded["t"], base["t"])
 
 
-
-
 def test_the_real_time_stepper_is_the_rollout_step_by_step():
     """`Stepper` (flat donated buffers, one call per control period) gives the rollout's numbers,
     here with the two-port controller and a jittered, noisy drive, and its state unpacks to the

@@ -16,8 +16,8 @@ It is `sim.loop.step`, unchanged, with two things around it that are pure overhe
 * `use_one_core()` keeps the process on one core, and must run before JAX starts: XLA:CPU sizes
   its thread pool from the cores the process may use then. A step of one trajectory is a few
   dozen small kernels, and on a 2-core pool the runtime hands them between threads; the handoffs
-  cost more than the kernels (measured on the learned channel, `benchmarks/verify.py`: p50 175 µs
-  and p99 510 µs on 2 cores, 53 µs and 170 µs on one). A real-time loop runs on an isolated
+  cost more than the kernels (measured on the learned channel, `benchmarks/verify.py`: p50 160 µs
+  and p99 355 µs on 2 cores, 50 µs and 127 µs on one). A real-time loop runs on an isolated
   core anyway.
 """
 
