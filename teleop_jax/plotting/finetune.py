@@ -7,7 +7,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from ..io.atomic import save_figure  # noqa: E402
 
 STYLES = {"loss": ("k", "-", 2.0, "loss (weighted sum)"), "position": ("tab:blue", "--", 1.2, "position term"),
           "force": ("tab:orange", "-.", 1.2, "force term"), "passivity": ("tab:red", ":", 1.5, "passivity term")}
@@ -63,5 +62,5 @@ def plot_history(history: list[dict], best_iteration: int, path, title: str = ""
     if title or note:
         fig.suptitle("\n".join(x for x in (title, note) if x), fontsize=10)
     fig.tight_layout()
-    save_figure(fig, path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")     # `path` may be a file object: finetune writes its run folder whole
     plt.close(fig)
