@@ -32,6 +32,7 @@ import platform
 import subprocess
 import sys
 import tempfile
+from pathlib import Path
 
 if "--one-core" in sys.argv:                   # before JAX starts: XLA sizes its pools from the cores
     from teleop_jax.sim.realtime import use_one_core
@@ -105,7 +106,7 @@ def main():
         child = [sys.executable, __file__, "--run", args.run, "--steps", str(args.steps), "--latency-only",
                  "--one-core", "--out", os.path.join(tmp, "latency.json")]
         subprocess.run(child, check=True)
-        one_core = json.loads(open(os.path.join(tmp, "latency.json")).read())
+        one_core = json.loads(Path(tmp, "latency.json").read_text())
     results["latency"] = {"one_core": one_core, "all_cores": lat}
     for name, v in results["latency"].items():
         print(f"latency  one loop step, one trajectory, process on {v['cores']} core(s): p50 {v['p50_us']:.0f} µs, "

@@ -29,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..sim.channels import freeze
+
 
 @dataclasses.dataclass(frozen=True)
 class SequenceConfig:
@@ -99,7 +101,7 @@ def _programs(net, cfg: SequenceConfig, window: int, n_batches: int):
         def one(c, xs):
             win, ok, j = xs
             new, out = net.apply({"params": params}, c, win, train=True, rngs={"dropout": jax.random.fold_in(key, j)})
-            c = jax.tree.map(lambda a, o: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, o), new, c)
+            c = freeze(ok, new, c)
             return c, out
 
         xs = (jnp.swapaxes(windows, 0, 1), started.T, jnp.arange(T))
@@ -155,10 +157,7 @@ def _programs(net, cfg: SequenceConfig, window: int, n_batches: int):
             jax.jit(jax.vmap(lambda p, U, rest: stream(net, p, U, rest, window), in_axes=(0, None, None))))
 
 
-@jax.jit
-def _keep(flag, new, old):
-    """`new` for the members where `flag` (M,), else `old`, leaf by leaf (member axis first)."""
-    return jax.tree.map(lambda x, y: jnp.where(flag.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), new, old)
+_keep = jax.jit(freeze)            # `new` for the members where the flag (M,) holds, else `old`
 
 
 @jax.jit
