@@ -4,8 +4,20 @@ The simulator still defaults to float32 (SimConfig.dtype); tests that compare ag
 references ask for it explicitly.
 """
 
-import jax
-import pytest
+import os
+
+# Under pytest-xdist each worker keeps to one core of its own (worker k to the k-th core it may use),
+# set before JAX starts: XLA:CPU sizes its thread pools from the cores a process may use, and two
+# workers with a two-thread pool each on two cores spend much of their time in each other's way
+# (measured on 2 cores: 15 min 52 s and 30 CPU-minutes unpinned, 9 min 16 s and 17 pinned).
+_worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+if _worker.startswith("gw") and hasattr(os, "sched_setaffinity"):
+    _cores = sorted(os.sched_getaffinity(0))
+    if len(_cores) > 1:
+        os.sched_setaffinity(0, {_cores[int(_worker[2:]) % len(_cores)]})
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -53,3 +65,14 @@ def causal_run(causal_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("causal_run") / "run"
     assert main(["train", "--data", str(causal_dataset), "--out", str(out), "--preset", "tiny", "--quiet"]) == 0
     return out
+
+
+# The slowest modules first (measured, 2026-12-17), so that the workers, which take whole modules
+# (`--dist loadscope`), do not end on one long module while the other core idles.
+SLOWEST_FIRST = ("test_demo", "test_tune", "test_verify_cli", "test_learned_channel", "test_finetune",
+                 "test_sim_block", "test_train_cli", "test_design", "test_ensemble_jax", "test_ensemble_stack")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.partition("::")[0].rpartition("/")[2].removesuffix(".py"), len(rank)))

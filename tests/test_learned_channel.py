@@ -76,8 +76,9 @@ def test_predict_reproduces_the_stored_metrics_of_a_causal_run(causal_run, causa
     assert main(["predict", str(causal_run), "--data", str(causal_dataset), "--json", str(out)]) == 0
     assert "reproduced: every test metric" in capsys.readouterr().out
     scores = json.loads(out.read_text())
-    stored = json.loads((causal_run / "metrics.json").read_text())["test"]["metrics"]
-    assert scores["metrics"]["stack"] == stored["stack"]
+    stored = json.loads((causal_run / "metrics.json").read_text())["test"]
+    assert scores["metrics"]["stack"] == stored["metrics"]["stack"]
+    assert scores["error_breakdown"] == stored["error_breakdown"]
 
 
 def test_a_tampered_causal_run_is_refused(causal_run, tmp_path, capsys):
@@ -189,3 +190,33 @@ def test_the_paper_metrics_take_sides_that_keep_different_members(causal_run, ca
         out = evidence.paper_metrics(odd, data, jax.random.PRNGKey(0), 50)
         assert np.isfinite(out["lipschitz_estimate"]["avg"])
         assert f"{short}: local, linear;" in out["inputs"] or out["inputs"].endswith(f"{short}: local, linear")
+
+
+def test_the_error_breakdown_finds_where_a_model_errs():
+    """A model that errs only on late steps puts all its error there, and would be exact if those
+    steps erred like the others; the noise-kick steps are the first few after each redraw."""
+    from types import SimpleNamespace
+
+    from teleop_jax.learned import run as causal
+
+    rng = np.random.default_rng(0)
+    n, hold = 400, 100
+    steps = np.arange(n)
+    U = np.zeros((1, n, 5))
+    U[0, ::4, causal.LATENESS] = 0.01                          # every fourth step late on both sides
+    data = SimpleNamespace(test_steps=np.stack([np.zeros(n, int), steps], axis=1), noise_hold=hold,
+                           sides={"master": SimpleNamespace(U=U), "slave": SimpleNamespace(U=U)})
+    y = rng.normal(size=(n, 2))
+    late = U[0, :, causal.LATENESS] > 0
+    errs = np.where(late[:, None], 0.3, 0.0)
+    pred = {"stack": y + errs, "linear": y + 0.1, "wave": y + errs + 0.1}
+    out = causal.error_breakdown(pred, y, data)
+    for name in ("N1", "M2"):
+        entry = out[name]["late"]
+        assert entry["fraction"] == pytest.approx(0.25)
+        stack = entry["models"]["stack"]
+        assert stack["error_share"] == pytest.approx(1.0) and stack["r2_as_other_steps"] == pytest.approx(1.0)
+        assert stack["r2"] < 1.0
+        assert entry["models"]["linear"]["error_share"] == pytest.approx(0.25)   # a uniform error: its share
+        assert entry["models"]["linear"]["r2_as_other_steps"] == pytest.approx(entry["models"]["linear"]["r2"])
+        assert out[name]["noise_kick"]["fraction"] == pytest.approx(causal.KICK_STEPS / hold)

@@ -83,7 +83,14 @@ def run_causal(args) -> int:
     r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.6f}" for o in ("N1", "M2"))  # noqa: E731
     line = (f"test ({report['n_steps']} steps) R² (N1/M2): stack {r2('stack')}, linear {r2('linear')}, "
             f"analytic part {r2('analytic')}, wave channel {r2('wave')} (network-causal run)")
-    return _report(args, same_data, metrics, stored, {"metrics": metrics, "n_steps": report["n_steps"]}, line)
+    breakdown = report["error_breakdown"]
+    for out, conditions in breakdown.items():
+        line += f"\n{out}: " + "; ".join(
+            f"{condition} steps ({100 * e['fraction']:.1f} %) carry {100 * e['models']['stack']['error_share']:.1f} % "
+            f"of the stack's squared error (R² {100 * e['models']['stack']['r2_as_other_steps']:.3f} % if they erred "
+            "like the others)" for condition, e in conditions.items())
+    return _report(args, same_data, metrics, stored,
+                   {"metrics": metrics, "n_steps": report["n_steps"], "error_breakdown": breakdown}, line)
 
 
 def run_paper(args) -> int:

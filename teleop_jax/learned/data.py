@@ -45,6 +45,7 @@ class CausalData:
     nominal: float          # T0 of the playout buffers (the dataset's nominal delay)
     b: float                # the wave impedance of the dataset's plant
     n_folds: int
+    noise_hold: int = 0     # steps between redraws of the in-loop noise (0: no noise)
 
     @property
     def shape(self):
@@ -82,7 +83,8 @@ def causal_data(ds, prep, n_folds: int | None = None) -> CausalData:
     test = prep.splits.windows["test"]
     test_steps = np.stack([test[:, 0], test[:, 1] + w - 1], axis=1)
     return CausalData(sides, bands, usable, test_steps, (np.arange(B) * N * c.dt).astype(np.float64),
-                      float(c.dt), float(c.delay), b, n_folds)
+                      float(c.dt), float(c.delay), b, n_folds,
+                      round(c.noise_sample_time / c.dt) if c.noise_power > 0 else 0)
 
 
 def fold_masks(data: CausalData, gap: int) -> np.ndarray:

@@ -76,6 +76,45 @@ def test_predictions(channel: CausalChannel, data: CausalData, columns: bool = T
     return out
 
 
+# Column of the lateness max(T − T0, 0) in a side's feature rows (`features.feature_rows`).
+LATENESS = 2
+# Steps after each redraw of the held in-loop noise counted as its kick (the fast pole of b·C1 is a
+# few milliseconds).
+KICK_STEPS = 3
+CONDITIONS = {
+    "late": "the sample the ideal target needs had not arrived (delay above T0): no causal channel knows it",
+    "noise_kick": f"the first {KICK_STEPS} steps after a redraw of the in-loop noise",
+}
+
+
+def error_breakdown(pred: dict, y, data: CausalData, models=("stack", "linear", "wave")) -> dict:
+    """Where each output's test error falls: on late steps (`CONDITIONS`) and on noise kicks.
+
+    Per output and condition: the fraction of test steps in it and, per model, R² on all steps, the
+    share of the squared error on those steps, and the R² the model would have if they erred only as
+    much as its other steps do on average (what removing that cause alone could give)."""
+    steps = data.test_steps[:, 1]
+    kick = (steps % data.noise_hold < KICK_STEPS) if data.noise_hold else np.zeros(steps.shape, bool)
+    out = {}
+    for j, (side, name) in enumerate((("master", "N1"), ("slave", "M2"))):
+        masks = {"late": data.sides[side].U[data.test_steps[:, 0], steps, LATENESS] > 0, "noise_kick": kick}
+        target = np.asarray(y[:, j], np.float64)
+        ss_tot = float(np.sum((target - target.mean()) ** 2))
+        out[name] = {}
+        for condition, mask in masks.items():
+            entry = {"fraction": float(mask.mean()), "models": {}}
+            for model in models:
+                sq = (np.asarray(pred[model][:, j], np.float64) - target) ** 2
+                others = float(sq[~mask].mean()) if (~mask).any() else 0.0
+                entry["models"][model] = {
+                    "r2": 1.0 - float(sq.sum()) / ss_tot,
+                    "error_share": float(sq[mask].sum() / sq.sum()) if sq.sum() > 0 else 0.0,
+                    "r2_as_other_steps": 1.0 - others * sq.size / ss_tot,
+                }
+            out[name][condition] = entry
+    return out
+
+
 def score(channel: CausalChannel, data: CausalData, target_scaler) -> dict:
     from ..models.metrics import evaluate
 
@@ -84,7 +123,8 @@ def score(channel: CausalChannel, data: CausalData, target_scaler) -> dict:
     seconds = time.perf_counter() - start
     y = pred.pop("target")
     metrics = {k: evaluate(y, v, mean=target_scaler.mean, scale=target_scaler.scale) for k, v in pred.items()}
-    return {"metrics": metrics, "n_steps": int(y.shape[0]), "inference_s": seconds}
+    return {"metrics": metrics, "n_steps": int(y.shape[0]), "inference_s": seconds,
+            "error_breakdown": error_breakdown(pred, y, data)}
 
 
 # --------------------------------------------------------------------------- save / load
@@ -324,6 +364,20 @@ def markdown(result: dict) -> str:
             for out in ("N1", "M2"):
                 v = m[name][units][out]
                 lines.append(f"| {LABELS.get(name, name)} | {out} | {v['rmse']:.5g} | {v['mae']:.5g} | {v['r2']:.5f} |")
+        lines.append("")
+    if "error_breakdown" in test:
+        lines += ["## Where the error falls", "",
+                  "Per output, the test steps on which " + "; or ".join(f"**{k}**: {v}" for k, v in CONDITIONS.items())
+                  + ". Their share of each model's squared error, and its R² if they erred only as much as its "
+                  "other steps.", "",
+                  "| output | condition | steps | model | R² | error share | R² with them at the other steps' error |",
+                  "|---|---|---|---|---|---|---|"]
+        for out, conditions in test["error_breakdown"].items():
+            for condition, entry in conditions.items():
+                for name, v in entry["models"].items():
+                    lines.append(f"| {out} | {condition} | {100 * entry['fraction']:.1f} % | {LABELS.get(name, name)} | "
+                                 f"{100 * v['r2']:.3f} % | {100 * v['error_share']:.1f} % | "
+                                 f"{100 * v['r2_as_other_steps']:.3f} % |")
         lines.append("")
     lines += [f"Training: {result['train_s']:.1f} s. Test inference (whole trajectories, streaming): "
               f"{test['inference_s']:.2f} s.", ""]
