@@ -16,6 +16,11 @@ if _worker.startswith("gw") and hasattr(os, "sched_setaffinity"):
     if len(_cores) > 1:
         os.sched_setaffinity(0, {_cores[int(_worker[2:]) % len(_cores)]})
 
+# The tests run tiny shapes, where compiling is most of the time: compile without LLVM's
+# optimisation passes (a third less time for the suite's heaviest module; benchmarks and users keep
+# XLA's default). Child processes of the tests inherit it.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

@@ -370,7 +370,9 @@ def test_sharded_generation_equals_one_device(tiny_data, tmp_path):
         config = config_from_dict(json.loads({tiny_data.config.to_json()!r}))
         print(dataset.generate_dataset(config, sys.argv[1]))
     """)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    # the tests' own XLA flags (conftest.py) too: the same compiler settings give the same numbers
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
     target = tmp_path / "sharded.h5"
     result = subprocess.run([sys.executable, "-c", script, str(target)], env=env, cwd=REPO,
                             capture_output=True, text=True, timeout=240)
@@ -388,8 +390,7 @@ def test_two_process_distributed_generation_equals_one_process(tiny_data, tmp_pa
         port = sock.getsockname()[1]
     toml = tiny_toml(tmp_path / "tiny.toml")
     target = tmp_path / "multi.h5"
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")             # with the tests' XLA flags (conftest.py)
     procs = [subprocess.Popen([sys.executable, "-m", "teleop_jax", "generate", "--config", str(toml), "--out",
                                str(target), "--no-progress", "--distributed", "--coordinator", f"localhost:{port}",
                                "--num-processes", "2", "--process-id", str(rank)],

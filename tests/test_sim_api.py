@@ -255,3 +255,22 @@ def test_the_real_time_stepper_is_the_rollout_step_by_step():
         np.testing.assert_allclose(stepped[i], np.asarray(records[name]), rtol=1e-12, atol=1e-12, err_msg=name)
     final = stepper.unpack(state)
     np.testing.assert_allclose(np.asarray(final.energy), np.asarray(records["E"])[:, -1], rtol=1e-12)
+
+
+def test_the_implicit_solve_keeps_uncoupled_ports_apart_to_the_last_bit():
+    """With no coupling within the step (every delayed channel), each port's velocity is its own
+    −c / a exactly, whatever the other port's numbers: Cramer's rule let the master's coefficient
+    into the slave's velocity at rounding level, which broke the bit-exact causality check."""
+    from teleop_jax.sim.affine import Affine, solve
+
+    rng = np.random.default_rng(1)
+    zero = np.zeros(256)
+    slave = Affine(rng.normal(size=256), zero, rng.uniform(1.0, 5.0, 256))
+    velocities = [solve(Affine(rng.normal(size=256), rng.uniform(10.0, 1e3, 256), zero), slave) for _ in range(3)]
+    for v_m, v_s in velocities:
+        assert np.array_equal(v_s, -slave.c / slave.s)
+    # a coupled system is still solved: both residuals vanish
+    master = Affine(rng.normal(size=256), rng.uniform(10.0, 1e3, 256), rng.normal(size=256))
+    coupled = Affine(slave.c, rng.normal(size=256), slave.s)
+    v_m, v_s = solve(master, coupled)
+    assert np.abs(master.at(v_m, v_s)).max() < 1e-9 and np.abs(coupled.at(v_m, v_s)).max() < 1e-9

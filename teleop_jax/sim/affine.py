@@ -57,10 +57,17 @@ class Affine:
 
 
 def solve(master: Affine, slave: Affine):
-    """The velocities (v_m, v_s) that zero both affine residuals (Cramer's rule, elementwise)."""
-    det = master.a * slave.s - master.s * slave.a
-    v_m = (master.s * slave.c - master.c * slave.s) / det
-    v_s = (slave.a * master.c - master.a * slave.c) / det
+    """The velocities (v_m, v_s) that zero both affine residuals, elementwise, by eliminating v_m
+    (the master's own coefficient, mass / dt and up, is never near zero).
+
+    Where the ports do not couple within the step (every channel with a delay: slave.a and
+    master.s are exact zeros), this is v_s = −slave.c / slave.s and v_m = −master.c / master.a
+    exactly, so neither side's velocity depends on the other side's numbers even at rounding level.
+    Cramer's rule, (master.a·slave.c) / (master.a·slave.s), let the master's coefficient into the
+    slave's velocity in the last bit, and the causality check, which asks for bit-identical
+    prefixes, caught it under other compiler settings."""
+    v_s = -(slave.c - slave.a * master.c / master.a) / (slave.s - slave.a * master.s / master.a)
+    v_m = -(master.c + master.s * v_s) / master.a
     return v_m, v_s
 
 
