@@ -5,6 +5,7 @@ references ask for it explicitly.
 """
 
 import os
+from pathlib import PurePath
 
 # Under pytest-xdist each worker keeps to one core of its own (worker k to the k-th core it may use),
 # set before JAX starts: XLA:CPU sizes its thread pools from the cores a process may use, and two
@@ -80,4 +81,5 @@ SLOWEST_FIRST = ("test_demo", "test_tune", "test_verify_cli", "test_learned_chan
 
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.nodeid.partition("::")[0].rpartition("/")[2].removesuffix(".py"), len(rank)))
+    module = lambda item: PurePath(item.nodeid.partition("::")[0]).stem
+    items.sort(key=lambda item: rank.get(module(item), len(rank)))       # stable: the rest keep their order

@@ -76,6 +76,9 @@ def read_received(state: Received, k, t_f, t_b, nominal: float, dt: float):
     return rx_m, rx_s
 
 
+LATENESS = 2  # the column of max(T − T0, 0) in a feature row (below)
+
+
 def feature_rows(prev_m1, prev_n2, rx_m, prev_rx_m, rx_s, prev_rx_s, t_f, t_b, nominal: float, dt: float):
     """(u_master, u_slave), (..., 5) each in raw units (see the module doc), from this step's reads
     and the previous step's own and received samples."""

@@ -76,8 +76,7 @@ def test_predictions(channel: CausalChannel, data: CausalData, columns: bool = T
     return out
 
 
-# Column of the lateness max(T − T0, 0) in a side's feature rows (`features.feature_rows`).
-LATENESS = 2
+LATENESS = feat.LATENESS
 # Steps after each redraw of the held in-loop noise counted as its kick (the fast pole of b·C1 is a
 # few milliseconds).
 KICK_STEPS = 3
