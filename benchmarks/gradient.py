@@ -6,6 +6,8 @@ batch 256 × 20 s at dt = 1 ms, the design's seven signals recorded every 10th s
 
     python benchmarks/gradient.py                  # writes benchmarks/results/gradient.json
     python benchmarks/gradient.py --batch 64 --seconds 5 --out /tmp/gradient.json   # smaller
+    python benchmarks/gradient.py --seconds 5 --blocks 0 --max-delay 0.25 0.5 2.0 \
+        --out benchmarks/results/gradient-buffer.json   # reverse-mode cost against the delay lines' length
 """
 
 from __future__ import annotations
@@ -35,11 +37,29 @@ def loss(params, drive, config):
     return jnp.mean((r["x_m"] - r["x_s"]) ** 2) + 1e-3 * jnp.mean((r["F_h"] - r["F_e"]) ** 2) + 1e-3 * jnp.mean(r["E"])
 
 
+def measure(params, drive, config) -> dict:
+    """Best of 2 after the first call, forward and value_and_grad alternately, and the compile times."""
+    forward = jax.jit(loss, static_argnames="config")
+    both = jax.jit(jax.value_and_grad(loss), static_argnames="config")
+    t = time.perf_counter(); jax.block_until_ready(forward(params, drive, config)); forward_first = time.perf_counter() - t
+    t = time.perf_counter(); jax.block_until_ready(both(params, drive, config)); grad_first = time.perf_counter() - t
+    best_f = best_g = float("inf")
+    for _ in range(2):
+        t = time.perf_counter(); jax.block_until_ready(forward(params, drive, config)); best_f = min(best_f, time.perf_counter() - t)
+        t = time.perf_counter(); jax.block_until_ready(both(params, drive, config)); best_g = min(best_g, time.perf_counter() - t)
+    return dict(forward_s=best_f, value_and_grad_s=best_g, ratio=best_g / best_f,
+                forward_compile_and_first_s=forward_first, gradient_compile_and_first_s=grad_first,
+                gradient_compile_s=grad_first - best_g, peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+                load=os.getloadavg()[0])
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--blocks", type=int, nargs="+", default=[0, 50], help="SimConfig.block values (0: step loop)")
+    ap.add_argument("--max-delay", type=float, nargs="+", default=[0.5],
+                    help="SimConfig.max_delay values [s]: the delay lines' length (2^k slots, `sim.delay`)")
     ap.add_argument("--out", default="benchmarks/results/gradient.json")
     args = ap.parse_args()
     n = int(round(args.seconds / 1e-3))
@@ -47,24 +67,16 @@ def main():
     params = paper_params()
     results = dict(machine=dict(platform=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__, gpu="none"),
                    batch=args.batch, seconds=args.seconds, record=list(RECORD), decimate=10, runs={})
-    for block in args.blocks:
-        config = SimConfig(n_steps=n, max_delay=0.5, block=block, decimate=10, record=RECORD)
-        forward = jax.jit(loss, static_argnames="config")
-        both = jax.jit(jax.value_and_grad(loss), static_argnames="config")
-        t = time.perf_counter(); jax.block_until_ready(forward(params, drive, config)); forward_first = time.perf_counter() - t
-        t = time.perf_counter(); jax.block_until_ready(both(params, drive, config)); grad_first = time.perf_counter() - t
-        best_f = best_g = float("inf")
-        for _ in range(2):
-            t = time.perf_counter(); jax.block_until_ready(forward(params, drive, config)); best_f = min(best_f, time.perf_counter() - t)
-            t = time.perf_counter(); jax.block_until_ready(both(params, drive, config)); best_g = min(best_g, time.perf_counter() - t)
-        row = dict(forward_s=best_f, value_and_grad_s=best_g, ratio=best_g / best_f,
-                   forward_compile_and_first_s=forward_first, gradient_compile_and_first_s=grad_first,
-                   gradient_compile_s=grad_first - best_g, peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
-                   load=os.getloadavg()[0])
-        results["runs"][block] = row
-        print(f"block {block}: forward {best_f:.2f} s, value_and_grad {best_g:.2f} s ({best_g / best_f:.1f}x), "
-              f"gradient compile ~{row['gradient_compile_s']:.0f} s, peak RSS {row['peak_rss_gib']:.2f} GiB "
-              f"(load {row['load']:.2f})", flush=True)
+    for max_delay in args.max_delay:
+        for block in args.blocks:
+            config = SimConfig(n_steps=n, max_delay=max_delay, block=block, decimate=10, record=RECORD)
+            row = measure(params, drive, config)
+            key = str(block) if args.max_delay == [0.5] else f"block {block}, max_delay {max_delay:g} s"
+            results["runs"][key] = dict(row, block=block, max_delay=max_delay, buffer_length=config.buffer_length)
+            print(f"block {block}, max_delay {max_delay:g} s ({config.buffer_length} slots): forward "
+                  f"{row['forward_s']:.2f} s, value_and_grad {row['value_and_grad_s']:.2f} s ({row['ratio']:.1f}x), "
+                  f"gradient compile ~{row['gradient_compile_s']:.0f} s, peak RSS {row['peak_rss_gib']:.2f} GiB "
+                  f"(load {row['load']:.2f})", flush=True)
     write_results(args.out, results)
 
 
