@@ -71,7 +71,7 @@ def main():
         for block in args.blocks:
             config = SimConfig(n_steps=n, max_delay=max_delay, block=block, decimate=10, record=RECORD)
             row = measure(params, drive, config)
-            key = str(block) if args.max_delay == [0.5] else f"block {block}, max_delay {max_delay:g} s"
+            key = str(block) if len(args.max_delay) == 1 else f"block {block}, max_delay {max_delay:g} s"
             results["runs"][key] = dict(row, block=block, max_delay=max_delay, buffer_length=config.buffer_length)
             print(f"block {block}, max_delay {max_delay:g} s ({config.buffer_length} slots): forward "
                   f"{row['forward_s']:.2f} s, value_and_grad {row['value_and_grad_s']:.2f} s ({row['ratio']:.1f}x), "

@@ -7,6 +7,16 @@ references ask for it explicitly.
 import os
 from pathlib import PurePath
 
+# The tests run tiny shapes, where compiling is most of the time: compile without LLVM's
+# optimisation passes (a third less time for the suite's heaviest module; benchmarks and users keep
+# XLA's default). Child processes of the tests inherit it.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from teleop_jax.sim.realtime import use_one_core  # noqa: E402
+
 # Under pytest-xdist each worker keeps to one core of its own (worker k to the k-th core it may use),
 # set before JAX starts: XLA:CPU sizes its thread pools from the cores a process may use, and two
 # workers with a two-thread pool each on two cores spend much of their time in each other's way
@@ -15,15 +25,7 @@ _worker = os.environ.get("PYTEST_XDIST_WORKER", "")
 if _worker.startswith("gw") and hasattr(os, "sched_setaffinity"):
     _cores = sorted(os.sched_getaffinity(0))
     if len(_cores) > 1:
-        os.sched_setaffinity(0, {_cores[int(_worker[2:]) % len(_cores)]})
-
-# The tests run tiny shapes, where compiling is most of the time: compile without LLVM's
-# optimisation passes (a third less time for the suite's heaviest module; benchmarks and users keep
-# XLA's default). Child processes of the tests inherit it.
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
-
-import jax  # noqa: E402
-import pytest  # noqa: E402
+        use_one_core(_cores[int(_worker[2:]) % len(_cores)])
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

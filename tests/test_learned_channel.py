@@ -203,11 +203,11 @@ def test_the_error_breakdown_finds_where_a_model_errs():
     n, hold = 400, 100
     steps = np.arange(n)
     U = np.zeros((1, n, 5))
-    U[0, ::4, causal.LATENESS] = 0.01                          # every fourth step late on both sides
+    U[0, ::4, feat.LATENESS] = 0.01                          # every fourth step late on both sides
     data = SimpleNamespace(test_steps=np.stack([np.zeros(n, int), steps], axis=1), noise_hold=hold,
                            sides={"master": SimpleNamespace(U=U), "slave": SimpleNamespace(U=U)})
     y = rng.normal(size=(n, 2))
-    late = U[0, :, causal.LATENESS] > 0
+    late = U[0, :, feat.LATENESS] > 0
     errs = np.where(late[:, None], 0.3, 0.0)
     pred = {"stack": y + errs, "linear": y + 0.1, "wave": y + errs + 0.1}
     out = causal.error_breakdown(pred, y, data)

@@ -76,7 +76,6 @@ def test_predictions(channel: CausalChannel, data: CausalData, columns: bool = T
     return out
 
 
-LATENESS = feat.LATENESS
 # Steps after each redraw of the held in-loop noise counted as its kick (the fast pole of b·C1 is a
 # few milliseconds).
 KICK_STEPS = 3
@@ -96,14 +95,14 @@ def error_breakdown(pred: dict, y, data: CausalData, models=("stack", "linear", 
     kick = (steps % data.noise_hold < KICK_STEPS) if data.noise_hold else np.zeros(steps.shape, bool)
     out = {}
     for j, (side, name) in enumerate((("master", "N1"), ("slave", "M2"))):
-        masks = {"late": data.sides[side].U[data.test_steps[:, 0], steps, LATENESS] > 0, "noise_kick": kick}
+        masks = {"late": data.sides[side].U[data.test_steps[:, 0], steps, feat.LATENESS] > 0, "noise_kick": kick}
         target = np.asarray(y[:, j], np.float64)
         ss_tot = float(np.sum((target - target.mean()) ** 2))
+        squared = {model: (np.asarray(pred[model][:, j], np.float64) - target) ** 2 for model in models}
         out[name] = {}
         for condition, mask in masks.items():
             entry = {"fraction": float(mask.mean()), "models": {}}
-            for model in models:
-                sq = (np.asarray(pred[model][:, j], np.float64) - target) ** 2
+            for model, sq in squared.items():
                 others = float(sq[~mask].mean()) if (~mask).any() else 0.0
                 entry["models"][model] = {
                     "r2": 1.0 - float(sq.sum()) / ss_tot,
