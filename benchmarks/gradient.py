@@ -1,5 +1,6 @@
 """Reverse mode against the forward rollout: time and compile time of `jax.value_and_grad` of a
-tracking loss through a 20 s rollout, step loop and block path side by side.
+tracking loss through a 20 s rollout: the step loop with its line adjoint (`sim.adjoint`), the
+step loop as JAX transposes it (`line_adjoint=False`, the reference) and the block path, side by side.
 
 Scenario: the simulator benchmark's disturbed case (modified wave, jittered delay, in-loop noise),
 batch 256 × 20 s at dt = 1 ms, the design's seven signals recorded every 10th step, float32.
@@ -69,14 +70,18 @@ def main():
                    batch=args.batch, seconds=args.seconds, record=list(RECORD), decimate=10, runs={})
     for max_delay in args.max_delay:
         for block in args.blocks:
-            config = SimConfig(n_steps=n, max_delay=max_delay, block=block, decimate=10, record=RECORD)
-            row = measure(params, drive, config)
-            key = str(block) if len(args.max_delay) == 1 else f"block {block}, max_delay {max_delay:g} s"
-            results["runs"][key] = dict(row, block=block, max_delay=max_delay, buffer_length=config.buffer_length)
-            print(f"block {block}, max_delay {max_delay:g} s ({config.buffer_length} slots): forward "
-                  f"{row['forward_s']:.2f} s, value_and_grad {row['value_and_grad_s']:.2f} s ({row['ratio']:.1f}x), "
-                  f"gradient compile ~{row['gradient_compile_s']:.0f} s, peak RSS {row['peak_rss_gib']:.2f} GiB "
-                  f"(load {row['load']:.2f})", flush=True)
+            for line_adjoint in ((True, False) if block == 0 else (True,)):
+                config = SimConfig(n_steps=n, max_delay=max_delay, block=block, decimate=10, record=RECORD,
+                                   line_adjoint=line_adjoint)
+                row = measure(params, drive, config)
+                key = str(block) if len(args.max_delay) == 1 else f"block {block}, max_delay {max_delay:g} s"
+                key += "" if line_adjoint or block else " (JAX's transpose)"
+                results["runs"][key] = dict(row, block=block, max_delay=max_delay, line_adjoint=line_adjoint,
+                                            buffer_length=config.buffer_length)
+                print(f"{key} ({config.buffer_length} slots): forward "
+                      f"{row['forward_s']:.2f} s, value_and_grad {row['value_and_grad_s']:.2f} s ({row['ratio']:.1f}x), "
+                      f"gradient compile ~{row['gradient_compile_s']:.0f} s, peak RSS {row['peak_rss_gib']:.2f} GiB "
+                      f"(load {row['load']:.2f})", flush=True)
     write_results(args.out, results)
 
 

@@ -51,17 +51,8 @@ class FIRWaveChannel(ChannelBase):
         """Σ_{k>=1} h_k · line(t − T_f − k·dt), all taps read in one gather (each at least a step back)."""
         if taps.shape[0] < 2:
             return 0.0
-        length = line.shape[0]
         k = jnp.arange(1, taps.shape[0], dtype=taps.dtype)
-        lag = jnp.clip(ports.t_f[:, None] / ports.dt + k[None, :], 0.0, length - 1.0)          # (B, K − 1)
-        whole = jnp.floor(lag)
-        frac = lag - whole
-        whole = whole.astype(jnp.int32)
-        lanes = jnp.arange(line.shape[1])[:, None]
-        mask = length - 1
-        newer = line[(ports.k - whole) & mask, lanes]
-        older = line[(ports.k - whole - 1) & mask, lanes]
-        return ((1.0 - frac) * newer + frac * older) @ taps[1:]
+        return delay_line.read_lag(line, ports.k, ports.t_f[:, None] / ports.dt + k[None, :], 0.0) @ taps[1:]
 
     def update(self, params, state: Lines, memo, ports: Ports, keep) -> Lines:
         return write_lines(state, ports.k, memo["forward"], memo["backward"], keep)

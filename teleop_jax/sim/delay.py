@@ -21,26 +21,53 @@ def buffer_length(max_delay: float, dt: float) -> int:
     return 1 << (needed - 1).bit_length()
 
 
+class LineView:
+    """What stands in for a ring buffer while the line adjoint (`sim.adjoint`) traces a step: it
+    gives each read its two samples and takes what the step stores, so that no (L, B) array is
+    differentiated. `shape` is the buffer's."""
+
+    shape: tuple[int, int]
+
+    def samples(self, step, whole):
+        raise NotImplementedError
+
+    def store(self, step, value):
+        raise NotImplementedError
+
+
 def read(buffer, step, delay, dt, current):
     """Values at t_step − delay for a batch of lines.
 
     `buffer` is (L, B): row `j % L` holds sample j of every line, for j in [step − L, step − 1].
     `delay` and `current` (the sample at `step`, not yet written) are (B,).
     """
-    length = buffer.shape[0]
-    lanes = jnp.arange(buffer.shape[1])
-    lag = jnp.clip(delay / dt, 0.0, length - 1.0)
+    return read_lag(buffer, step, delay / dt, current)
+
+
+def read_lag(buffer, step, lag, current):
+    """`read` at a lag in steps: (B,), or (B, K) for K reads of each line (`current` then 0)."""
+    lag = jnp.clip(lag, 0.0, buffer.shape[0] - 1.0)
     whole = jnp.floor(lag)
     frac = lag - whole
     whole = whole.astype(jnp.int32)
-    mask = length - 1
     now = whole == 0
-    newer = buffer[(step - whole) & mask, lanes]
-    older = buffer[(step - whole - 1) & mask, lanes]
+    newer, older = samples(buffer, step, whole)
     past = jnp.where(now, 0.0, (1.0 - frac) * newer) + frac * older
     return current * jnp.where(now, 1.0 - frac, 0.0) + past
 
 
+def samples(buffer, step, whole):
+    """Samples step − whole and step − whole − 1 of every line (the first is stale where whole = 0:
+    the current sample is not in the buffer yet)."""
+    if isinstance(buffer, LineView):
+        return buffer.samples(step, whole)
+    lanes = jnp.arange(buffer.shape[1]).reshape((-1,) + (1,) * (whole.ndim - 1))
+    mask = buffer.shape[0] - 1
+    return buffer[(step - whole) & mask, lanes], buffer[(step - whole - 1) & mask, lanes]
+
+
 def write(buffer, step, value):
     """Store the (B,) samples of `step` in their row."""
+    if isinstance(buffer, LineView):
+        return buffer.store(step, value)
     return jax.lax.dynamic_update_slice_in_dim(buffer, value[None], step & (buffer.shape[0] - 1), axis=0)

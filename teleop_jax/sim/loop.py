@@ -29,6 +29,7 @@ from flax import struct
 from ..errors import UserError
 from . import block as block_path
 from . import delay as delay_line
+from .adjoint import line_scan
 from .affine import Affine
 from .affine import solve as solve_affine
 from .affine import value as affine_value
@@ -60,6 +61,9 @@ class SimConfig:
     # Steps per block for the delay-line channels (`block.py`: the same numbers, far fewer, larger
     # steps); 0 steps one at a time. Other channels always step one at a time.
     block: int = 0
+    # Reverse mode of the step loop with the delay lines' adjoint updated in place (`adjoint.py`);
+    # False lets JAX differentiate the scan itself (needed for forward mode, `jax.jvp`).
+    line_adjoint: bool = True
 
     def __post_init__(self):
         if not (self.dt > 0):
@@ -267,6 +271,18 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
     return new_state, record
 
 
+def _step_inputs(drive: Drive):
+    """The drive as tables, and ``per_step(tables, k) -> (f_star, t_f, t_b, noise)`` at step k."""
+    holds = [h.hold_steps for h in (drive.delay_forward, drive.delay_backward, drive.noise)]
+    tables = (drive.force.T, [h.values.swapaxes(0, 1) for h in (drive.delay_forward, drive.delay_backward, drive.noise)])
+
+    def per_step(tables, k):
+        force, held = tables                                # force (N, B): one row per step
+        return (force[k], *[values[jnp.minimum(k // hold, values.shape[0] - 1)] for values, hold in zip(held, holds)])
+
+    return tables, per_step
+
+
 def rollout(params: Params, drive: Drive, config: SimConfig, channel=None):
     """A batch of trajectories, un-jitted (jit, vmap over parameters or grad on top of it).
 
@@ -282,24 +298,14 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel=None):
     params = params.astype(dtype)
     drive = jax.tree.map(lambda a: jnp.asarray(a, dtype), drive)
     batch = drive.force.shape[0]
-    force = drive.force.T                                   # (N, B): one row per step
-    tables = [(h.values.swapaxes(0, 1), h.hold_steps) for h in (drive.delay_forward, drive.delay_backward, drive.noise)]
     state = init_state(config, batch, channel)
+    tables, per_step = _step_inputs(drive)
 
-    def advance(state, k):
-        held = [values[jnp.minimum(k // hold, values.shape[0] - 1)] for values, hold in tables]
-        return step(config, params, channel, state, k, force[k], *held)
+    def one_step(ops, state, k, x):
+        return step(config, *ops, state, k, *x)
 
-    r = config.decimate
-
-    def block(state, first):
-        state, record = advance(state, first)
-        if r > 1:
-            state = jax.lax.fori_loop(1, r, lambda j, s: advance(s, first + j)[0], state)
-        return state, record
-
-    firsts = jnp.arange(config.n_records, dtype=jnp.int32) * r
-    final, records = jax.lax.scan(block, state, firsts)
+    final, records = line_scan(one_step, per_step, (params, channel), tables, state, config.n_steps, config.decimate,
+                               adjoint=config.line_adjoint and channel.affine)
     # The last step's state has no next step to judge it.
     last_bad = (final.diverged_at < 0) & ~final.healthy
     status = jnp.where(last_bad, config.n_steps - 1, final.diverged_at).astype(jnp.int32)
@@ -334,25 +340,24 @@ def tally_rollout(params: Params, drive: Drive, config: SimConfig, channel=None)
     params = params.astype(config.dtype)
     drive = jax.tree.map(lambda a: jnp.asarray(a, config.dtype), drive)
     batch = drive.force.shape[0]
-    force = drive.force.T
-    tables = [(h.values.swapaxes(0, 1), h.hold_steps) for h in (drive.delay_forward, drive.delay_backward, drive.noise)]
     zero = jnp.zeros((batch,), config.dtype)
     inf = jnp.full((batch,), jnp.inf, config.dtype)
     start = (init_state(config, batch, channel), Tally(jnp.zeros((batch,), jnp.int32), zero, zero, inf, -inf, zero))
+    tables, per_step = _step_inputs(drive)
 
-    def advance(carry, k):
+    def advance(ops, carry, k, x):
         state, t = carry
-        held = [values[jnp.minimum(k // hold, values.shape[0] - 1)] for values, hold in tables]
-        state, r = step(config, params, channel, state, k, force[k], *held)
+        state, r = step(config, *ops, state, k, *x)
         ok = jnp.isfinite(r["E"])                  # records are NaN once a trajectory has diverged
-        add = lambda total, x: total + jnp.where(ok, x, 0.0)
+        add = lambda total, v: total + jnp.where(ok, v, 0.0)
         t = Tally(t.steps + ok, add(t.position_sq, (r["x_m"] - r["x_s"]) ** 2), add(t.force_sq, (r["F_h"] - r["F_e"]) ** 2),
                   jnp.where(ok, jnp.minimum(t.min_energy, r["E"]), t.min_energy),
                   jnp.where(ok, jnp.maximum(t.max_energy, r["E"]), t.max_energy),
                   jnp.where(ok, r["E"], t.final_energy))
         return (state, t), None
 
-    (final, t), _ = jax.lax.scan(advance, start, jnp.arange(config.n_steps, dtype=jnp.int32))
+    (final, t), _ = line_scan(advance, per_step, (params, channel), tables, start, config.n_steps,
+                              adjoint=config.line_adjoint and channel.affine)
     last_bad = (final.diverged_at < 0) & ~final.healthy
     status = jnp.where(last_bad, config.n_steps - 1, final.diverged_at).astype(jnp.int32)
     return t, status

@@ -79,10 +79,14 @@ def _smallest_root(a2, a1, a0, low, high):
     """Smallest root in (low, high] of a2·x² + a1·x + a0 with a0 < 0 at x = 0 (elementwise); `high`
     where there is none. Uses the cancellation-free form of the quadratic formula."""
     disc = jnp.maximum(a1 * a1 - 4.0 * a2 * a0, 0.0)
-    root = jnp.sqrt(disc)
-    tiny = jnp.finfo(jnp.result_type(a0)).tiny
-    plus = jnp.where(a1 >= 0, -2.0 * a0 / jnp.maximum(a1 + root, tiny), (root - a1) / jnp.where(a2 > 0, 2.0 * a2, 1.0))
-    plus = jnp.where((a1 < 0) & (a2 <= 0), high, plus)      # no positive root: the bound is out of reach
+    # Each square root and quotient only where it is taken and its slope finite: a where still
+    # multiplies the untaken side's slope by a zero cotangent, and an infinite slope (sqrt at 0, a
+    # quotient far past `high` that the clip discards) made the whole gradient NaN.
+    root = jnp.where(disc > 0, jnp.sqrt(jnp.where(disc > 0, disc, 1.0)), 0.0)
+    num = jnp.where(a1 >= 0, -2.0 * a0, root - a1)
+    den = jnp.where(a1 >= 0, a1 + root, 2.0 * a2)
+    inside = (den > 0) & (num < high * den)        # else no positive root, or one past `high`
+    plus = jnp.where(inside, num / jnp.where(inside, den, 1.0), high)
     return jnp.clip(plus, low, high)
 
 

@@ -1,0 +1,257 @@
+"""Reverse mode of the step loop with the delay lines' adjoint updated in place (`line_scan`).
+
+**Why.** A step reads each delay line at two slots and writes one, but JAX's own transpose of a
+scan that carries an (L, B) ring buffer turns every read into a scatter into a fresh (L, B) zero
+array, added to the carried cotangent: every backward step touches the whole line. Measured
+(`benchmarks/gradient.py --max-delay`): value_and_grad 0.57 / 1.12 / 1.96 s at 256 / 512 / 2 048
+slots, batch 256 × 5 s, for a forward pass that does not depend on the line's length.
+
+**How.** `line_scan` is a `jax.custom_vjp` around the scan of steps:
+
+* Forward: the same scan. Each step also keeps its starting carry without the lines (positions,
+  velocities, energy, controller and network state: the "small" carry) and the value each line
+  stored. The stored values, after the lines' starting content, are each line's full history.
+* Backward: a scan over the steps in reverse that carries, per line, an adjoint ring (L, B):
+  slot j mod L holds the cotangent of sample j from the reads after step j. At step k
+  1. the cotangent of the sample stored at k is taken out of its slot. It is subtracted rather
+     than overwritten with zero, so that the update depends on the read and XLA updates the ring
+     in place (an overwrite makes it copy the ring: the very cost this module removes);
+  2. the step is traced once with its lines' reads gathered from the history (`_Probe`, which
+     notes the sample indices), and once with those samples handed in as plain inputs (`_Serve`)
+     and differentiated with `jax.vjp`: no (L, B) array is differentiated;
+  3. the reads' cotangents are scatter-added into their slots.
+
+  Per-step inputs (force, delays, noise) get their cotangents as the backward scan's outputs, and
+  the drive tables theirs in one pass at the end.
+
+The forward numbers are the step loop's; the gradient equals JAX's own to float rounding
+(`tests/test_sim_adjoint.py`). Lines are the `channels.Lines` in the carry, read and written only
+through `delay.read` / `delay.write`. Forward-mode differentiation (`jax.jvp`) does not pass a
+custom VJP: set `SimConfig.line_adjoint` False for it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .channels import Lines
+from .delay import LineView
+from .delay import samples as delay_samples
+from .delay import write as delay_write
+
+
+def _is_lines(x) -> bool:
+    return isinstance(x, Lines)
+
+
+def _split(carry):
+    """(small leaves, ring buffers, rebuild): `rebuild(small, rings)` puts them back in place."""
+    leaves, treedef = jax.tree.flatten(carry, is_leaf=_is_lines)
+    is_line = [_is_lines(leaf) for leaf in leaves]
+    small = [leaf for leaf, line in zip(leaves, is_line) if not line]
+    rings = [ring for leaf, line in zip(leaves, is_line) if line for ring in (leaf.forward, leaf.backward)]
+
+    def rebuild(small, rings):
+        small, rings = iter(small), iter(rings)
+        return jax.tree.unflatten(treedef, [Lines(next(rings), next(rings)) if line else next(small) for line in is_line])
+
+    return small, rings, rebuild
+
+
+def has_lines(carry) -> bool:
+    return bool(_split(carry)[1])
+
+
+def _inexact(x) -> bool:
+    return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+
+
+class _Partition:
+    """A pytree's leaves split into floating-point ones (differentiated) and the rest (kept)."""
+
+    def __init__(self, tree):
+        self.leaves, self.treedef = jax.tree.flatten(tree)
+        self.float_at = [i for i, leaf in enumerate(self.leaves) if _inexact(leaf)]
+
+    def floats(self):
+        return [self.leaves[i] for i in self.float_at]
+
+    def tree(self, floats):
+        leaves = list(self.leaves)
+        for i, value in zip(self.float_at, floats):
+            leaves[i] = value
+        return jax.tree.unflatten(self.treedef, leaves)
+
+    def cotangent(self, floats):
+        """The tree's cotangent: `floats` at the floating-point leaves, None (zero) elsewhere."""
+        leaves = [None] * len(self.leaves)
+        for i, value in zip(self.float_at, floats):
+            leaves[i] = value
+        return jax.tree.unflatten(self.treedef, leaves)
+
+
+def _lanes(batch, ndim):
+    return jnp.arange(batch).reshape((-1,) + (1,) * (ndim - 1))
+
+
+class _Record(LineView):
+    """The ring buffer itself, noting what the step stores (the forward pass's residual)."""
+
+    def __init__(self, buffer):
+        self.buffer, self.shape, self.stored = buffer, buffer.shape, None
+
+    def samples(self, step, whole):
+        return delay_samples(self.buffer, step, whole)
+
+    def store(self, step, value):
+        self.buffer, self.stored = delay_write(self.buffer, step, value), value
+        return self
+
+
+class _Probe(LineView):
+    """Serves reads from a line's history (row j + L holds sample j; rows below L are the line's
+    starting content) and notes which samples each read took."""
+
+    def __init__(self, history, length):
+        self.history, self.shape, self.taken = history, (length, history.shape[1]), []
+
+    def samples(self, step, whole):
+        j = step - whole
+        lanes = _lanes(self.shape[1], whole.ndim)
+        pair = self.history[j + self.shape[0], lanes], self.history[j - 1 + self.shape[0], lanes]
+        self.taken.append((j, pair))
+        return pair
+
+    def store(self, step, value):
+        return self
+
+
+class _Serve(LineView):
+    """Serves reads the samples given (in the order the step reads them) and keeps what is stored."""
+
+    def __init__(self, served, shape):
+        self.served, self.shape, self.stored = list(served), shape, None
+
+    def samples(self, step, whole):
+        return self.served.pop(0)
+
+    def store(self, step, value):
+        self.stored = value
+        return self
+
+
+def line_scan(one_step, per_step, ops, tables, init, n_steps: int, decimate: int = 1, adjoint: bool = True):
+    """``lax.scan`` of ``one_step(ops, carry, k, per_step(tables, k)) -> (carry, y)`` over
+    k = 0 … n_steps − 1, keeping y of every `decimate`-th step; returns ``(final carry, ys)``.
+
+    `ops` (parameters, the channel) and `tables` (the drive) are differentiated; `one_step` and
+    `per_step` must take every traced value through them (they may close over static settings
+    only), and `per_step` returns floating-point inputs. With `adjoint` (and lines in the carry)
+    the carry's `Lines` get the in-place adjoint of the module doc; else JAX differentiates the
+    scan itself.
+    """
+    r = decimate
+    n_records = n_steps // r
+
+    def scan(ops, tables, init, keep):
+        def advance(carry, k):
+            return one_step(ops, carry, k, per_step(tables, k))
+
+        def noted(carry, k):
+            """A step that also returns its residual: the small carry it starts from, what each line stored."""
+            small, rings, rebuild = _split(carry)
+            views = [_Record(ring) for ring in rings]
+            after, y = advance(rebuild(small, views), k)
+            after_small, after_views, rebuild = _split(after)
+            return rebuild(after_small, [v.buffer for v in after_views]), y, (small, [v.stored for v in after_views])
+
+        def block(carry, first):
+            if not keep:
+                new, y = advance(carry, first)
+                if r > 1:
+                    new = jax.lax.fori_loop(1, r, lambda j, c: advance(c, first + j)[0], new)
+                return new, y
+            new, y, res = noted(carry, first)
+            res = jax.tree.map(lambda a: a[None], res)
+            if r > 1:
+                new, more = jax.lax.scan(lambda c, k: (lambda a, _, n: (a, n))(*noted(c, k)), new,
+                                         first + jnp.arange(1, r, dtype=jnp.int32))
+                res = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), res, more)
+            return new, (y, res)
+
+        return jax.lax.scan(block, init, jnp.arange(n_records, dtype=jnp.int32) * r)
+
+    if not (adjoint and has_lines(init)):
+        return scan(ops, tables, init, keep=False)
+
+    @jax.custom_vjp
+    def run(ops, tables, init):
+        return scan(ops, tables, init, keep=False)
+
+    def run_forward(ops, tables, init):
+        final, (ys, (smalls, sent)) = scan(ops, tables, init, keep=True)
+        flat = lambda a: a.reshape((n_steps,) + a.shape[2:])
+        return (final, ys), (ops, tables, init, [flat(a) for a in smalls], [flat(a) for a in sent])
+
+    def run_backward(res, cotangents):
+        ops, tables, init, smalls, sent = res
+        g_final, g_ys = cotangents
+        small0, rings0, rebuild = _split(init)
+        histories = [jnp.concatenate([ring, s]) for ring, s in zip(rings0, sent)]
+        lengths = [ring.shape[0] for ring in rings0]
+        batch = rings0[0].shape[1]
+        lanes = jnp.arange(batch)
+        g_small_final, g_accs, _ = _split(g_final)
+        small_part, ops_part = _Partition(small0), _Partition(ops)
+        g_small = [g_small_final[i] for i in small_part.float_at]
+        g_ops = [jnp.zeros_like(x) for x in ops_part.floats()]
+
+        def back(carry, xs):
+            g_small, g_accs, g_ops = carry
+            k, small = xs
+            x = per_step(tables, k)
+            step_small = _Partition(small)
+            # 1. the cotangent of what each line stored at k, taken out of its slot
+            g_sent = []
+            for i, (acc, length) in enumerate(zip(g_accs, lengths)):
+                slot = jnp.full((batch,), k & (length - 1))
+                g = acc[slot, lanes]
+                g_sent.append(g)
+                g_accs[i] = acc.at[slot, lanes].add(-g)
+            # 2. the step's reads, then the step on those samples, differentiated
+            probes = [_Probe(h, length) for h, length in zip(histories, lengths)]
+            one_step(ops, rebuild(small, probes), k, x)
+            taken = [[j for j, _ in p.taken] for p in probes]
+            served = [[pair for _, pair in p.taken] for p in probes]
+
+            def step_on(op_floats, small_floats, x, served):
+                views = [_Serve(s, (length, batch)) for s, length in zip(served, lengths)]
+                after, y = one_step(ops_part.tree(op_floats), rebuild(step_small.tree(small_floats), views), k, x)
+                after_small, after_views, _ = _split(after)
+                if any(v.stored is None for v in after_views):
+                    raise ValueError("line_scan: every delay line must be written once per step")
+                return [after_small[i] for i in step_small.float_at], [v.stored for v in after_views], y
+
+            _, pullback = jax.vjp(step_on, ops_part.floats(), step_small.floats(), x, served)
+            g_y = jax.tree.map(lambda g: jnp.where(k % r == 0, g[k // r], jnp.zeros_like(g[0])), g_ys)
+            g_op, g_small, g_x, g_served = pullback((g_small, g_sent, g_y))
+            # 3. the reads' cotangents into their samples' slots
+            for i, (reads, g_reads, length) in enumerate(zip(taken, g_served, lengths)):
+                mask = length - 1
+                for j, (g_newer, g_older) in zip(reads, g_reads):
+                    lane = _lanes(batch, j.ndim)
+                    g_accs[i] = g_accs[i].at[j & mask, lane].add(g_newer).at[(j - 1) & mask, lane].add(g_older)
+            g_ops = [a + b for a, b in zip(g_ops, g_op)]
+            return (g_small, g_accs, g_ops), g_x
+
+        ks = jnp.arange(n_steps, dtype=jnp.int32)
+        (g_small, g_accs, g_ops), g_xs = jax.lax.scan(back, (g_small, g_accs, g_ops), (ks, smalls), reverse=True)
+        # the drive tables: every step's input cotangent, in one pass
+        _, pull_tables = jax.vjp(lambda t: jax.vmap(per_step, in_axes=(None, 0))(t, ks), tables)
+        (g_tables,) = pull_tables(g_xs)
+        return ops_part.cotangent(g_ops), g_tables, rebuild(small_part.cotangent(g_small), g_accs)
+
+    run.defvjp(run_forward, run_backward)
+    return run(ops, tables, init)
+
