@@ -6,7 +6,7 @@
     python benchmarks/design_fir.py --fir-taps 0 --out benchmarks/results/design-9-equal-wall.json
 
 The gradient method runs `--iterations` iterations; its wall time (compile excluded) is the
-budget CMA-ES gets: as many trials as fit in it at the measured time of one forward evaluation.
+budget CMA-ES gets: trials until its own evaluations have used that much wall time.
 """
 
 from __future__ import annotations
@@ -52,9 +52,11 @@ def main(argv=None) -> int:
     say(f"{problem.space.dim} parameters, {problem.n_conditions} conditions x {args.duration:g} s: forward {forward:.2f} s "
         f"(first {forward_first:.1f} s), value_and_grad {grad:.2f} s (first {grad_first:.1f} s)")
     g = GradientDesign(problem, progress=say).run()
-    trials = max(1, math.floor(g["wall_time"] / forward))
-    say(f"gradient: {g['wall_time']:.1f} s -> CMA-ES gets {trials} trials")
-    b = run_baseline(problem, trials, "cmaes", 0, progress=lambda line: None)
+    say(f"gradient: {g['wall_time']:.1f} s -> CMA-ES gets as much evaluation time "
+        f"(about {g['wall_time'] / forward:.0f} trials at the forward time measured above)")
+    b = run_baseline(problem, 100 * max(1, math.ceil(g["wall_time"] / forward)), "cmaes", 0,
+                     progress=lambda line: None, wall_budget=g["wall_time"])
+    trials = b["trials"]
     best = lambda r: r["best"]["objective"] if r["best"] else float("nan")
     result = dict(parameters=problem.space.dim, fir_taps=args.fir_taps, conditions=problem.n_conditions,
                   duration_s=args.duration, forward_s=forward, value_and_grad_s=grad,

@@ -129,6 +129,9 @@ def test_baseline_counts_rollouts(problem):
     # The first trial is the (projected) start design, as for the gradient method.
     first = result["history"][0]["params"]
     assert first["c5"] == pytest.approx(-2.0)
+    # With a wall-time budget, no trial starts once the evaluations have used it.
+    timed = run_baseline(problem, trials=3, sampler="tpe", seed=0, wall_budget=1e-9)
+    assert timed["trials"] == len(timed["history"]) == 1
 
 
 def test_cli_writes_a_preset_that_reproduces_the_objective(tmp_path, problem, designed, main):

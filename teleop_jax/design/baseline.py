@@ -17,7 +17,9 @@ from .problem import DesignProblem
 
 
 def run_baseline(problem: DesignProblem, trials: int, sampler: str = "cmaes", seed: int = 0,
-                 progress: Callable[[str], None] | None = None) -> dict:
+                 progress: Callable[[str], None] | None = None, wall_budget: float | None = None) -> dict:
+    """Up to `trials` trials; with `wall_budget` (seconds of evaluation), none starts after the
+    evaluations have used it (an equal-wall-time comparison, measured rather than estimated)."""
     try:
         import optuna
     except ImportError:  # pragma: no cover - optuna is a declared dependency of the learn extra
@@ -46,6 +48,8 @@ def run_baseline(problem: DesignProblem, trials: int, sampler: str = "cmaes", se
     history, best = [], None
     wall, rollouts = 0.0, 0
     for i in range(trials):
+        if wall_budget is not None and wall >= wall_budget:
+            break
         trial = study.ask({k: optuna.distributions.FloatDistribution(0.0, 1.0) for k in keys})
         u = np.array([trial.params[k] for k in keys])
         t0 = time.perf_counter()
@@ -63,4 +67,4 @@ def run_baseline(problem: DesignProblem, trials: int, sampler: str = "cmaes", se
                             rollouts=rollouts, wall_time=wall, params=summary["params"]))
         progress(f"{sampler} trial {i + 1:4d}/{trials}  loss {loss:11.5g}  J {summary['objective']:9.5g}  "
                  f"{'feasible' if summary['feasible'] else 'infeasible'}  rollouts {rollouts}  {wall:.1f}s")
-    return dict(sampler=sampler, trials=trials, history=history, best=best, rollouts=rollouts, wall_time=wall)
+    return dict(sampler=sampler, trials=len(history), history=history, best=best, rollouts=rollouts, wall_time=wall)
