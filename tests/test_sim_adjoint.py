@@ -41,14 +41,23 @@ def loss(params, drive, config, channel, tally):
 
 
 CASES = [("modified-wave", 1, False), ("wave+pc", 3, False), ("pure-delay", 1, True), ("fir", 4, False),
-         ("modified-wave+pc", 1, True)]
+         ("modified-wave+pc", 1, True), ("learned", 2, False)]
+
+
+def make_channel(name):
+    if name == "fir":
+        return FIRWaveChannel(jnp.asarray([0.6, 0.3, -0.1, 0.2], jnp.float64))
+    if name == "learned":      # the network-causal learned channel: its features' lines, a CNN-LSTM's state
+        from test_finetune import tiny_channel
+        return tiny_channel(jnp.float64)
+    return channels.make(name)
 
 
 @pytest.mark.parametrize("name,decimate,tally", CASES)
 def test_the_line_adjoint_gives_jaxs_own_gradient(name, decimate, tally):
-    """Every leaf: the plant's parameters, the force, both delay tables, the noise, the FIR taps (in
-    float64, so that the two summation orders agree closely)."""
-    channel = FIRWaveChannel(jnp.asarray([0.6, 0.3, -0.1, 0.2], jnp.float64)) if name == "fir" else channels.make(name)
+    """Every leaf: the plant's parameters, the force, both delay tables, the noise, the FIR taps, the
+    learned channel's weights (in float64, so that the two summation orders agree closely)."""
+    channel = make_channel(name)
     config = SimConfig(n_steps=N, max_delay=0.03, decimate=decimate, record=RECORD, dtype="float64")
     assert config.buffer_length == 32               # lags of 30 (max_delay) and 60 steps clip at 31
     params = paper_params().replace(env_stiffness=0.2, env_damping=0.1, operator_damping=0.3)

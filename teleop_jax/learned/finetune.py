@@ -207,8 +207,11 @@ def sim_config(data_config, n_steps: int, dtype: str = "float32"):
     from ..sim import SimConfig
 
     max_delay = data_config.delay + 6.5 * math.sqrt(data_config.jitter_variance) + 2 * data_config.dt
+    # JAX's own transpose of the loop, not the line adjoint: at fine-tuning's few rollouts the lines
+    # are small and the network's state is not, and one step of the paper-preset run took 0.51 s
+    # against the line adjoint's 0.58 s (batch 8 × 3 s, the same gradient)
     return SimConfig(n_steps=n_steps, dt=data_config.dt, max_delay=max_delay, noise_mode=data_config.noise_mode,
-                     record=SIGNALS, dtype=dtype)
+                     record=SIGNALS, dtype=dtype, line_adjoint=False)
 
 
 @functools.partial(jax.jit, static_argnames=("data_config", "n", "n_steps"))

@@ -2,9 +2,10 @@
 
 **Why.** A step reads each delay line at two slots and writes one, but JAX's own transpose of a
 scan that carries an (L, B) ring buffer turns every read into a scatter into a fresh (L, B) zero
-array, added to the carried cotangent: every backward step touches the whole line. Measured
-(`benchmarks/gradient.py --max-delay`): value_and_grad 0.57 / 1.12 / 1.96 s at 256 / 512 / 2 048
-slots, batch 256 × 5 s, for a forward pass that does not depend on the line's length.
+array, added to the carried cotangent, and XLA copies the carried buffer: every backward step
+touches the whole line. Measured (`benchmarks/gradient.py --max-delay`, batch 256 × 5 s):
+value_and_grad 0.56 / 1.05 / 1.95 s at 256 / 512 / 2 048 slots, for a forward pass that does not
+depend on the line's length; with the line adjoint 0.22 / 0.27 / 0.27 s.
 
 **How.** `line_scan` is a `jax.custom_vjp` around the scan of steps:
 
@@ -36,7 +37,8 @@ import jax
 import jax.numpy as jnp
 
 from .channels import Lines
-from .delay import LineView
+from ..errors import UserError
+from .delay import LineView, lanes
 from .delay import samples as delay_samples
 from .delay import write as delay_write
 
@@ -91,10 +93,6 @@ class _Partition:
         return jax.tree.unflatten(self.treedef, leaves)
 
 
-def _lanes(batch, ndim):
-    return jnp.arange(batch).reshape((-1,) + (1,) * (ndim - 1))
-
-
 class _Record(LineView):
     """The ring buffer itself, noting what the step stores (the forward pass's residual)."""
 
@@ -118,8 +116,8 @@ class _Probe(LineView):
 
     def samples(self, step, whole):
         j = step - whole
-        lanes = _lanes(self.shape[1], whole.ndim)
-        pair = self.history[j + self.shape[0], lanes], self.history[j - 1 + self.shape[0], lanes]
+        lane = lanes(self.shape[1], whole.ndim)
+        pair = self.history[j + self.shape[0], lane], self.history[j - 1 + self.shape[0], lane]
         self.taken.append((j, pair))
         return pair
 
@@ -175,8 +173,10 @@ def line_scan(one_step, per_step, ops, tables, init, n_steps: int, decimate: int
             new, y, res = noted(carry, first)
             res = jax.tree.map(lambda a: a[None], res)
             if r > 1:
-                new, more = jax.lax.scan(lambda c, k: (lambda a, _, n: (a, n))(*noted(c, k)), new,
-                                         first + jnp.arange(1, r, dtype=jnp.int32))
+                def unrecorded(carry, k):
+                    after, _, res = noted(carry, k)
+                    return after, res
+                new, more = jax.lax.scan(unrecorded, new, first + jnp.arange(1, r, dtype=jnp.int32))
                 res = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), res, more)
             return new, (y, res)
 
@@ -201,7 +201,7 @@ def line_scan(one_step, per_step, ops, tables, init, n_steps: int, decimate: int
         histories = [jnp.concatenate([ring, s]) for ring, s in zip(rings0, sent)]
         lengths = [ring.shape[0] for ring in rings0]
         batch = rings0[0].shape[1]
-        lanes = jnp.arange(batch)
+        every_lane = jnp.arange(batch)
         g_small_final, g_accs, _ = _split(g_final)
         small_part, ops_part = _Partition(small0), _Partition(ops)
         g_small = [g_small_final[i] for i in small_part.float_at]
@@ -216,9 +216,9 @@ def line_scan(one_step, per_step, ops, tables, init, n_steps: int, decimate: int
             g_sent = []
             for i, (acc, length) in enumerate(zip(g_accs, lengths)):
                 slot = jnp.full((batch,), k & (length - 1))
-                g = acc[slot, lanes]
+                g = acc[slot, every_lane]
                 g_sent.append(g)
-                g_accs[i] = acc.at[slot, lanes].add(-g)
+                g_accs[i] = acc.at[slot, every_lane].add(-g)
             # 2. the step's reads, then the step on those samples, differentiated
             probes = [_Probe(h, length) for h, length in zip(histories, lengths)]
             one_step(ops, rebuild(small, probes), k, x)
@@ -230,7 +230,7 @@ def line_scan(one_step, per_step, ops, tables, init, n_steps: int, decimate: int
                 after, y = one_step(ops_part.tree(op_floats), rebuild(step_small.tree(small_floats), views), k, x)
                 after_small, after_views, _ = _split(after)
                 if any(v.stored is None for v in after_views):
-                    raise ValueError("line_scan: every delay line must be written once per step")
+                    raise UserError("a channel must write each of its delay lines once per step (sim.adjoint)")
                 return [after_small[i] for i in step_small.float_at], [v.stored for v in after_views], y
 
             _, pullback = jax.vjp(step_on, ops_part.floats(), step_small.floats(), x, served)
@@ -240,7 +240,7 @@ def line_scan(one_step, per_step, ops, tables, init, n_steps: int, decimate: int
             for i, (reads, g_reads, length) in enumerate(zip(taken, g_served, lengths)):
                 mask = length - 1
                 for j, (g_newer, g_older) in zip(reads, g_reads):
-                    lane = _lanes(batch, j.ndim)
+                    lane = lanes(batch, j.ndim)
                     g_accs[i] = g_accs[i].at[j & mask, lane].add(g_newer).at[(j - 1) & mask, lane].add(g_older)
             g_ops = [a + b for a, b in zip(g_ops, g_op)]
             return (g_small, g_accs, g_ops), g_x

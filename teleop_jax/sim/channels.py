@@ -22,6 +22,10 @@ the master. Power into the channel is ``M1·N1 − M2·N2``.
   (`passivity.PassivityControlled`): this step's outputs become
   ``(1 − master_scale)·(N1 + alpha·M1)`` and ``(1 − slave_scale)·M2``. Plain channels do nothing.
 
+A channel's delay lines are `Lines` in its state, read only through `delay.read` / `delay.read_lag`
+and written once per step through `delay.write` (`write_lines`): in reverse mode the line adjoint
+(`adjoint.py`) hands the channel views in place of the buffers.
+
 `ChannelBase` gives the defaults. The built-in laws are `DelayLineChannel`s: one ring buffer per
 direction, read at the step's delays (`delay.read`), and a law that maps the current inputs and
 the readers to (N1, M2) and the values to send. Equations: Chen et al., IEEE Access 2018,

@@ -61,9 +61,14 @@ def samples(buffer, step, whole):
     the current sample is not in the buffer yet)."""
     if isinstance(buffer, LineView):
         return buffer.samples(step, whole)
-    lanes = jnp.arange(buffer.shape[1]).reshape((-1,) + (1,) * (whole.ndim - 1))
+    lane = lanes(buffer.shape[1], whole.ndim)
     mask = buffer.shape[0] - 1
-    return buffer[(step - whole) & mask, lanes], buffer[(step - whole - 1) & mask, lanes]
+    return buffer[(step - whole) & mask, lane], buffer[(step - whole - 1) & mask, lane]
+
+
+def lanes(batch: int, ndim: int):
+    """The lane index of every element of a (B,) or (B, K) array of reads."""
+    return jnp.arange(batch).reshape((-1,) + (1,) * (ndim - 1))
 
 
 def write(buffer, step, value):
