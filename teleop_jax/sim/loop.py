@@ -271,6 +271,13 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
     return new_state, record
 
 
+def _line_adjoint(config: SimConfig, channel) -> bool:
+    """Whether reverse mode takes the line adjoint (`adjoint.py`): for affine channels only, whose
+    step evaluates the channel once; a non-affine one is evaluated inside `jax.linearize` and again
+    at the solution, a read order the adjoint's views are not tested on."""
+    return config.line_adjoint and channel.affine
+
+
 def _step_inputs(drive: Drive):
     """The drive as tables, and ``per_step(tables, k) -> (f_star, t_f, t_b, noise)`` at step k."""
     holds = [h.hold_steps for h in (drive.delay_forward, drive.delay_backward, drive.noise)]
@@ -305,7 +312,7 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel=None):
         return step(config, *ops, state, k, *x)
 
     final, records = line_scan(one_step, per_step, (params, channel), tables, state, config.n_steps, config.decimate,
-                               adjoint=config.line_adjoint and channel.affine)
+                               adjoint=_line_adjoint(config, channel))
     # The last step's state has no next step to judge it.
     last_bad = (final.diverged_at < 0) & ~final.healthy
     status = jnp.where(last_bad, config.n_steps - 1, final.diverged_at).astype(jnp.int32)
@@ -357,7 +364,7 @@ def tally_rollout(params: Params, drive: Drive, config: SimConfig, channel=None)
         return (state, t), None
 
     (final, t), _ = line_scan(advance, per_step, (params, channel), tables, start, config.n_steps,
-                              adjoint=config.line_adjoint and channel.affine)
+                              adjoint=_line_adjoint(config, channel))
     last_bad = (final.diverged_at < 0) & ~final.healthy
     status = jnp.where(last_bad, config.n_steps - 1, final.diverged_at).astype(jnp.int32)
     return t, status
