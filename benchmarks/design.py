@@ -1,11 +1,13 @@
-"""Benchmark: gradient design vs the paper's gains vs a gradient-free Optuna search at equal rollouts.
+"""Benchmark: gradient design vs the paper's gains vs a gradient-free Optuna search at equal wall time.
 
     .venv/bin/python benchmarks/design.py                      # the issue's size: 1024 conditions × 20 s
     .venv/bin/python benchmarks/design.py --per-env 16 --duration 6 --iterations 10   # a quick run
 
-Prints a summary and writes benchmarks/results/design.json: the objective of the paper's gains,
-the best feasible objective of each method, and the objective against rollouts and wall time, and
-the rollouts the gradient method needed to reach the baseline's best objective.
+The baseline (CMA-ES by default) runs until its evaluations have used the gradient run's wall time,
+once per seed in `--baseline-seeds`. Prints a summary and writes benchmarks/results/design.json:
+the objective of the paper's gains, the best feasible objective of each method, the objective
+against rollouts and wall time, each baseline's best at the gradient's wall time and at its
+rollouts, and the wall time the gradient method needed to reach each baseline's best objective.
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-env", type=int, default=256, help="conditions per environment (4 environments)")
     ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--iterations", type=int, default=20, help="gradient iterations; the baseline gets as many trials")
+    ap.add_argument("--iterations", type=int, default=20, help="gradient iterations")
+    ap.add_argument("--baseline-seeds", type=int, default=1,
+                    help="baseline runs (seeds 0, 1, ...), each for the gradient's wall time")
     ap.add_argument("--chunk", type=int, default=64, help="conditions per environment per gradient chunk")
     ap.add_argument("--decimate", type=int, default=10)
     ap.add_argument("--sampler", default="cmaes", choices=["cmaes", "tpe"])
@@ -72,7 +76,8 @@ def main(argv=None) -> int:
     grad_compile = time.perf_counter() - t0
     say(f"gradient program compiled and run once in {grad_compile:.1f} s (not counted)")
     grad = GradientDesign(problem, progress=say).run()
-    base = run_baseline(problem, args.iterations, args.sampler, 0, progress=say)
+    bases = [run_baseline(problem, None, args.sampler, seed, progress=say, wall_budget=grad["wall_time"])
+             for seed in range(args.baseline_seeds)]
 
     def best_curve(rows):
         best, out = float("inf"), []
@@ -82,6 +87,13 @@ def main(argv=None) -> int:
             out.append(dict(rollouts=r["rollouts"], wall_time=r["wall_time"], loss=r["loss"],
                             objective=r["objective"], feasible=r["feasible"], best_feasible=best))
         return out
+
+    def best_by(curve, key, limit):
+        """Best feasible objective among the rows with `key` <= limit (inf: none feasible yet)."""
+        return min((r["best_feasible"] for r in curve if r[key] <= limit), default=float("inf"))
+
+    def first_reaching(curve, target, key):
+        return next((r[key] for r in curve if r["best_feasible"] <= target), None)
 
     def step_check(best):
         """A 100 N step from t = 0.5 s, 20 s at the nominal delay: final x_m, x_s in free space, and the
@@ -105,11 +117,18 @@ def main(argv=None) -> int:
                                                   relative_mismatch=abs(x_m - x_s) / max(abs(x_m), 1e-12))
         return out
 
-    g_curve, b_curve = best_curve(grad["history"]), best_curve(base["history"])
-    target = base["best"]["objective"] if base["best"] else None
-    reach = None
-    if target is not None:
-        reach = next((r["rollouts"] for r in g_curve if r["best_feasible"] <= target), None)
+    g_curve = best_curve(grad["history"])
+    baselines = []
+    for seed, base in enumerate(bases):
+        curve = best_curve(base["history"])
+        target = base["best"]["objective"] if base["best"] else None
+        baselines.append(dict(
+            seed=seed, trials=base["trials"], best=base["best"], rollouts=base["rollouts"],
+            wall_time=base["wall_time"], curve=curve,
+            best_at_gradient_rollouts=best_by(curve, "rollouts", grad["rollouts"]),
+            gradient_best_at_baseline_wall_time=best_by(g_curve, "wall_time", base["wall_time"]),
+            gradient_wall_time_to_reach_best=None if target is None else first_reaching(g_curve, target, "wall_time"),
+            gradient_rollouts_to_reach_best=None if target is None else first_reaching(g_curve, target, "rollouts")))
     result = dict(
         machine=dict(platform=platform.platform(), cpus=os.cpu_count(), python=platform.python_version()),
         size=dict(conditions=problem.n_conditions, duration_s=args.duration, dt=config.problem.dt,
@@ -119,28 +138,26 @@ def main(argv=None) -> int:
                    infeasible_reasons=paper["infeasible_reasons"]),
         compile_s=dict(forward_and_paper=paper_wall, gradient=grad_compile),
         gradient=dict(best=grad["best"], rollouts=grad["rollouts"], wall_time=grad["wall_time"], curve=g_curve),
-        baseline=dict(best=base["best"], rollouts=base["rollouts"], wall_time=base["wall_time"], curve=b_curve),
-        gradient_rollouts_to_reach_baseline_best=reach,
-        gradient_wall_time_to_reach_baseline_best=None if target is None else next(
-            (r["wall_time"] for r in g_curve if r["best_feasible"] <= target), None),
-        step_100N=dict(gradient=step_check(grad["best"]), baseline=step_check(base["best"])),
+        baselines=baselines,
+        step_100N=dict(gradient=step_check(grad["best"]), baseline=step_check(bases[0]["best"])),
         load=os.getloadavg(),
-        fraction_of_baseline_rollouts=None if reach is None else reach / base["rollouts"],
     )
     out = Path(args.out)
     from teleop_jax.io.atomic import write_text
 
     out.parent.mkdir(parents=True, exist_ok=True)
     write_text(out, json.dumps(result, indent=1, default=float))
-    gb, bb = grad["best"], base["best"]
+    gb = grad["best"]
+    objective = lambda best: best["objective"] if best else float("nan")
     say("")
     say(f"paper gains      objective {paper['objective']:.5g}  {'feasible' if paper['feasible'] else 'INFEASIBLE'}")
-    say(f"gradient design  best feasible {gb['objective'] if gb else float('nan'):.5g}  "
-        f"{grad['rollouts']} rollouts  {grad['wall_time']:.1f} s")
-    say(f"{args.sampler:16s} best feasible {bb['objective'] if bb else float('nan'):.5g}  "
-        f"{base['rollouts']} rollouts  {base['wall_time']:.1f} s")
-    say(f"gradient reaches the baseline's best after {reach} rollouts"
-        + ("" if reach is None else f" ({reach / base['rollouts']:.0%} of the baseline's)"))
+    say(f"gradient design  best feasible {objective(gb):.5g}  {grad['rollouts']} rollouts  {grad['wall_time']:.1f} s")
+    for b in baselines:
+        reach = b["gradient_wall_time_to_reach_best"]
+        say(f"{args.sampler} seed {b['seed']}   best feasible {objective(b['best']):.5g}  {b['trials']} trials  "
+            f"{b['wall_time']:.1f} s (found at {b['best']['wall_time'] if b['best'] else float('nan'):.1f} s; "
+            f"{b['best_at_gradient_rollouts']:.5g} at the gradient's rollouts); the gradient reaches it "
+            + ("never" if reach is None else f"at {reach:.1f} s"))
     for who in ("gradient", "baseline"):
         check = result["step_100N"][who]
         if check:

@@ -1,6 +1,6 @@
 """Benchmark: gradient design against CMA-ES at equal wall time, on the many-parameter problem
-(the nine four-channel gains and a 32-tap FIR shaping filter on the slave's received wave:
-41 parameters, `teleop_jax.design.fir`).
+(the four-channel gains left free by exact steady-state tracking, eight, and a 32-tap FIR shaping
+filter on the slave's received wave: 40 parameters, `teleop_jax.design.fir`).
 
     python benchmarks/design_fir.py                       # writes benchmarks/results/design-fir.json
     python benchmarks/design_fir.py --fir-taps 0 --out benchmarks/results/design-9-equal-wall.json
@@ -12,7 +12,6 @@ budget CMA-ES gets: trials until its own evaluations have used that much wall ti
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
@@ -54,8 +53,7 @@ def main(argv=None) -> int:
     g = GradientDesign(problem, progress=say).run()
     say(f"gradient: {g['wall_time']:.1f} s -> CMA-ES gets as much evaluation time "
         f"(about {g['wall_time'] / forward:.0f} trials at the forward time measured above)")
-    b = run_baseline(problem, 100 * max(1, math.ceil(g["wall_time"] / forward)), "cmaes", 0,
-                     progress=lambda line: None, wall_budget=g["wall_time"])
+    b = run_baseline(problem, None, "cmaes", 0, progress=lambda line: None, wall_budget=g["wall_time"])
     trials = b["trials"]
     best = lambda r: r["best"]["objective"] if r["best"] else float("nan")
     result = dict(parameters=problem.space.dim, fir_taps=args.fir_taps, conditions=problem.n_conditions,

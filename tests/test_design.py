@@ -99,6 +99,18 @@ def test_optimiser_lowers_the_objective_and_keeps_the_constraints(problem, desig
     # The best feasible objective only improves from the first feasible iterate on.
     feasible = [r["objective"] for r in history if r["feasible"]]
     assert min(feasible) == pytest.approx(best["objective"])
+    # Each iteration's line search (forward evaluations) accepts the trial with the lowest loss, which
+    # is below the loss where the iteration started, and the next iteration's gradient is taken there.
+    method = problem.config.optimiser.method
+    for it in range(1, designed["iteration"]):
+        start, *trials = [r for r in history if r["iteration"] == it]
+        assert start["kind"] == method and trials and all(r["kind"] == "line search" for r in trials)
+        chosen = [r for r in trials if r["accepted"]]
+        assert len(chosen) == 1 and chosen[0]["loss"] < start["loss"]
+        assert chosen[0]["loss"] == min(r["loss"] if np.isfinite(r["loss"]) else np.inf for r in trials)
+        following = next(r for r in history if r["iteration"] == it + 1)
+        assert following["loss"] == pytest.approx(chosen[0]["loss"], rel=1e-5)
+    assert max(r["step_scale"] for r in history) <= problem.config.optimiser.max_step_scale
 
 
 def test_checkpoint_resume_matches_an_uninterrupted_run(problem, designed, tmp_path):
@@ -132,6 +144,11 @@ def test_baseline_counts_rollouts(problem):
     # With a wall-time budget, no trial starts once the evaluations have used it.
     timed = run_baseline(problem, trials=3, sampler="tpe", seed=0, wall_budget=1e-9)
     assert timed["trials"] == len(timed["history"]) == 1
+    # Without a trial cap the budget alone decides; with neither, nothing would stop it.
+    uncapped = run_baseline(problem, trials=None, sampler="tpe", seed=0, wall_budget=1e-9)
+    assert uncapped["trials"] == 1
+    with pytest.raises(UserError, match="trial count, a wall budget"):
+        run_baseline(problem, trials=None)
 
 
 def test_cli_writes_a_preset_that_reproduces_the_objective(tmp_path, problem, designed, main):

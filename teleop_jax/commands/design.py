@@ -17,7 +17,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--iterations", type=int, help="override optimiser.iterations")
     parser.add_argument("--baseline", action="store_true",
-                        help="also run the gradient-free Optuna baseline at the same rollout budget")
+                        help="also run the gradient-free Optuna baseline "
+                             "(baseline.trials; 0: for the gradient run's wall time)")
     parser.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start over")
     parser.add_argument("--no-plots", action="store_true", help="skip the figures")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -64,13 +65,15 @@ def run(args) -> int:
 
     baseline = None
     if args.baseline:
-        trials = config.baseline.trials or max(1, state["rollouts"] // problem.n_conditions)
-        baseline = run_baseline(problem, trials, config.baseline.sampler, config.baseline.seed, progress=say)
+        # trials = 0: as much evaluation time as the gradient run took (equal wall time)
+        trials = config.baseline.trials or None
+        baseline = run_baseline(problem, trials, config.baseline.sampler, config.baseline.seed, progress=say,
+                                wall_budget=None if trials else state["wall_time"])
 
     best = state["best"]
     report = dict(config=config_to_dict(config), start=start_summary, conditions=problem.info,
                   gradient=dict(iterations=state["iteration"], rollouts=state["rollouts"],
-                                wall_time=state["wall_time"], best=best),
+                                wall_time=state["wall_time"], stop_reason=state["stop_reason"], best=best),
                   baseline=None if baseline is None else {k: v for k, v in baseline.items() if k != "history"},
                   feasible=best is not None)
     designs = {"start": problem.base}
@@ -125,7 +128,9 @@ def _markdown(report: dict) -> str:
     if not report["start"]["feasible"]:
         lines.append("Start is infeasible: " + "; ".join(report["start"]["infeasible_reasons"]) + ".")
     g = report["gradient"]
-    lines += ["", f"Gradient design: {g['iterations']} iterations, {g['rollouts']} rollouts, {g['wall_time']:.1f} s."]
+    lines += ["", f"Gradient design: {g['iterations']} iterations (a gradient and a line search of forward "
+              f"evaluations each), {g['rollouts']} rollouts, {g['wall_time']:.1f} s"
+              + (f"; {g['stop_reason']}." if g["stop_reason"] else ".")]
     if report["baseline"]:
         b = report["baseline"]
         bb = b["best"]

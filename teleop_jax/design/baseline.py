@@ -1,12 +1,14 @@
-"""Gradient-free baseline: Optuna (CMA-ES or TPE) on the same loss, unit box and rollout budget.
+"""Gradient-free baseline: Optuna (CMA-ES or TPE) on the same loss and unit box, for a trial count,
+a wall-time budget (the gradient run's, for an equal-wall-time comparison), or both.
 
 Each trial is one forward evaluation of the whole batch of conditions (as many rollouts as one
-gradient iteration). The first trial is the start design, as for the gradient method. Only a
-feasible trial can be the answer.
+gradient iteration, at about a third of its cost). The first trial is the start design, as for the
+gradient method. Only a feasible trial can be the answer.
 """
 
 from __future__ import annotations
 
+import itertools
 import time
 from typing import Callable
 
@@ -16,10 +18,12 @@ from ..errors import UserError
 from .problem import DesignProblem
 
 
-def run_baseline(problem: DesignProblem, trials: int, sampler: str = "cmaes", seed: int = 0,
+def run_baseline(problem: DesignProblem, trials: int | None, sampler: str = "cmaes", seed: int = 0,
                  progress: Callable[[str], None] | None = None, wall_budget: float | None = None) -> dict:
-    """Up to `trials` trials; with `wall_budget` (seconds of evaluation), none starts after the
-    evaluations have used it (an equal-wall-time comparison, measured rather than estimated)."""
+    """Up to `trials` trials (None: no cap); with `wall_budget` (seconds of evaluation), none starts
+    after the evaluations have used it (an equal-wall-time comparison, measured rather than estimated)."""
+    if trials is None and wall_budget is None:
+        raise UserError("run_baseline: give a trial count, a wall budget, or both")
     try:
         import optuna
     except ImportError:  # pragma: no cover - optuna is a declared dependency of the learn extra
@@ -47,8 +51,8 @@ def run_baseline(problem: DesignProblem, trials: int, sampler: str = "cmaes", se
     study.enqueue_trial(dict(zip(keys, start.tolist())))
     history, best = [], None
     wall, rollouts = 0.0, 0
-    for i in range(trials):
-        if wall_budget is not None and wall >= wall_budget:
+    for i in itertools.count():
+        if (trials is not None and i >= trials) or (wall_budget is not None and wall >= wall_budget):
             break
         trial = study.ask({k: optuna.distributions.FloatDistribution(0.0, 1.0) for k in keys})
         u = np.array([trial.params[k] for k in keys])
@@ -65,6 +69,7 @@ def run_baseline(problem: DesignProblem, trials: int, sampler: str = "cmaes", se
                             feasible=summary["feasible"], diverged=summary["diverged"],
                             passivity_margin=summary["passivity_margin"], decay_margin=summary["decay_margin"],
                             rollouts=rollouts, wall_time=wall, params=summary["params"]))
-        progress(f"{sampler} trial {i + 1:4d}/{trials}  loss {loss:11.5g}  J {summary['objective']:9.5g}  "
+        of = "" if trials is None else f"/{trials}"
+        progress(f"{sampler} trial {i + 1:4d}{of}  loss {loss:11.5g}  J {summary['objective']:9.5g}  "
                  f"{'feasible' if summary['feasible'] else 'infeasible'}  rollouts {rollouts}  {wall:.1f}s")
     return dict(sampler=sampler, trials=len(history), history=history, best=best, rollouts=rollouts, wall_time=wall)

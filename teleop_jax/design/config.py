@@ -125,13 +125,14 @@ class OptimiserConfig:
     method: str = "normalized-gd"        # or "adam"
     iterations: int = 40
     learning_rate: float = 0.05          # in unit coordinates (each parameter's box is [0, 1])
+    max_step_scale: float = 8.0          # an accepted step grows the next ×1.5, up to this multiple of learning_rate
     checkpoint_every: int = 5
 
 
 @dataclasses.dataclass(frozen=True)
 class BaselineConfig:
     sampler: str = "cmaes"               # "cmaes" or "tpe"
-    trials: int = 0                      # 0: as many rollouts as the gradient design used
+    trials: int = 0                      # 0: as much evaluation time as the gradient design used
     seed: int = 0
 
 
@@ -204,8 +205,9 @@ class DesignConfig:
         opt = self.optimiser
         if opt.method not in ("adam", "normalized-gd"):
             raise UserError(f"optimiser.method must be 'adam' or 'normalized-gd', got {opt.method!r}")
-        if opt.iterations < 0 or opt.learning_rate <= 0 or opt.checkpoint_every < 1:
-            raise UserError("optimiser: need iterations >= 0, learning_rate > 0, checkpoint_every >= 1")
+        if opt.iterations < 0 or opt.learning_rate <= 0 or opt.checkpoint_every < 1 or opt.max_step_scale < 1:
+            raise UserError("optimiser: need iterations >= 0, learning_rate > 0, checkpoint_every >= 1, "
+                            "max_step_scale >= 1")
         if self.baseline.sampler not in ("cmaes", "tpe"):
             raise UserError(f"baseline.sampler must be 'cmaes' or 'tpe', got {self.baseline.sampler!r}")
         if self.fir_taps < 0 or (self.fir_taps and p.channel != "modified-wave"):

@@ -1,16 +1,21 @@
-"""Gradient-based design: projected first-order steps in the unit box, with backtracking and checkpoints.
+"""Gradient-based design: projected first-order steps in the unit box, with a line search and checkpoints.
 
-Each iteration evaluates the loss and its exact gradient over the whole batch of conditions at the
-current design (one rollout per condition, differentiated through `lax.scan`), records it, and
-proposes the next design with an optax step (normalized gradient descent with momentum, or Adam)
-projected back onto the box. A step that raises the loss (or makes it non-finite) is rejected: the
-design goes back to the last accepted point, the optimiser's state restarts there (its first step
-is along −gradient, or −sign(gradient) for Adam: a descent direction) and the step size halves; an
-accepted step lets it grow back. The answer is the best *feasible* design evaluated; if none was
-feasible there is no answer, only the report of why.
+An iteration evaluates the loss and its exact gradient over the whole batch of conditions at the
+current design (one rollout per condition, differentiated through `lax.scan`), and proposes a step
+with an optax transformation (normalized gradient descent with momentum, or Adam), projected back
+onto the box. The step's length is found by a line search on forward evaluations only, each about
+a third of a gradient's cost: the step is halved until the loss falls (a step that raises the loss
+or makes it non-finite never becomes the design), then doubled while it keeps falling. Where no
+step along the proposal helps, the optimiser's state restarts (its first step is along −gradient,
+or −sign(gradient) for Adam: a descent direction) and the search repeats once from the same
+gradient; where that fails too, the design has converged. The next search starts at 1.5 × the
+accepted step, up to `max_step_scale` × the learning rate. The answer is the best *feasible* design
+evaluated (line-search trials included); if none was feasible there is no answer, only the report
+of why.
 
-Checkpoints are JSON, written atomically (`teleop_jax.io`: temporary file, fsync, rename) every `checkpoint_every`
-iterations and at the end; a rerun with the same configuration continues from the last one.
+Checkpoints are JSON, written atomically (`teleop_jax.io`: temporary file, fsync, rename) every
+`checkpoint_every` iterations and at the end; a rerun with the same configuration continues from
+the last one.
 """
 
 from __future__ import annotations
@@ -32,7 +37,9 @@ from ..io.jsonfile import write_json
 from .config import DesignConfig, config_to_dict
 from .problem import DesignProblem
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+HALVINGS = 6      # a line search gives up below 2^-6 of its first step
+DOUBLINGS = 3     # ... and grows a step that pays off at most 2^3 times
 
 
 def make_optimiser(method: str, learning_rate: float) -> optax.GradientTransformation:
@@ -82,10 +89,9 @@ class GradientDesign:
     def _fresh_state(self) -> dict:
         u0 = np.clip(self.problem.start(), 0.0, 1.0)
         return dict(version=CHECKPOINT_VERSION, config_hash=config_hash(self.config), iteration=0,
-                    u=u0.tolist(), accepted_u=None, accepted_loss=None,
-                    opt_state=self._flatten(self.tx.init(jnp.asarray(u0, jnp.float32))),
-                    accepted_grad=None, step_scale=1.0, rollouts=0, wall_time=0.0,
-                    history=[], best=None, done=False)
+                    u=u0.tolist(), opt_state=self._flatten(self.tx.init(jnp.asarray(u0, jnp.float32))),
+                    step_scale=1.0, rollouts=0, wall_time=0.0, history=[], best=None,
+                    stop_reason=None, done=False)
 
     @staticmethod
     def _flatten(opt_state) -> list:
@@ -105,7 +111,8 @@ class GradientDesign:
             except json.JSONDecodeError as err:
                 raise UserError(f"checkpoint {self.checkpoint} is unreadable ({err}); rerun with --fresh") from None
             if state.get("version") != CHECKPOINT_VERSION or state.get("config_hash") != config_hash(self.config):
-                raise UserError(f"checkpoint {self.checkpoint} belongs to a different design configuration; "
+                raise UserError(f"checkpoint {self.checkpoint} belongs to a different design configuration "
+                                "or an older teleop-jax; "
                                 "rerun with --fresh to start over")
             self.state = state
             return True
@@ -118,67 +125,106 @@ class GradientDesign:
             write_json(self.checkpoint, self.state, allow_nan=True, indent=None, sort_keys=False)
 
     # the loop ---------------------------------------------------------------------
+    def _evaluate(self, u, with_grad: bool, kind: str, step_scale: float, accepted: bool):
+        """One evaluation at u: counted, recorded, the best feasible design kept, a progress line."""
+        st = self.state
+        t0 = time.perf_counter()
+        if with_grad:
+            loss, grad, summary = self.problem.value_and_grad(u)
+        else:
+            (loss, summary), grad = self.problem.value(u), None
+        st["wall_time"] += time.perf_counter() - t0
+        st["rollouts"] += self.problem.n_conditions
+        if summary["feasible"] and (st["best"] is None or summary["objective"] < st["best"]["objective"]):
+            st["best"] = dict(u=np.asarray(u).tolist(), iteration=st["iteration"], rollouts=st["rollouts"],
+                              wall_time=st["wall_time"], **{k: summary[k] for k in (
+                                  "loss", "objective", "params", "passivity_margin", "decay_margin",
+                                  "steady_state_mismatch")})
+        st["history"].append(_history_row(kind, st["iteration"], summary, st["rollouts"], st["wall_time"],
+                                          accepted, step_scale))
+        self.progress(
+            f"{'iter' if with_grad else '  line'} {st['iteration']:4d}  loss {loss:11.5g}  J {summary['objective']:9.5g}  "
+            f"{'feasible' if summary['feasible'] else 'infeasible'}  step x{step_scale:.3g}  "
+            f"rollouts {st['rollouts']}  {st['wall_time']:.1f}s"
+            + ("" if summary["feasible"] else "  [" + "; ".join(summary["infeasible_reasons"]) + "]"))
+        return loss, grad
+
+    def _line_search(self, u, loss, updates, scale):
+        """The step along `updates` (scaled by `scale`, halved / doubled) that lowers the loss most, on
+        forward evaluations: (new u, its loss, the accepted scale), or None where no step lowers it."""
+        trial = lambda c: np.clip(u + c * updates, 0.0, 1.0)     # (optax's updates carry the learning rate)
+        for _ in range(HALVINGS + 1):
+            value, _ = self._evaluate(trial(scale), False, "line search", scale, False)
+            if math.isfinite(value) and value < loss:
+                break
+            scale *= 0.5
+        else:
+            return None
+        history = self.state["history"]
+        best = (trial(scale), value, scale, len(history) - 1)
+        for _ in range(DOUBLINGS):
+            if 2 * scale > self.config.optimiser.max_step_scale:
+                break
+            value, _ = self._evaluate(trial(2 * scale), False, "line search", 2 * scale, False)
+            if not (math.isfinite(value) and value < best[1]):
+                break
+            scale *= 2
+            best = (trial(scale), value, scale, len(history) - 1)
+        history[best[3]]["accepted"] = True
+        return best[:3]
+
     def run(self, iterations: int | None = None, rollout_budget: int | None = None,
             stop_after: int | None = None) -> dict:
-        """Iterate until `iterations` evaluations (default: the configuration's) or the rollout budget.
+        """Iterate until `iterations` gradient evaluations (default: the configuration's), the
+        rollout budget, or convergence.
 
-        `stop_after` stops this call after that many new evaluations (to test resuming).
+        `stop_after` stops this call after that many new iterations (to test resuming).
         """
         if self.state is None:
             self.load_or_init()
         st = self.state
-        total = self.config.optimiser.iterations if iterations is None else iterations
-        every = self.config.optimiser.checkpoint_every
+        opt = self.config.optimiser
+        total = opt.iterations if iterations is None else iterations
         done_now = 0
         opt_state = self._unflatten(st["opt_state"])
-        while st["iteration"] < total and (rollout_budget is None or st["rollouts"] < rollout_budget):
+        while (st["iteration"] < total and st["stop_reason"] is None
+               and (rollout_budget is None or st["rollouts"] < rollout_budget)):
             if stop_after is not None and done_now >= stop_after:
                 break
             u = np.asarray(st["u"], np.float64)
-            t0 = time.perf_counter()
-            loss, grad, summary = self.problem.value_and_grad(u)
-            st["wall_time"] += time.perf_counter() - t0
-            st["rollouts"] += self.problem.n_conditions
             st["iteration"] += 1
             done_now += 1
-            improved = math.isfinite(loss) and np.all(np.isfinite(grad)) and (
-                st["accepted_loss"] is None or loss <= st["accepted_loss"])
-            if summary["feasible"] and (st["best"] is None or summary["objective"] < st["best"]["objective"]):
-                st["best"] = dict(u=u.tolist(), iteration=st["iteration"], rollouts=st["rollouts"],
-                                  wall_time=st["wall_time"], **{k: summary[k] for k in (
-                                      "loss", "objective", "params", "passivity_margin", "decay_margin",
-                                      "steady_state_mismatch")})
-            st["history"].append(_history_row(self.config.optimiser.method, st["iteration"], summary, st["rollouts"], st["wall_time"],
-                                              bool(improved), st["step_scale"]))
-            self.progress(
-                f"iter {st['iteration']:4d}/{total}  loss {loss:11.5g}  J {summary['objective']:9.5g}  "
-                f"{'feasible' if summary['feasible'] else 'infeasible'}  step x{st['step_scale']:.3g}  "
-                f"rollouts {st['rollouts']}  {st['wall_time']:.1f}s"
-                + ("" if improved else "  (rejected: back off)")
-                + ("" if summary["feasible"] else "  [" + "; ".join(summary["infeasible_reasons"]) + "]"))
-            if improved:
-                st["accepted_u"], st["accepted_loss"] = u.tolist(), loss
-                st["step_scale"] = min(1.0, st["step_scale"] * 1.5)
-                base_u, base_grad = u, grad
-            elif st["accepted_u"] is None:
-                self.save()
-                raise UserError(f"the start design gives a non-finite loss or gradient (loss {loss}); "
-                                "check the configuration (bounds, delays, durations)")
+            loss, grad = self._evaluate(u, True, opt.method, st["step_scale"], True)
+            if not (math.isfinite(loss) and np.all(np.isfinite(grad))):
+                if st["iteration"] == 1:
+                    self.save()
+                    raise UserError(f"the start design gives a non-finite loss or gradient (loss {loss}); "
+                                    "check the configuration (bounds, delays, durations)")
+                # (a line search accepted this design on a finite loss: its gradient overflowed)
+                st["stop_reason"] = f"non-finite gradient at iteration {st['iteration']}"
+                self.progress(st["stop_reason"] + ": stopping; the best design so far stands")
+                break
+            found = None
+            for restart in (False, True):
+                if restart:
+                    # The momentum direction need not descend: restart the optimiser, so that the step
+                    # is along −gradient (normalized-gd) or −sign(gradient) (Adam), a descent direction.
+                    opt_state = self.tx.init(jnp.asarray(u, jnp.float32))
+                updates, new_state = self.tx.update(jnp.asarray(grad, jnp.float32), opt_state)
+                found = self._line_search(u, loss, np.asarray(updates, np.float64), st["step_scale"])
+                if found is not None:
+                    opt_state = new_state
+                    break
+            if found is None:           # no step along −gradient lowers the loss either
+                st["stop_reason"] = f"converged at iteration {st['iteration']}"
+                self.progress(st["stop_reason"] + ": no step along the gradient lowers the loss")
             else:
-                st["step_scale"] *= 0.5
-                u = np.asarray(st["accepted_u"], np.float64)
-                # The momentum direction need not descend: restart the optimiser, so that the next step is
-                # along −gradient (normalized-gd) or −sign(gradient) (Adam): a descent direction.
-                opt_state = self.tx.init(jnp.asarray(u, jnp.float32))
-                base_u, base_grad = u, np.asarray(st["accepted_grad"], np.float64)
-            if improved:
-                st["accepted_grad"] = grad.tolist()
-            updates, new_opt_state = self.tx.update(jnp.asarray(base_grad, jnp.float32), opt_state)
-            new_u = np.clip(base_u + st["step_scale"] * np.asarray(updates, np.float64), 0.0, 1.0)
-            opt_state = new_opt_state
-            st["u"], st["opt_state"] = new_u.tolist(), self._flatten(opt_state)
-            if st["iteration"] % every == 0:
+                new_u, _, scale = found
+                st["u"], st["step_scale"] = new_u.tolist(), min(opt.max_step_scale, 1.5 * scale)
+            st["opt_state"] = self._flatten(opt_state)
+            if st["iteration"] % opt.checkpoint_every == 0:
                 self.save()
-        st["done"] = st["iteration"] >= total or (rollout_budget is not None and st["rollouts"] >= rollout_budget)
+        st["done"] = (st["iteration"] >= total or st["stop_reason"] is not None
+                      or (rollout_budget is not None and st["rollouts"] >= rollout_budget))
         self.save()
         return st
