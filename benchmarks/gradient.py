@@ -39,16 +39,21 @@ def loss(params, drive, config):
 
 
 def measure(params, drive, config) -> dict:
-    """Best of 2 after the first call, forward and value_and_grad alternately, and the compile times."""
+    """Best of 3 after the first call, forward, value_and_grad and the reverse pass's forward half
+    (`jax.vjp` up to its residuals) alternately, and the compile times."""
     forward = jax.jit(loss, static_argnames="config")
     both = jax.jit(jax.value_and_grad(loss), static_argnames="config")
+    residuals = jax.jit(lambda p, d, config: jax.vjp(lambda q: loss(q, d, config), p)[1], static_argnames="config")
     t = time.perf_counter(); jax.block_until_ready(forward(params, drive, config)); forward_first = time.perf_counter() - t
     t = time.perf_counter(); jax.block_until_ready(both(params, drive, config)); grad_first = time.perf_counter() - t
-    best_f = best_g = float("inf")
-    for _ in range(2):
+    jax.block_until_ready(residuals(params, drive, config))
+    best_f = best_g = best_r = float("inf")
+    for _ in range(3):
         t = time.perf_counter(); jax.block_until_ready(forward(params, drive, config)); best_f = min(best_f, time.perf_counter() - t)
         t = time.perf_counter(); jax.block_until_ready(both(params, drive, config)); best_g = min(best_g, time.perf_counter() - t)
+        t = time.perf_counter(); jax.block_until_ready(residuals(params, drive, config)); best_r = min(best_r, time.perf_counter() - t)
     return dict(forward_s=best_f, value_and_grad_s=best_g, ratio=best_g / best_f,
+                residual_forward_s=best_r, backward_s=best_g - best_r,
                 forward_compile_and_first_s=forward_first, gradient_compile_and_first_s=grad_first,
                 gradient_compile_s=grad_first - best_g, peak_rss_gib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
                 load=os.getloadavg()[0])
@@ -79,7 +84,9 @@ def main():
                 results["runs"][key] = dict(row, block=block, max_delay=max_delay, line_adjoint=line_adjoint,
                                             buffer_length=config.buffer_length)
                 print(f"{key} ({config.buffer_length} slots): forward "
-                      f"{row['forward_s']:.2f} s, value_and_grad {row['value_and_grad_s']:.2f} s ({row['ratio']:.1f}x), "
+                      f"{row['forward_s']:.2f} s, value_and_grad {row['value_and_grad_s']:.2f} s ({row['ratio']:.1f}x: "
+                      f"forward with residuals {row['residual_forward_s'] / row['forward_s']:.1f}x, "
+                      f"backward {row['backward_s'] / row['forward_s']:.1f}x), "
                       f"gradient compile ~{row['gradient_compile_s']:.0f} s, peak RSS {row['peak_rss_gib']:.2f} GiB "
                       f"(load {row['load']:.2f})", flush=True)
     write_results(args.out, results)
