@@ -29,3 +29,15 @@ def write_results(path, results: dict) -> None:
     out = Path(path)
     write_text(out, json.dumps(results, indent=2))
     print(f"wrote {out}")
+
+
+def best_curve(history: list) -> list:
+    """A design run's history (gradient iterations, line-search trials or baseline trials) as the
+    curve the design benchmarks store: each row with the best feasible objective so far."""
+    best, out = float("inf"), []
+    for r in history:
+        if r["feasible"] and r["objective"] < best:
+            best = r["objective"]
+        out.append(dict(rollouts=r["rollouts"], wall_time=r["wall_time"], loss=r["loss"],
+                        objective=r["objective"], feasible=r["feasible"], best_feasible=best))
+    return out

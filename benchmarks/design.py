@@ -25,6 +25,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from common import best_curve  # noqa: E402
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -78,15 +80,6 @@ def main(argv=None) -> int:
     grad = GradientDesign(problem, progress=say).run()
     bases = [run_baseline(problem, None, args.sampler, seed, progress=say, wall_budget=grad["wall_time"])
              for seed in range(args.baseline_seeds)]
-
-    def best_curve(rows):
-        best, out = float("inf"), []
-        for r in rows:
-            if r["feasible"] and r["objective"] < best:
-                best = r["objective"]
-            out.append(dict(rollouts=r["rollouts"], wall_time=r["wall_time"], loss=r["loss"],
-                            objective=r["objective"], feasible=r["feasible"], best_feasible=best))
-        return out
 
     def best_by(curve, key, limit):
         """Best feasible objective among the rows with `key` <= limit (inf: none feasible yet)."""

@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out or Path(__file__).resolve().parent / "results" / "design-fir.json")
 
-    from common import write_results
+    from common import best_curve, write_results
     from teleop_jax.design import DesignProblem, config_from_dict, config_to_dict
     from teleop_jax.design.baseline import run_baseline
     from teleop_jax.design.optimise import GradientDesign
@@ -60,11 +60,8 @@ def main(argv=None) -> int:
                   duration_s=args.duration, forward_s=forward, value_and_grad_s=grad,
                   compile_s=dict(forward=forward_first - forward, gradient=grad_first - grad),
                   gradient=dict(iterations=args.iterations, wall_time=g["wall_time"], best=g["best"],
-                                curve=[dict(wall_time=r["wall_time"], objective=r["objective"], feasible=r["feasible"])
-                                       for r in g["history"]]),
-                  cmaes=dict(trials=trials, wall_time=b["wall_time"], best=b["best"],
-                             curve=[dict(wall_time=r["wall_time"], objective=r["objective"], feasible=r["feasible"])
-                                    for r in b["history"]]),
+                                curve=best_curve(g["history"])),
+                  cmaes=dict(trials=trials, wall_time=b["wall_time"], best=b["best"], curve=best_curve(b["history"])),
                   config=config_to_dict(config), load=os.getloadavg())
     say(f"equal wall time ({g['wall_time']:.0f} s vs {b['wall_time']:.0f} s): gradient best feasible J {best(g):.5g}, "
         f"CMA-ES ({trials} trials) {best(b):.5g}  (load {os.getloadavg()[0]:.2f})")

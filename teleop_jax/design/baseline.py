@@ -15,6 +15,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import UserError
+from .optimise import best_record
 from .problem import DesignProblem
 
 
@@ -62,9 +63,7 @@ def run_baseline(problem: DesignProblem, trials: int | None, sampler: str = "cma
         rollouts += problem.n_conditions
         study.tell(trial, loss if np.isfinite(loss) else 1e30)
         if summary["feasible"] and (best is None or summary["objective"] < best["objective"]):
-            best = dict(u=u.tolist(), iteration=i + 1, rollouts=rollouts, wall_time=wall,
-                        **{k: summary[k] for k in ("loss", "objective", "params", "passivity_margin", "decay_margin",
-                                                     "steady_state_mismatch")})
+            best = best_record(u, i + 1, rollouts, wall, summary)
         history.append(dict(kind=sampler, iteration=i + 1, loss=loss, objective=summary["objective"],
                             feasible=summary["feasible"], diverged=summary["diverged"],
                             passivity_margin=summary["passivity_margin"], decay_margin=summary["decay_margin"],

@@ -64,6 +64,13 @@ def config_hash(config: DesignConfig) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def best_record(u, iteration: int, rollouts: int, wall: float, summary: dict) -> dict:
+    """What a design run keeps of its best feasible evaluation (the gradient method's and the baseline's)."""
+    return dict(u=np.asarray(u).tolist(), iteration=iteration, rollouts=rollouts, wall_time=wall,
+                **{k: summary[k] for k in ("loss", "objective", "params", "passivity_margin", "decay_margin",
+                                           "steady_state_mismatch")})
+
+
 def _history_row(kind: str, iteration: int, summary: dict, rollouts: int, wall: float, accepted: bool, lr: float):
     return dict(kind=kind, iteration=iteration, loss=summary["loss"], objective=summary["objective"],
                 feasible=summary["feasible"], diverged=summary["diverged"],
@@ -136,10 +143,7 @@ class GradientDesign:
         st["wall_time"] += time.perf_counter() - t0
         st["rollouts"] += self.problem.n_conditions
         if summary["feasible"] and (st["best"] is None or summary["objective"] < st["best"]["objective"]):
-            st["best"] = dict(u=np.asarray(u).tolist(), iteration=st["iteration"], rollouts=st["rollouts"],
-                              wall_time=st["wall_time"], **{k: summary[k] for k in (
-                                  "loss", "objective", "params", "passivity_margin", "decay_margin",
-                                  "steady_state_mismatch")})
+            st["best"] = best_record(u, st["iteration"], st["rollouts"], st["wall_time"], summary)
         st["history"].append(_history_row(kind, st["iteration"], summary, st["rollouts"], st["wall_time"],
                                           accepted, step_scale))
         self.progress(
