@@ -5,12 +5,17 @@ references ask for it explicitly.
 """
 
 import os
+import shutil
+import tempfile
 from pathlib import PurePath
 
 # The tests run tiny shapes, where compiling is most of the time: compile without LLVM's
-# optimisation passes (a third less time for the suite's heaviest module; benchmarks and users keep
-# XLA's default). Child processes of the tests inherit it.
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# optimisation passes (a third less time for the suite's heaviest module) and with XLA:CPU's older
+# fusion emitters, which compile a loop body about twice as fast as the MLIR ones (measured on the
+# line adjoint's gradient with the controller: 17.7 s against 9.3 s). Benchmarks and users keep XLA's
+# defaults. Child processes of the tests inherit the flags.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                           + " --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false").strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -29,6 +34,25 @@ if _worker.startswith("gw") and hasattr(os, "sched_setaffinity"):
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+# One on-disk compilation cache per test run, shared by the workers and the CLI child processes: the
+# modules compile many of the same programs (the same rollouts, the same learned channel), and each
+# module's in-memory programs are dropped after it (`_free_compiled_programs`), so without it the
+# same program is compiled again in every module and worker. A fresh directory per run keeps the
+# suite's timing honest (nothing carries over from an earlier run); `pytest_sessionfinish` removes it.
+_OWNS_CACHE = "TELEOP_JAX_TEST_COMPILE_CACHE" not in os.environ    # the controller, which the workers inherit from
+if _OWNS_CACHE:
+    os.environ["TELEOP_JAX_TEST_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="teleop-jax-test-compile-cache-")
+_CACHE = os.environ["TELEOP_JAX_TEST_COMPILE_CACHE"]
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.1"
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+
+
+def pytest_sessionfinish(session):
+    if _OWNS_CACHE:      # after every worker has finished
+        shutil.rmtree(_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="module", autouse=True)

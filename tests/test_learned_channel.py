@@ -190,6 +190,10 @@ def test_the_paper_metrics_take_sides_that_keep_different_members(causal_run, ca
         out = evidence.paper_metrics(odd, data, jax.random.PRNGKey(0), 50)
         assert np.isfinite(out["lipschitz_estimate"]["avg"])
         assert f"{short}: local, linear;" in out["inputs"] or out["inputs"].endswith(f"{short}: local, linear")
+        # the offline test predictions (what `finetune` rescores) keep the columns both sides have
+        pred = causal.test_predictions(odd, data)
+        assert {"stack", "local", "linear", "target"} <= set(pred)
+        assert not set(pred) & {m.name for m in l_side.members}
 
 
 def test_the_error_breakdown_finds_where_a_model_errs():

@@ -40,7 +40,8 @@ def loss(params, drive, config, channel, tally):
             + 1e-2 * jnp.mean(r["E"]) + jnp.mean(r["rx_s"]))
 
 
-CASES = [("modified-wave", 1, False), ("wave+pc", 3, False), ("pure-delay", 1, True), ("fir", 4, False),
+# The controller is one case: its step compiles about three times as slowly as a bare law's.
+CASES = [("modified-wave", 1, False), ("wave", 3, False), ("pure-delay", 1, True), ("fir", 4, False),
          ("modified-wave+pc", 1, True), ("learned", 2, False)]
 
 
@@ -83,7 +84,7 @@ def test_the_backward_pass_updates_the_adjoint_rings_in_place():
     drive, params = edge_drive(0.03), paper_params()
 
     def copies(config):
-        text = jax.jit(jax.grad(loss), static_argnums=(2, 3, 4)).lower(params, drive, config, channels.make("wave+pc"),
+        text = jax.jit(jax.grad(loss), static_argnums=(2, 3, 4)).lower(params, drive, config, channels.make("wave"),
                                                                          False).compile().as_text()
         count, in_entry = 0, False
         for line in text.splitlines():

@@ -48,7 +48,9 @@ def _sha(data: bytes) -> str:
 
 def test_predictions(channel: CausalChannel, data: CausalData, columns: bool = True) -> dict:
     """Physical predictions (n, 2) of (N1, M2) at the test steps: the stack, every column and the
-    baselines, the streaming functions scanned over the test trajectories."""
+    baselines, the streaming functions scanned over the test trajectories. A member that one side's
+    channel has pruned (its combination ignores it) has no column there, so only the columns both
+    sides have are returned."""
     traj = np.unique(data.test_steps[:, 0])
     where = {t: i for i, t in enumerate(traj)}
     rows = np.array([where[t] for t in data.test_steps[:, 0]])
@@ -72,7 +74,8 @@ def test_predictions(channel: CausalChannel, data: CausalData, columns: bool = T
                 per_side[name][n] = analytic + (local_term + cols[:, j]) * float(params["out_scale"]) + \
                     float(params["out_mean"])
     for key in per_side["master"]:
-        out[key] = np.stack([per_side["master"][key], per_side["slave"][key]], axis=1)
+        if key in per_side["slave"]:
+            out[key] = np.stack([per_side["master"][key], per_side["slave"][key]], axis=1)
     return out
 
 
