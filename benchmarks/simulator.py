@@ -3,7 +3,7 @@
 Scenario (the paper's disturbed case): modified wave channel, Gaussian delay jitter held 2 s,
 in-loop band-limited noise, every signal recorded, dt = 1 ms. Measured at batch 1, 256 and 4096,
 compile time apart, in one process: the step loop (batch-first, time-major, sharded over two
-devices), the block path (`SimConfig.block`; all signals batch-first and time-major, and E only),
+devices with either layout, and E only on one or two devices), the block path (`SimConfig.block`; all signals batch-first and time-major, and E only),
 the compiled per-trajectory loop of `benchmarks/compiled.py` (Numba, parallel over the batch; its
 column is skipped with a note when numba is not installed) and the batched NumPy loop of
 `teleop_jax.reference`. The compiled loop and the block path are checked against the step loop
@@ -162,8 +162,9 @@ def main():
         "scenario": "modified-wave, delay 0.1 s + N(0, 0.001 s^2) held 2 s, in-loop noise P=1 Ts=0.1 s, "
                     f"all {len(SIGNALS)} signals recorded, float32, dt=1 ms, {n_steps} steps",
         "block": args.block,
-        "jax": {}, "jax_time_major": {}, "jax_sharded_2_devices": {}, "jax_block": {}, "jax_block_time_major": {},
-        "jax_block_E_only": {}, "jax_E_only": {}, "compiled_numba": {}, "numpy": {},
+        "jax": {}, "jax_time_major": {}, "jax_sharded_2_devices": {}, "jax_sharded_2_devices_time_major": {},
+        "jax_block": {}, "jax_block_time_major": {}, "jax_block_E_only": {}, "jax_E_only": {},
+        "jax_sharded_2_devices_E_only": {}, "compiled_numba": {}, "numpy": {},
     }
     if not compiled.available():
         print("numba is not installed (pip install 'teleop-jax[bench]'): the compiled-loop column is skipped", flush=True)
@@ -174,22 +175,29 @@ def main():
         row = lambda kind: results[kind][batch]
         results["jax"][batch] = rate(lambda: simulate(params, drive, config), steps)
         results["jax_time_major"][batch] = rate(lambda: simulate(params, drive, dataclasses.replace(config, time_major=True)), steps)
-        if batch % len(jax.devices()) == 0 and len(jax.devices()) > 1:
+        sharded = batch % len(jax.devices()) == 0 and len(jax.devices()) > 1
+        if sharded:
             results["jax_sharded_2_devices"][batch] = rate(lambda: simulate_sharded(params, drive, config), steps)
+            results["jax_sharded_2_devices_time_major"][batch] = rate(
+                lambda: simulate_sharded(params, drive, dataclasses.replace(config, time_major=True)), steps)
+            results["jax_sharded_2_devices_E_only"][batch] = rate(lambda: simulate_sharded(params, drive, e_only), steps)
         results["jax_block"][batch] = rate(lambda: simulate(params, drive, blocks), steps)
         results["jax_block_time_major"][batch] = rate(
             lambda: simulate(params, drive, dataclasses.replace(blocks, time_major=True)), steps)
         results["jax_E_only"][batch] = rate(lambda: simulate(params, drive, e_only), steps)
         results["jax_block_E_only"][batch] = rate(lambda: simulate(params, drive, e_only_blocks), steps)
         line = (f"batch {batch:>5}: step loop {row('jax')['steps_per_s']:.3g}, time-major {row('jax_time_major')['steps_per_s']:.3g}"
-                + (f", sharded {row('jax_sharded_2_devices')['steps_per_s']:.3g}" if batch in results["jax_sharded_2_devices"] else "")
+                + (f", sharded {row('jax_sharded_2_devices')['steps_per_s']:.3g}, sharded time-major "
+                   f"{row('jax_sharded_2_devices_time_major')['steps_per_s']:.3g}" if sharded else "")
                 + f"; block {row('jax_block')['steps_per_s']:.3g}, block time-major {row('jax_block_time_major')['steps_per_s']:.3g}"
-                + f"; E only: step {row('jax_E_only')['steps_per_s']:.3g}, block {row('jax_block_E_only')['steps_per_s']:.3g}")
+                + f"; E only: step {row('jax_E_only')['steps_per_s']:.3g}, block {row('jax_block_E_only')['steps_per_s']:.3g}"
+                + (f", sharded {row('jax_sharded_2_devices_E_only')['steps_per_s']:.3g}" if sharded else ""))
         if compiled.available():
             inputs = compiled.prepare(params, drive, DT, config.buffer_length)
             results["compiled_numba"][batch] = rate(lambda: compiled.simulate_compiled(inputs)[0]["E"], steps)
             line += f"; compiled (numba) {row('compiled_numba')['steps_per_s']:.3g}"
-            for kind in ("jax", "jax_time_major", "jax_block", "jax_block_time_major", "jax_sharded_2_devices"):
+            for kind in ("jax", "jax_time_major", "jax_block", "jax_block_time_major", "jax_sharded_2_devices",
+                         "jax_sharded_2_devices_time_major"):
                 if batch in results[kind]:
                     results[kind][batch]["ratio_to_compiled"] = (results[kind][batch]["steps_per_s"]
                                                                  / row("compiled_numba")["steps_per_s"])
@@ -236,7 +244,8 @@ def main():
     peak = matmul_flops()
     memory_ceiling, compute_ceiling = bandwidth / bytes_, peak / flops
     achieved = max(results[kind].get(top, {}).get("steps_per_s", 0)
-                   for kind in ("jax", "jax_time_major", "jax_sharded_2_devices", "jax_block", "jax_block_time_major"))
+                   for kind in ("jax", "jax_time_major", "jax_sharded_2_devices", "jax_sharded_2_devices_time_major",
+                                "jax_block", "jax_block_time_major"))
     results["limits"] = dict(
         flops_per_trajectory_step=flops, bytes_per_trajectory_step=bytes_,
         bytes_per_trajectory_step_time_major=bytes_per_step(len(SIGNALS) - 1, transpose=False),
