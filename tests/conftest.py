@@ -99,10 +99,10 @@ def causal_run(causal_dataset, tmp_path_factory):
     return out
 
 
-# The slowest modules first (measured, 2026-12-17), so that the workers, which take whole modules
+# The slowest modules first (measured, 2026-12-19), so that the workers, which take whole modules
 # (`--dist loadscope`), do not end on one long module while the other core idles.
-SLOWEST_FIRST = ("test_demo", "test_tune", "test_verify_cli", "test_learned_channel", "test_finetune",
-                 "test_sim_block", "test_train_cli", "test_design", "test_ensemble_jax", "test_ensemble_stack")
+SLOWEST_FIRST = ("test_demo", "test_tune", "test_sim_adjoint", "test_verify_cli", "test_learned_channel",
+                 "test_design", "test_sim_block", "test_channels", "test_ensemble_jax", "test_finetune")
 
 
 def pytest_collection_modifyitems(items):
