@@ -3,10 +3,10 @@
 Scenario (the paper's disturbed case): modified wave channel, Gaussian delay jitter held 2 s,
 in-loop band-limited noise, every signal recorded, dt = 1 ms. Measured at batch 1, 256 and 4096,
 compile time apart, in one process: the step loop (batch-first, time-major, sharded over two
-devices with either layout, and E only on one or two devices), the block path (`SimConfig.block`; all signals batch-first and time-major, and E only),
-the compiled per-trajectory loop of `benchmarks/compiled.py` (Numba, parallel over the batch; its
-column is skipped with a note when numba is not installed) and the batched NumPy loop of
-`teleop_jax.reference`. The compiled loop and the block path are checked against the step loop
+devices with either layout, and E only on one or two devices), the block path (`SimConfig.block`;
+all signals batch-first and time-major, and E only), the compiled per-trajectory loop of
+`benchmarks/compiled.py` (Numba, parallel over the batch; its column is skipped with a note when
+numba is not installed) and the batched NumPy loop of `teleop_jax.reference`. The compiled loop and the block path are checked against the step loop
 (largest difference printed). Also: FLOPs per trajectory-step (XLA's count and our own), bytes,
 this machine's copy bandwidth and matmul rate as ceilings, and peak memory of a 4096 × 60 s
 rollout with decimated recording. Every result carries the load average when it was taken: the
