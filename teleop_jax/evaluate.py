@@ -54,12 +54,21 @@ class Condition:
     operator_damping: float = 0.0     # B_h [N·s/m]
     operator_stiffness: float = 0.0   # K_h [N/m]
     name: str = ""                    # a label for reports ("training disturbance", ...)
+    noise_ports: tuple = (1.0, 1.0)   # scale of the noise on (M1, N2): (1, 0) leaves N2 clean
+
+    def __post_init__(self):
+        ports = tuple(float(x) for x in self.noise_ports)
+        if len(ports) != 2 or not all(math.isfinite(x) and x >= 0 for x in ports):
+            raise ValueError(f"noise_ports must be two finite scales >= 0 for (M1, N2), got {self.noise_ports!r}")
+        object.__setattr__(self, "noise_ports", ports)
 
     def plant(self) -> dict:
         return {k: float(getattr(self, k)) for k in PLANT}
 
     def describe(self) -> str:
         parts = [f"T0 {self.delay:g} s", f"jitter var {self.jitter_variance:g} s²", f"noise power {self.noise_power:g}"]
+        if self.noise_ports != (1.0, 1.0):
+            parts.append("noise on M1 × {:g}, on N2 × {:g}".format(*self.noise_ports))
         parts += [f"{k} {v:g}" for k, v in self.plant().items() if v]
         return (f"{self.name}: " if self.name else "") + ", ".join(parts)
 
@@ -97,10 +106,16 @@ def build_drive(force, conditions: Sequence[Condition], setup: Setup) -> Drive:
     """The one drive builder: conditions × inputs on the batch axis (condition-major), every
     condition with the same draws (`make_drive` with one key), scaled by its own variance and power."""
     key = jax.random.PRNGKey(setup.seed)
-    drives = [make_drive(key, force, setup.dt, delay=c.delay, jitter_variance=c.jitter_variance,
-                         jitter_sample_time=setup.jitter_sample_time, noise_power=c.noise_power,
-                         noise_sample_time=setup.noise_sample_time, full_tables=True)
-              for c in conditions]
+
+    def drive_of(c: Condition) -> Drive:
+        drive = make_drive(key, force, setup.dt, delay=c.delay, jitter_variance=c.jitter_variance,
+                           jitter_sample_time=setup.jitter_sample_time, noise_power=c.noise_power,
+                           noise_sample_time=setup.noise_sample_time, full_tables=True)
+        if c.noise_ports == (1.0, 1.0):
+            return drive
+        return drive.replace(noise=drive.noise.replace(values=drive.noise.values * jnp.asarray(c.noise_ports)[None, None]))
+
+    drives = [drive_of(c) for c in conditions]
     f32 = lambda a: jnp.asarray(a, jnp.float32)        # one dtype (no weak types) for every condition
     return jax.tree.map(lambda *a: f32(jnp.concatenate(a)), *drives)
 

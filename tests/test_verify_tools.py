@@ -78,3 +78,30 @@ def test_integral_passivity_says_passive_for_modified_wave_and_not_for_gain_abov
     active = integral_passivity(active_records["E"], active_status, tolerance=1e-9)
     assert float(passive["share_passive"]) == 1.0
     assert float(active["share_passive"]) < 1.0 and float(active["min_energy"].min()) < 0
+
+
+def test_error_sources_put_the_wave_channels_error_on_the_noise_at_m1():
+    """The training disturbance taken apart on the same draws: a noise scale per port changes only
+    that port's column, and for the modified wave channel the noise on M1 is the whole error."""
+    from teleop_jax import channels as registry
+    from teleop_jax.data.config import preset
+    from teleop_jax.evaluate import Condition, Setup, build_drive, evaluate
+    from teleop_jax.verify.closed_loop import error_source_conditions
+
+    with pytest.raises(ValueError, match="noise_ports"):
+        Condition(delay=0.1, noise_ports=(1.0, -1.0))
+    cfg = preset("paper")
+    setup = Setup(duration=1.0, dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
+                  noise_sample_time=cfg.noise_sample_time, seed=3)
+    conditions = {c.name: c for c in error_source_conditions(cfg)}
+    force = 100.0 * jnp.sin(jnp.arange(4)[:, None] + jnp.arange(setup.n_steps)[None] * cfg.dt * 3.0)
+    whole, m1_only = (build_drive(force, [conditions[name]], setup).noise.values
+                      for name in ("training disturbance", "training disturbance, noise on M1 only"))
+    assert np.array_equal(np.asarray(whole[..., 0]), np.asarray(m1_only[..., 0]))
+    assert np.all(np.asarray(m1_only[..., 1]) == 0) and np.any(np.asarray(whole[..., 1]) != 0)
+
+    rows = evaluate({"wave": registry.make("modified-wave")}, list(conditions.values()), force, paper_params(), setup)
+    rms = {c: r["position_rms_m"] for c, r in zip(conditions, rows)}
+    assert rms["training disturbance"] > 2 * rms["jitter only"]
+    assert rms["training disturbance, noise on M1 only"] == pytest.approx(rms["training disturbance"], rel=0.05)
+    assert rms["training disturbance, noise on N2 only"] == pytest.approx(rms["jitter only"], rel=0.05)

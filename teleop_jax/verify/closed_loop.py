@@ -57,6 +57,23 @@ def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition
     return [free], extra
 
 
+def error_source_conditions(data_config) -> list[Condition]:
+    """The training disturbance taken apart, to say where a channel's tracking error comes from: the
+    ideal network, jitter alone, noise alone, the whole disturbance, and the whole disturbance with
+    the noise on one port only (M1 at the master, N2 at the slave). Same draws in every condition
+    (`build_drive`), so each difference is that part's effect alone."""
+    t0, jv, npow = data_config.delay, data_config.jitter_variance, data_config.noise_power
+    npow = npow if npow > 0 else 1.0
+    return [Condition(delay=t0, name="ideal network"),
+            Condition(delay=t0, jitter_variance=jv, name="jitter only"),
+            Condition(delay=t0, noise_power=npow, name="noise only"),
+            Condition(delay=t0, jitter_variance=jv, noise_power=npow, name="training disturbance"),
+            Condition(delay=t0, jitter_variance=jv, noise_power=npow, noise_ports=(1.0, 0.0),
+                      name="training disturbance, noise on M1 only"),
+            Condition(delay=t0, jitter_variance=jv, noise_power=npow, noise_ports=(0.0, 1.0),
+                      name="training disturbance, noise on N2 only")]
+
+
 def compared_channels(learned, label: str = "learned") -> dict:
     """The learned channel and the modified wave channel, each with and without the controller."""
     pc = registry.PC_SUFFIX

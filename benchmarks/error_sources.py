@@ -1,0 +1,105 @@
+"""Where the tracking error under the training disturbance comes from.
+
+    python benchmarks/error_sources.py [--run RUN] [--data PATH.h5] [--rollouts 32] [--duration 10]
+
+Takes the dataset's training disturbance apart (`verify.closed_loop.error_source_conditions`):
+the ideal network, jitter only, noise only, the whole disturbance, and the whole disturbance with
+the noise on one port only (M1 at the master, N2 at the slave). Every condition has the same
+held-out operator inputs and the same draws, so a difference between two rows is that part's
+effect alone. Channels: the modified wave channel and, with `--run`, the run's channel with and
+without the passivity controller.
+
+Also, per channel, how much of the noise on M1 reaches the master's output N1 *in closed loop*:
+the RMS of N1(whole disturbance) − N1(noise on N2 only) over the first `--records` rollouts,
+beside the RMS of b·n_M1, what the modified wave law N1 = b·M1 + … passes on before the loop
+reacts. The dataset's config (its delay, jitter, noise, plant) comes from `--data`, else the
+`paper` preset. Writes benchmarks/results/error_sources.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's teleop_jax
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common import write_results  # noqa: E402
+from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax.evaluate import Setup, build_drive, evaluate, public, records_of  # noqa: E402
+from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
+from teleop_jax.verify.closed_loop import error_source_conditions, held_out_forces  # noqa: E402
+
+
+def noise_reaching_n1(channels, conditions, force, params, setup, n: int) -> dict:
+    """Per channel: RMS of N1(whole disturbance) − N1(noise on N2 only) [N] over rollouts 0..n−1,
+    and the RMS of b·n_M1 on the same rollouts (what the wave law's local term carries)."""
+    whole, n2_only = (next(c for c in conditions if c.name == name)
+                      for name in ("training disturbance", "training disturbance, noise on N2 only"))
+    indices = list(range(n))
+    a = records_of(channels, whole, force, params, setup, indices, record=("N1",))
+    b = records_of(channels, n2_only, force, params, setup, indices, record=("N1",))
+    noise = np.asarray(build_drive(jnp.asarray(force[:n], jnp.float32), [whole], setup).noise.values[..., 0])
+    out = {"b_times_noise_rms_N": float(params.b * np.sqrt(np.mean(noise ** 2)))}
+    for label in channels:
+        diff = np.asarray(a[label][0]["N1"], np.float64) - np.asarray(b[label][0]["N1"], np.float64)
+        out[label] = float(np.sqrt(np.nanmean(diff ** 2)))
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", help="a trained run folder: its channel is measured beside the wave channel")
+    parser.add_argument("--data", help="the dataset whose disturbance and plant to take apart (default: the paper preset)")
+    parser.add_argument("--rollouts", type=int, default=32)
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds per rollout")
+    parser.add_argument("--records", type=int, default=8, help="rollouts recorded for the N1 noise figure")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="benchmarks/results/error_sources.json")
+    args = parser.parse_args()
+
+    if args.data:
+        from teleop_jax.data.dataset import load_dataset
+        cfg = load_dataset(args.data, verify=False, signals=()).config
+    else:
+        from teleop_jax.data.config import preset
+        cfg = preset("paper")
+    channels = {"modified-wave": registry.make("modified-wave")}
+    if args.run:
+        from teleop_jax.learned.load import channel_of_run
+        learned = channel_of_run(args.run, cfg.dt)
+        channels = {"learned": learned, "learned" + registry.PC_SUFFIX: PassivityControlled(learned), **channels}
+    conditions = error_source_conditions(cfg)
+    params = params_from_dict(dict(cfg.params))
+    setup = Setup(duration=args.duration, dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
+                  noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode,
+                  seed=int(cfg.seed) + 20_000 + args.seed)
+    force = held_out_forces(cfg, args.rollouts, int(cfg.seed) + 10_000 + args.seed, setup.n_steps)
+    start = time.perf_counter()
+    rows = evaluate(channels, conditions, force, params, setup, progress=lambda m: print(m, flush=True))
+    reaching = noise_reaching_n1(channels, conditions, force, params, setup, min(args.records, args.rollouts))
+    seconds = time.perf_counter() - start
+
+    print(f"\nposition RMS x_m − x_s [m] ({args.rollouts} held-out rollouts × {args.duration:g} s, same draws):")
+    print(f"{'condition':42s}" + "".join(f"{label:>22s}" for label in channels))
+    for i, c in enumerate(conditions):
+        cells = [rows[j * len(conditions) + i] for j in range(len(channels))]
+        print(f"{c.name:42s}" + "".join(f"{r['position_rms_m']:>12.4f} ({r['share_passive']:>4.0%} pass.)"
+                                         for r in cells))
+    print(f"\nnoise on M1 reaching N1 in closed loop, RMS [N] (b·n_M1: {reaching['b_times_noise_rms_N']:.1f} N): "
+          + ", ".join(f"{label} {reaching[label]:.1f}" for label in channels))
+    write_results(args.out, {
+        "dataset": args.data or "paper preset", "run": args.run, "rollouts": args.rollouts, "duration_s": args.duration,
+        "seed": args.seed, "load": os.getloadavg(), "seconds": seconds,
+        "conditions": [c.as_dict() for c in conditions],
+        "rows": [dict(public(r), condition=conditions[j % len(conditions)].name) for j, r in enumerate(rows)],
+        "noise_reaching_N1_rms_N": reaching})
+
+
+if __name__ == "__main__":
+    main()
