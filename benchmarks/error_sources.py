@@ -44,7 +44,8 @@ def noise_reaching_n1(channels, conditions, force, params, setup, n: int) -> dic
     indices = list(range(n))
     a = records_of(channels, whole, force, params, setup, indices, record=("N1",))
     b = records_of(channels, n2_only, force, params, setup, indices, record=("N1",))
-    noise = np.asarray(build_drive(jnp.asarray(force[:n], jnp.float32), [whole], setup).noise.values[..., 0])
+    # The draws of a rollout depend on its place in the batch: build the whole batch's drive, as records_of does.
+    noise = np.asarray(build_drive(jnp.asarray(force, jnp.float32), [whole], setup).noise.values[:n, :, 0])
     out = {"b_times_noise_rms_N": float(params.b * np.sqrt(np.mean(noise ** 2)))}
     for label in channels:
         diff = np.asarray(a[label][0]["N1"], np.float64) - np.asarray(b[label][0]["N1"], np.float64)
