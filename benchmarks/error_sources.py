@@ -13,7 +13,8 @@ Also, per channel, how much of the noise on M1 reaches the master's output N1 *i
 the RMS of N1(whole disturbance) − N1(noise on N2 only) over the first `--records` rollouts,
 beside the RMS of b·n_M1, what the modified wave law N1 = b·M1 + … passes on before the loop
 reacts. The dataset's config (its delay, jitter, noise, plant) comes from `--data`, else the
-`paper` preset. Writes benchmarks/results/error_sources.json.
+`paper` preset. Writes benchmarks/results/error_sources.json and the tracking figure
+benchmarks/results/error_sources.png (`--plot`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import numpy as np  # noqa: E402
 from common import write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.evaluate import Setup, build_drive, evaluate, public, records_of  # noqa: E402
+from teleop_jax.plotting.closed_loop import plot_tracking  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
 from teleop_jax.verify.closed_loop import error_source_conditions, held_out_forces  # noqa: E402
 
@@ -62,6 +64,7 @@ def main():
     parser.add_argument("--records", type=int, default=8, help="rollouts recorded for the N1 noise figure")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="benchmarks/results/error_sources.json")
+    parser.add_argument("--plot", default="benchmarks/results/error_sources.png", help="the tracking figure")
     args = parser.parse_args()
 
     if args.data:
@@ -94,11 +97,15 @@ def main():
                                          for r in cells))
     print(f"\nnoise on M1 reaching N1 in closed loop, RMS [N] (b·n_M1: {reaching['b_times_noise_rms_N']:.1f} N): "
           + ", ".join(f"{label} {reaching[label]:.1f}" for label in channels))
+    public_rows = [dict(public(r), condition=conditions[j % len(conditions)].name) for j, r in enumerate(rows)]
+    plot_tracking(public_rows, args.plot, title=f"Where the tracking error comes from: {args.rollouts} held-out "
+                                                f"rollouts × {args.duration:g} s per condition, same draws")
+    print(f"wrote {args.plot}")
     write_results(args.out, {
         "dataset": args.data or "paper preset", "run": args.run, "rollouts": args.rollouts, "duration_s": args.duration,
         "seed": args.seed, "load": os.getloadavg(), "seconds": seconds,
         "conditions": [c.as_dict() for c in conditions],
-        "rows": [dict(public(r), condition=conditions[j % len(conditions)].name) for j, r in enumerate(rows)],
+        "rows": public_rows,
         "noise_reaching_N1_rms_N": reaching})
 
 
