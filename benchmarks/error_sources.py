@@ -32,10 +32,10 @@ import numpy as np  # noqa: E402
 
 from common import write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
-from teleop_jax.evaluate import Setup, build_drive, evaluate, public, records_of  # noqa: E402
+from teleop_jax.evaluate import build_drive, evaluate, public, records_of  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_tracking  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
-from teleop_jax.verify.closed_loop import error_source_conditions, held_out_forces  # noqa: E402
+from teleop_jax.verify.closed_loop import error_source_conditions, held_out_rollouts  # noqa: E402
 
 
 def noise_reaching_n1(channels, conditions, force, params, setup, n: int) -> dict:
@@ -80,10 +80,7 @@ def main():
         channels = {"learned": learned, "learned" + registry.PC_SUFFIX: PassivityControlled(learned), **channels}
     conditions = error_source_conditions(cfg)
     params = params_from_dict(dict(cfg.params))
-    setup = Setup(duration=args.duration, dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
-                  noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode,
-                  seed=int(cfg.seed) + 20_000 + args.seed)
-    force = held_out_forces(cfg, args.rollouts, int(cfg.seed) + 10_000 + args.seed, setup.n_steps)
+    setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
     start = time.perf_counter()
     rows = evaluate(channels, conditions, force, params, setup, progress=lambda m: print(m, flush=True))
     reaching = noise_reaching_n1(channels, conditions, force, params, setup, min(args.records, args.rollouts))

@@ -26,10 +26,10 @@ import numpy as np  # noqa: E402
 from common import write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.data.dataset import load_dataset  # noqa: E402
-from teleop_jax.evaluate import Setup, evaluate  # noqa: E402
+from teleop_jax.evaluate import evaluate  # noqa: E402
 from teleop_jax.learned.load import channel_of_run  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
-from teleop_jax.verify.closed_loop import default_conditions, held_out_forces  # noqa: E402
+from teleop_jax.verify.closed_loop import default_conditions, held_out_rollouts  # noqa: E402
 
 COMPARED = ("training disturbance", "ideal network", "twice the delay")
 
@@ -49,10 +49,7 @@ def main():
     conditions = [c for c in main_conditions + extra if c.name in COMPARED]
     learned = channel_of_run(args.run, cfg.dt)
     channels = {"learned" + registry.PC_SUFFIX: PassivityControlled(learned), "modified-wave": registry.make("modified-wave")}
-    setup = Setup(duration=args.duration, dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
-                  noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode,
-                  seed=int(cfg.seed) + 20_000 + args.seed)
-    force = held_out_forces(cfg, args.rollouts, int(cfg.seed) + 10_000 + args.seed, setup.n_steps)
+    setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
     start = time.perf_counter()
     rows = evaluate(channels, conditions, force, params_from_dict(dict(cfg.params)), setup,
                     progress=lambda m: print(m, flush=True))

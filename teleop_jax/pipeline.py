@@ -571,7 +571,7 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, q
     setup = Setup(duration=min(1.0, cfg.duration), dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
                   noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode, seed=int(cfg.seed) + 30_000)
     say("equivalence: the channel in the loop against the trained sequence functions")
-    force = closed_loop.held_out_forces(cfg, 4, int(cfg.seed) + 10_000 + int(seed), setup.n_steps)
+    force = closed_loop.held_out_forces(cfg, 4, int(cfg.seed) + closed_loop.FORCE_SEED + int(seed), setup.n_steps)
     result = {"recipe": "causal", "run": str(run_dir), "dataset": str(data),
               "same_dataset": ds.meta["content_hash"] == info["content_hash"], "quick": quick, "seed": seed,
               "dt": float(cfg.dt), "equivalence": evidence.equivalence(channel, force, params, setup, main[0])}
@@ -674,7 +674,6 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
     """The run's channel beside the modified wave channel, each with and without the controller,
     under the default conditions on held-out inputs: the main conditions at ``sizes["main"]``
     (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted."""
-    from .evaluate import Setup
     from .learned.load import NOT_CAUSAL
     from .plotting.closed_loop import plot_rollout_per_channel, plot_tracking
     from .sim import params_from_dict
@@ -683,17 +682,14 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
     groups = dict(zip(("main", "extra"), closed_loop.default_conditions(cfg, quick)))
     channels = closed_loop.compared_channels(learned)
     params = params_from_dict(dict(cfg.params))
-    force_seed = int(cfg.seed) + 10_000 + int(seed)
+    force_seed = int(cfg.seed) + closed_loop.FORCE_SEED + int(seed)
     loop = {"rows": [], "pc_effect": [], "force_seed": force_seed, "sizes": {},
             "notes": {} if learned.causal else {"learned": NOT_CAUSAL}, "plots": [], "seconds": 0.0}
     for group, conditions in groups.items():
         if not conditions:
             continue
         n_rollouts, duration = sizes[group]
-        setup = Setup(duration=duration, dt=cfg.dt, jitter_sample_time=cfg.jitter_sample_time,
-                      noise_sample_time=cfg.noise_sample_time, noise_mode=cfg.noise_mode,
-                      seed=int(cfg.seed) + 20_000 + seed)
-        force = closed_loop.held_out_forces(cfg, n_rollouts, force_seed, setup.n_steps)
+        setup, force = closed_loop.held_out_rollouts(cfg, n_rollouts, duration, seed)
         part = closed_loop.run(channels, conditions, force, params, setup, progress=say)
         for r in part["rows"]:
             r["duration_s"] = duration

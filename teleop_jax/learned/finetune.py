@@ -78,14 +78,14 @@ import numpy as np
 from flax import struct
 
 from ..errors import UserError
-from ..verify.closed_loop import CONTACT_STIFFNESS     # 0.19 N/m: the contact verify runs
+from ..verify.closed_loop import (CONTACT_STIFFNESS,    # 0.19 N/m: the contact verify runs
+                                  FORCE_SEED, default_conditions, held_out_rollouts)
 
 LEARNABLE = ("lin_w", "lin_b", "local_w", "blend", "nets")
 FIXED = ("mean", "scale", "out_mean", "out_scale", "local_mean", "local_scale")
 SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")
 CHECKPOINT_FORMAT = "teleop-jax.finetune-checkpoint"
 TRAIN_SEED, EVAL_FORCE_SEED, EVAL_DRAW_SEED = 40_000, 60_000, 70_000
-REPORT_FORCE_SEED, REPORT_DRAW_SEED = 10_000, 20_000      # verify's held-out forces and draws
 
 
 @dataclasses.dataclass(frozen=True)
@@ -525,17 +525,13 @@ def compare(channels: dict, data_config, plant, rollouts: int, duration: float, 
     ...), with each channel's loss terms against the ideal response on those very rollouts, and
     the ideal response itself (the modified wave channel on the ideal network) for reference. One
     simulation per channel (free space and contact in one batch, recorded)."""
-    from ..evaluate import Condition, Setup, build_drive, public, summarise
-    from ..verify.closed_loop import default_conditions, held_out_forces
+    from ..evaluate import Condition, build_drive, public, summarise
 
     say = progress or (lambda message: None)
     c = data_config
-    s0 = int(c.seed)
-    setup = Setup(duration=duration, dt=c.dt, jitter_sample_time=c.jitter_sample_time,
-                  noise_sample_time=c.noise_sample_time, noise_mode=c.noise_mode, seed=s0 + REPORT_DRAW_SEED)
+    setup, force = held_out_rollouts(c, rollouts, duration)
     config = sim_config(c, setup.n_steps)
-    force = held_out_forces(c, rollouts, s0 + REPORT_FORCE_SEED, config.n_steps)
-    conditions, _ = default_conditions(c, quick=True)          # training disturbance: free space, contact
+    conditions, _ = default_conditions(c, quick=True)   # training disturbance: free space, contact
     names = tuple(x.name for x in conditions)
     ideal = [Condition(delay=c.delay)] * 2
     drives = (build_drive(force, conditions, setup), build_drive(force, ideal, setup))
@@ -565,8 +561,8 @@ def compare(channels: dict, data_config, plant, rollouts: int, duration: float, 
     ideal_rows = len(rows)
     add("modified-wave", batch.ideal, np.full(2 * rollouts, -1, np.int32), False,
         ("ideal network (constant T0, no noise)", "ideal network, contact"))
-    return {"rollouts": rollouts, "duration_s": duration, "force_seed": s0 + REPORT_FORCE_SEED,
-            "draw_seed": s0 + REPORT_DRAW_SEED, "rows": rows[:ideal_rows], "ideal_network": rows[ideal_rows:]}
+    return {"rollouts": rollouts, "duration_s": duration, "force_seed": int(c.seed) + FORCE_SEED,
+            "draw_seed": setup.seed, "rows": rows[:ideal_rows], "ideal_network": rows[ideal_rows:]}
 
 
 def simulate_records(channel, batch: Batch, config):

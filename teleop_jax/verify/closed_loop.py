@@ -24,6 +24,7 @@ from teleop_jax.sim import PassivityControlled
 
 CONTACT_STIFFNESS = 0.19     # N/m: stable with the paper's gains (the slave goes unstable above ~0.2)
 OPERATOR = dict(operator_damping=2.0, operator_stiffness=10.0)   # N·s/m, N/m: a light grip
+FORCE_SEED, DRAW_SEED = 10_000, 20_000   # verify's held-out forces and draws: offsets from the dataset's seed
 
 
 def held_out_forces(data_config, n: int, seed: int, n_steps: int):
@@ -36,6 +37,18 @@ def held_out_forces(data_config, n: int, seed: int, n_steps: int):
     names = cfg.kind_names()
     kinds = jnp.asarray(np.arange(n) % len(names), jnp.int32)
     return jax.lax.map(lambda a: _force(cfg, names, *a), (keys, kinds))
+
+
+def held_out_rollouts(data_config, n: int, duration: float, seed: int = 0) -> tuple[Setup, jnp.ndarray]:
+    """Verify's held-out rollouts: the `Setup` (the dataset's step, disturbance timing and noise
+    mode; draws from seed s0 + DRAW_SEED + `seed`) and n operator forces of `duration` seconds
+    (from s0 + FORCE_SEED + `seed`), s0 the dataset's seed. Every tool that compares channels on
+    "verify's rollouts" takes them from here."""
+    s0 = int(data_config.seed) + int(seed)
+    setup = Setup(duration=duration, dt=data_config.dt, jitter_sample_time=data_config.jitter_sample_time,
+                  noise_sample_time=data_config.noise_sample_time, noise_mode=data_config.noise_mode,
+                  seed=s0 + DRAW_SEED)
+    return setup, held_out_forces(data_config, n, s0 + FORCE_SEED, setup.n_steps)
 
 
 def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition], list[Condition]]:
