@@ -1,6 +1,7 @@
 """Is the learned channel's tracking different from the wave channel's, beyond the sampling noise?
 
     python benchmarks/paired_tracking.py --run RUN --data paper.h5 [--rollouts 128] [--duration 10] [--seed 1]
+        [--trust FULL NONE | --trust off]
 
 The learned channel inside the passivity controller and the modified wave channel on the same
 held-out rollouts (verify's force and draw seeds, offset by `--seed`; seed 0 gives verify's own
@@ -25,6 +26,7 @@ import numpy as np  # noqa: E402
 
 from common import write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax.commands.verify import add_trust_argument, trust_of  # noqa: E402
 from teleop_jax.data.dataset import load_dataset  # noqa: E402
 from teleop_jax.evaluate import evaluate  # noqa: E402
 from teleop_jax.learned.load import channel_of_run  # noqa: E402
@@ -41,13 +43,16 @@ def main():
     parser.add_argument("--rollouts", type=int, default=128)
     parser.add_argument("--duration", type=float, default=10.0, help="seconds per rollout")
     parser.add_argument("--seed", type=int, default=1, help="offset of verify's seeds (0: verify's own rollouts)")
+    add_trust_argument(parser)
     parser.add_argument("--out", default="benchmarks/results/paired_tracking.json")
     args = parser.parse_args()
+    trust = trust_of(args.trust)
 
     cfg = load_dataset(args.data, verify=False, signals=()).config
     main_conditions, extra = default_conditions(cfg)
     conditions = [c for c in main_conditions + extra if c.name in COMPARED]
     learned = channel_of_run(args.run, cfg.dt)
+    learned = learned if trust is None else learned.with_trust(trust)
     channels = {"learned" + registry.PC_SUFFIX: PassivityControlled(learned), "modified-wave": registry.make("modified-wave")}
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
     start = time.perf_counter()
@@ -68,8 +73,8 @@ def main():
               f"ratio {r['ratio']:.4f}; paired mean-square difference {r['mean_square_difference_m2']:+.4f} ± "
               f"{r['standard_error_m2']:.4f} m² (SE); learned worse in {r['share_rollouts_learned_worse']:.0%} of rollouts")
     write_results(args.out, dict(run=args.run, dataset=args.data, rollouts=args.rollouts, duration_s=args.duration,
-                                 seed=args.seed, seconds=time.perf_counter() - start, load=os.getloadavg(),
-                                 results=results))
+                                 seed=args.seed, trust=list(learned.trust), seconds=time.perf_counter() - start,
+                                 load=os.getloadavg(), results=results))
 
 
 if __name__ == "__main__":

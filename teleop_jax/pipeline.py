@@ -494,11 +494,12 @@ def _train_paper(data, out, *, preset, params, learners, folds, gap, window, str
 
 def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int | None = None,
            duration: float | None = None, extra_rollouts: int | None = None, extra_duration: float | None = None,
-           seed: int = 0, overwrite: bool = False, quiet: bool = False) -> dict:
+           seed: int = 0, trust: tuple | None = None, overwrite: bool = False, quiet: bool = False) -> dict:
     """Evidence about a trained channel, and the channel in the closed loop beside the modified wave
     channel; writes verify.json, verify.md and the figures into `out` (default: the run folder).
     `rollouts` × `duration` size the main closed-loop conditions, `extra_rollouts` × `extra_duration`
-    the others (defaults by recipe, see `_sizes`)."""
+    the others (defaults by recipe, see `_sizes`). `trust` replaces a causal run's own lateness
+    range of its residual (`CausalChannel.with_trust`; None keeps it)."""
     from .io.atomic import check_output
     from .learned.load import recipe_of
 
@@ -508,11 +509,19 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     for d in (duration, extra_duration):
         if d is not None and not d > 0:
             raise UserError("--duration / --extra-duration must be > 0")
+    if trust is not None:
+        from .learned.model import check_trust
+
+        trust = check_trust(trust)
     out_dir = Path(out) if out else Path(run_dir)
     check_output(out_dir / "verify.json", overwrite=overwrite, what="verification")
     kw = dict(data=data, out=out_dir, quick=quick, sizes=(rollouts, duration, extra_rollouts, extra_duration),
               seed=seed, quiet=quiet)
-    return _verify_causal(run_dir, **kw) if recipe_of(run_dir) == "causal" else _verify_paper(run_dir, **kw)
+    if recipe_of(run_dir) == "causal":
+        return _verify_causal(run_dir, trust=trust, **kw)
+    if trust is not None:
+        raise UserError("--trust applies to network-causal runs only (a paper-recipe run has no residual on a law)")
+    return _verify_paper(run_dir, **kw)
 
 
 def _sizes(sizes, cfg, quick: bool, causal: bool) -> dict:
@@ -544,7 +553,7 @@ def _stage_timer(quiet: bool):
     return say, stages, start
 
 
-def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, quiet: bool) -> dict:
+def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, quiet: bool, trust) -> dict:
     import jax
 
     from .ensemble import run as runlib
@@ -557,6 +566,7 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, q
 
     say, stages, start = _stage_timer(quiet)
     channel, manifest = causal.load(run_dir)
+    channel = channel if trust is None else channel.with_trust(trust)
     info = manifest["dataset"]
     data = Path(data or info["path"])
     if not data.is_file():
@@ -574,7 +584,8 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, q
     force = closed_loop.held_out_forces(cfg, 4, int(cfg.seed) + closed_loop.FORCE_SEED + int(seed), setup.n_steps)
     result = {"recipe": "causal", "run": str(run_dir), "dataset": str(data),
               "same_dataset": ds.meta["content_hash"] == info["content_hash"], "quick": quick, "seed": seed,
-              "dt": float(cfg.dt), "equivalence": evidence.equivalence(channel, force, params, setup, main[0])}
+              "dt": float(cfg.dt), "trust": list(channel.trust),
+              "equivalence": evidence.equivalence(channel, force, params, setup, main[0])}
     say("paper metrics: (Algorithm 6) on the combination of the test columns")
     result["paper_metrics"] = evidence.paper_metrics(channel, cdata, k_paper, 2_000 if quick else 10_000)
     say("Jacobians: of the streaming residuals")

@@ -224,3 +224,36 @@ def test_the_error_breakdown_finds_where_a_model_errs():
         assert entry["models"]["linear"]["error_share"] == pytest.approx(0.25)   # a uniform error: its share
         assert entry["models"]["linear"]["r2_as_other_steps"] == pytest.approx(entry["models"]["linear"]["r2"])
         assert out[name]["noise_kick"]["fraction"] == pytest.approx(causal.KICK_STEPS / hold)
+
+
+def test_beyond_the_trained_lateness_the_channel_is_the_wave_law():
+    """`CausalConfig.trust`: at a constant delay well past the training lateness (z > trust[1]) the
+    learned residual is gone and the closed loop is the modified wave channel's, to float rounding;
+    the same channel trusted everywhere is not. Inside the range the weight is 1, and it falls
+    linearly between the two bounds."""
+    import dataclasses
+
+    from teleop_jax.errors import UserError
+    from teleop_jax.learned.config import CausalConfig
+    from test_finetune import tiny_channel
+
+    bare = tiny_channel()                                    # lateness scale 0.03 s, mean 0
+    trusted = bare.replace(master=dataclasses.replace(bare.master, trust=(3.0, 4.0)),
+                           slave=dataclasses.replace(bare.slave, trust=(3.0, 4.0)))
+    late = jnp.asarray([0.0, 0.06, 0.09, 0.105, 0.12, 0.5])
+    rows = jnp.zeros((late.size, 5)).at[:, feat.LATENESS].set(late)
+    np.testing.assert_allclose(trusted.master.trust_weight(trusted.params["master"], rows),
+                               [1, 1, 1, 0.5, 0, 0], atol=1e-6)
+    with pytest.raises(UserError, match="trust"):
+        CausalConfig(trust=(4.0, 3.0))
+
+    n = 400
+    force = 50.0 * jnp.sin(2 * jnp.pi * 0.8 * jnp.arange(n) * 1e-3)[None].repeat(2, axis=0)
+    drive = make_drive(jax.random.PRNGKey(0), force, 1e-3, delay=0.3, jitter_variance=0.0,
+                       jitter_sample_time=0.3, noise_power=1.0)        # lateness 0.2 s: z = 6.7
+    config = SimConfig(n_steps=n, max_delay=0.5, record=("x_m", "x_s", "N1", "M2"))
+    wave, _ = simulate(paper_params(), drive, config, channels.make("modified-wave"))
+    for channel, same in ((trusted, True), (bare, False)):
+        out, _ = simulate(paper_params(), drive, config, channel)
+        gap = max(float(jnp.max(jnp.abs(out[s] - wave[s])) / float(jnp.max(jnp.abs(wave[s])))) for s in config.record)
+        assert (gap < 1e-5) == same, gap

@@ -91,6 +91,15 @@ def test_missing_or_incomplete_run_folder_is_one_line_exit_2(run_dir, tmp_path, 
     assert "metrics.json is missing" in err and len(err.splitlines()) == 1
 
 
+def test_a_bad_or_misplaced_trust_range_is_one_line_exit_2(run_dir, tmp_path, capsys):
+    for args, message in ((["--trust", "4", "3"], "trust must be"), (["--trust", "3"], "two numbers"),
+                          (["--trust", "3", "4"], "network-causal runs only")):
+        assert main(["verify", str(run_dir), "--quick", "--out", str(tmp_path / "r"), *args]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "r").exists()
+
+
 # --------------------------------------------------------------------------- integral passivity in the loop
 
 def _drive(n, delay, batch=3):

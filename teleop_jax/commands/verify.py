@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
+from ..errors import UserError
 from ..pipeline import QUICK_DURATION_S, QUICK_ROLLOUTS
 
 
@@ -37,9 +39,37 @@ def add_parser(sub) -> None:
                         "noise, operator impedance); default 128 for a causal run (not run with --quick)")
     p.add_argument("--extra-duration", type=float, default=None, help="their length in s (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling and of the held-out inputs")
+    add_trust_argument(p)
     p.add_argument("--overwrite", action="store_true", help="replace an existing verify.json / verify.md in --out")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run)
+
+
+def add_trust_argument(p) -> None:
+    p.add_argument("--trust", nargs="+", default=None, metavar="Z", type=_trust_word,
+                   help="a causal run's residual trusted up to FULL standard deviations of the training lateness "
+                        "above its mean, fading to none at NONE (`--trust 3 4`, the default of new runs), or "
+                        "`--trust off` (everywhere, as runs before the setting); default: the run's own")
+
+
+def _trust_word(word: str):
+    if word == "off":
+        return word
+    try:
+        return float(word)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'off', got {word!r}") from None
+
+
+def trust_of(values) -> tuple | None:
+    """--trust's values as `CausalChannel.with_trust` takes them (None: the run's own)."""
+    if values is None:
+        return None
+    if values == ["off"]:
+        return ()
+    if "off" in values or len(values) != 2:
+        raise UserError(f"--trust takes two numbers FULL NONE or the word off, got {' '.join(map(str, values))}")
+    return tuple(values)
 
 
 def run(args) -> int:
@@ -47,7 +77,7 @@ def run(args) -> int:
 
     result = verify(args.run_dir, data=args.data, out=args.out, quick=args.quick, rollouts=args.rollouts,
                     duration=args.duration, extra_rollouts=args.extra_rollouts, extra_duration=args.extra_duration,
-                    seed=args.seed, overwrite=args.overwrite, quiet=args.quiet)
+                    seed=args.seed, trust=trust_of(args.trust), overwrite=args.overwrite, quiet=args.quiet)
     if not args.quiet:
         out = Path(args.out) if args.out else Path(args.run_dir)
         print(f"wrote {out / 'verify.json'} and verify.md in {result['seconds']:.1f} s")

@@ -13,6 +13,7 @@ each recurrent member, the trees on one row. Prophet's clock runs at ``t_offset 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax.numpy as jnp
@@ -63,6 +64,19 @@ class CausalChannel(ChannelBase):
         """The same channel without members the combinations ignore (`model.Side.pruned`)."""
         (master, pm), (slave, ps) = self.master.pruned(self.params["master"]), self.slave.pruned(self.params["slave"])
         return self.replace(params={"master": pm, "slave": ps}, master=master, slave=slave)
+
+    def with_trust(self, trust) -> "CausalChannel":
+        """The same channel with both sides' residuals trusted over `trust` (`model.Side.trust_weight`;
+        () everywhere): a setting of where to deploy the residual, not of what was learned."""
+        from .model import check_trust
+
+        trust = check_trust(trust)
+        return self.replace(master=dataclasses.replace(self.master, trust=trust),
+                            slave=dataclasses.replace(self.slave, trust=trust))
+
+    @property
+    def trust(self) -> tuple:
+        return self.master.trust
 
     def residuals(self, U_master, m1, U_slave, n2, t0, dt):
         """Offline: both sides' residuals (B, N) over feature sequences and port samples, the same function."""

@@ -11,6 +11,7 @@ import dataclasses
 
 from ..errors import UserError
 from ..models.config import MetaConfig, ProphetConfig
+from .model import check_trust
 from .train import SequenceConfig
 
 MEMBERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
@@ -45,6 +46,11 @@ class CausalConfig:
     # no worse than the best single member (cost: local < linear < members < blend < xgboost):
     # XGBoost's trees cost more per control step than all the networks together.
     tolerance: float = 0.02
+    # The residual is trusted where the training data had the received sample's lateness: in full
+    # up to trust[0] standard deviations of the training lateness above its mean, fading linearly
+    # to none at trust[1], where the channel is the exact modified wave law. An empty tuple trusts
+    # it everywhere.
+    trust: tuple = (3.0, 4.0)
 
     def __post_init__(self):
         unknown = [m for m in self.members if m not in MEMBERS]
@@ -57,6 +63,7 @@ class CausalConfig:
             raise UserError("n_folds must be >= 2 and window >= 1")
         if not self.tolerance >= 0:
             raise UserError(f"tolerance must be >= 0, got {self.tolerance}")
+        object.__setattr__(self, "trust", check_trust(self.trust))
         if not set(self.combinations) <= {"select", "blend", "xgboost"} or "select" not in self.combinations:
             raise UserError("combinations must include 'select' (so the stack is never worse than its best member "
                             "on the held-out slice) and may add 'blend' and 'xgboost'")

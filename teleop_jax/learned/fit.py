@@ -282,7 +282,7 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
     if kind == "blend":
         params["blend"] = jnp.asarray(blend, jnp.float32)
     side = Side(name, cfg.window, tuple(members), kind, choice, _XGBTrees(xgb.get_booster(), 1) if kind == "xgboost"
-                else None)
+                else None, cfg.trust)
     report = {"combination": kind, "choice": names[choice] if kind == "select" else None,
               "blend_weights": dict(zip(names, blend.tolist())) if blend is not None else None,
               "validation_mse": scores, "columns": names, "timings_s": timings,

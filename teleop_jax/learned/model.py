@@ -10,7 +10,8 @@ sample (M1(k) at the master, N2(k) at the slave: known to that side, and affine,
 implicit solve stays exact; it lets the side react to a noise jump in its own port within the
 step) — plus the combination of the members, which depend on the past only. `Side.sequence` is
 the same step scanned over whole trajectories (offline metrics, out-of-fold predictions): the
-offline numbers are those of the streaming function.
+offline numbers are those of the streaming function. Where the received sample is later than the
+training data had it, the residual fades out (`Side.trust_weight`), leaving the exact wave law.
 
 Members, each predicting on top of the linear member (so a member whose own part is zero *is*
 the linear member):
@@ -38,7 +39,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import UserError
+from .features import LATENESS
+
 COMBINATIONS = ("select", "blend", "xgboost")
+
+
+def check_trust(trust) -> tuple:
+    """`trust` as a tuple, () or (full, none) with 0 <= full < none; a clear error otherwise."""
+    try:
+        values = tuple(float(x) for x in trust)
+    except (TypeError, ValueError):
+        values = None
+    if values is None or values and not (len(values) == 2 and 0 <= values[0] < values[1]):
+        raise UserError(f"trust must be () or two numbers 0 <= full < none (standard deviations of the training "
+                        f"lateness above its mean), got {trust!r}")
+    return values
 
 
 @dataclasses.dataclass(eq=False)
@@ -64,6 +80,7 @@ class Side:
     combination: str = "select"
     choice: int = 0                # column of `select`
     meta: Any = None               # `_XGBTrees` evaluator (xgboost)
+    trust: tuple = ()              # (full, none): lateness range of the residual (`trust_weight`); () everywhere
 
     # ------------------------------------------------------------------ state
     def init_carry(self, batch: int, params) -> dict:
@@ -108,10 +125,22 @@ class Side:
     def residual(self, params, combined, local):
         return (self.local_term(params, local) + combined) * params["out_scale"] + params["out_mean"]
 
+    def trust_weight(self, params, u):
+        """The share of the residual kept for feature rows u (..., 5) raw: 1 while the received
+        sample's lateness is at most `trust[0]` standard deviations of the training lateness above
+        its mean, falling linearly to 0 at `trust[1]`. Beyond the delays it was trained on (twice
+        the nominal delay, say) the residual is an extrapolation; without it the channel is the
+        exact modified wave law. The lateness is known to the side (time stamps): still causal."""
+        if not self.trust:
+            return jnp.ones(u.shape[:-1], u.dtype)
+        full, none = self.trust
+        z = (u[..., LATENESS] - params["mean"][LATENESS]) / params["scale"][LATENESS]
+        return jnp.clip((none - z) / (none - full), 0.0, 1.0).astype(u.dtype)
+
     def step(self, params, carry, u, t, local):
         """(new carry, residual (B,) in physical units; `Affine` when `local` is)."""
         carry, cols = self.columns(params, carry, u, t)
-        return carry, self.residual(params, self.combine(params, cols), local)
+        return carry, self.residual(params, self.combine(params, cols), local) * self.trust_weight(params, u)
 
     def pruned(self, params) -> tuple["Side", dict]:
         """This side without the members its combination ignores (a `select` of one column, a
@@ -134,14 +163,17 @@ class Side:
     def sequence(self, params, U, local, t0, dt, *, columns: bool = False):
         """The streaming function over trajectories U (B, N, 5) raw, with the own port's samples
         `local` (B, N), from k = 0, Prophet's clock at t0 + k·dt (t0 (B,)): the residual (B, N)
-        physical, or with `columns` the standardised columns (B, N, 2 + J)."""
+        physical, trust-weighted, or with `columns` the standardised columns (B, N, 2 + J),
+        unweighted."""
         U = jnp.asarray(U, jnp.float32)
         batch, n = U.shape[:2]
 
         def one(carry, xs):
             k, u, loc = xs
             carry, cols = self.columns(params, carry, u, t0 + k * dt)
-            return carry, cols if columns else self.residual(params, self.combine(params, cols), loc)
+            if columns:
+                return carry, cols
+            return carry, self.residual(params, self.combine(params, cols), loc) * self.trust_weight(params, u)
 
         xs = (jnp.arange(n), jnp.swapaxes(U, 0, 1), jnp.swapaxes(jnp.asarray(local, jnp.float32), 0, 1))
         _, out = jax.lax.scan(one, self.init_carry(batch, params), xs)

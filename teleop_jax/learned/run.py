@@ -66,13 +66,14 @@ def test_predictions(channel: CausalChannel, data: CausalData, columns: bool = T
         cols = np.asarray(side.sequence(params, U, local, t0, data.dt, columns=True))[rows, steps] if columns else None
         analytic = sd.analytic[traj][rows, steps]
         local_term = np.asarray(side.local_term(params, sd.local[traj][rows, steps]))
+        trusted = np.asarray(side.trust_weight(params, U))[rows, steps]
         per_side[name] = dict(stack=analytic + residual, analytic=analytic, wave=sd.wave[traj][rows, steps],
                               target=sd.target[traj][rows, steps])
         if cols is not None:
             names = ["local", "linear"] + [m.name for m in side.members]
             for j, n in enumerate(names):
-                per_side[name][n] = analytic + (local_term + cols[:, j]) * float(params["out_scale"]) + \
-                    float(params["out_mean"])
+                per_side[name][n] = analytic + trusted * ((local_term + cols[:, j]) * float(params["out_scale"]) +
+                                                          float(params["out_mean"]))
     for key in per_side["master"]:
         if key in per_side["slave"]:
             out[key] = np.stack([per_side["master"][key], per_side["slave"][key]], axis=1)
@@ -282,7 +283,7 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
             reg = XGBRegressor()
             reg.load_model(bytearray(data[f"{name}.meta.ubj"]))
             meta = _XGBTrees(reg.get_booster(), 1)
-        sides[name] = Side(name, cfg.window, tuple(members), s["combination"], int(s["choice"]), meta)
+        sides[name] = Side(name, cfg.window, tuple(members), s["combination"], int(s["choice"]), meta, cfg.trust)
         params[name] = p
     channel = CausalChannel(params, sides["master"], sides["slave"], float(manifest["nominal"]),
                             float(manifest["t_offset"]))
@@ -300,6 +301,7 @@ def config_from_dict(d: dict) -> CausalConfig:
     d["meta"] = MetaConfig(**d["meta"])
     d["members"] = tuple(d["members"])
     d["combinations"] = tuple(d["combinations"])
+    d["trust"] = tuple(d.get("trust", ()))     # a run written before the field trusted its residual everywhere
     return CausalConfig(**d)
 
 

@@ -236,6 +236,15 @@ def _f(v, spec=".4g"):
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
 
+def _trust_line(trust) -> str:
+    if trust is None:           # a verify.json written before the setting
+        return ""
+    if not trust:
+        return "The learned residual is trusted at every lateness."
+    return (f"The learned residual is trusted up to {trust[0]:g} standard deviations of the training lateness above "
+            f"its mean, fading to none at {trust[1]:g}.")
+
+
 def markdown(result: dict, figure_names: dict | None = None) -> str:
     """verify.md of a verification result (as `teleop-jax verify` computes it or verify.json holds
     it). `figure_names` renames the figures it links (`teleop-jax paper` copies them as fig_*.png)."""
@@ -247,7 +256,7 @@ def markdown(result: dict, figure_names: dict | None = None) -> str:
 
         lines = [f"# Verification of run `{r['run']}` (network-causal recipe)", "",
                  f"Dataset `{r['dataset']}`; {'quick' if r['quick'] else 'full'} mode, seed {r['seed']}, "
-                 f"{r['seconds']:.1f} s.", ""]
+                 f"{r['seconds']:.1f} s. {_trust_line(r.get('trust'))}", ""]
         lines += evidence(r) + [""] + closed_loop_markdown(r["closed_loop"], figure_names=renamed) + [""]
         return "\n".join(lines)
     lines = [f"# Verification of run `{r['run']}`", "",
