@@ -5,11 +5,11 @@
 
 The learned channel inside the passivity controller and the modified wave channel on the same
 held-out rollouts (verify's force and draw seeds, offset by `--seed`; seed 0 gives verify's own
-rollouts), under the training disturbance, the ideal network and twice the delay. Per condition:
-both pooled position RMS, their ratio, and the paired difference of the per-rollout mean squares
-(learned − wave) with its standard error: the pooled RMS² is the mean of the per-rollout mean
-squares (every rollout has the same number of steps), so a difference of more than about two
-standard errors is not sampling noise. Writes benchmarks/results/paired_tracking.json.
+rollouts), under the training disturbance, the ideal network, twice the delay and ten times the
+noise. Per condition: both pooled position RMS, their ratio, and the paired difference of the
+per-rollout mean squares (learned − wave) with its standard error: the pooled RMS² is the mean of
+the per-rollout mean squares (every rollout has the same number of steps), so a difference of
+more than about two standard errors is not sampling noise. Writes benchmarks/results/paired_tracking.json.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from teleop_jax.learned.load import channel_of_run  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
 from teleop_jax.verify.closed_loop import default_conditions, held_out_rollouts  # noqa: E402
 
-COMPARED = ("training disturbance", "ideal network", "twice the delay")
+COMPARED = ("training disturbance", "ideal network", "twice the delay", "ten times the noise")
 
 
 def main():
