@@ -257,3 +257,12 @@ def test_beyond_the_trained_lateness_the_channel_is_the_wave_law():
         out, _ = simulate(paper_params(), drive, config, channel)
         gap = max(float(jnp.max(jnp.abs(out[s] - wave[s])) / float(jnp.max(jnp.abs(wave[s])))) for s in config.record)
         assert (gap < 1e-5) == same, gap
+
+
+def test_a_run_keeps_its_trust_range_and_older_runs_load_as_trusted_everywhere(causal_run):
+    from teleop_jax.learned import run as causal
+
+    manifest = causal.read_manifest(causal_run)
+    assert tuple(manifest["config"]["trust"]) == (3.0, 4.0) == channel_of_run(str(causal_run)).trust
+    older = {k: v for k, v in manifest["config"].items() if k != "trust"}
+    assert causal.config_from_dict(older).trust == ()
