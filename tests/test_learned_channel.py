@@ -231,21 +231,19 @@ def test_beyond_the_trained_lateness_the_channel_is_the_wave_law():
     learned residual is gone and the closed loop is the modified wave channel's, to float rounding;
     the same channel trusted everywhere is not. Inside the range the weight is 1, and it falls
     linearly between the two bounds."""
-    import dataclasses
-
     from teleop_jax.errors import UserError
     from teleop_jax.learned.config import CausalConfig
     from test_finetune import tiny_channel
 
     bare = tiny_channel()                                    # lateness scale 0.03 s, mean 0
-    trusted = bare.replace(master=dataclasses.replace(bare.master, trust=(3.0, 4.0)),
-                           slave=dataclasses.replace(bare.slave, trust=(3.0, 4.0)))
+    trusted = bare.with_trust((3, 4))
     late = jnp.asarray([0.0, 0.06, 0.09, 0.105, 0.12, 0.5])
     rows = jnp.zeros((late.size, 5)).at[:, feat.LATENESS].set(late)
     np.testing.assert_allclose(trusted.master.trust_weight(trusted.params["master"], rows),
                                [1, 1, 1, 0.5, 0, 0], atol=1e-6)
-    with pytest.raises(UserError, match="trust"):
-        CausalConfig(trust=(4.0, 3.0))
+    for bad in ((4.0, 3.0), (1.0,), "ab"):
+        with pytest.raises(UserError, match="trust"):
+            CausalConfig(trust=bad)
 
     n = 400
     force = 50.0 * jnp.sin(2 * jnp.pi * 0.8 * jnp.arange(n) * 1e-3)[None].repeat(2, axis=0)
