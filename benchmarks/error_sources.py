@@ -1,6 +1,7 @@
 """Where the tracking error under the training disturbance comes from.
 
     python benchmarks/error_sources.py [--run RUN] [--data PATH.h5] [--rollouts 32] [--duration 10]
+        [--trust FULL NONE | --trust off]
 
 Takes the dataset's training disturbance apart (`verify.closed_loop.error_source_conditions`):
 the ideal network, jitter only, noise only, the whole disturbance, and the whole disturbance with
@@ -32,6 +33,7 @@ import numpy as np  # noqa: E402
 
 from common import write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax.commands.verify import add_trust_argument, trust_of  # noqa: E402
 from teleop_jax.evaluate import build_drive, evaluate, public, records_of  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_tracking  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
@@ -63,9 +65,11 @@ def main():
     parser.add_argument("--duration", type=float, default=10.0, help="seconds per rollout")
     parser.add_argument("--records", type=int, default=8, help="rollouts recorded for the N1 noise figure")
     parser.add_argument("--seed", type=int, default=0)
+    add_trust_argument(parser)
     parser.add_argument("--out", default="benchmarks/results/error_sources.json")
     parser.add_argument("--plot", default="benchmarks/results/error_sources.png", help="the tracking figure")
     args = parser.parse_args()
+    trust = trust_of(args.trust)
 
     if args.data:
         from teleop_jax.data.dataset import load_dataset
@@ -77,6 +81,7 @@ def main():
     if args.run:
         from teleop_jax.learned.load import channel_of_run
         learned = channel_of_run(args.run, cfg.dt)
+        learned = learned if trust is None else learned.with_trust(trust)
         channels = {"learned": learned, "learned" + registry.PC_SUFFIX: PassivityControlled(learned), **channels}
     conditions = error_source_conditions(cfg)
     params = params_from_dict(dict(cfg.params))
@@ -100,7 +105,8 @@ def main():
     print(f"wrote {args.plot}")
     write_results(args.out, {
         "dataset": args.data or "paper preset", "run": args.run, "rollouts": args.rollouts, "duration_s": args.duration,
-        "seed": args.seed, "load": os.getloadavg(), "seconds": seconds,
+        "seed": args.seed, "trust": list(learned.trust) if args.run else None, "load": os.getloadavg(),
+        "seconds": seconds,
         "conditions": [c.as_dict() for c in conditions],
         "rows": public_rows,
         "noise_reaching_N1_rms_N": reaching})
