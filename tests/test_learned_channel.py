@@ -264,3 +264,26 @@ def test_a_run_keeps_its_trust_range_and_older_runs_load_as_trusted_everywhere(c
     assert tuple(manifest["config"]["trust"]) == (3.0, 4.0) == channel_of_run(str(causal_run)).trust
     older = {k: v for k, v in manifest["config"].items() if k != "trust"}
     assert causal.config_from_dict(older).trust == ()
+
+
+def test_a_run_trusted_everywhere_scores_its_columns_with_the_sums_older_runs_stored(causal_run, causal_dataset):
+    """Runs from before the trust range load as trusted everywhere, and `predict` must reproduce
+    their stored metrics bit for bit: every column's prediction is the sum in the old order."""
+    from teleop_jax.data.dataset import load_dataset
+    from teleop_jax.learned import run as causal
+    from teleop_jax.learned.data import causal_data
+
+    channel, manifest = causal.load(causal_run)
+    channel = channel.with_trust(())
+    ds = load_dataset(causal_dataset)
+    data = causal_data(ds, ds.prepare(window=manifest["dataset"]["window"], stride=manifest["dataset"]["stride"]))
+    got = causal.test_predictions(channel, data)
+    trajectories, rows = np.unique(data.test_steps[:, 0], return_inverse=True)
+    steps = data.test_steps[:, 1]
+    side, params, sd = channel.master, channel.params["master"], data.sides["master"]
+    cols = np.asarray(side.sequence(params, jnp.asarray(sd.U[trajectories]), jnp.asarray(sd.local[trajectories]),
+                                    jnp.asarray(data.t0[trajectories]), data.dt, columns=True))[rows, steps]
+    local_term = np.asarray(side.local_term(params, sd.local[trajectories][rows, steps]))
+    old = (sd.analytic[trajectories][rows, steps] + (local_term + cols[:, 1]) * float(params["out_scale"])
+           + float(params["out_mean"]))
+    np.testing.assert_array_equal(got["linear"][:, 0], old)

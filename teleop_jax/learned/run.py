@@ -72,8 +72,10 @@ def test_predictions(channel: CausalChannel, data: CausalData, columns: bool = T
         if cols is not None:
             names = ["local", "linear"] + [m.name for m in side.members]
             for j, n in enumerate(names):
-                per_side[name][n] = analytic + trusted * ((local_term + cols[:, j]) * float(params["out_scale"]) +
-                                                          float(params["out_mean"]))
+                # summed in the order runs before the trust range were scored in, so that their
+                # stored metrics still reproduce bit for bit (trusted is exactly 1 there)
+                per_side[name][n] = (analytic + trusted * (local_term + cols[:, j]) * float(params["out_scale"])
+                                     + trusted * float(params["out_mean"]))
     for key in per_side["master"]:
         if key in per_side["slave"]:
             out[key] = np.stack([per_side["master"][key], per_side["slave"][key]], axis=1)
