@@ -122,8 +122,10 @@ class Side:
         """The learned gain on this step's own port sample, standardised (`local` may be `Affine`)."""
         return (local - params["local_mean"]) * (params["local_w"] / params["local_scale"])
 
-    def residual(self, params, combined, local):
-        return (self.local_term(params, local) + combined) * params["out_scale"] + params["out_mean"]
+    def residual(self, params, combined, local, u):
+        """The physical residual of a combined column, weighted by `trust_weight` on the rows u."""
+        r = (self.local_term(params, local) + combined) * params["out_scale"] + params["out_mean"]
+        return r * self.trust_weight(params, u) if self.trust else r
 
     def trust_weight(self, params, u):
         """The share of the residual kept for feature rows u (..., 5) raw: 1 while the received
@@ -140,7 +142,7 @@ class Side:
     def step(self, params, carry, u, t, local):
         """(new carry, residual (B,) in physical units; `Affine` when `local` is)."""
         carry, cols = self.columns(params, carry, u, t)
-        return carry, self.residual(params, self.combine(params, cols), local) * self.trust_weight(params, u)
+        return carry, self.residual(params, self.combine(params, cols), local, u)
 
     def pruned(self, params) -> tuple["Side", dict]:
         """This side without the members its combination ignores (a `select` of one column, a
@@ -173,7 +175,7 @@ class Side:
             carry, cols = self.columns(params, carry, u, t0 + k * dt)
             if columns:
                 return carry, cols
-            return carry, self.residual(params, self.combine(params, cols), loc) * self.trust_weight(params, u)
+            return carry, self.residual(params, self.combine(params, cols), loc, u)
 
         xs = (jnp.arange(n), jnp.swapaxes(U, 0, 1), jnp.swapaxes(jnp.asarray(local, jnp.float32), 0, 1))
         _, out = jax.lax.scan(one, self.init_carry(batch, params), xs)
