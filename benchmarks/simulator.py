@@ -14,19 +14,30 @@ machine is shared, so runs with a load above ~1.5 are slower than the machine is
 
     python benchmarks/simulator.py                 # full run, writes benchmarks/results/simulator.json
     python benchmarks/simulator.py --quick         # small sizes, for a smoke check
+
+The run measures with teleop_jax's loop hoisting (`teleop_jax/__init__.py`: XLA:CPU compiles each
+while loop into one function) and then, as its baseline, runs the step loop again in a child process
+with XLA's default per-kernel loops (`--loops per-kernel --step-only`; the option is per process).
 """
 
 from __future__ import annotations
 
 import os
+import sys
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+PER_KERNEL_LOOPS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024"   # XLA's default
+# `--loops per-kernel` (parsed again below) has to be in XLA_FLAGS before teleop_jax and JAX start.
+if "--loops" in sys.argv[:-1] and sys.argv[sys.argv.index("--loops") + 1] == "per-kernel":
+    os.environ["XLA_FLAGS"] += " " + PER_KERNEL_LOOPS
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
+import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
-import sys  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -146,6 +157,11 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes (smoke check)")
     parser.add_argument("--block", type=int, default=50, help="SimConfig.block for the block path")
+    parser.add_argument("--chunk", type=int, default=128, help="SimConfig.chunk for the chunked step loop")
+    parser.add_argument("--loops", choices=("hoisted", "per-kernel"), default="hoisted",
+                        help="XLA:CPU loops compiled into one function each (teleop_jax's setting) or XLA's default")
+    parser.add_argument("--step-only", action="store_true",
+                        help="only the step loop's columns (no baseline child, compiled loop, NumPy or limits)")
     parser.add_argument("--out", default="benchmarks/results/simulator.json")
     args = parser.parse_args()
 
@@ -165,10 +181,15 @@ def main():
         "jax": {}, "jax_time_major": {}, "jax_sharded_2_devices": {}, "jax_sharded_2_devices_time_major": {},
         "jax_block": {}, "jax_block_time_major": {}, "jax_block_E_only": {}, "jax_E_only": {},
         "jax_sharded_2_devices_E_only": {}, "compiled_numba": {}, "numpy": {},
+        "loops": args.loops, "xla_flags": os.environ.get("XLA_FLAGS", ""), "chunk": args.chunk,
+        "jax_chunked_time_major": {}, "jax_sharded_2_devices_chunked_time_major": {},
+        "jax_chunked_E_only": {}, "jax_sharded_2_devices_chunked_E_only": {},
     }
     if not compiled.available():
         print("numba is not installed (pip install 'teleop-jax[bench]'): the compiled-loop column is skipped", flush=True)
     e_only, e_only_blocks = (dataclasses.replace(c, record=("E",)) for c in (config, blocks))
+    chunked = dataclasses.replace(config, time_major=True, chunk=args.chunk)
+    chunked_e_only = dataclasses.replace(chunked, record=("E",))
     for batch in batches:
         drive = drive_for(batch, n_steps)
         steps = batch * n_steps
@@ -181,23 +202,43 @@ def main():
             results["jax_sharded_2_devices_time_major"][batch] = rate(
                 lambda: simulate_sharded(params, drive, dataclasses.replace(config, time_major=True)), steps)
             results["jax_sharded_2_devices_E_only"][batch] = rate(lambda: simulate_sharded(params, drive, e_only), steps)
-        results["jax_block"][batch] = rate(lambda: simulate(params, drive, blocks), steps)
-        results["jax_block_time_major"][batch] = rate(
-            lambda: simulate(params, drive, dataclasses.replace(blocks, time_major=True)), steps)
         results["jax_E_only"][batch] = rate(lambda: simulate(params, drive, e_only), steps)
-        results["jax_block_E_only"][batch] = rate(lambda: simulate(params, drive, e_only_blocks), steps)
+        in_chunks = batch > args.chunk
+        if in_chunks:
+            results["jax_chunked_time_major"][batch] = rate(lambda: simulate(params, drive, chunked), steps)
+            results["jax_chunked_E_only"][batch] = rate(lambda: simulate(params, drive, chunked_e_only), steps)
+            if sharded:
+                results["jax_sharded_2_devices_chunked_time_major"][batch] = rate(
+                    lambda: simulate_sharded(params, drive, chunked), steps)
+                results["jax_sharded_2_devices_chunked_E_only"][batch] = rate(
+                    lambda: simulate_sharded(params, drive, chunked_e_only), steps)
         line = (f"batch {batch:>5}: step loop {row('jax')['steps_per_s']:.3g}, time-major {row('jax_time_major')['steps_per_s']:.3g}"
                 + (f", sharded {row('jax_sharded_2_devices')['steps_per_s']:.3g}, sharded time-major "
                    f"{row('jax_sharded_2_devices_time_major')['steps_per_s']:.3g}" if sharded else "")
-                + f"; block {row('jax_block')['steps_per_s']:.3g}, block time-major {row('jax_block_time_major')['steps_per_s']:.3g}"
-                + f"; E only: step {row('jax_E_only')['steps_per_s']:.3g}, block {row('jax_block_E_only')['steps_per_s']:.3g}"
-                + (f", sharded {row('jax_sharded_2_devices_E_only')['steps_per_s']:.3g}" if sharded else ""))
+                + (f"; chunk {args.chunk} time-major {row('jax_chunked_time_major')['steps_per_s']:.3g}" if in_chunks else "")
+                + (f", sharded {row('jax_sharded_2_devices_chunked_time_major')['steps_per_s']:.3g}"
+                   if in_chunks and sharded else "")
+                + f"; E only: step {row('jax_E_only')['steps_per_s']:.3g}"
+                + (f", sharded {row('jax_sharded_2_devices_E_only')['steps_per_s']:.3g}" if sharded else "")
+                + (f", chunk {args.chunk} {row('jax_chunked_E_only')['steps_per_s']:.3g}" if in_chunks else "")
+                + (f", chunk {args.chunk} sharded {row('jax_sharded_2_devices_chunked_E_only')['steps_per_s']:.3g}"
+                   if in_chunks and sharded else ""))
+        if args.step_only:
+            print(line + f"  trajectory-steps/s (load {load():.2f}, {args.loops} loops)", flush=True)
+            continue
+        results["jax_block"][batch] = rate(lambda: simulate(params, drive, blocks), steps)
+        results["jax_block_time_major"][batch] = rate(
+            lambda: simulate(params, drive, dataclasses.replace(blocks, time_major=True)), steps)
+        results["jax_block_E_only"][batch] = rate(lambda: simulate(params, drive, e_only_blocks), steps)
+        line += (f"; block {row('jax_block')['steps_per_s']:.3g}, block time-major {row('jax_block_time_major')['steps_per_s']:.3g}"
+                 f", block E only {row('jax_block_E_only')['steps_per_s']:.3g}")
         if compiled.available():
             inputs = compiled.prepare(params, drive, DT, config.buffer_length)
             results["compiled_numba"][batch] = rate(lambda: compiled.simulate_compiled(inputs)[0]["E"], steps)
             line += f"; compiled (numba) {row('compiled_numba')['steps_per_s']:.3g}"
             for kind in ("jax", "jax_time_major", "jax_block", "jax_block_time_major", "jax_sharded_2_devices",
-                         "jax_sharded_2_devices_time_major"):
+                         "jax_sharded_2_devices_time_major", "jax_chunked_time_major",
+                         "jax_sharded_2_devices_chunked_time_major"):
                 if batch in results[kind]:
                     results[kind][batch]["ratio_to_compiled"] = (results[kind][batch]["steps_per_s"]
                                                                  / row("compiled_numba")["steps_per_s"])
@@ -219,6 +260,10 @@ def main():
                       f"difference {max(results['check_compiled_vs_step']['max_relative_difference'].values()):.2e}, "
                       f"same status {results['check_compiled_vs_step']['same_status']}", flush=True)
 
+    if args.step_only:
+        results["machine"]["load_at_end"] = os.getloadavg()
+        write_results(args.out, results)
+        return
     for batch in batches:
         drive = drive_for(batch, numpy_steps)
         per_step = lambda h: np.asarray(h.values)[:, np.minimum(np.arange(numpy_steps) // h.hold_steps, h.values.shape[1] - 1)]
@@ -245,7 +290,8 @@ def main():
     memory_ceiling, compute_ceiling = bandwidth / bytes_, peak / flops
     achieved = max(results[kind].get(top, {}).get("steps_per_s", 0)
                    for kind in ("jax", "jax_time_major", "jax_sharded_2_devices", "jax_sharded_2_devices_time_major",
-                                "jax_block", "jax_block_time_major"))
+                                "jax_block", "jax_block_time_major", "jax_chunked_time_major",
+                                "jax_sharded_2_devices_chunked_time_major"))
     results["limits"] = dict(
         flops_per_trajectory_step=flops, bytes_per_trajectory_step=bytes_,
         bytes_per_trajectory_step_time_major=bytes_per_step(len(SIGNALS) - 1, transpose=False),
@@ -275,8 +321,22 @@ def main():
                                    healthy=int((np.asarray(status) < 0).sum()), peak_rss_gib=peak_rss_gib(), load=load())
     print(f"long   {long_batch} x {long_steps * DT:g} s, decimated 10, 4 signals: {elapsed:.1f} s, "
           f"peak RSS {peak_rss_gib():.2f} GiB", flush=True)
+    if args.loops == "hoisted":
+        results["per_kernel_loops"] = per_kernel_baseline(args)
     results["machine"]["load_at_end"] = os.getloadavg()
     write_results(args.out, results)
+
+
+def per_kernel_baseline(args) -> dict:
+    """The step loop's columns again with XLA's default per-kernel loops, in a child process (the
+    loop option is fixed when JAX starts)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "per_kernel.json"
+        command = [sys.executable, __file__, "--loops", "per-kernel", "--step-only", "--chunk", str(args.chunk),
+                   "--out", str(out)] + (["--quick"] if args.quick else [])
+        print("baseline: the step loop with XLA's per-kernel loops (child process)", flush=True)
+        subprocess.run(command, check=True, env=dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+        return json.loads(out.read_text())
 
 
 if __name__ == "__main__":

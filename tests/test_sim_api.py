@@ -231,6 +231,56 @@ def test_time_major_records_and_sharding_agree_with_the_default():
     np.testing.assert_allclose(sharded["t"], base["t"])
 
 
+def test_a_batch_run_in_chunks_gives_the_whole_batch_numbers_and_gradients():
+    # 5 trajectories in groups of 2 (the last group redoes one); the third is pushed past the
+    # divergence threshold.
+    force = sine_drive(0.1, 400, batch=5).force.at[2].multiply(1e9)
+    drive = make_drive(jax.random.PRNGKey(3), force, DT, jitter_variance=0.001, jitter_sample_time=0.1, noise_power=1.0)
+    config = SimConfig(n_steps=400, max_delay=0.5, record=("t", "x_s", "N1", "E"))
+    base, status = simulate(paper_params(), drive, config)
+    assert list(np.asarray(status) >= 0) == [False, False, True, False, False]
+    for time_major in (False, True):
+        layout = dataclasses.replace(config, time_major=time_major)
+        got, got_status = simulate(paper_params(), drive, dataclasses.replace(layout, chunk=2))
+        for name in ("x_s", "N1", "E"):
+            want = base[name].T if time_major else base[name]
+            assert got[name].shape == want.shape
+            np.testing.assert_allclose(got[name], want, rtol=1e-5, atol=1e-6)
+            assert np.array_equal(np.isnan(got[name]), np.isnan(want))
+        np.testing.assert_array_equal(got["t"], base["t"])
+        np.testing.assert_array_equal(got_status, status)
+    tally, tally_status = sim.simulate_tally(paper_params(), drive, config)
+    got, got_status = sim.simulate_tally(paper_params(), drive, dataclasses.replace(config, chunk=2))
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(tally)):
+        np.testing.assert_allclose(a, b, rtol=1e-5)
+    np.testing.assert_array_equal(got_status, tally_status)
+
+    def loss(params, config):
+        r, _ = rollout(params, drive.replace(force=force.at[2].set(force[0])), config)
+        return jnp.mean(r["x_s"] ** 2) + 1e-3 * jnp.mean(r["E"])
+
+    grad = jax.jit(jax.value_and_grad(loss), static_argnames="config")
+    (value, g), (chunked_value, chunked_g) = grad(paper_params(), config), grad(paper_params(), dataclasses.replace(config, chunk=2))
+    np.testing.assert_allclose(chunked_value, value, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(chunked_g), jax.tree.leaves(g)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7 * float(jnp.max(jnp.abs(jnp.stack(jax.tree.leaves(g))))))
+    with pytest.raises(UserError, match="chunk must be"):
+        SimConfig(n_steps=10, chunk=-1)
+
+
+def test_the_step_loop_compiles_into_one_function():
+    # teleop_jax sets XLA:CPU's loop-hoisting option when it is imported (teleop_jax/__init__.py):
+    # the compiled step loop is then one call marked for the one-function emitter, not a loop of kernels.
+    import os
+
+    import teleop_jax
+
+    assert f"{teleop_jax.LOOP_HOISTING_OPTION}={teleop_jax.LOOP_HOISTING_BYTES}" in os.environ["XLA_FLAGS"]
+    config = SimConfig(n_steps=50, max_delay=0.5, record=("x_m",))
+    text = _rollout_jit.lower(paper_params(), sine_drive(0.1, 50), config, sim.default_channel()).compile().as_text()
+    assert 'xla_cpu_small_call="true"' in text
+
+
 def test_the_real_time_stepper_is_the_rollout_step_by_step():
     """`Stepper` (flat donated buffers, one call per control period) gives the rollout's numbers,
     here with the two-port controller and a jittered, noisy drive, and its state unpacks to the

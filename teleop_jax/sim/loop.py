@@ -64,6 +64,11 @@ class SimConfig:
     # Reverse mode of the step loop with the delay lines' adjoint updated in place (`adjoint.py`);
     # False lets JAX differentiate the scan itself (needed for forward mode, `jax.jvp`).
     line_adjoint: bool = True
+    # Trajectories stepped together: a larger batch runs in groups of `chunk`, one group's whole
+    # rollout after the other, inside the same program, so that a group's state and delay lines stay
+    # in the CPU's caches (README, "Benchmarks"); the numbers agree to float rounding. For forward
+    # rollouts: under `grad` the backward pass pays per group. 0: the whole batch at once.
+    chunk: int = 0
 
     def __post_init__(self):
         if not (self.dt > 0):
@@ -81,6 +86,8 @@ class SimConfig:
             raise UserError(f"decimate must be >= 1 and divide n_steps={self.n_steps}, got {self.decimate}")
         if self.block < 0 or (self.block and self.block % self.decimate):
             raise UserError(f"block must be 0 or a multiple of decimate={self.decimate}, got {self.block}")
+        if self.chunk < 0:
+            raise UserError(f"chunk must be >= 0 trajectories (0: the whole batch at once), got {self.chunk}")
         if self.dtype not in ("float32", "float64"):
             raise UserError(f"dtype must be float32 or float64, got {self.dtype!r}")
         if self.dtype == "float64" and not jax.config.jax_enable_x64:
@@ -299,12 +306,19 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel=None):
     (B,) int32, −1 for a healthy rollout and the first diverged step otherwise.
     """
     channel = default_channel() if channel is None else channel
+    batch = drive.force.shape[0]
+    if config.chunk and batch > config.chunk:
+        inner = dataclasses.replace(config, chunk=0, record=tuple(s for s in config.record if s != "t"))
+        records, status = _by_chunks(lambda d: rollout(params, d, inner, channel), drive, config.chunk,
+                                     (int(config.time_major), 0))
+        if "t" in config.record:
+            records["t"] = config.times()
+        return records, status
     if config.block and block_path.supports(channel):
         return block_path.block_rollout(params, drive, config, channel)
     dtype = config.dtype
     params = params.astype(dtype)
     drive = jax.tree.map(lambda a: jnp.asarray(a, dtype), drive)
-    batch = drive.force.shape[0]
     state = init_state(config, batch, channel)
     tables, per_step = _step_inputs(drive)
 
@@ -326,6 +340,29 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel=None):
 _rollout_jit = jax.jit(rollout, static_argnames=("config",))
 
 
+def _by_chunks(run, drive: Drive, chunk: int, axes):
+    """``run(drive)`` on groups of `chunk` trajectories, one group after the other, each group's
+    outputs written into the whole batch's as it finishes; `axes` gives each output's batch axis
+    (a prefix of the outputs' structure). The last group starts early enough to end with the batch,
+    so it redoes a few trajectories rather than padding the batch."""
+    batch = drive.force.shape[0]
+
+    def take(start):
+        return jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, chunk, 0), drive)
+
+    def whole(axis, part):
+        return jnp.zeros(part.shape[:axis] + (batch,) + part.shape[axis + 1:], part.dtype)
+
+    def group(g, outputs):
+        start = jnp.minimum(g * chunk, batch - chunk)
+        put = lambda axis, whole, part: jax.lax.dynamic_update_slice_in_dim(whole, part, start, axis)
+        return jax.tree.map(put, axes, outputs, run(take(start)))
+
+    parts = jax.eval_shape(run, take(0))
+    axes = jax.tree.map(lambda axis, part: jax.tree.map(lambda _: axis, part), axes, parts)   # one per output
+    return jax.lax.fori_loop(0, -(-batch // chunk), group, jax.tree.map(whole, axes, parts))
+
+
 @struct.dataclass
 class Tally:
     """Per-trajectory statistics accumulated at every step of a rollout, over the steps before it
@@ -343,10 +380,13 @@ def tally_rollout(params: Params, drive: Drive, config: SimConfig, channel=None)
     """Like `rollout`, but returns ``(Tally, status)`` instead of records (`record` and
     `decimate` are ignored)."""
     channel = default_channel() if channel is None else channel
+    batch = drive.force.shape[0]
+    if config.chunk and batch > config.chunk:
+        inner = dataclasses.replace(config, chunk=0)
+        return _by_chunks(lambda d: tally_rollout(params, d, inner, channel), drive, config.chunk, 0)
     config = dataclasses.replace(config, record=("x_m", "x_s", "F_h", "F_e", "E"), decimate=1, time_major=True)
     params = params.astype(config.dtype)
     drive = jax.tree.map(lambda a: jnp.asarray(a, config.dtype), drive)
-    batch = drive.force.shape[0]
     zero = jnp.zeros((batch,), config.dtype)
     inf = jnp.full((batch,), jnp.inf, config.dtype)
     start = (init_state(config, batch, channel), Tally(jnp.zeros((batch,), jnp.int32), zero, zero, inf, -inf, zero))
