@@ -10,11 +10,12 @@ __version__ = "0.1.0"
 # recurrent networks) as one kernel launch per fused operation per iteration, unless the loop moves
 # fewer bytes than this option, in which case the whole loop is compiled into one function. XLA's
 # default (1 KiB) leaves every loop of this package on the per-kernel path; the threshold below
-# hoists them all. Measured on 2 cores (README, "Benchmarks"): the step loop 6-16x faster at batch 1,
-# about 3.5x at batch 256. A loop holding an operation the one-function emitter lacks (a scatter, as
-# in the gradient's backward pass) stays on the per-kernel path. Set the option yourself in XLA_FLAGS
-# (XLA's default: `--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024`) and
-# it is left alone; so is any other `xla_backend_extra_options` (the flag takes one list).
+# hoists them all. Measured on 2 cores (README, "Benchmarks"): the step loop 9x faster at batch 1,
+# up to 2.5x at batch 256. A loop the one-function emitter cannot take stays on the per-kernel
+# path: here the gradient's backward pass, which holds the line adjoint's scatter-adds. Set the
+# option in XLA_FLAGS yourself (XLA's default:
+# `--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024`) and it is left alone;
+# so is any other `xla_backend_extra_options` (the flag takes one list).
 LOOP_HOISTING_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 LOOP_HOISTING_BYTES = 10**15
 
