@@ -180,9 +180,9 @@ def evaluate(channels: Mapping[str, object], conditions: Sequence[Condition], fo
                          f"got {tuple(force.shape)}")
     say = progress or (lambda message: None)
     n_inputs = force.shape[0]
-    config = setup.sim_config(conditions)
     rows: dict[tuple, dict] = {}
     for label, channel in channels.items():
+        config = setup.sim_config(conditions, chunk=getattr(channel, "group", 0))
         for indices in _groups(conditions, n_inputs, setup.n_steps, max_samples):
             chunk = [conditions[i] for i in indices]
             say(f"{label}: {len(chunk)} condition(s) × {n_inputs} rollouts of {setup.duration:g} s "

@@ -105,3 +105,21 @@ def test_error_sources_put_the_wave_channels_error_on_the_noise_at_m1():
     assert rms["training disturbance"] > 2 * rms["jitter only"]
     assert rms["training disturbance, noise on M1 only"] == pytest.approx(rms["training disturbance"], rel=0.05)
     assert rms["training disturbance, noise on N2 only"] == pytest.approx(rms["jitter only"], rel=0.05)
+
+
+def test_evaluate_steps_a_delay_line_channel_in_groups_and_gets_the_whole_batchs_summary(monkeypatch):
+    from teleop_jax import channels as registry
+    from teleop_jax.evaluate import Condition, Setup, evaluate
+    from teleop_jax.sim.channels import DelayLineChannel
+
+    setup = Setup(duration=0.2, jitter_sample_time=0.05)
+    conditions = [Condition(delay=0.05, jitter_variance=1e-4, noise_power=1.0), Condition(delay=0.1)]
+    force = 50.0 * jnp.sin(jnp.arange(80)[:, None] * 0.1 + jnp.arange(setup.n_steps)[None] * 6e-3)
+    channel = registry.make("modified-wave")
+    assert channel.group == 128 and registry.make("wave+pc").group == 128      # 160 rollouts: two groups
+    grouped = evaluate({"wave": channel}, conditions, force, paper_params(), setup)
+    monkeypatch.setattr(DelayLineChannel, "group", 0)
+    whole = evaluate({"wave": channel}, conditions, force, paper_params(), setup)
+    for a, b in zip(grouped, whole):
+        for key in ("position_rms_m", "force_rms_N", "min_energy_J"):
+            assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-9), key

@@ -42,6 +42,7 @@ class CausalChannel(ChannelBase):
     t_offset: float = struct.field(pytree_node=False, default=0.0)
     affine = True
     causal = True
+    group = 0          # its networks' matrix products want the whole batch (20 % slower in groups of 128)
 
     def init(self, batch: int, config) -> CausalState:
         return CausalState(feat.init_received(batch, config), self.master.init_carry(batch, self.params["master"]),

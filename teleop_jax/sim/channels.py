@@ -96,6 +96,10 @@ class ChannelBase:
 
     affine = True
     causal = True
+    # Trajectories a forward evaluation steps together (`SimConfig.chunk`, used by `evaluate`):
+    # small groups keep a delay-line channel's lines in cache (3x faster at batch 1 024 with the
+    # passivity controller); 0, the whole batch, for a channel whose step is matrix products.
+    group = 128
 
     def init(self, batch: int, config):
         return ()
@@ -210,6 +214,7 @@ class WindowChannel(ChannelBase):
     window: int = struct.field(pytree_node=False, default=100)
     affine = False
     causal = False
+    group = 0
 
     def init(self, batch: int, config) -> WindowState:
         history = jnp.zeros((batch, self.window - 1, 4), config.dtype)

@@ -139,6 +139,10 @@ class PassivityControlled(ChannelBase):
     def causal(self):
         return self.inner.causal
 
+    @property
+    def group(self):
+        return getattr(self.inner, "group", 0)
+
     def init(self, batch: int, config) -> PCState:
         zero = jnp.zeros((batch,), config.dtype)
         return PCState(self.inner.init(batch, config), empty_lines(batch, config), Energies(*([zero] * 6)))
