@@ -81,7 +81,7 @@ def main():
     if args.run:
         from teleop_jax.learned.load import channel_of_run
         learned = channel_of_run(args.run, cfg.dt)
-        learned = learned if trust is None else learned.with_trust(trust)
+        learned = learned.with_trust(trust)
         channels = {"learned": learned, "learned" + registry.PC_SUFFIX: PassivityControlled(learned), **channels}
     conditions = error_source_conditions(cfg)
     params = params_from_dict(dict(cfg.params))

@@ -52,7 +52,7 @@ def main():
     main_conditions, extra = default_conditions(cfg)
     conditions = [c for c in main_conditions + extra if c.name in COMPARED]
     learned = channel_of_run(args.run, cfg.dt)
-    learned = learned if trust is None else learned.with_trust(trust)
+    learned = learned.with_trust(trust)
     channels = {"learned" + registry.PC_SUFFIX: PassivityControlled(learned), "modified-wave": registry.make("modified-wave")}
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
     start = time.perf_counter()

@@ -566,7 +566,7 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, q
 
     say, stages, start = _stage_timer(quiet)
     channel, manifest = causal.load(run_dir)
-    channel = channel if trust is None else channel.with_trust(trust)
+    channel = channel.with_trust(trust)
     info = manifest["dataset"]
     data = Path(data or info["path"])
     if not data.is_file():

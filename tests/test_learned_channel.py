@@ -237,6 +237,7 @@ def test_beyond_the_trained_lateness_the_channel_is_the_wave_law():
 
     bare = tiny_channel()                                    # lateness scale 0.03 s, mean 0
     trusted = bare.with_trust((3, 4))
+    assert trusted.with_trust(None) is trusted                 # None keeps the range it has
     late = jnp.asarray([0.0, 0.06, 0.09, 0.105, 0.12, 0.5])
     rows = jnp.zeros((late.size, 5)).at[:, feat.LATENESS].set(late)
     np.testing.assert_allclose(trusted.master.trust_weight(trusted.params["master"], rows),

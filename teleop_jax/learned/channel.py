@@ -68,9 +68,12 @@ class CausalChannel(ChannelBase):
 
     def with_trust(self, trust) -> "CausalChannel":
         """The same channel with both sides' residuals trusted over `trust` (`model.Side.trust_weight`;
-        () everywhere): a setting of where to deploy the residual, not of what was learned."""
+        () everywhere; None keeps the run's own): a setting of where to deploy the residual, not of
+        what was learned."""
         from .model import check_trust
 
+        if trust is None:
+            return self
         trust = check_trust(trust)
         return self.replace(master=dataclasses.replace(self.master, trust=trust),
                             slave=dataclasses.replace(self.slave, trust=trust))
