@@ -14,6 +14,9 @@ process on this machine, on the run's training disturbance with held-out operato
   recorded) at each batch for the learned channel and the modified wave channel, each with and
   without the passivity controller, compile time apart (targets at batch 1 024: 1e5 without the
   controller, 3e4 with it);
+* for a causal run, at the largest batch, the same closed loop with each hybrid part (the
+  LSTM-KMeans-RF forest with its K-Means, Prophet) taken out of every member: what each part costs
+  per step (an ablation of time; the outputs change);
 * XLA's FLOP count of one batched loop step per trajectory, and how far the best rate is from the
   machine's matmul rate;
 * from the measured rates, what the main condition of the full verify (1 024 rollouts × 60 s under
@@ -26,12 +29,14 @@ Writes benchmarks/results/verify.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 if "--one-core" in sys.argv:                   # before JAX starts: XLA sizes its pools from the cores
@@ -68,6 +73,49 @@ def step_flops(channel, params, config, batch):
     cost = fn.lower(*args).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     return float(cost.get("flops", float("nan"))) / batch
+
+
+def without_part(channel, part: str):
+    """The causal channel with every member's `part` ("forest": LSTM-KMeans-RF's K-Means and forest;
+    "prophet": Prophet-LSTM's Prophet) taken out: for what that part costs per loop step. Its
+    outputs differ from the trained channel's; only its time is of interest."""
+    sides = {name: dataclasses.replace(side, members=tuple(dataclasses.replace(m, **{part: None}) for m in side.members))
+             for name, side in (("master", channel.master), ("slave", channel.slave))}
+    return channel.replace(**sides)
+
+
+def part_costs(channel, params, drive, config, steps: int, rounds: int = 4) -> dict:
+    """Closed-loop seconds of the learned channel at this batch, whole and without each hybrid part
+    it has, and each part's share of the whole (an ablation of time, not of accuracy). The variants
+    are timed in turn, `rounds` times, best of each: on a shared machine the speed drifts by tens of
+    per cent within a minute, and drift then reaches every variant alike."""
+    batch = drive.force.shape[0]
+    members = channel.master.members + channel.slave.members
+    rows = {"whole": channel}
+    rows.update({f"without {part}": without_part(channel, part) for part in ("forest", "prophet")
+                 if any(getattr(m, part) is not None for m in members)})
+    runs = {name: (lambda ch=ch: simulate_tally(params, drive, config, ch)) for name, ch in rows.items()}
+    for run in runs.values():
+        jax.block_until_ready(run())                                            # compile
+    best = {name: float("inf") for name in runs}
+    for _ in range(rounds):
+        for name, run in runs.items():
+            start = time.perf_counter()
+            jax.block_until_ready(run())
+            best[name] = min(best[name], time.perf_counter() - start)
+    out = {name: {"run_s": s, "steps_per_s": batch * steps / s} for name, s in best.items()}
+    for name in list(out)[1:]:
+        out[name]["share_of_whole"] = 1 - out[name]["run_s"] / out["whole"]["run_s"]
+    return out
+
+
+def _share(name: str, row: dict) -> str:
+    if "share_of_whole" not in row:
+        return ""
+    share, part = 100 * row["share_of_whole"], name.removeprefix("without ")
+    if share < 0:
+        return f" (slower without {part}, by {-share:.0f} %: its own cost is below what taking it out resolves)"
+    return f" ({share:.0f} % of the step is {part})"
 
 
 def main():
@@ -133,6 +181,14 @@ def main():
               + " trajectory-steps/s", flush=True)
     results["closed_loop"] = loop
     results["amortised_step_us_batch_1"] = {n: 1e6 / v["steps_per_s"] for n, v in loop.get("1", {}).items()}
+
+    if hasattr(learned, "master"):                  # the causal recipe's sides: what each hybrid part costs
+        b = max(batches)
+        costs = part_costs(learned, params, jax.tree.map(lambda a: a[:b], drive_all), sim_cfg, args.steps)
+        results["part_costs"] = {"batch": b, "note": "learned closed loop with each hybrid part taken out of every "
+                                                     "member: its time, not its accuracy", **costs}
+        print(f"parts    batch {b:5d}: " + ", ".join(f"{n} {v['steps_per_s']:.3g} steps/s" + _share(n, v)
+                                                  for n, v in costs.items()), flush=True)
 
     flops = step_flops(learned, params, sim_cfg, 1024)
     rate = matmul_rate()
