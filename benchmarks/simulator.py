@@ -25,7 +25,8 @@ from __future__ import annotations
 import os
 import sys
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+TWO_DEVICES = "--xla_force_host_platform_device_count=2"
+os.environ.setdefault("XLA_FLAGS", TWO_DEVICES)
 PER_KERNEL_LOOPS = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024"   # XLA's default
 # `--loops per-kernel` (parsed again below) has to be in XLA_FLAGS before teleop_jax and JAX start.
 if "--loops" in sys.argv[:-1] and sys.argv[sys.argv.index("--loops") + 1] == "per-kernel":
@@ -280,7 +281,7 @@ def main():
     top = max(batches)
     flops = step_flops(top, config)
     flops_block = block_flops(blocks)
-    from teleop_jax.sim.block import SUB, TILE
+    from teleop_jax.sim.block import SUB
     own = own_block_flops(args.block, max(d for d in range(1, min(SUB, args.block) + 1) if args.block % d == 0))
     bytes_ = bytes_per_step(len(SIGNALS) - 1)
     # Block path, batch-first: force read, two windows read, the doubled line writes, the records (no transpose).
@@ -335,7 +336,7 @@ def per_kernel_baseline(args) -> dict:
         command = [sys.executable, __file__, "--loops", "per-kernel", "--step-only", "--chunk", str(args.chunk),
                    "--out", str(out)] + (["--quick"] if args.quick else [])
         print("baseline: the step loop with XLA's per-kernel loops (child process)", flush=True)
-        subprocess.run(command, check=True, env=dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+        subprocess.run(command, check=True, env=dict(os.environ, XLA_FLAGS=TWO_DEVICES))
         return json.loads(out.read_text())
 
 

@@ -182,7 +182,7 @@ def main():
     results["closed_loop"] = loop
     results["amortised_step_us_batch_1"] = {n: 1e6 / v["steps_per_s"] for n, v in loop.get("1", {}).items()}
 
-    if hasattr(learned, "master"):                  # the causal recipe's sides: what each hybrid part costs
+    if results["recipe"] == "causal":               # its sides' members: what each hybrid part costs
         b = max(batches)
         costs = part_costs(learned, params, jax.tree.map(lambda a: a[:b], drive_all), sim_cfg, args.steps)
         results["part_costs"] = {"batch": b, "note": "learned closed loop with each hybrid part taken out of every "
