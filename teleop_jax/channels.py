@@ -6,7 +6,7 @@ protocol). ``NAME+pc`` is any registered channel inside the two-port passivity c
 ``register("my-channel", MyChannel)``.
 
 Constructors take keyword context and ignore what they do not need: the learned channel needs
-``run`` (a training run folder) and ``dt``.
+``run`` (a training run folder) and ``dt``; ``observed-wave`` takes ``noise_sample_time``.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 from .errors import UserError
 from .sim.channels import DelayLineChannel, modified_wave, original_wave, pure_delay
+from .sim.observer import observed_wave
 from .sim.passivity import PassivityControlled
 
 PC_SUFFIX = "+pc"
@@ -38,6 +39,8 @@ REGISTRY: dict[str, Callable[..., Any]] = {
     "modified-wave": lambda **_: DelayLineChannel(modified_wave),
     "wave": lambda **_: DelayLineChannel(original_wave),
     "pure-delay": lambda **_: DelayLineChannel(pure_delay),
+    # the modified wave law behind the held-noise observer, on the noise's clock (default 0.1 s)
+    "observed-wave": lambda noise_sample_time=0.1, **_: observed_wave(sample_time=noise_sample_time),
     "learned": _learned,
 }
 BUILTIN = ("modified-wave", "wave", "pure-delay")   # the analytic laws, needing no context
@@ -69,4 +72,4 @@ def make(spec: str, **context):
     ``make("learned", run="runs/demo/run", dt=1e-3)``."""
     check_name(spec)
     channel = REGISTRY[spec.removesuffix(PC_SUFFIX)](**context)
-    return PassivityControlled(channel) if spec.endswith(PC_SUFFIX) else channel
+    return PassivityControlled.around(channel) if spec.endswith(PC_SUFFIX) else channel

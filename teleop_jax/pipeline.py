@@ -494,9 +494,11 @@ def _train_paper(data, out, *, preset, params, learners, folds, gap, window, str
 
 def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int | None = None,
            duration: float | None = None, extra_rollouts: int | None = None, extra_duration: float | None = None,
-           seed: int = 0, trust: tuple | None = None, overwrite: bool = False, quiet: bool = False) -> dict:
+           seed: int = 0, trust: tuple | None = None, observer: bool = False, overwrite: bool = False,
+           quiet: bool = False) -> dict:
     """Evidence about a trained channel, and the channel in the closed loop beside the modified wave
-    channel; writes verify.json, verify.md and the figures into `out` (default: the run folder).
+    channel (with `observer`, also behind the held-noise observer, beside `observed-wave`); writes
+    verify.json, verify.md and the figures into `out` (default: the run folder).
     `rollouts` × `duration` size the main closed-loop conditions, `extra_rollouts` × `extra_duration`
     the others (defaults by recipe, see `_sizes`). `trust` replaces a causal run's own lateness
     range of its residual (`CausalChannel.with_trust`; None keeps it)."""
@@ -516,7 +518,7 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     out_dir = Path(out) if out else Path(run_dir)
     check_output(out_dir / "verify.json", overwrite=overwrite, what="verification")
     kw = dict(data=data, out=out_dir, quick=quick, sizes=(rollouts, duration, extra_rollouts, extra_duration),
-              seed=seed, quiet=quiet)
+              seed=seed, observer=observer, quiet=quiet)
     if recipe_of(run_dir) == "causal":
         return _verify_causal(run_dir, trust=trust, **kw)
     if trust is not None:
@@ -553,7 +555,8 @@ def _stage_timer(quiet: bool):
     return say, stages, start
 
 
-def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, quiet: bool, trust) -> dict:
+def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer: bool, quiet: bool,
+                   trust) -> dict:
     import jax
 
     from .ensemble import run as runlib
@@ -592,7 +595,7 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, q
     result["jacobians"] = evidence.jacobians(channel, cdata, k_jac, 16 if quick else 128)
     say("latency: of one loop step")
     result["latency"] = evidence.latency(channel, params, SimConfig(n_steps=1, dt=cfg.dt, max_delay=cfg.max_delay))
-    result["closed_loop"] = _closed_loop(cfg, channel, sizes, quick, seed, say, out)
+    result["closed_loop"] = _closed_loop(cfg, channel, sizes, quick, seed, say, out, observer)
     say("report")
     result["stage_s"], result["seconds"] = stages, time.perf_counter() - start
     result["plots"] = list(result["closed_loop"]["plots"])
@@ -600,7 +603,7 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, q
     return result
 
 
-def _verify_paper(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, quiet: bool) -> dict:
+def _verify_paper(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer: bool, quiet: bool) -> dict:
     import jax
 
     from .ensemble import run as runlib
@@ -664,7 +667,7 @@ def _verify_paper(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, qu
     lat = report.latency(ens, test.X[0], test.t[0], n_calls=100 if quick else 500)
 
     loop = _closed_loop(cfg, channel_of_run(str(run_dir), cfg.dt), _sizes(sizes, cfg, quick, False), quick, seed,
-                        say, out)
+                        say, out, observer)
     plots = list(loop["plots"])
     plot_jacobians(jac, out / "verify_jacobians.png",
                    title=f"Jacobian spectral norms of the stack's networks, run {run_dir}")
@@ -681,21 +684,29 @@ def _verify_paper(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, qu
     return result
 
 
-def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Path) -> dict:
+def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Path, observer: bool = False) -> dict:
     """The run's channel beside the modified wave channel, each with and without the controller,
     under the default conditions on held-out inputs: the main conditions at ``sizes["main"]``
-    (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted."""
+    (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted.
+    With `observer`, also the run's channel behind the held-noise observer, and `observed-wave`."""
     from .learned.load import NOT_CAUSAL
     from .plotting.closed_loop import plot_rollout_per_channel, plot_tracking
     from .sim import params_from_dict
     from .verify import closed_loop
 
     groups = dict(zip(("main", "extra"), closed_loop.default_conditions(cfg, quick)))
-    channels = closed_loop.compared_channels(learned)
+    channels = closed_loop.compared_channels(learned, observer_sample_time=cfg.noise_sample_time if observer else None)
     params = params_from_dict(dict(cfg.params))
     force_seed = int(cfg.seed) + closed_loop.FORCE_SEED + int(seed)
-    loop = {"rows": [], "pc_effect": [], "force_seed": force_seed, "sizes": {},
-            "notes": {} if learned.causal else {"learned": NOT_CAUSAL}, "plots": [], "seconds": 0.0}
+    notes = {} if learned.causal else {"learned": NOT_CAUSAL}
+    if observer:
+        obs = channels[closed_loop.OBSERVED]
+        notes[closed_loop.OBSERVED] = (f"behind the held-noise observer: the run's channel on each port's clean estimate "
+                                       f"plus its noise high-passed at {obs.pass_time:g} s, with a {obs.charge:g} J "
+                                       f"energy reserve per port (docs/channels.md); `observed-wave` is the modified "
+                                       f"wave law behind it")
+    loop = {"rows": [], "pc_effect": [], "force_seed": force_seed, "sizes": {}, "notes": notes, "plots": [],
+            "seconds": 0.0}
     for group, conditions in groups.items():
         if not conditions:
             continue

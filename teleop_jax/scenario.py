@@ -157,7 +157,7 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
                            dtype="float64" if x64 else "float32", **({"record": tuple(record)} if record else {}))
     except ValueError as err:               # SimConfig's own checks (record names, noise mode)
         raise UserError(str(err)) from None
-    value_of_channel = channels.make(spec, run=run, dt=dt)
+    value_of_channel = channels.make(spec, run=run, dt=dt, **({"noise_sample_time": noise[1]} if noise else {}))
     return Scenario(params, config, value_of_channel, values, profile, value, jitter, noise, notes)
 
 

@@ -124,14 +124,16 @@ def _disturbed(n, batch=4, seed=3):
                       jitter_sample_time=0.5, noise_power=1.0)
 
 
+@pytest.mark.parametrize("shares", [(0.0, 0.0), (1.0, 1.0), (0.3, 0.8)])
 @pytest.mark.parametrize("port", sorted(ACTIVE))
-def test_the_controller_keeps_a_channel_that_generates_energy_passive(port):
+def test_the_controller_keeps_a_channel_that_generates_energy_passive(port, shares):
     n = 3_000
     drive = _disturbed(n)
     config = SimConfig(n_steps=n, max_delay=0.5, dtype="float64", divergence_threshold=1e12,
                        record=("E", "M1", "N1", "M2", "N2"))
     raw, _ = simulate(paper_params(), drive, config, ACTIVE[port])
-    controlled, status = simulate(paper_params(), drive, config, PassivityControlled(ACTIVE[port]))
+    controller = PassivityControlled(ACTIVE[port], master_share=shares[0], slave_share=shares[1])
+    controlled, status = simulate(paper_params(), drive, config, controller)
     assert float(np.nanmin(np.asarray(raw["E"]))) < -1.0                 # the channel really is active
     energy = np.asarray(controlled["E"])
     assert np.isfinite(energy).all()

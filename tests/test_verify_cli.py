@@ -40,7 +40,7 @@ def _numbers(obj, path=""):
 def test_verify_quick_writes_the_report_with_finite_numbers(run_dir, tmp_path, capsys):
     out = tmp_path / "report"
     assert main(["verify", str(run_dir), "--quick", "--rollouts", "2", "--duration", "0.3", "--out", str(out),
-                 "--quiet"]) == 0
+                 "--observer", "--quiet"]) == 0
     assert capsys.readouterr().err == ""
     result = json.loads((out / "verify.json").read_text())
     for name in ("verify.md", "verify_worst_rollout_0.png", "verify_tracking.png", "verify_jacobians.png"):
@@ -66,12 +66,14 @@ def test_verify_quick_writes_the_report_with_finite_numbers(run_dir, tmp_path, c
     for name, v in result["jacobians"].items():
         assert v["sigma_max"]["max"] >= v["sigma_max"]["p50"] > 0, name
     rows = result["closed_loop"]["rows"]
-    assert len(rows) == 2 * 4
-    assert {r["channel"] for r in rows} == {"learned", "learned+pc", "modified-wave", "modified-wave+pc"}
+    assert len(rows) == 2 * 8                                         # --observer adds four channels
+    assert {r["channel"] for r in rows} == {name + pc for name in ("learned", "modified-wave", "observed-learned",
+                                                                   "observed-wave") for pc in ("", "+pc")}
     for r in rows:
         if r["channel"].endswith("+pc"):
             assert r["share_passive"] == 1.0, r                      # the controller's guarantee
     assert "not network-causal" in result["closed_loop"]["notes"]["learned"]
+    assert "held-noise observer" in result["closed_loop"]["notes"]["observed-learned"]
     # every number that must exist is finite (None marks 'not computed' / no finite value)
     required = [p for p, v in _numbers({k: result[k] for k in ("paper_metrics", "equivalence", "modulus", "latency")})]
     assert required and all(math.isfinite(v) for _, v in _numbers(result) if v is not None)

@@ -28,7 +28,8 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
                    help="override one parameter (repeatable), e.g. --set env_stiffness=0.1; names: "
                         + param_names_help())
     p.add_argument("--channel", default="modified-wave",
-                   help="a registered channel: modified-wave, wave, pure-delay, or learned (with --run)")
+                   help="a registered channel: modified-wave, wave, pure-delay, fir-wave, observed-wave, or learned "
+                        "(with --run)")
     p.add_argument("--run", default=None, metavar="RUN",
                    help="a folder of `teleop-jax train`: the trained channel for --channel learned")
     p.add_argument("--dt", type=float, default=1e-3,

@@ -40,6 +40,9 @@ def add_parser(sub) -> None:
     p.add_argument("--extra-duration", type=float, default=None, help="their length in s (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling and of the held-out inputs")
     add_trust_argument(p)
+    p.add_argument("--observer", action="store_true",
+                   help="also run the channel behind the held-noise observer, and the observed-wave channel, each "
+                        "with and without the controller (docs/channels.md)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing verify.json / verify.md in --out")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run)
@@ -77,7 +80,8 @@ def run(args) -> int:
 
     result = verify(args.run_dir, data=args.data, out=args.out, quick=args.quick, rollouts=args.rollouts,
                     duration=args.duration, extra_rollouts=args.extra_rollouts, extra_duration=args.extra_duration,
-                    seed=args.seed, trust=trust_of(args.trust), overwrite=args.overwrite, quiet=args.quiet)
+                    seed=args.seed, trust=trust_of(args.trust), observer=args.observer, overwrite=args.overwrite,
+                    quiet=args.quiet)
     if not args.quiet:
         out = Path(args.out) if args.out else Path(args.run_dir)
         print(f"wrote {out / 'verify.json'} and verify.md in {result['seconds']:.1f} s")

@@ -102,3 +102,38 @@ def plot_tracking(rows: list[dict], path, title: str = "") -> None:
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
     plt.close(fig)
+
+
+def plot_pass_time_curve(curve: dict, path) -> None:
+    """The held-noise observer's trade-off (`benchmarks/noise_rejection.py`): position-tracking RMS
+    and the share of passive rollouts against the pass time τ, with and without the energy
+    reserve, bare and inside the controller, beside the modified wave channel and half its
+    tracking error (issue 11's target)."""
+    taus = curve["taus"]
+    labels = ["∞" if t["tau_s"] == "inf" else f"{t['tau_s']:g}" for t in taus]
+    x = np.arange(len(taus))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.6))
+    lines = (("bare", "--o", COLOURS[0], "energy reserve, bare"), ("pc", "-s", COLOURS[1], "energy reserve + controller"),
+             ("bare_no_reserve", ":o", COLOURS[4], "no reserve, bare"),
+             ("pc_no_reserve", "-.s", COLOURS[5], "no reserve + controller"))
+    for key, style, colour, label in lines:
+        ax.plot(x, [t[key]["position_rms_m"] for t in taus], style, color=colour, label=label, ms=5)
+        if not key.startswith("pc"):    # inside the controller passivity holds by construction, to rounding
+            bx.plot(x, [100 * t[key]["share_passive"] for t in taus], style, color=colour, label=label, ms=5)
+    wave, wave_pc = curve["wave"]["position_rms_m"], curve["wave_pc"]["position_rms_m"]
+    ax.axhline(wave, color=COLOURS[2], lw=1.2, label=f"modified wave, ± controller ({wave:.3f} / {wave_pc:.3f} m)")
+    ax.axhline(0.5 * wave, color=COLOURS[3], lw=1.0, ls="-.", label="half the modified wave's (target)")
+    ax.set_yscale("log")
+    ax.set_ylabel("position tracking RMS, x_m − x_s [m]")
+    bx.set_ylabel("passive rollouts, bare [%] (with the controller: all)")
+    bx.set_ylim(-3, 103)
+    for a in (ax, bx):
+        a.set_xticks(x, labels)
+        a.set_xlabel("pass time τ [s] (0: no noise passed on; ∞: the modified wave law)")
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.suptitle(f"Held-noise observer around the modified wave law: {curve['condition']}, "
+                 f"{curve['rollouts']} held-out rollouts × {curve['duration_s']:g} s", fontsize=9)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)

@@ -7,8 +7,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ..errors import UserError
-from ..sim.loop import Held
+from ..sim.loop import Held, hold_steps
 
 
 def constant_delay(delay: float, n_steps: int) -> Held:
@@ -16,16 +15,9 @@ def constant_delay(delay: float, n_steps: int) -> Held:
     return Held(jnp.full((1,), delay), hold_steps=n_steps)
 
 
-def _hold_steps(sample_time: float, dt: float) -> int:
-    steps = int(round(sample_time / dt))
-    if steps < 1:
-        raise UserError(f"sample time {sample_time} s is shorter than dt = {dt} s")
-    return steps
-
-
 def jitter_delay(key, nominal: float, variance: float, sample_time: float, dt: float, n_steps: int) -> Held:
     """The paper's variable delay: T = max(T0 + T_d, dt), T_d ~ N(0, variance) drawn every sample_time."""
-    hold = _hold_steps(sample_time, dt)
+    hold = hold_steps(sample_time, dt)
     draws = jax.random.normal(key, (math.ceil(n_steps / hold),))
     return Held(jnp.maximum(nominal + math.sqrt(variance) * draws, dt), hold_steps=hold)
 
@@ -37,7 +29,7 @@ def delay_from_array(values) -> Held:
 
 def band_limited_noise(key, power: float, sample_time: float, dt: float, n_steps: int) -> Held:
     """Simulink's band-limited white noise on (M1, N2): N(0, power / sample_time) held for sample_time."""
-    hold = _hold_steps(sample_time, dt)
+    hold = hold_steps(sample_time, dt)
     draws = jax.random.normal(key, (math.ceil(n_steps / hold), 2))
     return Held(math.sqrt(power / sample_time) * draws, hold_steps=hold)
 
@@ -69,14 +61,14 @@ def make_drive(key, force, dt: float, *, delay: float = 0.1, jitter_variance: fl
         forward = jax.vmap(draw)(delay_keys)
         backward = jax.vmap(draw)(backward_keys) if independent_directions else forward
     elif full_tables:
-        hold = _hold_steps(jitter_sample_time, dt)
+        hold = hold_steps(jitter_sample_time, dt)
         forward = backward = Held(jnp.full((batch, math.ceil(n_steps / hold)), delay), hold_steps=hold)
     else:
         forward = backward = Held(jnp.full((batch, 1), delay), hold_steps=n_steps)
     if noise_power > 0:
         noise = jax.vmap(lambda k: band_limited_noise(k, noise_power, noise_sample_time, dt, n_steps))(noise_keys)
     elif full_tables:
-        hold = _hold_steps(noise_sample_time, dt)
+        hold = hold_steps(noise_sample_time, dt)
         noise = Held(jnp.zeros((batch, math.ceil(n_steps / hold), 2)), hold_steps=hold)
     else:
         noise = Held(jnp.zeros((batch, 1, 2)), hold_steps=n_steps)

@@ -26,9 +26,10 @@ A channel's delay lines are `Lines` in its state, read only through `delay.read`
 and written once per step through `delay.write` (`write_lines`): in reverse mode the line adjoint
 (`adjoint.py`) hands the channel views in place of the buffers.
 
-`ChannelBase` gives the defaults. The built-in laws are `DelayLineChannel`s: one ring buffer per
-direction, read at the step's delays (`delay.read`), and a law that maps the current inputs and
-the readers to (N1, M2) and the values to send. Equations: Chen et al., IEEE Access 2018,
+`ChannelBase` gives the defaults, `Wrapper` those of a channel around an ``inner`` one
+(`passivity.PassivityControlled`, `observer.HeldNoiseObserver`). The built-in laws are
+`DelayLineChannel`s: one ring buffer per direction, read at the step's delays (`delay.read`),
+and a law that maps the current inputs and the readers to (N1, M2) and the values to send. Equations: Chen et al., IEEE Access 2018,
 eqs. 4, 5, 18, 19, 30, 31. `WindowChannel` is a function of the last `window` samples of both
 ports (the paper's offline recipe as a channel; not network-causal).
 
@@ -100,6 +101,8 @@ class ChannelBase:
     # small groups keep a delay-line channel's lines in cache (3x faster at batch 1 024 with the
     # passivity controller); 0, the whole batch, for a channel whose step is matrix products.
     group = 128
+    # (κ_m, κ_s) for the passivity controller around this channel (`passivity.PassivityControlled`)
+    controller_shares = (0.0, 0.0)
 
     def init(self, batch: int, config):
         return ()
@@ -109,6 +112,22 @@ class ChannelBase:
 
     def damping(self, state, memo, system: StepSystem) -> PortAction:
         return PortAction()
+
+
+class Wrapper(ChannelBase):
+    """A channel around another, its field `inner`: affine, causal and grouped as `inner` is."""
+
+    @property
+    def affine(self):
+        return self.inner.affine
+
+    @property
+    def causal(self):
+        return self.inner.causal
+
+    @property
+    def group(self):
+        return getattr(self.inner, "group", 0)
 
 
 # --------------------------------------------------------------------------- delay-line laws

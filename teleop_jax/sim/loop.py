@@ -119,6 +119,14 @@ class Held:
     hold_steps: int = struct.field(pytree_node=False, default=1)
 
 
+def hold_steps(sample_time: float, dt: float) -> int:
+    """The steps a value drawn every `sample_time` seconds holds at step `dt` (jitter, noise)."""
+    steps = int(round(sample_time / dt))
+    if steps < 1:
+        raise UserError(f"sample time {sample_time} s is shorter than dt = {dt} s")
+    return steps
+
+
 @struct.dataclass
 class Drive:
     """What drives a batch of rollouts: the operator force at every step, the delays, the noise."""

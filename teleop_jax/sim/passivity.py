@@ -17,6 +17,18 @@ IROS 2011). Each port has an observer and a controller of its own:
   at every step, whatever the inner channel does, and neither controller needs anything that has
   not crossed the network: a causal channel stays causal.
 
+**Shares.** The bounds above hand all of a port's input energy to the other port. A channel
+whose port power changes sign quickly — one that keeps the noise on its inputs out of its outputs
+(`observer.py`), so that ``n·N1`` swings both ways — then runs out of budget at that port although
+far more energy has entered the channel than left it, and the controller damps the noise back in.
+With shares κ_m, κ_s ∈ [0, 1] the bounds are
+``W_out_m(t) ≤ κ_m·W_in_m(t) + (1 − κ_s)·W_in_s(t − T_b)`` and
+``W_out_s(t) ≤ κ_s·W_in_s(t) + (1 − κ_m)·W_in_m(t − T_f)``. Their sum is at most
+``W_in_m(t) + W_in_s(t)``, because input energies only grow, so E ≥ 0 still holds at every step, and
+each side still needs only its own energies and what has arrived. κ_m = κ_s = 0 are the bounds
+above; κ_m = κ_s = 1 make each port passive on its own. A channel names the shares it wants in
+``controller_shares`` (`PassivityControlled.around`, which the registry's ``+pc`` uses).
+
 How each controller acts, chosen for the four-channel loop's port conventions:
 
 * Master: series damping, ``N1 ← N1 + α·M1`` with α ≥ 0 (at the master ``−N1`` is a force on the
@@ -49,7 +61,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from . import delay as delay_line
-from .channels import ChannelBase, Lines, PortAction, Ports, StepSystem, empty_lines, freeze, write_lines
+from .channels import Lines, PortAction, Ports, StepSystem, Wrapper, empty_lines, freeze, write_lines
 
 
 @struct.dataclass
@@ -124,24 +136,28 @@ def slave_scaling(a, c, p, q, g, h, budget_rate):
     return jnp.where(violated, gamma, 0.0)
 
 
+def _share(factor: float, energy):
+    """factor·energy, with the factors 0 and 1 left out of the program (the default shares compile
+    to the plain bounds)."""
+    return 0.0 if factor == 0 else energy if factor == 1 else factor * energy
+
+
 @struct.dataclass
-class PassivityControlled(ChannelBase):
+class PassivityControlled(Wrapper):
     """`inner` inside the two-port passivity observer / controller (see the module doc)."""
 
     inner: Any
     max_damping: float = struct.field(pytree_node=False, default=1e4)   # cap on α [N·s/m]
+    # κ_m, κ_s: the share of a port's own input energy that port may let out again; the rest is
+    # the other port's budget (module doc, "Shares"). 0 and 0 are the bounds of Ryu and Artigas.
+    master_share: float = struct.field(pytree_node=False, default=0.0)
+    slave_share: float = struct.field(pytree_node=False, default=0.0)
 
-    @property
-    def affine(self):
-        return self.inner.affine
-
-    @property
-    def causal(self):
-        return self.inner.causal
-
-    @property
-    def group(self):
-        return getattr(self.inner, "group", 0)
+    @classmethod
+    def around(cls, channel, **options):
+        """`channel` inside the controller with the shares it asks for (`controller_shares`)."""
+        master, slave = channel.controller_shares
+        return cls(channel, master_share=master, slave_share=slave, **options)
 
     def init(self, batch: int, config) -> PCState:
         zero = jnp.zeros((batch,), config.dtype)
@@ -163,8 +179,9 @@ class PassivityControlled(ChannelBase):
         v_m, v_s = solve(system.master, system.slave)          # undamped, for the other port's velocity
         along_m = lambda x: (x.c + x.s * v_s, x.a)              # (constant, slope) along v_m
         along_s = lambda x: (x.c + x.a * v_m, x.s)
-        budget_m = jnp.maximum(memo["received_m"] - e.out_m, 0.0) / dt
-        budget_s = jnp.maximum(memo["received_s"] - e.out_s, 0.0) / dt
+        km, ks = self.master_share, self.slave_share
+        budget_m = jnp.maximum(_share(km, e.in_m) + _share(1.0 - ks, memo["received_m"]) - e.out_m, 0.0) / dt
+        budget_s = jnp.maximum(_share(ks, e.in_s) + _share(1.0 - km, memo["received_s"]) - e.out_s, 0.0) / dt
         alpha, met = master_damping(*along_m(system.master), *along_m(system.m1), *along_m(system.n1), budget_m,
                                     self.max_damping)
         # the fallback: output scaling, the slave's form with (M2, N2) → (−N1, M1) (power M1·(1 − γ)·N1)

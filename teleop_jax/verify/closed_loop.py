@@ -21,6 +21,7 @@ import numpy as np
 from teleop_jax import channels as registry
 from teleop_jax.evaluate import Condition, Setup, evaluate, public, records_of, worst_rollout
 from teleop_jax.sim import PassivityControlled
+from teleop_jax.sim.observer import behind_observer
 
 CONTACT_STIFFNESS = 0.19     # N/m: stable with the paper's gains (the slave goes unstable above ~0.2)
 OPERATOR = dict(operator_damping=2.0, operator_stiffness=10.0)   # N·s/m, N/m: a light grip
@@ -87,11 +88,22 @@ def error_source_conditions(data_config) -> list[Condition]:
                       name="training disturbance, noise on N2 only")]
 
 
-def compared_channels(learned, label: str = "learned") -> dict:
-    """The learned channel and the modified wave channel, each with and without the controller."""
+OBSERVED = "observed-learned"   # verify --observer: the learned channel behind the held-noise observer
+
+
+def compared_channels(learned, label: str = "learned", observer_sample_time: float | None = None) -> dict:
+    """The learned channel and the modified wave channel, each with and without the controller;
+    with `observer_sample_time` (the noise's, in s) also the learned channel behind the held-noise
+    observer (`sim.observer`) and the registry's `observed-wave`, each ± controller."""
     pc = registry.PC_SUFFIX
-    return {label: learned, label + pc: PassivityControlled(learned),
-            "modified-wave": registry.make("modified-wave"), "modified-wave" + pc: registry.make("modified-wave" + pc)}
+    channels = {label: learned, label + pc: PassivityControlled(learned),
+                "modified-wave": registry.make("modified-wave"), "modified-wave" + pc: registry.make("modified-wave" + pc)}
+    if observer_sample_time is not None:
+        observed = behind_observer(learned, sample_time=observer_sample_time)
+        channels |= {OBSERVED: observed, OBSERVED + pc: PassivityControlled.around(observed)}
+        channels |= {name: registry.make(name, noise_sample_time=observer_sample_time)
+                     for name in ("observed-wave", "observed-wave" + pc)}
+    return channels
 
 
 def run(channels: dict, conditions, force, params, setup: Setup, *, learned: str = "learned", progress=None) -> dict:

@@ -1,0 +1,161 @@
+"""What keeping the paper's noise out of the loop buys in tracking, and what it costs in passivity.
+
+    python benchmarks/noise_rejection.py [--data PATH.h5] [--run RUN] [--taus 0,0.05,...,inf]
+        [--frontier-rollouts 256] [--frontier-duration 20] [--rollouts 1024] [--duration 60]
+        [--extra-rollouts 128] [--extra-duration 20] [--skip-curve] [--quick]
+
+The held-noise observer (`teleop_jax.sim.observer`) estimates the held noise on each port from
+that port's own history and passes on the clean estimate plus the noise high-passed at time
+constant τ. Two parts, every channel on the same held-out operator inputs and draws as `verify`
+(`verify.closed_loop.held_out_rollouts`):
+
+1. **The τ curve**: under the training disturbance, `observed_wave(pass_time=τ)` for each τ in
+   `--taus`, with the registered energy reserve (charge 50 J, floor 10 J) and without one, each
+   bare and inside the passivity controller (with the per-port budgets the observer asks for,
+   `PassivityControlled.around`): position-tracking RMS, the share of passive rollouts and the
+   lowest energy, beside the modified wave channel with and without the controller. τ = 0 passes
+   no noise, τ = inf all of it (the modified wave channel itself).
+2. **The scenarios** of `verify` (the training disturbance at `--rollouts` × `--duration`, the
+   issue's size; contact, the ideal network, twice the delay, ten times the noise and an operator
+   impedance at `--extra-rollouts` × `--extra-duration`) for the registered `observed-wave` and
+   the modified wave channel, each with and without the controller; with `--run`, also the run's
+   channel bare and behind the observer (`verify --observer`'s channels).
+
+The dataset's config (delay, jitter, noise, plant) comes from `--data`, else the `paper` preset.
+Writes benchmarks/results/noise_rejection.json, the curve (noise_rejection.png) and the scenario
+bars (noise_rejection_scenarios.png).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's teleop_jax
+
+from common import write_results  # noqa: E402
+from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax.evaluate import evaluate, public  # noqa: E402
+from teleop_jax.plotting.closed_loop import plot_pass_time_curve, plot_tracking  # noqa: E402
+from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
+from teleop_jax.sim.observer import observed_wave  # noqa: E402
+from teleop_jax.verify.closed_loop import compared_channels, default_conditions, held_out_rollouts  # noqa: E402
+
+PC = registry.PC_SUFFIX
+# (key in the results, channel-name suffix, controller suffix)
+VARIANTS = (("bare", "", ""), ("pc", "", PC), ("bare_no_reserve", " no reserve", ""), ("pc_no_reserve", " no reserve", PC))
+SUMMARY = ("position_rms_m", "position_rms_worst_m", "share_passive", "min_energy_J", "share_diverged", "force_rms_N")
+
+
+def _rows(channels, conditions, n, duration, cfg, params, seed):
+    setup, force = held_out_rollouts(cfg, n, duration, seed)
+    rows = evaluate(channels, conditions, force, params, setup, progress=lambda m: print(m, flush=True))
+    return [dict(public(r), condition=conditions[j % len(conditions)].name, rollouts=n, duration_s=duration)
+            for j, r in enumerate(rows)]
+
+
+def pass_time_curve(taus, cfg, params, n, duration, seed) -> dict:
+    """Part 1: per τ, the observer with the registered energy reserve and without one, each bare and
+    inside the controller, and the wave channel's two rows."""
+    main, _ = default_conditions(cfg)
+    channels = {"modified-wave": registry.make("modified-wave"), "modified-wave" + PC: registry.make("modified-wave" + PC)}
+    for tau in taus:
+        for variant, observed in (("", observed_wave(pass_time=tau)),
+                                  (" no reserve", observed_wave(pass_time=tau, charge=0.0, floor=-math.inf))):
+            channels[f"tau={tau:g}{variant}"] = observed
+            channels[f"tau={tau:g}{variant}" + PC] = PassivityControlled.around(observed)
+    rows = _rows(channels, main, n, duration, cfg, params, seed)
+    by = {r["channel"]: r for r in rows}
+    pick = lambda name: {k: by[name][k] for k in SUMMARY}
+    return {"condition": main[0].name, "rollouts": n, "duration_s": duration,
+            "wave": pick("modified-wave"), "wave_pc": pick("modified-wave" + PC),
+            "taus": [{"tau_s": tau if math.isfinite(tau) else "inf",
+                      **{key: pick(f"tau={tau:g}{variant}" + pc) for key, variant, pc in VARIANTS}}
+                     for tau in taus]}
+
+
+def scenarios(cfg, params, n, duration, n_extra, extra_duration, seed, run=None) -> list[dict]:
+    """Part 2: verify's conditions for observed-wave and the modified wave channel, ± controller;
+    with `run`, verify --observer's channels (the run's channel bare and behind the observer too)."""
+    main, extra = default_conditions(cfg)
+    if run:
+        from teleop_jax.learned.load import channel_of_run
+        channels = compared_channels(channel_of_run(run, cfg.dt), observer_sample_time=cfg.noise_sample_time)
+    else:
+        channels = {name + pc: registry.make(name + pc, noise_sample_time=cfg.noise_sample_time)
+                    for name in ("observed-wave", "modified-wave") for pc in ("", PC)}
+    return (_rows(channels, main, n, duration, cfg, params, seed)
+            + (_rows(channels, extra, n_extra, extra_duration, cfg, params, seed) if n_extra else []))
+
+
+def _print_curve(curve):
+    print(f"\n{curve['condition']}, {curve['rollouts']} rollouts × {curve['duration_s']:g} s: position RMS [m] "
+          f"(share passive, lowest E [J])")
+    cell = lambda r: f"{r['position_rms_m']:8.4f} ({r['share_passive']:6.1%}, {r['min_energy_J']:9.3g})"
+    print(f"{'':14s}" + "".join(f"{key:>31s}" for key, _, _ in VARIANTS))
+    print(f"{'modified wave':14s}{cell(curve['wave']):>31s}{cell(curve['wave_pc']):>31s}")
+    for t in curve["taus"]:
+        print(f"{'τ = ' + str(t['tau_s']) + ' s':14s}" + "".join(f"{cell(t[key]):>31s}" for key, _, _ in VARIANTS))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", help="the dataset whose disturbance and plant to use (default: the paper preset)")
+    parser.add_argument("--run", help="a trained run: the scenarios then also hold its channel, bare and behind the "
+                                      "observer (as `verify --observer`); slow, size them with --rollouts")
+    parser.add_argument("--taus", default="0,0.02,0.05,0.1,0.2,0.3,0.5,1,inf", help="pass times τ [s], comma-separated")
+    parser.add_argument("--frontier-rollouts", type=int, default=256)
+    parser.add_argument("--frontier-duration", type=float, default=20.0)
+    parser.add_argument("--rollouts", type=int, default=1024, help="scenario rollouts under the training disturbance")
+    parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--extra-rollouts", type=int, default=128, help="per other scenario (0: none)")
+    parser.add_argument("--extra-duration", type=float, default=20.0)
+    parser.add_argument("--skip-curve", action="store_true", help="the scenarios only (part 2)")
+    parser.add_argument("--quick", action="store_true", help="32 × 10 s everywhere, for a look")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="benchmarks/results/noise_rejection.json")
+    parser.add_argument("--plot", default="benchmarks/results/noise_rejection.png")
+    parser.add_argument("--scenario-plot", default="benchmarks/results/noise_rejection_scenarios.png")
+    args = parser.parse_args()
+    if args.quick:
+        args.frontier_rollouts = args.rollouts = args.extra_rollouts = 32
+        args.frontier_duration = args.duration = args.extra_duration = 10.0
+    taus = [float(t) for t in args.taus.split(",")]
+    if any(math.isnan(t) or t < 0 for t in taus):
+        parser.error("--taus must be non-negative (inf allowed)")
+
+    if args.data:
+        from teleop_jax.data.dataset import load_dataset
+        cfg = load_dataset(args.data, verify=False, signals=()).config
+    else:
+        from teleop_jax.data.config import preset
+        cfg = preset("paper")
+    params = params_from_dict(dict(cfg.params))
+    start = time.perf_counter()
+    curve = None
+    if not args.skip_curve:
+        curve = pass_time_curve(taus, cfg, params, args.frontier_rollouts, args.frontier_duration, args.seed)
+        _print_curve(curve)
+        plot_pass_time_curve(curve, args.plot)
+        print(f"wrote {args.plot}")
+    rows = scenarios(cfg, params, args.rollouts, args.duration, args.extra_rollouts, args.extra_duration, args.seed,
+                     args.run)
+    print("\nscenarios: position RMS [m], force RMS [N], share passive")
+    for r in rows:
+        print(f"  {r['condition']:34s} {r['channel']:20s} {r['rollouts']:5d} × {r['duration_s']:4g} s  "
+              f"{r['position_rms_m']:8.4f} {r['force_rms_N']:9.3f} {r['share_passive']:5.0%}")
+    plot_tracking(rows, args.scenario_plot,
+                  title=f"{'the run and ' if args.run else ''}observed-wave beside the modified wave channel, verify's held-out rollouts (seed {args.seed}): "
+                        f"training disturbance {args.rollouts} × {args.duration:g} s, the others "
+                        f"{args.extra_rollouts} × {args.extra_duration:g} s")
+    print(f"wrote {args.scenario_plot}")
+    write_results(args.out, {"dataset": args.data or "paper preset", "run": args.run, "seed": args.seed, "load": os.getloadavg(),
+                             "seconds": time.perf_counter() - start, "curve": curve, "scenarios": rows})
+
+
+if __name__ == "__main__":
+    main()
