@@ -11,7 +11,8 @@ import numpy as np  # noqa: E402
 from ..io.atomic import save_figure  # noqa: E402
 
 STYLES = ("-", "--", "-.", ":")
-COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
+           "tab:cyan", "tab:gray")
 
 
 def plot_rollout_per_channel(worst: dict, path, title: str = "") -> None:
