@@ -89,7 +89,7 @@ def load_sweep_config(path) -> SweepConfig:
 def run_group(config: SweepConfig, channel: str, stiffness: float, progress=None) -> list[dict]:
     """Every condition of the grid for one channel at one environment stiffness (one batched,
     compiled rollout with every condition on the batch axis)."""
-    value = channel_registry.make(channel, run=config.run, dt=config.dt)
+    value = channel_registry.make(channel, run=config.run, dt=config.dt, noise_sample_time=config.noise_sample_time)
     rows = evaluate({channel: value}, config.conditions(stiffness), config.forces(), load_preset(config.preset),
                     config.setup(), progress=progress)
     keep = ("delay", "jitter_variance", "noise_power", "env_stiffness")
