@@ -22,6 +22,17 @@ def timed(fn, repeats: int = 3):
     return first, best
 
 
+def data_config(path=None):
+    """The config (delay, jitter, noise, plant) of the dataset at `path`, else the `paper` preset's."""
+    if path:
+        from teleop_jax.data.dataset import load_dataset
+
+        return load_dataset(path, verify=False, signals=()).config
+    from teleop_jax.data.config import preset
+
+    return preset("paper")
+
+
 def write_results(path, results: dict) -> None:
     """Atomically write `results` as JSON to `path` and say so."""
     from teleop_jax.io.atomic import write_text

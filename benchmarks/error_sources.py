@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import write_results  # noqa: E402
+from common import data_config, write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.commands.verify import add_trust_argument, trust_of  # noqa: E402
 from teleop_jax.evaluate import build_drive, evaluate, public, records_of  # noqa: E402
@@ -71,12 +71,7 @@ def main():
     args = parser.parse_args()
     trust = trust_of(args.trust)
 
-    if args.data:
-        from teleop_jax.data.dataset import load_dataset
-        cfg = load_dataset(args.data, verify=False, signals=()).config
-    else:
-        from teleop_jax.data.config import preset
-        cfg = preset("paper")
+    cfg = data_config(args.data)
     channels = {"modified-wave": registry.make("modified-wave")}
     if args.run:
         from teleop_jax.learned.load import channel_of_run

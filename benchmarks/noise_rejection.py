@@ -37,7 +37,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's teleop_jax
 
-from common import write_results  # noqa: E402
+from common import data_config, write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.evaluate import evaluate, public  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_pass_time_curve, plot_tracking  # noqa: E402
@@ -134,12 +134,7 @@ def main():
     if any(math.isnan(t) or t < 0 for t in taus):
         parser.error("--taus must be non-negative (inf allowed)")
 
-    if args.data:
-        from teleop_jax.data.dataset import load_dataset
-        cfg = load_dataset(args.data, verify=False, signals=()).config
-    else:
-        from teleop_jax.data.config import preset
-        cfg = preset("paper")
+    cfg = data_config(args.data)
     params = params_from_dict(dict(cfg.params))
     start = time.perf_counter()
     curve = None

@@ -115,12 +115,12 @@ class HeldNoiseObserver(Wrapper):
                   for i, (c, y) in enumerate(zip(clean, ports_in)))
         n1, m2, memo = self.inner.outputs(params, state.inner, ports._replace(m1=m1, n2=n2))
         shown = {name: memo[name] for name in ("rx_m", "rx_s") if name in memo}
-        return n1, m2, dict(shown, inner=memo, clean=clean, m1=m1, n2=n2, passing=passing)
+        return n1, m2, dict(shown, inner=memo, clean=clean, m1=m1, n2=n2, passing=passing, kept=kept)
 
     def update(self, params, state: ObserverState, memo, ports: Ports, keep) -> ObserverState:
         clean = jnp.stack(memo["clean"], axis=-1)
         noise = jnp.stack([ports.m1, ports.n2], axis=-1) - clean
-        kept = self.kept(memo["passing"], ports.dt)
+        kept = memo["kept"]
         # while a port passes everything its low-pass restarts from zero (nothing is withheld)
         slow = jnp.where(memo["passing"] > 0, 0.0, state.slow * kept + noise * (1.0 - kept))
         power = jnp.stack([ports.m1 * ports.n1, -ports.m2 * ports.n2], axis=-1)
