@@ -3,6 +3,7 @@
     python benchmarks/noise_rejection.py [--data PATH.h5] [--run RUN] [--taus 0,0.05,...,inf]
         [--frontier-rollouts 256] [--frontier-duration 20] [--rollouts 1024] [--duration 60]
         [--extra-rollouts 128] [--extra-duration 20] [--skip-curve] [--quick]
+        [--run-pass-time auto|S] [--select-rollouts 64] [--select-duration 60] [--only NAME,...]
 
 The held-noise observer (`teleop_jax.sim.observer`) estimates the held noise on each port from
 that port's own history and passes on the clean estimate plus the noise high-passed at time
@@ -19,7 +20,11 @@ constant τ. Two parts, every channel on the same held-out operator inputs and d
    issue's size; contact, the ideal network, twice the delay, ten times the noise and an operator
    impedance at `--extra-rollouts` × `--extra-duration`) for the registered `observed-wave` and
    the modified wave channel, each with and without the controller; with `--run`, also the run's
-   channel bare and behind the observer (`verify --observer`'s channels).
+   channel bare and behind the observer (`verify --observer`'s channels). Its pass time there is
+   `--run-pass-time`; `auto` (the default) first chooses it for that channel
+   (`verify.closed_loop.select_pass_time`: inside the controller, on `--select-rollouts` ×
+   `--select-duration` rollouts of seed `--seed` + 1, never the reported ones). `--only` keeps
+   the named channels (the learned channel is slow in the loop: about 50 min per 1 024 × 60 s).
 
 The dataset's config (delay, jitter, noise, plant) comes from `--data`, else the `paper` preset.
 Writes benchmarks/results/noise_rejection.json, the curve (noise_rejection.png) and the scenario
@@ -42,8 +47,9 @@ from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.evaluate import evaluate, public  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_pass_time_curve, plot_tracking  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
-from teleop_jax.sim.observer import observed_wave  # noqa: E402
-from teleop_jax.verify.closed_loop import compared_channels, default_conditions, held_out_rollouts  # noqa: E402
+from teleop_jax.sim.observer import PASS_TIME, observed_wave  # noqa: E402
+from teleop_jax.verify.closed_loop import (SELECTION_SEED, compared_channels, default_conditions,  # noqa: E402
+                                          held_out_rollouts, select_pass_time)
 
 PC = registry.PC_SUFFIX
 # (key in the results, channel-name suffix, controller suffix)
@@ -78,16 +84,22 @@ def pass_time_curve(taus, cfg, params, n, duration, seed) -> dict:
                      for tau in taus]}
 
 
-def scenarios(cfg, params, n, duration, n_extra, extra_duration, seed, run=None) -> list[dict]:
+def scenarios(cfg, params, n, duration, n_extra, extra_duration, seed, learned=None, pass_time=PASS_TIME,
+              only=None) -> list[dict]:
     """Part 2: verify's conditions for observed-wave and the modified wave channel, ± controller;
-    with `run`, verify --observer's channels (the run's channel bare and behind the observer too)."""
+    with a `learned` channel, verify --observer's channels (it bare and behind the observer too,
+    there at `pass_time`); `only`: the names to keep."""
     main, extra = default_conditions(cfg)
-    if run:
-        from teleop_jax.learned.load import channel_of_run
-        channels = compared_channels(channel_of_run(run, cfg.dt), observer_sample_time=cfg.noise_sample_time)
+    if learned is not None:
+        channels = compared_channels(learned, observer_sample_time=cfg.noise_sample_time, observer_pass_time=pass_time)
     else:
         channels = {name + pc: registry.make(name + pc, noise_sample_time=cfg.noise_sample_time)
                     for name in ("observed-wave", "modified-wave") for pc in ("", PC)}
+    if only:
+        unknown = set(only) - set(channels)
+        if unknown:
+            raise SystemExit(f"--only: no channel {sorted(unknown)}; there are {', '.join(channels)}")
+        channels = {k: v for k, v in channels.items() if k in only}
     return (_rows(channels, main, n, duration, cfg, params, seed)
             + (_rows(channels, extra, n_extra, extra_duration, cfg, params, seed) if n_extra else []))
 
@@ -121,6 +133,11 @@ def main():
     parser.add_argument("--extra-rollouts", type=int, default=128, help="per other scenario (0: none)")
     parser.add_argument("--extra-duration", type=float, default=20.0)
     parser.add_argument("--skip-curve", action="store_true", help="the scenarios only (part 2)")
+    parser.add_argument("--run-pass-time", default="auto", metavar="auto|S",
+                        help="the run's pass time behind the observer (default auto: chosen on other rollouts)")
+    parser.add_argument("--select-rollouts", type=int, default=64)
+    parser.add_argument("--select-duration", type=float, default=60.0)
+    parser.add_argument("--only", default=None, metavar="NAME,...", help="scenario channels to keep")
     parser.add_argument("--quick", action="store_true", help="32 × 10 s everywhere, for a look")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="benchmarks/results/noise_rejection.json")
@@ -143,16 +160,32 @@ def main():
         _print_curve(curve)
         plot_pass_time_curve(curve, args.plot)
         print(f"wrote {args.plot}")
+    learned, pass_time, selection = None, PASS_TIME, None
+    if args.run:
+        from teleop_jax.learned.load import channel_of_run
+
+        learned = channel_of_run(args.run, cfg.dt)
+        if args.run_pass_time == "auto":
+            selection = select_pass_time(learned, cfg, params, rollouts=args.select_rollouts,
+                                         duration=args.select_duration, seed=args.seed + SELECTION_SEED,
+                                         progress=lambda m: print(m, flush=True))
+            pass_time = selection["pass_time"]
+            tried = ", ".join(f"{r['pass_time']:g} s {r['position_rms_m']:.4f} m" for r in selection["rows"])
+            print(f"pass time of the run behind the observer, inside the controller: {tried}; chosen {pass_time:g} s")
+        else:
+            pass_time = float(args.run_pass_time)
     rows = scenarios(cfg, params, args.rollouts, args.duration, args.extra_rollouts, args.extra_duration, args.seed,
-                     args.run)
+                     learned, pass_time, args.only.split(",") if args.only else None)
     print("\nscenarios: position RMS [m], force RMS [N], share passive")
     for r in rows:
         print(f"  {r['condition']:34s} {r['channel']:20s} {r['rollouts']:5d} × {r['duration_s']:4g} s  "
               f"{r['position_rms_m']:8.4f} {r['force_rms_N']:9.3f} {r['share_passive']:5.0%}")
     plot_tracking(rows, args.scenario_plot, title=scenario_title(args))
     print(f"wrote {args.scenario_plot}")
-    write_results(args.out, {"dataset": args.data or "paper preset", "run": args.run, "seed": args.seed, "load": os.getloadavg(),
-                             "seconds": time.perf_counter() - start, "curve": curve, "scenarios": rows})
+    write_results(args.out, {"dataset": args.data or "paper preset", "run": args.run, "seed": args.seed,
+                             "load": os.getloadavg(), "seconds": time.perf_counter() - start, "curve": curve,
+                             "run_pass_time": pass_time if args.run else None, "pass_time_selection": selection,
+                             "scenarios": rows})
 
 
 if __name__ == "__main__":

@@ -494,14 +494,17 @@ def _train_paper(data, out, *, preset, params, learners, folds, gap, window, str
 
 def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int | None = None,
            duration: float | None = None, extra_rollouts: int | None = None, extra_duration: float | None = None,
-           seed: int = 0, trust: tuple | None = None, observer: bool = False, overwrite: bool = False,
-           quiet: bool = False) -> dict:
+           seed: int = 0, trust: tuple | None = None, observer: bool = False,
+           observer_pass_time: float | str | None = None, overwrite: bool = False, quiet: bool = False) -> dict:
     """Evidence about a trained channel, and the channel in the closed loop beside the modified wave
     channel (with `observer`, also behind the held-noise observer, beside `observed-wave`); writes
     verify.json, verify.md and the figures into `out` (default: the run folder).
     `rollouts` × `duration` size the main closed-loop conditions, `extra_rollouts` × `extra_duration`
-    the others (defaults by recipe, see `_sizes`). `trust` replaces a causal run's own lateness
-    range of its residual (`CausalChannel.with_trust`; None keeps it)."""
+    the others (defaults by recipe, see `_sizes`). `observer_pass_time` [s] is the learned
+    channel's behind the observer (None: observed-wave's), or ``"auto"``: chosen by
+    `closed_loop.select_pass_time` on rollouts of seed `seed` + 1, not the report's own. `trust`
+    replaces a causal run's own lateness range of its residual (`CausalChannel.with_trust`; None
+    keeps it)."""
     from .io.atomic import check_output
     from .learned.load import recipe_of
 
@@ -518,7 +521,7 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     out_dir = Path(out) if out else Path(run_dir)
     check_output(out_dir / "verify.json", overwrite=overwrite, what="verification")
     kw = dict(data=data, out=out_dir, quick=quick, sizes=(rollouts, duration, extra_rollouts, extra_duration),
-              seed=seed, observer=observer, quiet=quiet)
+              seed=seed, observer=_observer_setting(observer, observer_pass_time), quiet=quiet)
     if recipe_of(run_dir) == "causal":
         return _verify_causal(run_dir, trust=trust, **kw)
     if trust is not None:
@@ -555,7 +558,7 @@ def _stage_timer(quiet: bool):
     return say, stages, start
 
 
-def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer: bool, quiet: bool,
+def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer, quiet: bool,
                    trust) -> dict:
     import jax
 
@@ -603,7 +606,7 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, o
     return result
 
 
-def _verify_paper(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer: bool, quiet: bool) -> dict:
+def _verify_paper(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer, quiet: bool) -> dict:
     import jax
 
     from .ensemble import run as runlib
@@ -684,29 +687,63 @@ def _verify_paper(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, ob
     return result
 
 
-def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Path, observer: bool = False) -> dict:
+def _observer_setting(observer: bool, pass_time) -> bool | float | str:
+    """False (no observer), the learned channel's pass time behind it in s, or "auto"."""
+    from .sim.observer import PASS_TIME
+
+    if not observer:
+        return False
+    if pass_time is None or pass_time == "auto":
+        return PASS_TIME if pass_time is None else pass_time
+    try:
+        value = float(pass_time)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not value >= 0:
+        raise UserError(f"the observer's pass time is a number of seconds >= 0 or 'auto', got {pass_time!r}")
+    return value
+
+
+def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Path, observer=False) -> dict:
     """The run's channel beside the modified wave channel, each with and without the controller,
     under the default conditions on held-out inputs: the main conditions at ``sizes["main"]``
     (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted.
-    With `observer`, also the run's channel behind the held-noise observer, and `observed-wave`."""
+    With `observer` (False, the learned channel's pass time in s, or "auto": `select_pass_time`
+    on the main size's rollouts of seed `seed` + 1, at most 64), also the run's channel behind the
+    held-noise observer, and `observed-wave`."""
     from .learned.load import NOT_CAUSAL
     from .plotting.closed_loop import plot_rollout_per_channel, plot_tracking
     from .sim import params_from_dict
+    from .sim.observer import PASS_TIME
     from .verify import closed_loop
 
     groups = dict(zip(("main", "extra"), closed_loop.default_conditions(cfg, quick)))
-    channels = closed_loop.compared_channels(learned, observer_sample_time=cfg.noise_sample_time if observer else None)
     params = params_from_dict(dict(cfg.params))
+    selection = None
+    if observer == "auto":
+        n_rollouts, duration = sizes["main"]
+        say(f"observer: its pass time for the run's channel, on {min(n_rollouts, 64)} rollouts × {duration:g} s of "
+            f"seed {seed + closed_loop.SELECTION_SEED}")
+        selection = closed_loop.select_pass_time(learned, cfg, params, rollouts=min(n_rollouts, 64), duration=duration,
+                                                 seed=seed + closed_loop.SELECTION_SEED, progress=say)
+        observer = selection["pass_time"]
+    on = observer is not False
+    channels = closed_loop.compared_channels(learned, observer_sample_time=cfg.noise_sample_time if on else None,
+                                             observer_pass_time=observer if on else PASS_TIME)
     force_seed = int(cfg.seed) + closed_loop.FORCE_SEED + int(seed)
     notes = {} if learned.causal else {"learned": NOT_CAUSAL}
-    if observer:
+    if on:
         obs = channels[closed_loop.OBSERVED]
+        tried = ", ".join(format(r["pass_time"], "g") for r in selection["rows"]) if selection else ""
+        chosen = "" if selection is None else (
+            f" (chosen among {tried} s on {selection['rollouts']} rollouts × {selection['duration_s']:g} s of seed "
+            f"{selection['seed']}, inside the controller)")
         notes[closed_loop.OBSERVED] = (f"behind the held-noise observer: the run's channel on each port's clean estimate "
-                                       f"plus its noise high-passed at {obs.pass_time:g} s, with a {obs.charge:g} J "
-                                       f"energy reserve per port (docs/channels.md); `observed-wave` is the modified "
-                                       f"wave law behind it")
+                                       f"plus its noise high-passed at {obs.pass_time:g} s{chosen}, with a "
+                                       f"{obs.charge:g} J energy reserve per port (docs/channels.md); `observed-wave` "
+                                       f"is the modified wave law behind it, at {PASS_TIME:g} s")
     loop = {"rows": [], "pc_effect": [], "force_seed": force_seed, "sizes": {}, "notes": notes, "plots": [],
-            "seconds": 0.0}
+            "seconds": 0.0, "pass_time_selection": selection}
     for group, conditions in groups.items():
         if not conditions:
             continue

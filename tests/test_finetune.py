@@ -73,6 +73,27 @@ def test_a_fine_tuning_step_lowers_the_loss_on_a_tiny_closed_loop(tiny64):
         assert not moved["master"][name] and not moved["slave"][name]
 
 
+def test_a_step_behind_the_observer_lowers_the_loss_there(tiny64):
+    channel, batch, config = tiny64
+    from teleop_jax.sim.observer import HeldNoiseObserver
+
+    cfg = ft.FinetuneConfig(learning_rate=1e-2, observer_pass_time=0.02)
+    deployed = ft.deployed(channel, preset("small"), cfg)
+    assert deployed.inner is channel and float(deployed.pass_time) == 0.02 and float(deployed.charge) == 50.0
+    assert ft.deployed(channel, preset("small"), ft.FinetuneConfig()) is channel
+    # without the energy reserve, which 0.3 s never charges (the deployed one passes all noise here)
+    in_loop = HeldNoiseObserver(channel, pass_time=0.02)
+    weights = cfg.weights
+    bare = ft.jit_score(channel.params, channel, batch, config, weights)
+    before = ft.jit_score(channel.params, in_loop, batch, config, weights)
+    assert float(before["loss"]) != float(bare["loss"])            # the observer is in the loop
+    opt_state = ft.optimiser(cfg.optimiser, channel.params).init(channel.params)
+    params = ft.jit_step(channel.params, opt_state, in_loop, batch, config, weights, cfg.optimiser).params
+    after = ft.jit_score(params, in_loop, batch, config, weights)
+    assert float(after["loss"]) < float(before["loss"]) * (1 - 1e-4)
+    assert ft.with_params(in_loop, params).inner.params is params
+
+
 def test_closed_loop_gradients_match_finite_differences_in_float64(tiny64):
     channel, batch, config = tiny64
     cfg = ft.FinetuneConfig(learning_rate=1e-2)             # the step test's settings: its compiled step
@@ -106,6 +127,27 @@ def test_closed_loop_gradients_match_finite_differences_in_float64(tiny64):
         np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-9 * abs(float(value)), err_msg=str(path))
 
 
+@pytest.mark.parametrize("combination", ["select", "blend"])
+def test_tuned_parameters_go_back_into_the_runs_layout(combination):
+    """The loop runs a side without the members its combination ignores (`Side.pruned`); what the
+    command writes is the full layout again, or the run would not load (`Side.unpruned`)."""
+    net = CNNLSTMNet(filters=2, kernel_size=2, pool_size=2, units=2, dense_units=2)
+    side = Side("master", WINDOW, (Member("cnn_lstm", net), Member("lstm_kmeans_rf", net)), combination, 2)
+    nets = {"cnn_lstm": {"w": jnp.ones(2)}, "lstm_kmeans_rf": {"w": jnp.full(2, 2.0)}}
+    params = {"lin_w": jnp.zeros(3), "local_w": jnp.float32(0.1), "nets": nets,
+              "blend": jnp.array([0.5, 0.2, 0.3, 0.0])}
+    small, pruned = side.pruned(params)
+    assert [m.name for m in small.members] == ["cnn_lstm"] and set(pruned["nets"]) == {"cnn_lstm"}
+    moved = jax.tree.map(lambda a: a + 1.0, pruned)
+    full = side.unpruned(params, moved)
+    assert set(full["nets"]) == set(nets) and full["nets"]["lstm_kmeans_rf"] is nets["lstm_kmeans_rf"]
+    np.testing.assert_array_equal(full["nets"]["cnn_lstm"]["w"], 2.0)
+    np.testing.assert_array_equal(full["lin_w"], 1.0)
+    np.testing.assert_allclose(full["blend"], [1.5, 1.2, 1.3, 0.0] if combination == "blend" else [1.5, 1.2, 1.3, 1.0])
+    again = side.pruned(full)[1]                                 # pruning what is written gives what moved
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), again, moved))
+
+
 def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_path, capsys):
     from teleop_jax.commands.finetune import checkpoint_path
     from teleop_jax.data import load_dataset
@@ -114,10 +156,13 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     from teleop_jax.sim import params_from_dict
 
     out = tmp_path / "tuned"
-    flags = ["--batch", "2", "--horizon", "0.2", "--eval-rollouts", "2", "--learning-rate", "0.003"]
+    # behind the observer: the deployment verify --observer runs (the bare loop is the unit tests')
+    flags = ["--batch", "2", "--horizon", "0.2", "--eval-rollouts", "2", "--observer-pass-time", "0.02",
+             "--learning-rate", "0.003"]
     manifest = causal.read_manifest(causal_run)
     data_config = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config
-    cfg = ft.FinetuneConfig(iterations=1, batch=2, horizon=0.2, eval_rollouts=2, learning_rate=0.003)
+    cfg = ft.FinetuneConfig(iterations=1, batch=2, horizon=0.2, eval_rollouts=2, learning_rate=0.003,
+                            observer_pass_time=0.02)
     # a run killed after its first iteration: the checkpoint the command would have left
     first = ft.run(channel_of_run(str(causal_run)), data_config, params_from_dict(dict(data_config.params)), cfg,
                    checkpoint=checkpoint_path(out), fingerprint_=ft.fingerprint((causal_run / "manifest.json")
@@ -148,7 +193,9 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     assert "Fine-tuned in closed loop" in (out / "metrics.md").read_text()
     report = json.loads((out / "finetune.json").read_text())
     labels = {r["channel"] for r in report["comparison"]["rows"]}
-    assert labels == {"offline", "fine-tuned", "modified-wave"}
+    assert labels == {"offline", "fine-tuned", "modified-wave", "observed-wave"}
+    assert record["config"]["observer_pass_time"] == 0.02 and "--observer-pass-time 0.02" in record["command"]
+    assert "Behind the held-noise observer, pass time 0.02 s" in (out / "finetune.md").read_text()
     stored = json.loads((out / "metrics.json").read_text())
     assert stored["finetune"]["best_iteration"] == record["best_iteration"]
     kept = record["best_iteration"]
@@ -169,7 +216,8 @@ def test_the_command_refuses_a_paper_recipe_run(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-@pytest.mark.parametrize("bad", [dict(batch=0), dict(horizon=0.0), dict(learn=("mean",)), dict(contact_share=2.0)])
+@pytest.mark.parametrize("bad", [dict(batch=0), dict(horizon=0.0), dict(learn=("mean",)), dict(contact_share=2.0),
+                                 dict(observer_pass_time=-0.1)])
 def test_bad_settings_are_one_line_errors(bad):
     with pytest.raises(ValueError):
         ft.FinetuneConfig(**bad)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from teleop_jax import channels
+from teleop_jax.errors import UserError
 from teleop_jax.signals import make_drive
 from teleop_jax.sim import DelayLineChannel, PassivityControlled, SimConfig, modified_wave, paper_params, simulate
 from teleop_jax.sim.observer import HeldNoiseObserver
@@ -119,3 +120,23 @@ def test_a_scenario_gives_the_observer_its_noise_clock():
     scenario = build_scenario(force="step", duration=0.2, channel="observed-wave", noise=(1.0, 0.05))
     assert scenario.channel.sample_time == 0.05 and scenario.channel.hold_steps(1e-3) == 50
     assert build_scenario(force="step", duration=0.2, channel="observed-wave").channel.sample_time == 0.1
+
+
+def test_the_pass_time_is_chosen_on_other_rollouts_by_position_tracking():
+    from teleop_jax.data.config import preset
+    from teleop_jax.verify.closed_loop import select_pass_time
+
+    cfg = preset("paper")
+    inner = DelayLineChannel(modified_wave)
+    chosen = select_pass_time(inner, cfg, paper_params(), taus=(1.0, 0.02, 0.02), rollouts=2, duration=2.0, seed=1)
+    rows = chosen["rows"]
+    assert [r["pass_time"] for r in rows] == [0.02, 1.0] and chosen["seed"] == 1
+    best = min(rows, key=lambda r: r["position_rms_m"])
+    assert chosen["pass_time"] == best["pass_time"] and rows[0]["position_rms_m"] != rows[1]["position_rms_m"]
+    assert all(r["share_passive"] == 1.0 for r in rows)            # inside the controller
+    from teleop_jax.verify.closed_loop import markdown
+
+    md = "\n".join(markdown({"rows": [], "pc_effect": [], "force_seed": 0, "pass_time_selection": chosen}))
+    assert f"| {chosen['pass_time']:g} (chosen) |" in md and "seed 1" in md
+    with pytest.raises(UserError, match="pass times must be"):
+        select_pass_time(inner, cfg, paper_params(), taus=(-1.0,))

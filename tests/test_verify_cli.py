@@ -40,7 +40,7 @@ def _numbers(obj, path=""):
 def test_verify_quick_writes_the_report_with_finite_numbers(run_dir, tmp_path, capsys):
     out = tmp_path / "report"
     assert main(["verify", str(run_dir), "--quick", "--rollouts", "2", "--duration", "0.3", "--out", str(out),
-                 "--observer", "--quiet"]) == 0
+                 "--observer-pass-time", "0.02", "--quiet"]) == 0
     assert capsys.readouterr().err == ""
     result = json.loads((out / "verify.json").read_text())
     for name in ("verify.md", "verify_worst_rollout_0.png", "verify_tracking.png", "verify_jacobians.png"):
@@ -73,7 +73,8 @@ def test_verify_quick_writes_the_report_with_finite_numbers(run_dir, tmp_path, c
         if r["channel"].endswith("+pc"):
             assert r["share_passive"] == 1.0, r                      # the controller's guarantee
     assert "not network-causal" in result["closed_loop"]["notes"]["learned"]
-    assert "held-noise observer" in result["closed_loop"]["notes"]["observed-learned"]
+    note = result["closed_loop"]["notes"]["observed-learned"]
+    assert "held-noise observer" in note and "high-passed at 0.02 s" in note and "at 0.1 s" in note
     # every number that must exist is finite (None marks 'not computed' / no finite value)
     required = [p for p, v in _numbers({k: result[k] for k in ("paper_metrics", "equivalence", "modulus", "latency")})]
     assert required and all(math.isfinite(v) for _, v in _numbers(result) if v is not None)
@@ -95,7 +96,9 @@ def test_missing_or_incomplete_run_folder_is_one_line_exit_2(run_dir, tmp_path, 
 
 def test_a_bad_or_misplaced_trust_range_is_one_line_exit_2(run_dir, tmp_path, capsys):
     for args, message in ((["--trust", "4", "3"], "trust must be"), (["--trust", "3"], "two numbers"),
-                          (["--trust", "3", "4"], "network-causal runs only")):
+                          (["--trust", "3", "4"], "network-causal runs only"),
+                          (["--observer-pass-time", "-1"], "pass time is a number"),
+                          (["--observer-pass-time", "soon"], "pass time is a number")):
         assert main(["verify", str(run_dir), "--quick", "--out", str(tmp_path / "r"), *args]) == 2
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1, err

@@ -39,6 +39,10 @@ def add_parser(sub) -> None:
                    help="held-out rollouts per condition of the final comparison (default 32)")
     p.add_argument("--report-duration", type=float, default=10.0, metavar="S",
                    help="their length in seconds (default 10)")
+    p.add_argument("--observer-pass-time", type=float, default=None, metavar="S",
+                   help="fine-tune behind the held-noise observer at this pass time (the deployment of verify "
+                        "--observer-pass-time S); the comparison then runs both channels behind it, beside "
+                        "observed-wave")
     p.add_argument("--no-controller", action="store_true",
                    help="leave the channels inside the passivity controller (+pc) out of the comparison (faster)")
     p.add_argument("--data", default=None, metavar="PATH.h5", help="the run's dataset (default: the path it recorded)")
@@ -83,7 +87,7 @@ def run(args) -> int:
     learn = tuple(k for k in ft.LEARNABLE if not (args.freeze_linear and k in ("lin_w", "lin_b", "local_w")))
     cfg = ft.FinetuneConfig(iterations=args.iterations, batch=args.batch, horizon=args.horizon,
                             learning_rate=args.learning_rate, seed=args.seed, eval_rollouts=args.eval_rollouts,
-                            learn=learn)
+                            learn=learn, observer_pass_time=args.observer_pass_time)
     fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
     ckpt = checkpoint_path(out)
     if ckpt.exists() and not args.fresh:
@@ -109,11 +113,19 @@ def run(args) -> int:
     say(f"comparison: {args.report_rollouts} held-out rollouts × {args.report_duration:g} s per condition")
     from .. import channels as registry
 
-    channels = {"offline": channel, "fine-tuned": tuned, "modified-wave": registry.make("modified-wave")}
-    if not args.no_controller:
-        channels = {"offline": channel, "offline+pc": PassivityControlled(channel), "fine-tuned": tuned,
-                    "fine-tuned+pc": PassivityControlled(tuned), "modified-wave": channels["modified-wave"],
-                    "modified-wave+pc": registry.make("modified-wave+pc")}
+    # both as they run in the loop (behind the observer where it was fine-tuned there), each ± controller
+    mine = {"offline": ft.deployed(channel, dcfg, cfg), "fine-tuned": ft.deployed(tuned, dcfg, cfg)}
+    references = ["modified-wave"] + ["observed-wave"] * (cfg.observer_pass_time is not None)
+    channels = {}
+    for label, value in mine.items():
+        channels[label] = value
+        if not args.no_controller:
+            channels[label + registry.PC_SUFFIX] = PassivityControlled.around(value)
+    for name in references:
+        channels[name] = registry.make(name, noise_sample_time=dcfg.noise_sample_time)
+        if not args.no_controller:
+            channels[name + registry.PC_SUFFIX] = registry.make(name + registry.PC_SUFFIX,
+                                                                noise_sample_time=dcfg.noise_sample_time)
     comparison = ft.compare(channels, dcfg, plant, args.report_rollouts, args.report_duration, progress=say)
 
     say("offline test metrics of the fine-tuned channel")
@@ -133,7 +145,10 @@ def run(args) -> int:
               "result": {k: v for k, v in result.items() if k != "params"}, "comparison": comparison,
               "offline_metrics": {"before": old_metrics["test"]["metrics"], "after": rescored["metrics"]}}
 
-    files = _files(source, cfg, tuned, result, report, old_metrics, rescored, record)
+    # the run keeps its manifest's layout: members the loop left out (pruned) are written back unchanged
+    full, _ = causal.load(source, prune=False)
+    written = {side: getattr(full, side).unpruned(full.params[side], tuned.params[side]) for side in full.params}
+    files = _files(source, cfg, written, result, report, old_metrics, rescored, record)
     causal.save_derived(source, out, files, {"finetune": record})
     if ckpt.exists():
         ckpt.unlink()
@@ -148,9 +163,10 @@ def run(args) -> int:
     return 0
 
 
-def _files(source, cfg, tuned, result, report, old_metrics, rescored, record) -> dict:
-    """What the new run folder gets beside the source's files: the tuned parameter files, the
-    re-scored metrics (with a line saying the run was fine-tuned) and finetune.json / .md / .png."""
+def _files(source, cfg, params, result, report, old_metrics, rescored, record) -> dict:
+    """What the new run folder gets beside the source's files: the parameter files of `params`
+    (per side, in the source's layout), the re-scored metrics (with a line saying the run was
+    fine-tuned) and finetune.json / .md / .png."""
     import io
 
     from ..io.jsonfile import dumps, to_jsonable
@@ -160,7 +176,7 @@ def _files(source, cfg, tuned, result, report, old_metrics, rescored, record) ->
 
     files = {}
     for side in ("master", "slave"):
-        files.update(causal.params_files(side, tuned.params[side]))
+        files.update(causal.params_files(side, params[side]))
     metrics = dict(old_metrics, test=rescored, finetune={k: record[k] for k in (
         "source", "config", "best_iteration", "held_out_before", "held_out_after", "seconds")})
     md = causal.markdown(metrics).split("\n")
@@ -187,6 +203,7 @@ def _command(args) -> str:
              "--seed", str(args.seed), "--eval-rollouts", str(args.eval_rollouts), "--report-rollouts",
              str(args.report_rollouts), "--report-duration", f"{args.report_duration:g}"]
     words += ["--freeze-linear"] * bool(args.freeze_linear) + ["--no-controller"] * bool(args.no_controller)
+    words += ["--observer-pass-time", f"{args.observer_pass_time:g}"] if args.observer_pass_time is not None else []
     words += ["--data", str(args.data)] if args.data else []
     return " ".join(shlex.quote(w) for w in words)
 

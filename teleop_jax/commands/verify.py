@@ -43,6 +43,10 @@ def add_parser(sub) -> None:
     p.add_argument("--observer", action="store_true",
                    help="also run the channel behind the held-noise observer, and the observed-wave channel, each "
                         "with and without the controller (docs/channels.md)")
+    p.add_argument("--observer-pass-time", default=None, metavar="S|auto",
+                   help="the run's channel's pass time behind the observer in s (implies --observer; default 0.1, "
+                        "observed-wave's), or `auto`: the best of 0, 0.01, 0.02, 0.05 and 0.1 s for this channel inside "
+                        "the controller, chosen on up to 64 rollouts of seed SEED + 1, not those of the report")
     p.add_argument("--overwrite", action="store_true", help="replace an existing verify.json / verify.md in --out")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run)
@@ -80,7 +84,9 @@ def run(args) -> int:
 
     result = verify(args.run_dir, data=args.data, out=args.out, quick=args.quick, rollouts=args.rollouts,
                     duration=args.duration, extra_rollouts=args.extra_rollouts, extra_duration=args.extra_duration,
-                    seed=args.seed, trust=trust_of(args.trust), observer=args.observer, overwrite=args.overwrite,
+                    seed=args.seed, trust=trust_of(args.trust),
+                    observer=args.observer or args.observer_pass_time is not None,
+                    observer_pass_time=args.observer_pass_time, overwrite=args.overwrite,
                     quiet=args.quiet)
     if not args.quiet:
         out = Path(args.out) if args.out else Path(args.run_dir)

@@ -35,6 +35,12 @@ pole); `learn` without them keeps them as fitted (`--freeze-linear`). With an
 ``xgboost`` combination the columns enter trees (piecewise constant: zero gradient), so only the
 local gain moves on that side; `trainable_summary` says what does.
 
+**Behind the observer.** With `observer_pass_time` the loop runs the channel behind the
+held-noise observer (`sim.observer`, that pass time, on the dataset's noise clock; `deployed`):
+the deployment of `verify --observer`, where the channel sees each port's clean estimate rather
+than the noisy port it was fitted on. The gradient flows through the observer to the same leaves;
+the observer's own settings stay fixed.
+
 **Optimiser**: optax Adam after clipping the global gradient norm, on the learnable leaves only
 (`optax.multi_transform`, the rest set to zero updates). A step whose loss or gradient is not
 finite is skipped (``step_taken`` false in the history).
@@ -105,6 +111,7 @@ class FinetuneConfig:
     learn: tuple = LEARNABLE
     eval_rollouts: int = 16
     eval_horizon: float = 0.0         # s; 0: the training horizon
+    observer_pass_time: float | None = None   # s: in the loop behind the held-noise observer; None: bare
 
     def __post_init__(self):
         for name in ("iterations", "batch", "eval_rollouts"):
@@ -119,6 +126,8 @@ class FinetuneConfig:
             raise UserError(f"contact_share must be in [0, 1], got {self.contact_share}")
         if min(self.position_weight, self.force_weight, self.passivity_weight) < 0:
             raise UserError("the loss weights must be >= 0")
+        if self.observer_pass_time is not None and not self.observer_pass_time >= 0:
+            raise UserError(f"the observer's pass time must be >= 0 s, got {self.observer_pass_time}")
         unknown = [k for k in self.learn if k not in LEARNABLE]
         if unknown:
             raise UserError(f"cannot learn {unknown}: learnable leaves are {', '.join(LEARNABLE)} (the "
@@ -184,6 +193,25 @@ def trainable_summary(channel, learn=LEARNABLE) -> dict:
                 reach.append("blend")
         out[name] = {"combination": side.combination, "learnable": count, "in_reach_of_gradients": reach}
     return out
+
+
+def deployed(channel, data_config, cfg: FinetuneConfig):
+    """What the loop runs: `channel`, or with `cfg.observer_pass_time` it behind the held-noise
+    observer on the dataset's noise clock (`sim.observer.behind_observer`)."""
+    if cfg.observer_pass_time is None:
+        return channel
+    from ..sim.observer import behind_observer
+
+    return behind_observer(channel, pass_time=float(cfg.observer_pass_time), sample_time=data_config.noise_sample_time)
+
+
+def with_params(channel, params):
+    """`channel` with the learned channel's parameters `params`, also through wrappers (the observer)."""
+    from ..sim.channels import Wrapper
+
+    if isinstance(channel, Wrapper):
+        return channel.replace(inner=with_params(channel.inner, params))
+    return channel.replace(params=params)
 
 
 def cast(params, dtype):
@@ -312,7 +340,7 @@ def loss_terms(params, channel, batch: Batch, config, weights) -> dict:
     """The closed-loop loss of `channel` with parameters `params` on `batch` (differentiable in `params`)."""
     from ..sim import rollout
 
-    records, status = rollout(batch.plant, batch.drive, config, channel.replace(params=params))
+    records, status = rollout(batch.plant, batch.drive, config, with_params(channel, params))
     return terms_of(records, status, batch.ideal, weights)
 
 
@@ -419,10 +447,11 @@ def _floats(terms) -> dict:
 def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fingerprint_: str = "",
         fresh: bool = False, progress: Callable[[str], None] | None = None) -> dict:
     """Fine-tune `channel` (a `CausalChannel`) under the disturbance of `data_config` (the
-    training dataset's config) on the plant `plant` (`sim.Params`). Returns ``{"params": best,
-    "history": [...], "before": held-out terms of the offline fit, "after": of the best iterate,
-    "best_iteration", "resumed_from", "seconds", "modified_wave": its held-out terms}``; with
-    `checkpoint` (a path) it resumes from and writes a checkpoint (see the module doc)."""
+    training dataset's config) on the plant `plant` (`sim.Params`), in the loop bare or behind the
+    observer (`deployed`). Returns ``{"params": best, "history": [...], "before": held-out terms
+    of the offline fit, "after": of the best iterate, "best_iteration", "resumed_from", "seconds",
+    "modified_wave": its held-out terms}``; with `checkpoint` (a path) it resumes from and writes a
+    checkpoint (see the module doc)."""
     say = progress or (lambda message: None)
     start = time.perf_counter()
     steps = int(round(cfg.horizon / data_config.dt))
@@ -430,8 +459,9 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
     eval_config = sim_config(data_config, int(round(cfg.eval_seconds / data_config.dt)))
     weights = cfg.weights
     tx = optimiser(cfg.optimiser, channel.params)
-    step = lambda p, s, b: jit_step(p, s, channel, b, config, weights, cfg.optimiser)
-    score = lambda p, b: jit_score(p, channel, b, eval_config, weights)
+    in_loop = deployed(channel, data_config, cfg)
+    step = lambda p, s, b: jit_step(p, s, in_loop, b, config, weights, cfg.optimiser)
+    score = lambda p, b: jit_score(p, in_loop, b, eval_config, weights)
 
     params = channel.params
     opt_state = tx.init(params)
@@ -596,9 +626,14 @@ def markdown(report: dict) -> str:
              "(x_m, x_s; F_h, F_e), *passivity* the time-mean of the negative channel energy relative to the "
              "ideal's energy scale (`teleop_jax/learned/finetune.py`).", "",
              f"What moved: {moved}. The standardisation constants, trees, Prophet and the combination stay as fitted.",
-             "", f"## Held-out selection set ({cfg['eval_rollouts']} rollouts × {report['eval_seconds']:g} s, own "
-                 "seeds)", "",
-             "| | loss | position | force | passivity | diverged |", "|---|---|---|---|---|---|"]
+             ""]
+    if cfg.get("observer_pass_time") is not None:
+        lines += [f"Behind the held-noise observer, pass time {cfg['observer_pass_time']:g} s (`sim.observer`): the "
+                  "training batches, the selection set and the comparison's *offline* and *fine-tuned* rows all run "
+                  "the channel behind it; *observed-wave* is the modified wave law behind it at its registered "
+                  "settings.", ""]
+    lines += [f"## Held-out selection set ({cfg['eval_rollouts']} rollouts × {report['eval_seconds']:g} s, own seeds)",
+              "", "| | loss | position | force | passivity | diverged |", "|---|---|---|---|---|---|"]
     rows = [("offline fit (iteration 0)", before), (f"kept: iteration {result['best_iteration']}", after)]
     if result.get("modified_wave"):
         rows.append(("modified wave channel (reference)", result["modified_wave"]))

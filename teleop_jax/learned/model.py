@@ -144,22 +144,40 @@ class Side:
         carry, cols = self.columns(params, carry, u, t)
         return carry, self.residual(params, self.combine(params, cols), local, u)
 
+    def _kept_columns(self, params) -> list[int]:
+        """The columns `pruned` keeps: local and linear, and the members the combination uses."""
+        if self.combination == "select":
+            used = {self.choice}
+        else:
+            used = {j for j, w in enumerate(np.asarray(params["blend"])) if w != 0}
+        return [j for j in range(2 + len(self.members)) if j < 2 or j in used]
+
     def pruned(self, params) -> tuple["Side", dict]:
         """This side without the members its combination ignores (a `select` of one column, a
         blend's zero weights): the same output, less work per control step."""
         if self.combination == "xgboost":
             return self, params
-        if self.combination == "select":
-            used = {self.choice}
-        else:
-            used = {j for j, w in enumerate(np.asarray(params["blend"])) if w != 0}
-        keep = [j for j in range(2 + len(self.members)) if j < 2 or j in used]
+        keep = self._kept_columns(params)
         members = tuple(self.members[j - 2] for j in keep if j >= 2)
         out = dict(params, nets={m.name: params["nets"][m.name] for m in members})
         choice = keep.index(self.choice) if self.combination == "select" else 0
         if self.combination == "blend":
             out["blend"] = jnp.asarray(np.asarray(params["blend"])[keep])
         return dataclasses.replace(self, members=members, choice=choice), out
+
+    def unpruned(self, params, moved) -> dict:
+        """This side's full `params` with the values of `moved`, the parameters of
+        ``self.pruned(params)`` after they changed (fine-tuning): the inverse of `pruned` on the
+        parameters, so a run keeps the layout its manifest describes. The members left out, and
+        a blend's zero weights, stay as they were."""
+        if self.combination == "xgboost":
+            return moved
+        out = dict(params, **{k: v for k, v in moved.items() if k != "nets"})
+        out["nets"] = dict(params["nets"], **moved["nets"])
+        if self.combination == "blend":              # `pruned` shortened it to the kept columns
+            keep = np.asarray(self._kept_columns(params))
+            out["blend"] = jnp.asarray(params["blend"]).at[keep].set(jnp.asarray(moved["blend"]))
+        return out
 
     # ------------------------------------------------------------------ whole trajectories
     def sequence(self, params, U, local, t0, dt, *, columns: bool = False):

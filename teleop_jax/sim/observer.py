@@ -134,7 +134,10 @@ class HeldNoiseObserver(Wrapper):
         return self.inner.damping(state.inner, memo["inner"], system)
 
 
-def behind_observer(channel, pass_time=0.1, charge=50.0, floor=10.0, sample_time: float = 0.1) -> HeldNoiseObserver:
+PASS_TIME = 0.1     # s: observed-wave's pass time (and `behind_observer`'s default)
+
+
+def behind_observer(channel, pass_time=PASS_TIME, charge=50.0, floor=10.0, sample_time: float = 0.1) -> HeldNoiseObserver:
     """`channel` behind the observer with the registered settings (module doc)."""
     return HeldNoiseObserver(channel, pass_time=pass_time, charge=charge, floor=floor, sample_time=float(sample_time))
 

@@ -19,9 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from teleop_jax import channels as registry
+from teleop_jax.errors import UserError
 from teleop_jax.evaluate import Condition, Setup, evaluate, public, records_of, worst_rollout
 from teleop_jax.sim import PassivityControlled
-from teleop_jax.sim.observer import behind_observer
+from teleop_jax.sim.observer import PASS_TIME, behind_observer
 
 CONTACT_STIFFNESS = 0.19     # N/m: stable with the paper's gains (the slave goes unstable above ~0.2)
 OPERATOR = dict(operator_damping=2.0, operator_stiffness=10.0)   # N·s/m, N/m: a light grip
@@ -89,21 +90,48 @@ def error_source_conditions(data_config) -> list[Condition]:
 
 
 OBSERVED = "observed-learned"   # verify --observer: the learned channel behind the held-noise observer
+PASS_TIMES = (0.0, 0.01, 0.02, 0.05, 0.1)   # s: the pass times `select_pass_time` tries
+SELECTION_SEED = 1              # offset of the rollouts a pass time is chosen on (verify reports on seed 0)
 
 
-def compared_channels(learned, label: str = "learned", observer_sample_time: float | None = None) -> dict:
+def compared_channels(learned, label: str = "learned", observer_sample_time: float | None = None,
+                      observer_pass_time: float = PASS_TIME) -> dict:
     """The learned channel and the modified wave channel, each with and without the controller;
     with `observer_sample_time` (the noise's, in s) also the learned channel behind the held-noise
-    observer (`sim.observer`) and the registry's `observed-wave`, each ± controller."""
+    observer (`sim.observer`, passing its noise high-passed at `observer_pass_time` s) and the
+    registry's `observed-wave`, each ± controller."""
     pc = registry.PC_SUFFIX
     channels = {label: learned, label + pc: PassivityControlled(learned),
                 "modified-wave": registry.make("modified-wave"), "modified-wave" + pc: registry.make("modified-wave" + pc)}
     if observer_sample_time is not None:
-        observed = behind_observer(learned, sample_time=observer_sample_time)
+        observed = behind_observer(learned, pass_time=observer_pass_time, sample_time=observer_sample_time)
         channels |= {OBSERVED: observed, OBSERVED + pc: PassivityControlled.around(observed)}
         channels |= {name: registry.make(name, noise_sample_time=observer_sample_time)
                      for name in ("observed-wave", "observed-wave" + pc)}
     return channels
+
+
+def select_pass_time(channel, data_config, params, *, taus=PASS_TIMES, rollouts: int = 64, duration: float = 60.0,
+                     seed: int = SELECTION_SEED, progress=None) -> dict:
+    """The observer's pass time for `channel`, chosen on rollouts it is not then reported on: the τ
+    of `taus` with the lowest pooled position RMS of `channel` behind the observer inside the
+    passivity controller (the deployment the closed-loop target is about; the controller keeps
+    every τ passive), under the training disturbance, on the held-out rollouts of `seed`; fewer
+    diverged rollouts first, ties to the larger τ (more of the noise passed on). Returns
+    ``{"pass_time", "seed", "rollouts", "duration_s", "rows"}`` with one row per τ."""
+    taus = sorted({float(t) for t in taus})
+    if not taus or any(not t >= 0 for t in taus):
+        raise UserError(f"pass times must be >= 0 s, got {taus}")
+    setup, force = held_out_rollouts(data_config, rollouts, duration, seed)
+    conditions = default_conditions(data_config, quick=True)[0][:1]          # the training disturbance
+    channels = {f"τ={t:g}": PassivityControlled.around(behind_observer(
+        channel, pass_time=t, sample_time=data_config.noise_sample_time)) for t in taus}
+    rows = [dict(public(r), pass_time=t) for t, r in zip(taus, evaluate(channels, conditions, force, params, setup,
+                                                                       progress=progress))]
+    score = lambda r: r["position_rms_m"] if np.isfinite(r["position_rms_m"]) else np.inf
+    best = min(rows, key=lambda r: (r["share_diverged"], score(r), -r["pass_time"]))
+    return {"pass_time": best["pass_time"], "seed": int(seed), "rollouts": rollouts, "duration_s": duration,
+            "rows": rows}
 
 
 def run(channels: dict, conditions, force, params, setup: Setup, *, learned: str = "learned", progress=None) -> dict:
@@ -148,6 +176,16 @@ def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
              "max|E|) (float rounding) and not diverged. `+pc`: inside the two-port passivity controller.", ""]
     for name, note in notes.items():
         lines.append(f"* **{name}**: {note}")
+    selection = cl.get("pass_time_selection")
+    if selection:
+        lines += ["", f"The observer's pass time for the run's channel, chosen on {selection['rollouts']} rollouts × "
+                      f"{selection['duration_s']:g} s of seed {selection['seed']} under the training disturbance, "
+                      "inside the controller (`select_pass_time`):", "",
+                  "| pass time τ [s] | position RMS [m] | passive | diverged |", "|---|---|---|---|"]
+        for r in selection["rows"]:
+            mark = " (chosen)" if r["pass_time"] == selection["pass_time"] else ""
+            lines.append(f"| {r['pass_time']:g}{mark} | {f(r['position_rms_m'])} | {100 * r['share_passive']:.1f} % | "
+                         f"{100 * r['share_diverged']:.1f} % |")
     lines += ["", "| condition | rollouts × s | channel | passive | min E [J] (worst / median) | diverged | "
               "position RMS [m] (pooled / worst) | force RMS [N] (pooled / worst) |", "|---|---|---|---|---|---|---|---|"]
     for r in cl["rows"]:
