@@ -104,9 +104,10 @@ def scenarios(cfg, params, n, duration, n_extra, extra_duration, seed, learned=N
             + (_rows(channels, extra, n_extra, extra_duration, cfg, params, seed) if n_extra else []))
 
 
-def scenario_title(args) -> str:
+def scenario_title(args, pass_time=None) -> str:
     others = f", the others {args.extra_rollouts} × {args.extra_duration:g} s" if args.extra_rollouts else ""
-    return (f"{'the run and ' if args.run else ''}observed-wave beside the modified wave channel, verify's held-out "
+    run = f"the run (behind the observer at τ = {pass_time:g} s) and " if args.run else ""
+    return (f"{run}observed-wave beside the modified wave channel, verify's held-out "
             f"rollouts (seed {args.seed}): training disturbance {args.rollouts} × {args.duration:g} s{others}")
 
 
@@ -180,7 +181,7 @@ def main():
     for r in rows:
         print(f"  {r['condition']:34s} {r['channel']:20s} {r['rollouts']:5d} × {r['duration_s']:4g} s  "
               f"{r['position_rms_m']:8.4f} {r['force_rms_N']:9.3f} {r['share_passive']:5.0%}")
-    plot_tracking(rows, args.scenario_plot, title=scenario_title(args))
+    plot_tracking(rows, args.scenario_plot, title=scenario_title(args, pass_time))
     print(f"wrote {args.scenario_plot}")
     write_results(args.out, {"dataset": args.data or "paper preset", "run": args.run, "seed": args.seed,
                              "load": os.getloadavg(), "seconds": time.perf_counter() - start, "curve": curve,

@@ -131,8 +131,9 @@ def test_the_pass_time_is_chosen_on_other_rollouts_by_position_tracking():
     chosen = select_pass_time(inner, cfg, paper_params(), taus=(1.0, 0.02, 0.02), rollouts=2, duration=2.0, seed=1)
     rows = chosen["rows"]
     assert [r["pass_time"] for r in rows] == [0.02, 1.0] and chosen["seed"] == 1
-    best = min(rows, key=lambda r: r["position_rms_m"])
-    assert chosen["pass_time"] == best["pass_time"] and rows[0]["position_rms_m"] != rows[1]["position_rms_m"]
+    best = min(rows, key=lambda r: r["position_rms_worst_m"])          # the tail decides, not the pooled RMS
+    assert chosen["pass_time"] == best["pass_time"]
+    assert rows[0]["position_rms_worst_m"] != rows[1]["position_rms_worst_m"]
     assert all(r["share_passive"] == 1.0 for r in rows)            # inside the controller
     from teleop_jax.verify.closed_loop import markdown
 

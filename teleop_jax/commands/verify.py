@@ -45,8 +45,9 @@ def add_parser(sub) -> None:
                         "with and without the controller (docs/channels.md)")
     p.add_argument("--observer-pass-time", default=None, metavar="S|auto",
                    help="the run's channel's pass time behind the observer in s (implies --observer; default 0.1, "
-                        "observed-wave's), or `auto`: the best of 0, 0.01, 0.02, 0.05 and 0.1 s for this channel inside "
-                        "the controller, chosen on up to 64 rollouts of seed SEED + 1, not those of the report")
+                        "observed-wave's), or `auto`: of 0, 0.01, 0.02, 0.05 and 0.1 s the one whose worst "
+                        "rollout tracks best for this channel inside the controller, on up to 64 rollouts of seed "
+                        "SEED + 1, not those of the report")
     p.add_argument("--overwrite", action="store_true", help="replace an existing verify.json / verify.md in --out")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run)

@@ -113,11 +113,16 @@ def compared_channels(learned, label: str = "learned", observer_sample_time: flo
 
 def select_pass_time(channel, data_config, params, *, taus=PASS_TIMES, rollouts: int = 64, duration: float = 60.0,
                      seed: int = SELECTION_SEED, progress=None) -> dict:
-    """The observer's pass time for `channel`, chosen on rollouts it is not then reported on: the τ
-    of `taus` with the lowest pooled position RMS of `channel` behind the observer inside the
-    passivity controller (the deployment the closed-loop target is about; the controller keeps
-    every τ passive), under the training disturbance, on the held-out rollouts of `seed`; fewer
-    diverged rollouts first, ties to the larger τ (more of the noise passed on). Returns
+    """The observer's pass time for `channel`, chosen on rollouts it is not then reported on: of
+    `channel` behind the observer inside the passivity controller (the deployment the closed-loop
+    target is about), under the training disturbance on the held-out rollouts of `seed`, the τ of
+    `taus` whose *worst* rollout tracks best (fewer diverged first; ties to the lower pooled RMS).
+
+    Why the worst and not the pooled RMS: a small τ withholds more noise, so the bare channel
+    loses energy more often and the controller must act; where it acts often it decouples the
+    loop in a few rollouts (tens of metres), and at scale those rollouts dominate the pooled
+    figure. Measured on the Table 4 run: τ = 0 had the lowest pooled RMS on 64 rollouts of seed 1
+    (0.291 m, worst 1.1 m) and 1.20 m pooled on 1 024 of seed 0 (worst 35 m). Returns
     ``{"pass_time", "seed", "rollouts", "duration_s", "rows"}`` with one row per τ."""
     taus = sorted({float(t) for t in taus})
     if not taus or any(not t >= 0 for t in taus):
@@ -128,8 +133,9 @@ def select_pass_time(channel, data_config, params, *, taus=PASS_TIMES, rollouts:
         channel, pass_time=t, sample_time=data_config.noise_sample_time)) for t in taus}
     rows = [dict(public(r), pass_time=t) for t, r in zip(taus, evaluate(channels, conditions, force, params, setup,
                                                                        progress=progress))]
-    score = lambda r: r["position_rms_m"] if np.isfinite(r["position_rms_m"]) else np.inf
-    best = min(rows, key=lambda r: (r["share_diverged"], score(r), -r["pass_time"]))
+    finite = lambda x: x if np.isfinite(x) else np.inf
+    best = min(rows, key=lambda r: (r["share_diverged"], finite(r["position_rms_worst_m"]),
+                                    finite(r["position_rms_m"])))
     return {"pass_time": best["pass_time"], "seed": int(seed), "rollouts": rollouts, "duration_s": duration,
             "rows": rows}
 
@@ -180,12 +186,13 @@ def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
     if selection:
         lines += ["", f"The observer's pass time for the run's channel, chosen on {selection['rollouts']} rollouts × "
                       f"{selection['duration_s']:g} s of seed {selection['seed']} under the training disturbance, "
-                      "inside the controller (`select_pass_time`):", "",
-                  "| pass time τ [s] | position RMS [m] | passive | diverged |", "|---|---|---|---|"]
+                      "inside the controller, by its worst rollout (`select_pass_time`):", "",
+                  "| pass time τ [s] | position RMS [m] (pooled / worst rollout) | passive | diverged |",
+                  "|---|---|---|---|"]
         for r in selection["rows"]:
             mark = " (chosen)" if r["pass_time"] == selection["pass_time"] else ""
-            lines.append(f"| {r['pass_time']:g}{mark} | {f(r['position_rms_m'])} | {100 * r['share_passive']:.1f} % | "
-                         f"{100 * r['share_diverged']:.1f} % |")
+            lines.append(f"| {r['pass_time']:g}{mark} | {f(r['position_rms_m'])} / {f(r['position_rms_worst_m'])} | "
+                         f"{100 * r['share_passive']:.1f} % | {100 * r['share_diverged']:.1f} % |")
     lines += ["", "| condition | rollouts × s | channel | passive | min E [J] (worst / median) | diverged | "
               "position RMS [m] (pooled / worst) | force RMS [N] (pooled / worst) |", "|---|---|---|---|---|---|---|---|"]
     for r in cl["rows"]:
