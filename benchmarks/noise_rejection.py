@@ -48,8 +48,8 @@ from teleop_jax.evaluate import evaluate, public  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_pass_time_curve, plot_tracking  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
 from teleop_jax.sim.observer import PASS_TIME, observed_wave  # noqa: E402
-from teleop_jax.verify.closed_loop import (SELECTION_SEED, compared_channels, default_conditions,  # noqa: E402
-                                          held_out_rollouts, select_pass_time)
+from teleop_jax.verify.closed_loop import (SELECTION_ROLLOUTS, SELECTION_SEED, compared_channels,  # noqa: E402
+                                          default_conditions, held_out_rollouts, select_pass_time)
 
 PC = registry.PC_SUFFIX
 # (key in the results, channel-name suffix, controller suffix)
@@ -136,7 +136,7 @@ def main():
     parser.add_argument("--skip-curve", action="store_true", help="the scenarios only (part 2)")
     parser.add_argument("--run-pass-time", default="auto", metavar="auto|S",
                         help="the run's pass time behind the observer (default auto: chosen on other rollouts)")
-    parser.add_argument("--select-rollouts", type=int, default=64)
+    parser.add_argument("--select-rollouts", type=int, default=SELECTION_ROLLOUTS)
     parser.add_argument("--select-duration", type=float, default=60.0)
     parser.add_argument("--only", default=None, metavar="NAME,...", help="scenario channels to keep")
     parser.add_argument("--quick", action="store_true", help="32 × 10 s everywhere, for a look")
@@ -171,8 +171,10 @@ def main():
                                          duration=args.select_duration, seed=args.seed + SELECTION_SEED,
                                          progress=lambda m: print(m, flush=True))
             pass_time = selection["pass_time"]
-            tried = ", ".join(f"{r['pass_time']:g} s {r['position_rms_m']:.4f} m" for r in selection["rows"])
-            print(f"pass time of the run behind the observer, inside the controller: {tried}; chosen {pass_time:g} s")
+            tried = ", ".join(f"{r['pass_time']:g} s {r['position_rms_m']:.4f} / {r['position_rms_worst_m']:.3f} m"
+                              for r in selection["rows"])
+            print(f"pass time of the run behind the observer, inside the controller (position RMS pooled / worst "
+                  f"rollout): {tried}; chosen by the worst, {pass_time:g} s")
         else:
             pass_time = float(args.run_pass_time)
     rows = scenarios(cfg, params, args.rollouts, args.duration, args.extra_rollouts, args.extra_duration, args.seed,

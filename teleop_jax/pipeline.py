@@ -722,9 +722,10 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
     selection = None
     if observer == "auto":
         n_rollouts, duration = sizes["main"]
-        say(f"observer: its pass time for the run's channel, on {min(n_rollouts, 64)} rollouts × {duration:g} s of "
+        n_rollouts = min(n_rollouts, closed_loop.SELECTION_ROLLOUTS)
+        say(f"observer: its pass time for the run's channel, on {n_rollouts} rollouts × {duration:g} s of "
             f"seed {seed + closed_loop.SELECTION_SEED}")
-        selection = closed_loop.select_pass_time(learned, cfg, params, rollouts=min(n_rollouts, 64), duration=duration,
+        selection = closed_loop.select_pass_time(learned, cfg, params, rollouts=n_rollouts, duration=duration,
                                                  seed=seed + closed_loop.SELECTION_SEED, progress=say)
         observer = selection["pass_time"]
     on = observer is not False
@@ -737,7 +738,7 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
         tried = ", ".join(format(r["pass_time"], "g") for r in selection["rows"]) if selection else ""
         chosen = "" if selection is None else (
             f" (chosen among {tried} s on {selection['rollouts']} rollouts × {selection['duration_s']:g} s of seed "
-            f"{selection['seed']}, inside the controller)")
+            f"{selection['seed']}, inside the controller, by its worst rollout)")
         notes[closed_loop.OBSERVED] = (f"behind the held-noise observer: the run's channel on each port's clean estimate "
                                        f"plus its noise high-passed at {obs.pass_time:g} s{chosen}, with a "
                                        f"{obs.charge:g} J energy reserve per port (docs/channels.md); `observed-wave` "

@@ -92,6 +92,7 @@ def error_source_conditions(data_config) -> list[Condition]:
 OBSERVED = "observed-learned"   # verify --observer: the learned channel behind the held-noise observer
 PASS_TIMES = (0.0, 0.01, 0.02, 0.05, 0.1)   # s: the pass times `select_pass_time` tries
 SELECTION_SEED = 1              # offset of the rollouts a pass time is chosen on (verify reports on seed 0)
+SELECTION_ROLLOUTS = 64         # at most, per pass time
 
 
 def compared_channels(learned, label: str = "learned", observer_sample_time: float | None = None,
@@ -101,7 +102,7 @@ def compared_channels(learned, label: str = "learned", observer_sample_time: flo
     observer (`sim.observer`, passing its noise high-passed at `observer_pass_time` s) and the
     registry's `observed-wave`, each ± controller."""
     pc = registry.PC_SUFFIX
-    channels = {label: learned, label + pc: PassivityControlled(learned),
+    channels = {label: learned, label + pc: PassivityControlled.around(learned),
                 "modified-wave": registry.make("modified-wave"), "modified-wave" + pc: registry.make("modified-wave" + pc)}
     if observer_sample_time is not None:
         observed = behind_observer(learned, pass_time=observer_pass_time, sample_time=observer_sample_time)
@@ -111,7 +112,8 @@ def compared_channels(learned, label: str = "learned", observer_sample_time: flo
     return channels
 
 
-def select_pass_time(channel, data_config, params, *, taus=PASS_TIMES, rollouts: int = 64, duration: float = 60.0,
+def select_pass_time(channel, data_config, params, *, taus=PASS_TIMES, rollouts: int = SELECTION_ROLLOUTS,
+                     duration: float = 60.0,
                      seed: int = SELECTION_SEED, progress=None) -> dict:
     """The observer's pass time for `channel`, chosen on rollouts it is not then reported on: of
     `channel` behind the observer inside the passivity controller (the deployment the closed-loop
