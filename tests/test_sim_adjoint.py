@@ -40,9 +40,12 @@ def loss(params, drive, config, channel, tally):
             + 1e-2 * jnp.mean(r["E"]) + jnp.mean(r["rx_s"]))
 
 
-# The controller is one case: its step compiles about three times as slowly as a bare law's.
-CASES = [("modified-wave", 1, False), ("wave", 3, False), ("pure-delay", 1, True), ("fir", 4, False),
-         ("modified-wave+pc", 1, True), ("learned", 2, False)]
+# The controller is one case: its step compiles about three times as slowly as a bare law's. The
+# backward pass runs in blocks of SimConfig.backward_block steps (16: 15 whole blocks of N); the last
+# two cases end on a shorter block (240 = 34 × 7 + 2; 64 is clipped to the lines' 32 slots, 7 × 32 + 16).
+CASES = [("modified-wave", 1, False, 16), ("wave", 3, False, 16), ("pure-delay", 1, True, 16), ("fir", 4, False, 16),
+         ("modified-wave+pc", 1, True, 16), ("learned", 2, False, 16), ("modified-wave", 3, False, 7),
+         ("wave", 1, True, 64)]
 
 
 def make_channel(name):
@@ -54,12 +57,13 @@ def make_channel(name):
     return channels.make(name)
 
 
-@pytest.mark.parametrize("name,decimate,tally", CASES)
-def test_the_line_adjoint_gives_jaxs_own_gradient(name, decimate, tally):
+@pytest.mark.parametrize("name,decimate,tally,backward_block", CASES)
+def test_the_line_adjoint_gives_jaxs_own_gradient(name, decimate, tally, backward_block):
     """Every leaf: the plant's parameters, the force, both delay tables, the noise, the FIR taps, the
     learned channel's weights (in float64, so that the two summation orders agree closely)."""
     channel = make_channel(name)
-    config = SimConfig(n_steps=N, max_delay=0.03, decimate=decimate, record=RECORD, dtype="float64")
+    config = SimConfig(n_steps=N, max_delay=0.03, decimate=decimate, record=RECORD, dtype="float64",
+                       backward_block=backward_block)
     assert config.buffer_length == 32               # lags of 30 (max_delay) and 60 steps clip at 31
     params = paper_params().replace(env_stiffness=0.2, env_damping=0.1, operator_damping=0.3)
     grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 3)), static_argnums=(2, 4))
@@ -95,6 +99,23 @@ def test_the_backward_pass_updates_the_adjoint_rings_in_place():
 
     assert copies(config) == 0
     assert copies(dataclasses.replace(config, line_adjoint=False)) > 0     # the check can fail
+
+
+def test_the_backward_steps_compile_into_one_function():
+    """XLA:CPU compiles a loop into one function (`teleop_jax/__init__.py`) only if it holds no
+    scatter: the backward pass keeps its scatters at the blocks' ends, so the loop over a block's
+    steps is one function like the forward loop; with a block of one step it cannot be."""
+    drive, params = edge_drive(0.03), paper_params()
+
+    def one_function_loops(config):
+        text = jax.jit(jax.grad(loss), static_argnums=(2, 3, 4)).lower(params, drive, config, channels.make("wave"),
+                                                                         False).compile().as_text()
+        return text.count('xla_cpu_small_call="true"')
+
+    config = SimConfig(n_steps=N, max_delay=0.03, record=RECORD)
+    # more than with blocks of one step: the block's steps (the count also holds the forward loop and
+    # what the tests' XLA flags leave as loops elsewhere)
+    assert one_function_loops(config) > one_function_loops(dataclasses.replace(config, backward_block=1))
 
 
 def test_the_passivity_controllers_gradient_is_finite_and_right():

@@ -13,14 +13,22 @@ depend on the line's length; with the line adjoint 0.22 / 0.27 / 0.27 s.
   velocities, energy, controller and network state: the "small" carry) and the value each line
   stored. The stored values, after the lines' starting content, are each line's full history.
 * Backward: a scan over the steps in reverse that carries, per line, an adjoint ring (L, B):
-  slot j mod L holds the cotangent of sample j from the reads after step j. At step k
-  1. the cotangent of the sample stored at k is taken out of its slot. It is subtracted rather
-     than overwritten with zero, so that the update depends on the read and XLA updates the ring
-     in place (an overwrite makes it copy the ring: the very cost this module removes);
+  slot j mod L holds the cotangent of sample j from the reads after step j. It runs in blocks of
+  `backward_block` steps, because XLA:CPU compiles a loop into one function (several times faster
+  per step, `teleop_jax/__init__.py`) only if it holds no scatter, and the ring's updates are
+  scatters (each lane reads its own slot). A block starts its local ring (n, B) as the rows of its
+  own samples' slots: the cotangents the steps after it left there. Then, at each of its steps k
+  in reverse,
+  1. the cotangent of the sample stored at k is taken from the local ring;
   2. the step is traced once with its lines' reads gathered from the history (`_Probe`, which
      notes the sample indices), and once with those samples handed in as plain inputs (`_Serve`)
      and differentiated with `jax.vjp`: no (L, B) array is differentiated;
-  3. the reads' cotangents are scatter-added into their slots.
+  3. the reads' cotangents of the block's own samples are added into the local ring (a masked
+     sum over its n rows); those of earlier samples are kept for later.
+
+  At the block's end its samples' slots are emptied (what was taken, subtracted, so that XLA
+  updates the ring in place: an overwrite made it copy the ring) and the kept cotangents are
+  scatter-added into their slots, all in one place outside the block's compiled loop.
 
   Per-step inputs (force, delays, noise) get their cotangents as the backward scan's outputs, and
   the drive tables theirs in one pass at the end.
@@ -41,6 +49,19 @@ from ..errors import UserError
 from .delay import LineView, lanes
 from .delay import samples as delay_samples
 from .delay import write as delay_write
+
+
+# Steps per block of the backward pass (module doc): long enough that the scatters at a block's end
+# cost little per step, short enough that the local ring's masked adds (block × reads per step) do.
+BACKWARD_BLOCK = 16
+
+
+def _onto_rows(n, rows, values):
+    """An (n, B) array holding `values` at `rows` of their lanes ((B,) or (B, K) each; rows outside
+    [0, n) dropped): a scatter-add written as a masked sum."""
+    hit = jnp.arange(n).reshape((n,) + (1,) * rows.ndim) == rows[None]
+    added = jnp.where(hit, values[None], jnp.zeros_like(values[None]))
+    return added.sum(axis=2) if rows.ndim == 2 else added
 
 
 def _is_lines(x) -> bool:
@@ -139,7 +160,8 @@ class _Serve(LineView):
         return self
 
 
-def line_scan(one_step, per_step, ops, tables, init, n_steps: int, decimate: int = 1, adjoint: bool = True):
+def line_scan(one_step, per_step, ops, tables, init, n_steps: int, decimate: int = 1, adjoint: bool = True,
+              backward_block: int = BACKWARD_BLOCK):
     """``lax.scan`` of ``one_step(ops, carry, k, per_step(tables, k)) -> (carry, y)`` over
     k = 0 … n_steps − 1, keeping y of every `decimate`-th step; returns ``(final carry, ys)``.
 
@@ -201,52 +223,86 @@ def line_scan(one_step, per_step, ops, tables, init, n_steps: int, decimate: int
         histories = [jnp.concatenate([ring, s]) for ring, s in zip(rings0, sent)]
         lengths = [ring.shape[0] for ring in rings0]
         batch = rings0[0].shape[1]
-        every_lane = jnp.arange(batch)
         g_small_final, g_accs, _ = _split(g_final)
         small_part, ops_part = _Partition(small0), _Partition(ops)
         g_small = [g_small_final[i] for i in small_part.float_at]
         g_ops = [jnp.zeros_like(x) for x in ops_part.floats()]
 
-        def back(carry, xs):
+        def back_block(carry, xs):
+            """Steps ks[0] … ks[-1] in reverse; the block's length is static (`xs`' leading axis)."""
             g_small, g_accs, g_ops = carry
-            k, small = xs
-            x = per_step(tables, k)
-            step_small = _Partition(small)
-            # 1. the cotangent of what each line stored at k, taken out of its slot
-            g_sent = []
-            for i, (acc, length) in enumerate(zip(g_accs, lengths)):
-                slot = jnp.full((batch,), k & (length - 1))
-                g = acc[slot, every_lane]
-                g_sent.append(g)
-                g_accs[i] = acc.at[slot, every_lane].add(-g)
-            # 2. the step's reads, then the step on those samples, differentiated
-            probes = [_Probe(h, length) for h, length in zip(histories, lengths)]
-            one_step(ops, rebuild(small, probes), k, x)
-            taken = [[j for j, _ in p.taken] for p in probes]
-            served = [[pair for _, pair in p.taken] for p in probes]
+            ks, block_smalls = xs
+            n, k0 = ks.shape[0], ks[0]
 
-            def step_on(op_floats, small_floats, x, served):
-                views = [_Serve(s, (length, batch)) for s, length in zip(served, lengths)]
-                after, y = one_step(ops_part.tree(op_floats), rebuild(step_small.tree(small_floats), views), k, x)
-                after_small, after_views, _ = _split(after)
-                if any(v.stored is None for v in after_views):
-                    raise UserError("a channel must write each of its delay lines once per step (sim.adjoint)")
-                return [after_small[i] for i in step_small.float_at], [v.stored for v in after_views], y
+            def back(carry, xs):
+                g_small, local, g_ops = carry
+                k, small = xs
+                x = per_step(tables, k)
+                step_small = _Partition(small)
+                # 1. the cotangent of what each line stored at k: its row of the block's local ring
+                g_sent = [loc[k - k0] for loc in local]
+                # 2. the step's reads, then the step on those samples, differentiated
+                probes = [_Probe(h, length) for h, length in zip(histories, lengths)]
+                one_step(ops, rebuild(small, probes), k, x)
+                taken = [[j for j, _ in p.taken] for p in probes]
+                served = [[pair for _, pair in p.taken] for p in probes]
 
-            _, pullback = jax.vjp(step_on, ops_part.floats(), step_small.floats(), x, served)
-            g_y = jax.tree.map(lambda g: jnp.where(k % r == 0, g[k // r], jnp.zeros_like(g[0])), g_ys)
-            g_op, g_small, g_x, g_served = pullback((g_small, g_sent, g_y))
-            # 3. the reads' cotangents into their samples' slots
-            for i, (reads, g_reads, length) in enumerate(zip(taken, g_served, lengths)):
+                def step_on(op_floats, small_floats, x, served):
+                    views = [_Serve(s, (length, batch)) for s, length in zip(served, lengths)]
+                    after, y = one_step(ops_part.tree(op_floats), rebuild(step_small.tree(small_floats), views), k, x)
+                    after_small, after_views, _ = _split(after)
+                    if any(v.stored is None for v in after_views):
+                        raise UserError("a channel must write each of its delay lines once per step (sim.adjoint)")
+                    return [after_small[i] for i in step_small.float_at], [v.stored for v in after_views], y
+
+                _, pullback = jax.vjp(step_on, ops_part.floats(), step_small.floats(), x, served)
+                g_y = jax.tree.map(lambda g: jnp.where(k % r == 0, g[k // r], jnp.zeros_like(g[0])), g_ys)
+                g_op, g_small, g_x, g_served = pullback((g_small, g_sent, g_y))
+                # 3. reads of this block's samples into the local ring; reads of earlier ones wait for
+                #    the block's end (a scatter here would keep the loop off XLA:CPU's one-function path)
+                local, deferred = list(local), []
+                for i, (reads, g_reads) in enumerate(zip(taken, g_served)):
+                    later = []
+                    for j, (g_newer, g_older) in zip(reads, g_reads):
+                        for sample, g in ((j, g_newer), (j - 1, g_older)):
+                            local[i] = local[i] + _onto_rows(n, sample - k0, g)
+                            later.append((sample, jnp.where(sample < k0, g, jnp.zeros_like(g))))
+                    deferred.append(later)
+                g_ops = [a + b for a, b in zip(g_ops, g_op)]
+                return (g_small, local, g_ops), (g_x, deferred)
+
+            # the block's local ring starts as the rows of its samples' slots: the cotangents that the
+            # steps after the block left there (the inner loop then touches no (L, B) array)
+            left = [acc[ks & (length - 1)] for acc, length in zip(g_accs, lengths)]
+            (g_small, _, g_ops), (g_xs, deferred) = jax.lax.scan(back, (g_small, left, g_ops), (ks, block_smalls),
+                                                                 reverse=True)
+            # after the block: its samples' slots emptied (what was taken, subtracted: an overwrite
+            # makes XLA copy the ring), then the reads of earlier samples added (a slot is shared
+            # with the sample L steps earlier)
+            g_accs = list(g_accs)
+            for i, (later, rows, length) in enumerate(zip(deferred, left, lengths)):
                 mask = length - 1
-                for j, (g_newer, g_older) in zip(reads, g_reads):
-                    lane = lanes(batch, j.ndim)
-                    g_accs[i] = g_accs[i].at[j & mask, lane].add(g_newer).at[(j - 1) & mask, lane].add(g_older)
-            g_ops = [a + b for a, b in zip(g_ops, g_op)]
-            return (g_small, g_accs, g_ops), g_x
+                acc = g_accs[i].at[ks & mask].add(-rows)
+                for sample, g in later:
+                    acc = acc.at[sample & mask, lanes(batch, sample.ndim - 1)].add(g)
+                g_accs[i] = acc
+            return (g_small, g_accs, g_ops), g_xs
 
         ks = jnp.arange(n_steps, dtype=jnp.int32)
-        (g_small, g_accs, g_ops), g_xs = jax.lax.scan(back, (g_small, g_accs, g_ops), (ks, smalls), reverse=True)
+        # blocks of `backward_block` steps (at most a line's length, so that a block's slots are
+        # distinct), the steps past the last whole block first, as a block of their own
+        size = max(1, min(backward_block, *lengths))
+        whole = n_steps - n_steps % size
+        carry, parts = (g_small, g_accs, g_ops), []
+        if whole < n_steps:
+            carry, tail = back_block(carry, (ks[whole:], jax.tree.map(lambda a: a[whole:], smalls)))
+            parts.append(tail)
+        if whole:
+            blocked = jax.tree.map(lambda a: a[:whole].reshape((whole // size, size) + a.shape[1:]), (ks, smalls))
+            carry, body = jax.lax.scan(back_block, carry, blocked, reverse=True)
+            parts.insert(0, jax.tree.map(lambda a: a.reshape((whole,) + a.shape[2:]), body))
+        (g_small, g_accs, g_ops) = carry
+        g_xs = jax.tree.map(lambda *a: jnp.concatenate(a), *parts)
         # the drive tables: every step's input cotangent, in one pass
         _, pull_tables = jax.vjp(lambda t: jax.vmap(per_step, in_axes=(None, 0))(t, ks), tables)
         (g_tables,) = pull_tables(g_xs)

@@ -29,7 +29,7 @@ from flax import struct
 from ..errors import UserError
 from . import block as block_path
 from . import delay as delay_line
-from .adjoint import line_scan
+from .adjoint import BACKWARD_BLOCK, line_scan
 from .affine import Affine
 from .affine import solve as solve_affine
 from .affine import value as affine_value
@@ -64,6 +64,9 @@ class SimConfig:
     # Reverse mode of the step loop with the delay lines' adjoint updated in place (`adjoint.py`);
     # False lets JAX differentiate the scan itself (needed for forward mode, `jax.jvp`).
     line_adjoint: bool = True
+    # Steps per block of the line adjoint's backward pass (`adjoint.py`): a block's steps run as one
+    # compiled loop and its scatters into the lines' adjoint once at its end. 1: a scatter per step.
+    backward_block: int = BACKWARD_BLOCK
     # Trajectories stepped together: a larger batch runs in groups of `chunk`, one group's whole
     # rollout after the other, inside the same program, so that a group's state and delay lines stay
     # in the CPU's caches (README, "Benchmarks"); the numbers agree to float rounding. For forward
@@ -86,6 +89,8 @@ class SimConfig:
             raise UserError(f"decimate must be >= 1 and divide n_steps={self.n_steps}, got {self.decimate}")
         if self.block < 0 or (self.block and self.block % self.decimate):
             raise UserError(f"block must be 0 or a multiple of decimate={self.decimate}, got {self.block}")
+        if self.backward_block < 1:
+            raise UserError(f"backward_block must be >= 1 step, got {self.backward_block}")
         if self.chunk < 0:
             raise UserError(f"chunk must be >= 0 trajectories (0: the whole batch at once), got {self.chunk}")
         if self.dtype not in ("float32", "float64"):
@@ -334,7 +339,7 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel=None):
         return step(config, *ops, state, k, *x)
 
     final, records = line_scan(one_step, per_step, (params, channel), tables, state, config.n_steps, config.decimate,
-                               adjoint=_line_adjoint(config, channel))
+                               adjoint=_line_adjoint(config, channel), backward_block=config.backward_block)
     # The last step's state has no next step to judge it.
     last_bad = (final.diverged_at < 0) & ~final.healthy
     status = jnp.where(last_bad, config.n_steps - 1, final.diverged_at).astype(jnp.int32)
@@ -412,7 +417,7 @@ def tally_rollout(params: Params, drive: Drive, config: SimConfig, channel=None)
         return (state, t), None
 
     (final, t), _ = line_scan(advance, per_step, (params, channel), tables, start, config.n_steps,
-                              adjoint=_line_adjoint(config, channel))
+                              adjoint=_line_adjoint(config, channel), backward_block=config.backward_block)
     last_bad = (final.diverged_at < 0) & ~final.healthy
     status = jnp.where(last_bad, config.n_steps - 1, final.diverged_at).astype(jnp.int32)
     return t, status
