@@ -9,6 +9,8 @@ batch 256 × 20 s at dt = 1 ms, the design's seven signals recorded every 10th s
     python benchmarks/gradient.py --batch 64 --seconds 5 --out /tmp/gradient.json   # smaller
     python benchmarks/gradient.py --seconds 5 --blocks 0 --max-delay 0.25 0.5 2.0 \
         --out benchmarks/results/gradient-buffer.json   # reverse-mode cost against the delay lines' length
+    python benchmarks/gradient.py --seconds 5 --blocks 0 --backward-blocks 1 4 16 64 \
+        --out /tmp/gradient-backward-blocks.json        # the line adjoint's backward blocks (SimConfig.backward_block)
 """
 
 from __future__ import annotations
@@ -66,6 +68,8 @@ def main():
     ap.add_argument("--blocks", type=int, nargs="+", default=[0, 50], help="SimConfig.block values (0: step loop)")
     ap.add_argument("--max-delay", type=float, nargs="+", default=[0.5],
                     help="SimConfig.max_delay values [s]: the delay lines' length (2^k slots, `sim.delay`)")
+    ap.add_argument("--backward-blocks", type=int, nargs="+", default=[SimConfig.backward_block],
+                    help="SimConfig.backward_block values for the line adjoint (steps per block of its backward pass)")
     ap.add_argument("--out", default="benchmarks/results/gradient.json")
     args = ap.parse_args()
     n = int(round(args.seconds / 1e-3))
@@ -75,13 +79,17 @@ def main():
                    batch=args.batch, seconds=args.seconds, record=list(RECORD), decimate=10, runs={})
     for max_delay in args.max_delay:
         for block in args.blocks:
-            for line_adjoint in ((True, False) if block == 0 else (True,)):
+            # (line adjoint, its backward block): the step loop's variants, or the block path alone
+            variants = [(True, b) for b in args.backward_blocks] + [(False, None)] if block == 0 else [(True, None)]
+            for line_adjoint, backward_block in variants:
                 config = SimConfig(n_steps=n, max_delay=max_delay, block=block, decimate=10, record=RECORD,
-                                   line_adjoint=line_adjoint)
+                                   line_adjoint=line_adjoint, backward_block=backward_block or SimConfig.backward_block)
                 row = measure(params, drive, config)
                 key = str(block) if len(args.max_delay) == 1 else f"block {block}, max_delay {max_delay:g} s"
                 key += "" if line_adjoint or block else " (JAX's transpose)"
+                key += f", backward blocks of {backward_block}" if backward_block and len(args.backward_blocks) > 1 else ""
                 results["runs"][key] = dict(row, block=block, max_delay=max_delay, line_adjoint=line_adjoint,
+                                            backward_block=config.backward_block if line_adjoint and not block else None,
                                             buffer_length=config.buffer_length)
                 print(f"{key} ({config.buffer_length} slots): forward "
                       f"{row['forward_s']:.2f} s, value_and_grad {row['value_and_grad_s']:.2f} s ({row['ratio']:.1f}x: "

@@ -12,7 +12,7 @@ __version__ = "0.1.0"
 # default (1 KiB) leaves every loop of this package on the per-kernel path; the threshold below
 # hoists them all. Measured on 2 cores (README, "Benchmarks"): the step loop 9x faster at batch 1,
 # up to 2.5x at batch 256. A loop the one-function emitter cannot take stays on the per-kernel
-# path: here the gradient's backward pass, which holds the line adjoint's scatter-adds. Set the
+# path: one that holds a scatter (the line adjoint keeps its scatters out of its inner loop). Set the
 # option in XLA_FLAGS yourself (XLA's default:
 # `--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024`) and it is left alone;
 # so is any other `xla_backend_extra_options` (the flag takes one list).
