@@ -24,7 +24,8 @@ constant τ. Two parts, every channel on the same held-out operator inputs and d
    `--run-pass-time`; `auto` (the default) first chooses it for that channel
    (`verify.closed_loop.select_pass_time`: inside the controller, on `--select-rollouts` ×
    `--select-duration` rollouts of seed `--seed` + 1, never the reported ones). `--only` keeps
-   the named channels (the learned channel is slow in the loop: about 50 min per 1 024 × 60 s).
+   the named channels (the learned channel can be slow in the loop: per 1 024 × 60 s, about
+   50 min for a run that blends every member, 10 min for one that selects one).
 
 The dataset's config (delay, jitter, noise, plant) comes from `--data`, else the `paper` preset.
 Writes benchmarks/results/noise_rejection.json, the curve (noise_rejection.png) and the scenario

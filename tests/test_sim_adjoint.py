@@ -41,11 +41,11 @@ def loss(params, drive, config, channel, tally):
 
 
 # The controller is one case: its step compiles about three times as slowly as a bare law's. The
-# backward pass runs in blocks of SimConfig.backward_block steps (16: 15 whole blocks of N); the last
-# two cases end on a shorter block (240 = 34 × 7 + 2; 64 is clipped to the lines' 32 slots, 7 × 32 + 16).
-CASES = [("modified-wave", 1, False, 16), ("wave", 3, False, 16), ("pure-delay", 1, True, 16), ("fir", 4, False, 16),
-         ("modified-wave+pc", 1, True, 16), ("learned", 2, False, 16), ("modified-wave", 3, False, 7),
-         ("wave", 1, True, 64)]
+# backward pass runs in blocks of SimConfig.backward_block steps (the default 16: 15 whole blocks of
+# N); two cases end on a shorter block (240 = 34 × 7 + 2; 64 is clipped to the lines' 32 slots,
+# 7 × 32 + 16).
+CASES = [("modified-wave", 1, False, 7), ("wave", 3, False, 16), ("pure-delay", 1, True, 64), ("fir", 4, False, 16),
+         ("modified-wave+pc", 1, True, 16), ("learned", 2, False, 16)]
 
 
 def make_channel(name):

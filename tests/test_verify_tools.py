@@ -123,3 +123,18 @@ def test_evaluate_steps_a_delay_line_channel_in_groups_and_gets_the_whole_batchs
     for a, b in zip(grouped, whole):
         for key in ("position_rms_m", "force_rms_N", "min_energy_J"):
             assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-9), key
+
+
+def test_the_tracking_figure_marks_diverged_and_not_passive_rollouts(tmp_path, monkeypatch):
+    """On both panels, a log axis included (where x = 0 is off the axis)."""
+    from teleop_jax.plotting import closed_loop as figures
+
+    texts = []
+    monkeypatch.setattr(figures, "save_figure", lambda fig, path, dpi: texts.extend(
+        t.get_text() for ax in fig.axes for t in ax.texts))
+    row = dict(position_rms_m=0.5, force_rms_N=40.0, share_diverged=0.0, share_passive=1.0)
+    rows = [dict(row, condition="a", channel="wave"),
+            dict(row, condition="a", channel="learned+pc", share_passive=0.89, position_rms_m=50.0),
+            dict(row, condition="b", channel="learned+pc", share_diverged=0.05)]
+    figures.plot_tracking(rows, tmp_path / "tracking.png", title="a title " * 40)
+    assert sorted(texts) == sorted(["89 % passive"] * 2 + ["5 % diverged"] * 2)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import textwrap
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -67,7 +69,8 @@ def plot_rollout_per_channel(worst: dict, path, title: str = "") -> None:
 
 def plot_tracking(rows: list[dict], path, title: str = "") -> None:
     """Position and force tracking RMS per condition, one bar group per condition and one bar per
-    channel; diverged rollouts written on the bar (they are not averaged in)."""
+    channel; diverged rollouts written on the bar (they are not averaged in), and so is the share
+    passive where it is below 100 %."""
     conditions = list(dict.fromkeys(r["condition"] for r in rows))
     channels = list(dict.fromkeys(r["channel"] for r in rows))
     by = {(r["condition"], r["channel"]): r for r in rows}
@@ -82,8 +85,13 @@ def plot_tracking(rows: list[dict], path, title: str = "") -> None:
                     hatch="//" if channel.endswith("+pc") else None, edgecolor="white")
             for y, c in zip(ys, conditions):
                 r = by.get((c, channel))
+                # at the axis' left edge (x in axes units), which a log axis has too
+                note = dict(va="center", fontsize=6, transform=ax.get_yaxis_transform(),
+                            bbox=dict(facecolor="white", edgecolor="none", pad=0.5))
                 if r and r["share_diverged"] > 0:
-                    ax.text(0, y, f" {100 * r['share_diverged']:.0f} % diverged", va="center", fontsize=6, color="red")
+                    ax.text(0.01, y, f"{100 * r['share_diverged']:.0f} % diverged", color="red", **note)
+                elif r and r.get("share_passive", 1.0) < 1.0:
+                    ax.text(0.01, y, f"{100 * r['share_passive']:.0f} % passive", color="black", **note)
         ax.set_yticks(np.arange(len(conditions)) + 0.4 - height / 2, conditions, fontsize=7)
         ax.invert_yaxis()
         ax.set_xlabel(xlabel)
@@ -99,7 +107,7 @@ def plot_tracking(rows: list[dict], path, title: str = "") -> None:
         ax.grid(alpha=0.3, axis="x")
     axes[0, 1].set_yticklabels([])
     axes[0, 0].legend(fontsize=7, loc="lower right")
-    fig.suptitle(title, fontsize=9)
+    fig.suptitle(textwrap.fill(title, 150), fontsize=9)
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
     plt.close(fig)

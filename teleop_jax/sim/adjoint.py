@@ -52,7 +52,8 @@ from .delay import write as delay_write
 
 
 # Steps per block of the backward pass (module doc): long enough that the scatters at a block's end
-# cost little per step, short enough that the local ring's masked adds (block × reads per step) do.
+# cost little per step, short enough that the local ring's masked adds (block × reads per step) do;
+# the fastest of 4, 8, 16 and 32 (README, "Reverse mode").
 BACKWARD_BLOCK = 16
 
 
