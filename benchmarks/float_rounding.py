@@ -36,14 +36,10 @@ import numpy as np  # noqa: E402
 
 from common import data_config, write_results  # noqa: E402
 from teleop_jax.evaluate import evaluate, passive_tolerance, public  # noqa: E402
+from teleop_jax.learned.finetune import cast  # noqa: E402
 from teleop_jax.sim import params_from_dict  # noqa: E402
 from teleop_jax.sim.observer import PASS_TIME  # noqa: E402
 from teleop_jax.verify.closed_loop import compared_channels, default_conditions, held_out_rollouts  # noqa: E402
-
-
-def in_float64(channel):
-    """The channel with its float32 arrays (network weights, scalers) in float64."""
-    return jax.tree.map(lambda a: a.astype(np.float64) if getattr(a, "dtype", None) == np.float32 else a, channel)
 
 
 def main():
@@ -67,20 +63,21 @@ def main():
                                  observer_pass_time=args.pass_time)
     if args.channel not in channels:
         parser.error(f"--channel: no {args.channel!r}; there are {', '.join(channels)}")
-    conditions = [c for c in sum(default_conditions(cfg), []) if c.name == args.condition]
+    every_condition = sum(default_conditions(cfg), [])
+    conditions = [c for c in every_condition if c.name == args.condition]
     if not conditions:
-        parser.error(f"--condition: no {args.condition!r}; there are "
-                     f"{', '.join(c.name for c in sum(default_conditions(cfg), []))}")
+        parser.error(f"--condition: no {args.condition!r}; there are {', '.join(c.name for c in every_condition)}")
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
     start, rows, min_energy = time.perf_counter(), {}, {}
     for dtype in ("float32", "float64"):
-        channel = channels[args.channel] if dtype == "float32" else in_float64(channels[args.channel])
+        channel = channels[args.channel] if dtype == "float32" else cast(channels[args.channel], np.float64)
         row = evaluate({args.channel: channel}, conditions[:1], force, params, dataclasses.replace(setup, dtype=dtype),
                        progress=lambda m: print(m, flush=True))[0]
         rows[dtype], min_energy[dtype] = public(row), row["_min_energy"]
         print(f"{dtype}: position RMS {row['position_rms_m']:.4f} m, {row['share_passive']:.1%} passive, "
               f"min E {row['min_energy_J']:.3g} J", flush=True)
-    below = np.flatnonzero(min_energy["float32"] < -passive_tolerance(1.0))
+    floor = -passive_tolerance(1.0)                # −1 µJ
+    below = np.flatnonzero(min_energy["float32"] < floor)
     worst = below[np.argsort(min_energy["float32"][below])][:10]
     print("rollouts below -1 µJ in float32 (worst 10): min E float32 / float64 [J]")
     for i in worst:
@@ -91,7 +88,7 @@ def main():
                              "seconds": time.perf_counter() - start, "rows": rows,
                              "below_minus_1uJ_in_float32": [{"rollout": int(i), "float32_J": float(min_energy["float32"][i]),
                                                         "float64_J": float(min_energy["float64"][i])} for i in below],
-                             "below_minus_1uJ_in_float64": int(np.sum(min_energy["float64"] < -passive_tolerance(1.0)))})
+                             "below_minus_1uJ_in_float64": int(np.sum(min_energy["float64"] < floor))})
 
 
 if __name__ == "__main__":

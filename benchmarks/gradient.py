@@ -80,7 +80,7 @@ def main():
     for max_delay in args.max_delay:
         for block in args.blocks:
             # (line adjoint, its backward block): the step loop's variants, or the block path alone
-            variants = [(True, b) for b in args.backward_blocks] + [(False, None)] if block == 0 else [(True, None)]
+            variants = ([(True, b) for b in args.backward_blocks] + [(False, None)]) if block == 0 else [(True, None)]
             for line_adjoint, backward_block in variants:
                 config = SimConfig(n_steps=n, max_delay=max_delay, block=block, decimate=10, record=RECORD,
                                    line_adjoint=line_adjoint, backward_block=backward_block or SimConfig.backward_block)

@@ -78,6 +78,9 @@ def plot_tracking(rows: list[dict], path, title: str = "") -> None:
     height = 0.8 / len(channels)
     for ax, key, xlabel in ((axes[0, 0], "position_rms_m", "position tracking RMS [m]"),
                             (axes[0, 1], "force_rms_N", "force tracking RMS [N]")):
+        # notes at the axis' left edge (x in axes units), which a log axis has too
+        note = dict(va="center", fontsize=6, transform=ax.get_yaxis_transform(),
+                    bbox=dict(facecolor="white", edgecolor="none", pad=0.5))
         for j, channel in enumerate(channels):
             ys = np.arange(len(conditions)) + j * height
             values = [by[(c, channel)][key] if (c, channel) in by else np.nan for c in conditions]
@@ -85,9 +88,6 @@ def plot_tracking(rows: list[dict], path, title: str = "") -> None:
                     hatch="//" if channel.endswith("+pc") else None, edgecolor="white")
             for y, c in zip(ys, conditions):
                 r = by.get((c, channel))
-                # at the axis' left edge (x in axes units), which a log axis has too
-                note = dict(va="center", fontsize=6, transform=ax.get_yaxis_transform(),
-                            bbox=dict(facecolor="white", edgecolor="none", pad=0.5))
                 if r and r["share_diverged"] > 0:
                     ax.text(0.01, y, f"{100 * r['share_diverged']:.0f} % diverged", color="red", **note)
                 elif r and r.get("share_passive", 1.0) < 1.0:
