@@ -1,10 +1,13 @@
 """Whether a channel's dips below zero energy are float32 rounding: the same held-out rollouts of one
 of verify's conditions in float32 and in float64, the channel energy's minimum per rollout.
 
-`evaluate` calls a rollout passive if min E ≥ −1e-6 · max(1 J, max |E|), a float32 tolerance for
-sums of a few thousand steps. Over 20 000 steps at thousands of joules (ten times the noise) the
-running energy's rounding reaches millijoules, so a channel can fail it in float32 and still be
-passive in exact arithmetic. A rollout below zero in float64 as well is not rounding.
+`evaluate` calls a rollout passive if min E ≥ −1e-6 · max(1 J, max |E|), about eight float32
+rounding units of E. Plain float32 sums drift by √n units: over 20 000 steps at thousands of joules
+(ten times the noise) the running energy and the passivity controller's port energies were off by
+millijoules, and a channel passive in exact arithmetic failed in float32 (86 % passive against
+100 % in float64, on 2026-12-20). The simulator now keeps those sums compensated
+(`teleop_jax/sim/rounding.py`); this benchmark is the check that float32 and float64 agree. A
+rollout below zero in float64 as well is not rounding.
 
 Both precisions run on one drive (`evaluate` builds it in float32). JAX's random draws change when
 x64 is on, which float64 needs from the start, so these rollouts are not bit for bit those of a

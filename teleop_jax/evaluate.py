@@ -17,9 +17,11 @@ The definitions, made here and nowhere else:
   Diverged rollouts are not averaged in; their share is reported on its own.
   `*_rms_worst` is the largest per-rollout RMS.
 * **Passive**: a rollout whose channel energy E(t) = ∫₀ᵗ (M1·N1 − M2·N2) dτ stays ≥ −τ at every
-  step, with τ = 1e-6 · max(1 J, max_t |E(t)|): the float32 rounding scale of the running
-  integral, so that a dip below it is rounding, not generated energy. A diverged rollout is not
-  passive. `share_passive` counts over all rollouts.
+  step, with τ = 1e-6 · max(1 J, max_t |E(t)|), about eight float32 rounding units of the
+  running integral: the simulator's E and the passivity controller's port energies are
+  compensated sums (`sim.rounding`), whose rounding stays at a few units whatever the number of
+  steps, so a dip below τ is generated energy, not rounding. A diverged rollout is not passive.
+  `share_passive` counts over all rollouts.
 * **Delays**: a constant delay is used as given (0 s is an algebraic feedthrough); a jittered one
   is the paper's ``T = max(T0 + T_d, dt)``.
 """

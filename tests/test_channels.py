@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from teleop_jax import channels
+from teleop_jax.evaluate import PASSIVE_RELATIVE, passive_tolerance
 from teleop_jax.signals import forces, make_drive
 from teleop_jax.sim import (DelayLineChannel, Drive, Held, PassivityControlled, SimConfig, WindowChannel,
                             paper_params, simulate)
@@ -141,7 +142,20 @@ def test_the_controller_keeps_a_channel_that_generates_energy_passive(port, shar
     assert energy.min() >= -1e-9 * max(step_scale, 1.0)
 
 
-@pytest.mark.parametrize("dtype, tolerance", [("float64", 1e-9), ("float32", 1e-3)])
+def test_the_controller_keeps_a_long_float32_rollout_passive_to_evaluates_tolerance():
+    """20 s in float32 around a channel that pours energy into the master port: the float sums of
+    the port energies once drifted by millijoules (min E −4 mJ here, 20 times `evaluate`'s
+    tolerance), and the controller let out what rounding had added. Compensated sums and a rounding margin on the
+    budgets (`sim.rounding`, `sim.passivity._budget`) keep it passive as `verify` judges it."""
+    n = 20_000
+    config = SimConfig(n_steps=n, max_delay=0.5, record=("E",), divergence_threshold=1e12)
+    r, status = simulate(paper_params(), _disturbed(n, batch=8), config, PassivityControlled(ACTIVE["master"]))
+    assert (np.asarray(status) == -1).all()
+    energy = np.asarray(r["E"], np.float64)
+    assert energy.min() >= -passive_tolerance(np.abs(energy).max())
+
+
+@pytest.mark.parametrize("dtype, tolerance", [("float64", 1e-9), ("float32", PASSIVE_RELATIVE)])
 @pytest.mark.parametrize("name", channels.BUILTIN)
 def test_every_analytic_channel_with_the_controller_stays_passive_under_the_paper_disturbance(name, dtype, tolerance):
     n = 4_000

@@ -9,6 +9,7 @@ from teleop_jax import channels
 from teleop_jax.reference import simulate_numpy
 from teleop_jax.signals import forces, make_drive
 from teleop_jax.sim import Drive, Held, SimConfig, paper_params, simulate
+from teleop_jax.sim.rounding import add_compensated
 
 DT = 1e-3
 
@@ -153,3 +154,22 @@ def test_float32_default_is_close_to_float64():
     r64, _ = simulate(paper_params(), drive, SimConfig(n_steps=n, dtype="float64", record=("x_s", "E")))
     assert r32["x_s"].dtype == jnp.float32 and r64["x_s"].dtype == jnp.float64
     np.testing.assert_allclose(r32["x_s"], r64["x_s"], rtol=0, atol=1e-4 * float(jnp.abs(r64["x_s"]).max()))
+
+
+def test_the_compensated_running_sum_keeps_float32_at_the_float64_sum():
+    """60 000 float32 terms, as the running energy of a 60 s rollout: the plain sum drifts by tens
+    of its rounding units, the compensated one (`sim.rounding`) stays within a few, compiled by XLA."""
+    terms = np.random.default_rng(0).normal(0.005, 0.1, (60_000, 4)).astype(np.float32)
+    exact = np.cumsum(terms.astype(np.float64), axis=0)
+
+    def running(compensated):
+        def add(carry, term):
+            total, error = carry
+            total, error = add_compensated(total, error, term) if compensated else (total + term, error)
+            return (total, error), total
+        zeros = jnp.zeros(4, jnp.float32)
+        return np.asarray(jax.jit(lambda x: jax.lax.scan(add, (zeros, zeros), x)[1])(terms), np.float64)
+
+    unit = np.finfo(np.float32).eps * np.abs(exact).max()
+    assert np.abs(running(False) - exact).max() > 20 * unit
+    assert np.abs(running(True) - exact).max() < 2 * unit

@@ -54,6 +54,7 @@ import jax
 import jax.numpy as jnp
 
 from .channels import DelayLineChannel, Lines
+from .rounding import add_compensated
 
 SUB = 10                # steps per matmul of the recurrence
 FALLBACK_LANES = 16     # trajectories of a tile a block may send through the step loop before it steps the whole tile
@@ -172,6 +173,7 @@ def _read(ring, k0, delay, config, length: int, constant: bool):
 class _Carry(NamedTuple):
     state: Any          # (B, 4): x_m, v_m, x_s, v_s
     energy: Any         # (B,)
+    energy_error: Any   # (B,) the running energy's rounding (`rounding.py`)
     forward: Any        # (B, 2R) line of the values sent master → slave
     backward: Any       # (B, 2R)
     diverged_at: Any    # (B,) int32
@@ -211,7 +213,7 @@ def _step_lanes(config, params, channel, carry: _Carry, lanes, k0, inputs, names
     force, t_f, t_b, noise = (take(a) for a in inputs)
     n = force.shape[1]
     s = take(carry.state)
-    state = LoopState(s[:, 0], s[:, 1], s[:, 2], s[:, 3], take(carry.energy),
+    state = LoopState(s[:, 0], s[:, 1], s[:, 2], s[:, 3], take(carry.energy), take(carry.energy_error),
                       Lines(_to_step_lines(carry.forward, lanes, k0, config),
                             _to_step_lines(carry.backward, lanes, k0, config)),
                       take(carry.diverged_at), take(carry.healthy))
@@ -223,8 +225,8 @@ def _step_lanes(config, params, channel, carry: _Carry, lanes, k0, inputs, names
     final, records = jax.lax.scan(advance, state, jnp.arange(n, dtype=jnp.int32))
     rows = (k0 + jnp.arange(n, dtype=jnp.int32)) & (config.buffer_length - 1)
     sent = (final.channel.forward[rows].T, final.channel.backward[rows].T)
-    carry = _Carry(jnp.stack([final.x_m, final.v_m, final.x_s, final.v_s], axis=1), final.energy, None, None,
-                   final.diverged_at, final.healthy)
+    carry = _Carry(jnp.stack([final.x_m, final.v_m, final.x_s, final.v_s], axis=1), final.energy, final.energy_error,
+                   None, None, final.diverged_at, final.healthy)
     return {name: value.T for name, value in records.items()}, carry, sent
 
 
@@ -304,7 +306,8 @@ def _tile_rollout(params, drive, config, channel):
         prev = _Prev(before[..., 0], before[..., 1], before[..., 2], before[..., 3])
         (_, _), sig, memo = _equations(config, params, view, prev, inputs, (states[..., 1], states[..., 3]))
         power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
-        energy = carry.energy[:, None] + (dt * power) @ inclusive
+        gained = (dt * power) @ inclusive                    # energy since the block's start, per step
+        energy = carry.energy[:, None] + gained
         healthy = _healthy_of(config, sig["x_m"], sig["v_m"], sig["x_s"], sig["v_s"], energy)
         ok = ok0[:, None] & (((~healthy).astype(dtype) @ exclusive) == 0)
         n_ok = jnp.sum(ok, axis=1)
@@ -320,8 +323,9 @@ def _tile_rollout(params, drive, config, channel):
             ring = jax.lax.dynamic_update_slice_in_dim(ring, values, p, axis=1)
             return jax.lax.dynamic_update_slice_in_dim(ring, values, p + R, axis=1)
 
-        new = _Carry(state, jnp.where(moved, pick(energy), carry.energy), write(carry.forward, memo["forward"]),
-                     write(carry.backward, memo["backward"]),
+        total, error = add_compensated(carry.energy, carry.energy_error, pick(gained))
+        new = _Carry(state, jnp.where(moved, total, carry.energy), jnp.where(moved, error, carry.energy_error),
+                     write(carry.forward, memo["forward"]), write(carry.backward, memo["backward"]),
                      jnp.where((carry.diverged_at < 0) & (n_ok < L), k0 + n_ok - 1, carry.diverged_at).astype(jnp.int32),
                      jnp.where(moved, pick(healthy), carry.healthy))
         values = dict(sig, T_f=t_f, T_b=t_b, E=energy, rx_m=r_b, rx_s=r_f)
@@ -339,7 +343,7 @@ def _tile_rollout(params, drive, config, channel):
 
         def nothing(_):
             z = lambda *shape: jnp.zeros((lanes_cap,) + shape, dtype)
-            got = _Carry(z(4), z(), None, None, jnp.zeros((lanes_cap,), jnp.int32), jnp.zeros((lanes_cap,), bool))
+            got = _Carry(z(4), z(), z(), None, None, jnp.zeros((lanes_cap,), jnp.int32), jnp.zeros((lanes_cap,), bool))
             return jnp.full((lanes_cap,), batch, jnp.int32), {name: z(L) for name in names}, got, (z(L), z(L))
 
         lanes, rec, got, sent = jax.lax.cond(jnp.any(short), stepped, nothing, None)
@@ -351,7 +355,7 @@ def _tile_rollout(params, drive, config, channel):
             ring = ring.at[lanes[:, None], columns].set(samples, mode="drop")
             return ring.at[lanes[:, None], columns + R].set(samples, mode="drop")
 
-        new = _Carry(put(new.state, got.state), put(new.energy, got.energy),
+        new = _Carry(put(new.state, got.state), put(new.energy, got.energy), put(new.energy_error, got.energy_error),
                      lines(new.forward, sent[0]), lines(new.backward, sent[1]),
                      put(new.diverged_at, got.diverged_at), put(new.healthy, got.healthy))
         slabs = {name: put(slab, rec[name][:, ::r]) for name, slab in slabs.items()}
@@ -387,7 +391,7 @@ def _tile_rollout(params, drive, config, channel):
         return jax.lax.cond(jnp.sum(short) > lanes_cap, whole, fast, carry, kb)
 
     ring = jnp.zeros((batch, 2 * R), dtype)
-    carry = _Carry(jnp.zeros((batch, 4), dtype), jnp.zeros((batch,), dtype), ring, ring,
+    carry = _Carry(jnp.zeros((batch, 4), dtype), jnp.zeros((batch,), dtype), jnp.zeros((batch,), dtype), ring, ring,
                    jnp.full((batch,), -1, jnp.int32), jnp.ones((batch,), bool))
     parts = []
     if n_blocks:

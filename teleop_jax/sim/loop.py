@@ -35,6 +35,7 @@ from .affine import solve as solve_affine
 from .affine import value as affine_value
 from .channels import DelayLineChannel, Ports, StepSystem, modified_wave
 from .params import Params
+from .rounding import add_compensated
 
 SIGNALS: tuple[str, ...] = (
     "t", "x_m", "v_m", "x_s", "v_s", "F_h", "F_e", "M1", "M2", "N1", "N2", "T_f", "T_b", "E",
@@ -151,6 +152,7 @@ class LoopState:
     x_s: Any
     v_s: Any
     energy: Any
+    energy_error: Any     # the running energy's rounding, carried by its compensated sum (`rounding.py`)
     channel: Any          # whatever the channel's `init` made: delay lines, carries, ring buffers
     diverged_at: Any      # int32, −1 while the rollout is fine
     healthy: Any          # bool: this state is finite and inside the divergence threshold
@@ -164,7 +166,7 @@ def default_channel() -> DelayLineChannel:
 def init_state(config: SimConfig, batch: int, channel) -> LoopState:
     """The loop at rest with the channel at rest, for `batch` trajectories."""
     zero = jnp.zeros((batch,), config.dtype)
-    return LoopState(zero, zero, zero, zero, zero, channel.init(batch, config),
+    return LoopState(zero, zero, zero, zero, zero, zero, channel.init(batch, config),
                      jnp.full((batch,), -1, jnp.int32), jnp.ones((batch,), bool))
 
 
@@ -263,7 +265,7 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
     inputs = (k, f_star, t_f, t_b, noise)
     sig, memo = _solve_step(config, params, channel, state, inputs)
     power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
-    energy = state.energy + config.dt * power
+    energy, energy_error = add_compensated(state.energy, state.energy_error, config.dt * power)
     # Divergence is judged on the state this step starts from (its verdict is in memory), not on
     # the values just computed: checking those would have XLA recompute the whole step inside every
     # consumer of the verdict. So a state that crossed the threshold at step k is caught at k + 1.
@@ -276,7 +278,8 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
     new_state = LoopState(
         x_m=keep(sig["x_m"], state.x_m), v_m=keep(sig["v_m"], state.v_m),
         x_s=keep(sig["x_s"], state.x_s), v_s=keep(sig["v_s"], state.v_s),
-        energy=keep(energy, state.energy), channel=channel.update(params, state.channel, memo, solved, ok),
+        energy=keep(energy, state.energy), energy_error=keep(energy_error, state.energy_error),
+        channel=channel.update(params, state.channel, memo, solved, ok),
         diverged_at=diverged_at, healthy=state.healthy)
     new_state = new_state.replace(healthy=_healthy(config, new_state))
     nan = jnp.asarray(jnp.nan, state.v_m.dtype)

@@ -49,6 +49,11 @@ couples them within the step (zero delay, `WindowChannel`) each port is solved w
 port's undamped velocity, which is an approximation. α is capped at `max_damping`; a bound
 missed at the cap shows as negative energy in the record.
 
+The port energies are compensated sums (`rounding.py`), and each budget keeps a margin of
+`BUDGET_ROUNDING_UNITS` rounding units of the energies it is computed from, so the bounds hold for
+the exact integrals of the port powers, not only for their float32 sums: with plain sums a long
+rollout at thousands of joules let out millijoules that rounding had added.
+
 Cost in tracking is what the closed-loop reports measure: the controller only acts on steps that
 would break a bound, and then by the least amount that keeps it.
 """
@@ -62,6 +67,7 @@ from flax import struct
 
 from . import delay as delay_line
 from .channels import Lines, PortAction, Ports, StepSystem, Wrapper, empty_lines, freeze, write_lines
+from .rounding import add_compensated
 
 
 @struct.dataclass
@@ -75,6 +81,9 @@ class Energies:
     out_s: Any
     received_m: Any   # W_in_s as the master knows it
     received_s: Any   # W_in_m as the slave knows it
+    # the rounding of in_m, out_m, in_s, out_s, carried by their compensated sums (`rounding.py`):
+    # without it the float32 budgets drift by millijoules over a long rollout, and so does E
+    rounding: Any
 
 
 @struct.dataclass
@@ -85,6 +94,7 @@ class PCState:
 
 
 SAFETY = 1e-6    # relative margin on the closed-form roots, against rounding
+BUDGET_ROUNDING_UNITS = 4   # margin on each port's energy budget, in units of its energies' rounding
 
 
 def _smallest_root(a2, a1, a0, low, high):
@@ -142,6 +152,14 @@ def _share(factor: float, energy):
     return 0.0 if factor == 0 else energy if factor == 1 else factor * energy
 
 
+def _budget(allowed, out):
+    """The energy a port may still let out, `allowed − out`, less a margin of a few rounding units of
+    the energies it is computed from: each is a float sum within half a unit of its exact value
+    (`rounding.py`), and the bound must hold for the exact values, not just the rounded ones."""
+    margin = BUDGET_ROUNDING_UNITS * jnp.finfo(out.dtype).eps * (allowed + out)      # both ≥ 0
+    return jnp.maximum(allowed - out - margin, 0.0)
+
+
 @struct.dataclass
 class PassivityControlled(Wrapper):
     """`inner` inside the two-port passivity observer / controller (see the module doc)."""
@@ -161,7 +179,8 @@ class PassivityControlled(Wrapper):
 
     def init(self, batch: int, config) -> PCState:
         zero = jnp.zeros((batch,), config.dtype)
-        return PCState(self.inner.init(batch, config), empty_lines(batch, config), Energies(*([zero] * 6)))
+        return PCState(self.inner.init(batch, config), empty_lines(batch, config),
+                       Energies(*([zero] * 6), rounding=(zero,) * 4))
 
     def outputs(self, params, state: PCState, ports: Ports):
         n1, m2, memo = self.inner.outputs(params, state.inner, ports)
@@ -180,8 +199,8 @@ class PassivityControlled(Wrapper):
         along_m = lambda x: (x.c + x.s * v_s, x.a)              # (constant, slope) along v_m
         along_s = lambda x: (x.c + x.a * v_m, x.s)
         km, ks = self.master_share, self.slave_share
-        budget_m = jnp.maximum(_share(km, e.in_m) + _share(1.0 - ks, memo["received_m"]) - e.out_m, 0.0) / dt
-        budget_s = jnp.maximum(_share(ks, e.in_s) + _share(1.0 - km, memo["received_s"]) - e.out_s, 0.0) / dt
+        budget_m = _budget(_share(km, e.in_m) + _share(1.0 - ks, memo["received_m"]), e.out_m) / dt
+        budget_s = _budget(_share(ks, e.in_s) + _share(1.0 - km, memo["received_s"]), e.out_s) / dt
         alpha, met = master_damping(*along_m(system.master), *along_m(system.m1), *along_m(system.n1), budget_m,
                                     self.max_damping)
         # the fallback: output scaling, the slave's form with (M2, N2) → (−N1, M1) (power M1·(1 − γ)·N1)
@@ -193,9 +212,11 @@ class PassivityControlled(Wrapper):
     def update(self, params, state: PCState, memo, ports: Ports, keep) -> PCState:
         e, dt = state.energy, ports.dt
         p_m, p_s = ports.m1 * ports.n1, -ports.m2 * ports.n2
-        energy = Energies(e.in_m + dt * jnp.maximum(p_m, 0.0), e.out_m + dt * jnp.maximum(-p_m, 0.0),
-                          e.in_s + dt * jnp.maximum(p_s, 0.0), e.out_s + dt * jnp.maximum(-p_s, 0.0),
-                          memo["received_m"], memo["received_s"])
+        flows = (jnp.maximum(p_m, 0.0), jnp.maximum(-p_m, 0.0), jnp.maximum(p_s, 0.0), jnp.maximum(-p_s, 0.0))
+        sums = [add_compensated(total, error, dt * flow)
+                for total, error, flow in zip((e.in_m, e.out_m, e.in_s, e.out_s), e.rounding, flows)]
+        energy = Energies(*(total for total, _ in sums), memo["received_m"], memo["received_s"],
+                          rounding=tuple(error for _, error in sums))
         energy = freeze(keep, energy, e)
         lines = write_lines(state.lines, ports.k, energy.in_m, energy.in_s, keep)
         return PCState(self.inner.update(params, state.inner, memo["inner"], ports, keep), lines, energy)
