@@ -8,4 +8,4 @@ bash scripts/setup.sh
 # (tests/conftest.py, which also makes compiling cheaper, since the suite is mostly compiling: no
 # LLVM optimisation, XLA:CPU's older emitters, one compilation cache shared by the workers).
 # Measured on 2 idle cores, 2026-12-20: 10 min 35 s (288 tests; 9 min 48 s with 290; 2026-12-19, 260: 6.5-7.5 min).
-exec .venv/bin/python -m pytest -q -n "${TEST_WORKERS:-2}" --dist loadscope "$@"
+exec .venv/bin/python -m pytest -q -n "${TEST_WORKERS:-2}" --dist loadscope --no-loadscope-reorder "$@"

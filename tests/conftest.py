@@ -50,6 +50,20 @@ jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 
 
+# The modules that take longest, longest first (seconds per module from `--durations` of the
+# suite on 2 cores, 2026-12-20: 190, 163, 129, 126, 119, 90, 70; every other module under 40). The
+# two workers each take the next module as they free up, so starting with the long ones evens out
+# their finishing times; xdist's own order (most tests first) put most of these last, where one
+# worker ran on alone. `scripts/test.sh` keeps this order (`--no-loadscope-reorder`).
+SLOWEST_MODULES = ("test_demo.py", "test_sim_adjoint.py", "test_learned_channel.py", "test_finetune.py",
+                   "test_verify_cli.py", "test_design.py", "test_tune.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(SLOWEST_MODULES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))      # stable: each module's own order kept
+
+
 def pytest_sessionfinish(session):
     if _OWNS_CACHE:      # after every worker has finished
         shutil.rmtree(_CACHE, ignore_errors=True)
