@@ -7,5 +7,7 @@ bash scripts/setup.sh
 # worker so that its module-scoped fixtures are built once, each worker on a core of its own
 # (tests/conftest.py, which also makes compiling cheaper, since the suite is mostly compiling: no
 # LLVM optimisation, XLA:CPU's older emitters, one compilation cache shared by the workers).
-# Measured on 2 idle cores, 2026-12-20: 10 min 35 s (288 tests; 9 min 48 s with 290; 2026-12-19, 260: 6.5-7.5 min).
+# The slowest modules go first (tests/conftest.py), in that order (--no-loadscope-reorder).
+# Measured on 2 idle cores in a fresh clone, 2026-12-20: 8 min 46 s (289 tests; 10 min 35 s for 288
+# that morning in xdist's order, with a 40 s adjoint case since dropped).
 exec .venv/bin/python -m pytest -q -n "${TEST_WORKERS:-2}" --dist loadscope --no-loadscope-reorder "$@"
