@@ -145,8 +145,9 @@ def test_the_controller_keeps_a_channel_that_generates_energy_passive(port, shar
 def test_the_controller_keeps_a_long_float32_rollout_passive_to_evaluates_tolerance():
     """20 s in float32 around a channel that pours energy into the master port: the float sums of
     the port energies once drifted by millijoules (min E −4 mJ here, 20 times `evaluate`'s
-    tolerance), and the controller let out what rounding had added. Compensated sums and a rounding margin on the
-    budgets (`sim.rounding`, `sim.passivity._budget`) keep it passive as `verify` judges it."""
+    tolerance), and the controller let out what rounding had added. Compensated sums and a
+    rounding margin on the budgets (`sim.rounding`, `sim.passivity._budget`) keep it passive as
+    `verify` judges it."""
     n = 20_000
     config = SimConfig(n_steps=n, max_delay=0.5, record=("E",), divergence_threshold=1e12)
     r, status = simulate(paper_params(), _disturbed(n, batch=8), config, PassivityControlled(ACTIVE["master"]))
