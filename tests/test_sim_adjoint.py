@@ -40,13 +40,12 @@ def loss(params, drive, config, channel, tally):
             + 1e-2 * jnp.mean(r["E"]) + jnp.mean(r["rx_s"]))
 
 
-# The controller is one case: its step compiles about three times as slowly as a bare law's. The
-# backward pass runs in blocks of SimConfig.backward_block steps (the default 16: 15 whole blocks of
-# N); two cases end on a shorter block (240 = 34 × 7 + 2; 64 is clipped to the lines' 32 slots,
-# 7 × 32 + 16).
-# The passivity controller's lines are checked against finite differences with the line adjoint
-# (`test_the_passivity_controllers_gradient_is_finite_and_right`); its case here, against JAX's own
-# transpose, took 40 s of the suite's compiling.
+# The backward pass runs in blocks of SimConfig.backward_block steps (the default 16: 15 whole
+# blocks of N); two cases end on a shorter block (240 = 34 × 7 + 2; 64 is clipped to the lines' 32
+# slots, 7 × 32 + 16). The passivity controller has no case here: its step compiles about three
+# times as slowly as a bare law's (40 s of the suite against JAX's own transpose), and its gradient
+# through the line adjoint is checked against finite differences
+# (`test_the_passivity_controllers_gradient_is_finite_and_right`).
 CASES = [("modified-wave", 1, False, 7), ("wave", 3, False, 16), ("pure-delay", 1, True, 64), ("fir", 4, False, 16),
          ("learned", 2, False, 16)]
 
