@@ -107,7 +107,7 @@ def scenarios(cfg, params, n, duration, n_extra, extra_duration, seed, learned=N
 
 def scenario_title(args, pass_time=None) -> str:
     others = f", the others {args.extra_rollouts} × {args.extra_duration:g} s" if args.extra_rollouts else ""
-    run = f"the run (behind the observer at τ = {pass_time:g} s) and " if args.run else ""
+    run = f"the run {Path(args.run).name} (behind the observer at τ = {pass_time:g} s) and " if args.run else ""
     return (f"{run}observed-wave beside the modified wave channel, verify's held-out "
             f"rollouts (seed {args.seed}): training disturbance {args.rollouts} × {args.duration:g} s{others}")
 

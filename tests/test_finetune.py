@@ -32,7 +32,8 @@ def tiny_channel(dtype=jnp.float32, seed=0):
                                 "out_mean": jnp.float32(0.0), "out_scale": jnp.float32(0.5 if i == 0 else 0.01),
                                 "lin_w": 0.1 * jax.random.normal(k_lin, (WINDOW * 5,)), "lin_b": jnp.float32(0.05),
                                 "local_w": jnp.float32(0.1), "local_mean": jnp.float32(0.0),
-                                "local_scale": jnp.float32(1.0), "nets": {"cnn_lstm": nets}}, dtype)
+                                "local_scale": jnp.float32(1.0), "residual_gain": jnp.float32(1.0),
+                                "nets": {"cnn_lstm": nets}}, dtype)
         sides[name] = Side(name, WINDOW, (Member("cnn_lstm", net),), "select", 2)
     return CausalChannel(params, sides["master"], sides["slave"], 0.1, 0.0)
 
@@ -69,6 +70,8 @@ def test_a_fine_tuning_step_lowers_the_loss_on_a_tiny_closed_loop(tiny64):
     moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), params, channel.params)
     assert moved["master"]["local_w"] and moved["master"]["lin_w"] and moved["slave"]["nets"]["cnn_lstm"]["Dense_1"][
         "kernel"]
+    for side in ("master", "slave"):                          # Adam's first step: its own learning rate
+        np.testing.assert_allclose(abs(float(params[side]["residual_gain"]) - 1.0), cfg.gain_learning_rate, rtol=1e-3)
     for name in ft.FIXED:                                     # the standardisation stays as fitted
         assert not moved["master"][name] and not moved["slave"][name]
 
@@ -102,7 +105,7 @@ def test_closed_loop_gradients_match_finite_differences_in_float64(tiny64):
     step = ft.jit_step(channel.params, opt_state, channel, batch, config, weights, cfg.optimiser)
     value, grads = step.terms["loss"], step.grads           # of the loss at channel.params
     assert float(value) > 0
-    picks = [("master", "lin_b"), ("master", "local_w"), ("slave", "local_w"),
+    picks = [("master", "lin_b"), ("master", "local_w"), ("slave", "local_w"), ("slave", "residual_gain"),
              ("master", "nets", "cnn_lstm", "Dense_1", "kernel")]
     forward = lambda p: ft.jit_score(p, channel, batch, config, weights)["loss"]
 
@@ -125,6 +128,24 @@ def test_closed_loop_gradients_match_finite_differences_in_float64(tiny64):
         numeric = (float(forward(shifted(path, h))) - float(forward(shifted(path, -h)))) / (2 * h)
         assert abs(analytic) > 1e-8, path                       # the leaf does reach the loss
         np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-9 * abs(float(value)), err_msg=str(path))
+
+
+def test_a_residual_gain_of_zero_is_the_exact_wave_law(tiny64):
+    """At residual gain 0 the learned channel is its analytic part alone: the loop is that of the
+    channel with no learning (`zero_residual_channel`), so fine-tuning can drop the learned part."""
+    from teleop_jax.learned.channel import zero_residual_channel
+
+    channel, batch, config = tiny64
+    weights = ft.FinetuneConfig().weights
+    zeroed = {side: dict(p, residual_gain=jnp.float64(0.0)) for side, p in channel.params.items()}
+    analytic = zero_residual_channel(channel.nominal)
+    analytic = analytic.replace(params=ft.cast(analytic.params, jnp.float64))
+    at_zero = ft.jit_score(zeroed, channel, batch, config, weights)
+    expected = ft.jit_score(analytic.params, analytic, batch, config, weights)
+    learned = ft.jit_score(channel.params, channel, batch, config, weights)
+    for key in ("loss", "position", "force", "passivity"):
+        np.testing.assert_allclose(float(at_zero[key]), float(expected[key]), rtol=1e-12, atol=1e-300, err_msg=key)
+    assert abs(float(learned["loss"]) - float(expected["loss"])) > 1e-6 * float(expected["loss"])   # gain 1 differs
 
 
 @pytest.mark.parametrize("combination", ["select", "blend"])
@@ -157,12 +178,12 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
 
     out = tmp_path / "tuned"
     # behind the observer: the deployment verify --observer runs (the bare loop is the unit tests')
-    flags = ["--batch", "2", "--horizon", "0.2", "--eval-rollouts", "2", "--observer-pass-time", "0.02",
-             "--learning-rate", "0.003"]
+    flags = ["--batch", "2", "--horizon", "0.2", "--eval-rollouts", "2", "--eval-horizon", "0.3",
+             "--observer-pass-time", "0.02", "--learning-rate", "0.003"]
     manifest = causal.read_manifest(causal_run)
     data_config = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config
-    cfg = ft.FinetuneConfig(iterations=1, batch=2, horizon=0.2, eval_rollouts=2, learning_rate=0.003,
-                            observer_pass_time=0.02)
+    cfg = ft.FinetuneConfig(iterations=1, batch=2, horizon=0.2, eval_rollouts=2, eval_horizon=0.3,
+                            learning_rate=0.003, observer_pass_time=0.02)
     # a run killed after its first iteration: the checkpoint the command would have left
     first = ft.run(channel_of_run(str(causal_run)), data_config, params_from_dict(dict(data_config.params)), cfg,
                    checkpoint=checkpoint_path(out), fingerprint_=ft.fingerprint((causal_run / "manifest.json")
@@ -196,6 +217,11 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     assert labels == {"offline", "fine-tuned", "modified-wave", "observed-wave"}
     assert record["config"]["observer_pass_time"] == 0.02 and "--observer-pass-time 0.02" in record["command"]
     assert "Behind the held-noise observer, pass time 0.02 s" in (out / "finetune.md").read_text()
+    kept = record["history"][record["best_iteration"]]["residual_gain"]       # moved from 1 unless iteration 0 kept
+    assert set(kept) == {"master", "slave"} and (record["best_iteration"] == 0 or kept["master"] != 1.0)
+    assert f"master {kept['master']:.3f}" in (out / "finetune.md").read_text()
+    np.testing.assert_allclose(float(channel.params["master"]["residual_gain"]), kept["master"], rtol=1e-6)  # saved
+    assert "--eval-horizon 0.3" in record["command"]
     stored = json.loads((out / "metrics.json").read_text())
     assert stored["finetune"]["best_iteration"] == record["best_iteration"]
     kept = record["best_iteration"]

@@ -267,6 +267,30 @@ def test_a_run_keeps_its_trust_range_and_older_runs_load_as_trusted_everywhere(c
     assert causal.config_from_dict(older).trust == ()
 
 
+def test_runs_written_before_the_residual_gain_load_with_gain_one(causal_run, tmp_path):
+    import hashlib
+    import io
+    import shutil
+
+    from teleop_jax.learned import run as causal
+
+    older = tmp_path / "older"
+    shutil.copytree(causal_run, older)
+    manifest = json.loads((older / "manifest.json").read_text())
+    for side in ("master", "slave"):
+        name = f"{side}.params.npz"
+        with np.load(older / name) as z:
+            arrays = {k: z[k] for k in z.files if k != "residual_gain"}
+        assert len(arrays) == len(z.files) - 1                      # this session's run has one
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        (older / name).write_bytes(buffer.getvalue())
+        manifest["files"][name] = hashlib.sha256(buffer.getvalue()).hexdigest()
+    (older / "manifest.json").write_text(json.dumps(manifest))
+    channel, _ = causal.load(older)
+    assert all(float(p["residual_gain"]) == 1.0 for p in channel.params.values())
+
+
 def test_a_run_trusted_everywhere_scores_its_columns_with_the_sums_older_runs_stored(causal_run, causal_dataset):
     """Runs from before the trust range load as trusted everywhere, and `predict` must reproduce
     their stored metrics bit for bit: every column's prediction is the sum in the old order."""

@@ -30,11 +30,19 @@ def add_parser(sub) -> None:
     p.add_argument("--horizon", type=float, default=3.0, metavar="S", help="seconds per rollout (default 3)")
     p.add_argument("--learning-rate", type=float, default=3e-4, metavar="LR",
                    help="Adam learning rate (default 3e-4; 1e-3 was unstable on the paper dataset, docs/learn.md)")
+    p.add_argument("--gain-learning-rate", type=float, default=5e-2, metavar="LR",
+                   help="Adam learning rate of each side's residual gain (the scalar on its whole learned residual, "
+                        "1 as fitted, 0 the exact wave law; default 5e-2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training batches (forces and disturbance draws)")
     p.add_argument("--eval-rollouts", type=int, default=16,
-                   help="rollouts of the fixed held-out selection set (default 16, of the training horizon)")
+                   help="rollouts of the fixed held-out selection set (default 16)")
+    p.add_argument("--eval-horizon", type=float, default=0.0, metavar="S",
+                   help="seconds per rollout of the selection set (default 0: the training horizon). A residual "
+                        "that drifts slowly shows on tens of seconds, not on a few")
     p.add_argument("--freeze-linear", action="store_true",
-                   help="keep the linear member and the local gain as fitted (only networks and blend weights move)")
+                   help="keep the linear member and the local gain as fitted (networks, blend weights and the "
+                        "residual gains move)")
+    p.add_argument("--freeze-gain", action="store_true", help="keep the residual gains at 1 (as fitted)")
     p.add_argument("--report-rollouts", type=int, default=32,
                    help="held-out rollouts per condition of the final comparison (default 32)")
     p.add_argument("--report-duration", type=float, default=10.0, metavar="S",
@@ -84,9 +92,11 @@ def run(args) -> int:
 
     # the cached loader: repeated commands in one process (tests) share the compiled programs
     channel, manifest = channel_of_run(str(source)), causal.read_manifest(source)
-    learn = tuple(k for k in ft.LEARNABLE if not (args.freeze_linear and k in ("lin_w", "lin_b", "local_w")))
+    frozen = ("lin_w", "lin_b", "local_w") * args.freeze_linear + (ft.GAIN,) * args.freeze_gain
+    learn = tuple(k for k in ft.LEARNABLE if k not in frozen)
     cfg = ft.FinetuneConfig(iterations=args.iterations, batch=args.batch, horizon=args.horizon,
-                            learning_rate=args.learning_rate, seed=args.seed, eval_rollouts=args.eval_rollouts,
+                            learning_rate=args.learning_rate, gain_learning_rate=args.gain_learning_rate,
+                            seed=args.seed, eval_rollouts=args.eval_rollouts, eval_horizon=args.eval_horizon,
                             learn=learn, observer_pass_time=args.observer_pass_time)
     fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
     ckpt = checkpoint_path(out)
@@ -200,9 +210,11 @@ def _command(args) -> str:
     """The command line that reproduces this run (every setting spelled out)."""
     words = ["teleop-jax", "finetune", str(args.run_dir), "--out", str(args.out), "--iterations", str(args.iterations),
              "--batch", str(args.batch), "--horizon", f"{args.horizon:g}", "--learning-rate", f"{args.learning_rate:g}",
-             "--seed", str(args.seed), "--eval-rollouts", str(args.eval_rollouts), "--report-rollouts",
+             "--gain-learning-rate", f"{args.gain_learning_rate:g}", "--seed", str(args.seed), "--eval-rollouts",
+             str(args.eval_rollouts), "--eval-horizon", f"{args.eval_horizon:g}", "--report-rollouts",
              str(args.report_rollouts), "--report-duration", f"{args.report_duration:g}"]
-    words += ["--freeze-linear"] * bool(args.freeze_linear) + ["--no-controller"] * bool(args.no_controller)
+    words += (["--freeze-linear"] * bool(args.freeze_linear) + ["--freeze-gain"] * bool(args.freeze_gain)
+              + ["--no-controller"] * bool(args.no_controller))
     words += ["--observer-pass-time", f"{args.observer_pass_time:g}"] if args.observer_pass_time is not None else []
     words += ["--data", str(args.data)] if args.data else []
     return " ".join(shlex.quote(w) for w in words)

@@ -27,13 +27,18 @@ the force term is half the slave's relative position error over the contact roll
 
 **What moves.** The float leaves named in `FinetuneConfig.learn` (default: the linear member
 `lin_w`, `lin_b`, the local gain `local_w`, the blend weights, every network parameter under
-`nets`); the standardisation constants (`mean`, `scale`, `out_mean`, `out_scale`, `local_mean`,
+`nets`, and each side's `residual_gain`, the scalar on its whole residual, 1 as fitted); the
+standardisation constants (`mean`, `scale`, `out_mean`, `out_scale`, `local_mean`,
 `local_scale`) stay fixed, as do the trees, Prophet and the combination kind (static). The linear
 member and the local gain do move by default: in the loop they set much of the channel's dynamics
 (the local gain is a direct feedthrough of the own port sample, so it moves the implicit step's
-pole); `learn` without them keeps them as fitted (`--freeze-linear`). With an
-``xgboost`` combination the columns enter trees (piecewise constant: zero gradient), so only the
-local gain moves on that side; `trainable_summary` says what does.
+pole); `learn` without them keeps them as fitted (`--freeze-linear`). The residual gain has its own
+learning rate (`gain_learning_rate`): the networks' rate moves it by about 1e-2 in 30 Adam steps,
+and on the Table 4 run the loop tracked best with the residual at about half its offline size
+(`docs/channels.md`). At gain 0 the side is the exact wave law, so the loop can drop what it does
+not want of the learned part. With an ``xgboost`` combination the columns enter trees (piecewise
+constant: zero gradient), so only the local gain and the residual gain move on that side;
+`trainable_summary` says what does.
 
 **Behind the observer.** With `observer_pass_time` the loop runs the channel behind the
 held-noise observer (`sim.observer`, that pass time, on the dataset's noise clock; `deployed`):
@@ -42,7 +47,8 @@ than the noisy port it was fitted on. The gradient flows through the observer to
 the observer's own settings stay fixed.
 
 **Optimiser**: optax Adam after clipping the global gradient norm, on the learnable leaves only
-(`optax.multi_transform`, the rest set to zero updates). A step whose loss or gradient is not
+(`optax.multi_transform`, the rest set to zero updates); the residual gains have an Adam of their
+own at `gain_learning_rate`, unclipped (two scalars). A step whose loss or gradient is not
 finite is skipped (``step_taken`` false in the history).
 
 **Selection.** Before the first step and after every step the channel is scored on a fixed
@@ -87,7 +93,8 @@ from ..errors import UserError
 from ..verify.closed_loop import (CONTACT_STIFFNESS,    # 0.19 N/m: the contact verify runs
                                   FORCE_SEED, default_conditions, held_out_rollouts)
 
-LEARNABLE = ("lin_w", "lin_b", "local_w", "blend", "nets")
+LEARNABLE = ("lin_w", "lin_b", "local_w", "blend", "nets", "residual_gain")
+GAIN = "residual_gain"                # its own learning rate (`FinetuneConfig.gain_learning_rate`)
 FIXED = ("mean", "scale", "out_mean", "out_scale", "local_mean", "local_scale")
 SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")
 CHECKPOINT_FORMAT = "teleop-jax.finetune-checkpoint"
@@ -102,6 +109,7 @@ class FinetuneConfig:
     batch: int = 8                    # rollouts per step
     horizon: float = 3.0              # s per rollout
     learning_rate: float = 3e-4
+    gain_learning_rate: float = 5e-2  # of `residual_gain`
     clip_norm: float = 1.0            # on the global gradient norm of the learnable leaves
     seed: int = 0
     contact_share: float = 0.5        # of every batch (and of the held-out set), in contact
@@ -120,8 +128,8 @@ class FinetuneConfig:
                 raise UserError(f"{name} must be an integer >= {0 if name == 'iterations' else 1}, got {value!r}")
         if not self.horizon > 0 or self.eval_horizon < 0:
             raise UserError(f"the horizon must be > 0 s, got {self.horizon}")
-        if not (self.learning_rate > 0 and self.clip_norm > 0):
-            raise UserError("learning_rate and clip_norm must be > 0")
+        if not (self.learning_rate > 0 and self.gain_learning_rate > 0 and self.clip_norm > 0):
+            raise UserError("learning_rate, gain_learning_rate and clip_norm must be > 0")
         if not 0.0 <= self.contact_share <= 1.0:
             raise UserError(f"contact_share must be in [0, 1], got {self.contact_share}")
         if min(self.position_weight, self.force_weight, self.passivity_weight) < 0:
@@ -135,7 +143,7 @@ class FinetuneConfig:
 
     @property
     def optimiser(self) -> tuple:
-        return (float(self.learning_rate), float(self.clip_norm), tuple(self.learn))
+        return (float(self.learning_rate), float(self.clip_norm), tuple(self.learn), float(self.gain_learning_rate))
 
     @property
     def weights(self) -> tuple:
@@ -152,36 +160,39 @@ class FinetuneConfig:
 # --------------------------------------------------------------------------- parameters
 
 def labels(params, learn=LEARNABLE):
-    """The pytree of `params` with "train" on the learnable float leaves, "fixed" elsewhere."""
+    """The pytree of `params` with "train" on the learnable float leaves ("gain" on the residual
+    gains), "fixed" elsewhere."""
     def side(p):
         out = {}
         for key, value in p.items():
-            wanted = key in learn
-            out[key] = jax.tree.map(lambda a: "train" if wanted and jnp.issubdtype(jnp.result_type(a), jnp.floating)
+            label = "fixed" if key not in learn else "gain" if key == GAIN else "train"
+            out[key] = jax.tree.map(lambda a: label if jnp.issubdtype(jnp.result_type(a), jnp.floating)
                                     else "fixed", value)
         return out
     return {name: side(p) for name, p in params.items()}
 
 
 def optimiser(settings: tuple, params):
-    """Adam after global-norm clipping on the learnable leaves, zero updates elsewhere;
-    `settings` = (learning_rate, clip_norm, learn) (`FinetuneConfig.optimiser`)."""
+    """Adam after global-norm clipping on the learnable leaves, Adam at its own rate on the
+    residual gains, zero updates elsewhere; `settings` = (learning_rate, clip_norm, learn,
+    gain_learning_rate) (`FinetuneConfig.optimiser`)."""
     import optax
 
-    learning_rate, clip_norm, learn = settings
+    learning_rate, clip_norm, learn, gain_rate = settings
     inner = optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate))
-    return optax.multi_transform({"train": inner, "fixed": optax.set_to_zero()}, labels(params, learn))
+    return optax.multi_transform({"train": inner, "gain": optax.adam(gain_rate), "fixed": optax.set_to_zero()},
+                                 labels(params, learn))
 
 
 def trainable_summary(channel, learn=LEARNABLE) -> dict:
     """Per side: learnable parameter count, and the leaves that can get a gradient at all
-    (an ``xgboost`` combination leaves only the local gain in reach)."""
+    (an ``xgboost`` combination leaves only the local gain and the residual gain in reach)."""
     out = {}
     for name, p in channel.params.items():
         side = getattr(channel, name)
         lab = labels({name: p}, learn)[name]
-        count = sum(int(np.size(a)) for a, l in zip(jax.tree.leaves(p), jax.tree.leaves(lab)) if l == "train")
-        reach = ["local_w"] if "local_w" in learn else []
+        count = sum(int(np.size(a)) for a, l in zip(jax.tree.leaves(p), jax.tree.leaves(lab)) if l != "fixed")
+        reach = [k for k in ("local_w", GAIN) if k in learn]
         if side.combination != "xgboost":
             used = {"local", "linear"} | {m.name for m in side.members}
             if side.combination == "select":
@@ -487,7 +498,8 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
         t0 = time.perf_counter()
         before = _floats(score(params, held_out))
         best = before
-        history.append({"iteration": 0, "held_out": before, "seconds": time.perf_counter() - t0})
+        history.append({"iteration": 0, "held_out": before, "residual_gain": gains_of(params),
+                        "seconds": time.perf_counter() - t0})
         say(f"iteration 0 (offline fit): held-out {_line(before)} ({time.perf_counter() - t0:.1f} s, with compile)")
         _checkpoint(path, params, opt_state, best_params, 0, history, best, 0, fingerprint_, cfg)
     for i in range(done, cfg.iterations):
@@ -499,14 +511,21 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
         seconds = time.perf_counter() - t0
         if _better(evaluated, best):
             best, best_params, best_iteration = evaluated, params, i + 1
+        gains = gains_of(params)
         history.append({"iteration": i + 1, "train": terms, "step_taken": bool(finite), "held_out": evaluated,
-                        "seconds": seconds})
+                        "residual_gain": gains, "seconds": seconds})
         say(f"iteration {i + 1}/{cfg.iterations}: loss {_line(terms)}{'' if finite else ' (not finite: skipped)'}; "
-            f"held-out {evaluated['loss']:.4g} (best {best['loss']:.4g} at {best_iteration}); {seconds:.1f} s")
+            f"held-out {evaluated['loss']:.4g} (best {best['loss']:.4g} at {best_iteration}); residual gain "
+            + ", ".join(f"{side} {g:.3f}" for side, g in gains.items()) + f"; {seconds:.1f} s")
         _checkpoint(path, params, opt_state, best_params, i + 1, history, best, best_iteration, fingerprint_, cfg)
     return {"params": best_params, "history": history, "before": history[0]["held_out"], "after": best,
             "best_iteration": best_iteration, "resumed_from": resumed, "seconds": time.perf_counter() - start,
             "iterations": cfg.iterations, "modified_wave": reference}
+
+
+def gains_of(params) -> dict:
+    """Each side's residual gain (1 as fitted)."""
+    return {side: float(p[GAIN]) for side, p in params.items()}
 
 
 def _line(t: dict) -> str:
@@ -617,8 +636,9 @@ def markdown(report: dict) -> str:
     lines = [f"# Closed-loop fine-tuning of `{report['source']}`", "", f"`{report['command']}`", "",
              f"{result['iterations']} iterations of {cfg['batch']} rollouts × {cfg['horizon']:g} s under the training "
              f"disturbance ({report['disturbance']}), {100 * cfg['contact_share']:.0f} % in contact "
-             f"(K_e = {CONTACT_STIFFNESS} N/m); Adam, learning rate {cfg['learning_rate']:g}, gradient norm clipped "
-             f"at {cfg['clip_norm']:g}; loss = {cfg['position_weight']:g}·position + {cfg['force_weight']:g}·force + "
+             f"(K_e = {CONTACT_STIFFNESS} N/m); Adam, learning rate {cfg['learning_rate']:g} (residual gains "
+             f"{cfg['gain_learning_rate']:g}), gradient norm clipped at {cfg['clip_norm']:g}; loss = "
+             f"{cfg['position_weight']:g}·position + {cfg['force_weight']:g}·force + "
              f"{cfg['passivity_weight']:g}·passivity; {result['seconds']:.0f} s"
              + (f" (resumed after iteration {resumed})" if resumed is not None else "") + ".", "",
              "The loss is measured against the ideal response (the same force and plant at the constant nominal "
@@ -627,6 +647,10 @@ def markdown(report: dict) -> str:
              "ideal's energy scale (`teleop_jax/learned/finetune.py`).", "",
              f"What moved: {moved}. The standardisation constants, trees, Prophet and the combination stay as fitted.",
              ""]
+    kept = result["history"][result["best_iteration"]].get("residual_gain")
+    if kept:
+        lines += ["Residual gain of the kept iterate (1 as fitted, 0 is the exact wave law): "
+                  + ", ".join(f"{side} {g:.3f}" for side, g in kept.items()) + ".", ""]
     if cfg.get("observer_pass_time") is not None:
         lines += [f"Behind the held-noise observer, pass time {cfg['observer_pass_time']:g} s (`sim.observer`): the "
                   "training batches, the selection set and the comparison's *offline* and *fine-tuned* rows all run "

@@ -278,7 +278,7 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
               "out_mean": jnp.float32(out_mean), "out_scale": jnp.float32(out_scale),
               "lin_w": jnp.asarray(lin_w[K]), "lin_b": jnp.float32(lin_b[K]), "local_w": jnp.float32(local_w[K]),
               "local_mean": jnp.float32(local_mean), "local_scale": jnp.float32(local_scale),
-              "nets": jax.tree.map(jnp.asarray, net_params)}
+              "residual_gain": jnp.float32(1.0), "nets": jax.tree.map(jnp.asarray, net_params)}
     if kind == "blend":
         params["blend"] = jnp.asarray(blend, jnp.float32)
     side = Side(name, cfg.window, tuple(members), kind, choice, _XGBTrees(xgb.get_booster(), 1) if kind == "xgboost"

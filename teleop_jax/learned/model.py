@@ -5,13 +5,17 @@ member (ridge on the last `window` feature rows), the residual members and the c
 `Side.step(params, carry, u, t, local)` is one control step for a batch: the new feature row u
 (B, 5) in raw units goes into the side's ring of the last `window` rows; every member reads the
 ring; the result is the side's residual (B,) in physical units, added by the channel to the exact
-analytic output. The residual is ``local_w · local(k)`` — a learned gain on this step's own port
-sample (M1(k) at the master, N2(k) at the slave: known to that side, and affine, so the loop's
-implicit solve stays exact; it lets the side react to a noise jump in its own port within the
-step) — plus the combination of the members, which depend on the past only. `Side.sequence` is
-the same step scanned over whole trajectories (offline metrics, out-of-fold predictions): the
-offline numbers are those of the streaming function. Where the received sample is later than the
-training data had it, the residual fades out (`Side.trust_weight`), leaving the exact wave law.
+analytic output. The residual is ``residual_gain`` times the sum, de-standardised, of
+``local_w · local(k)`` and the members' combination. ``local_w · local(k)`` is a learned gain on
+this step's own port sample (M1(k) at the master, N2(k) at the slave: known to that side, and
+affine, so the loop's implicit solve stays exact; it lets the side react to a noise jump in its
+own port within the step). The members' combination depends on the past only. ``residual_gain``
+(1 as fitted) is one scalar on the whole residual for closed-loop fine-tuning to move: at 0 the
+side is the exact wave law, so fine-tuning can keep as much of the learned part as the loop
+wants. `Side.sequence` is the same step scanned over whole trajectories (offline metrics,
+out-of-fold predictions): the offline numbers are those of the streaming function. Where the
+received sample is later than the training data had it, the residual fades out
+(`Side.trust_weight`), leaving the exact wave law.
 
 Members, each predicting on top of the linear member (so a member whose own part is zero *is*
 the linear member):
@@ -123,8 +127,10 @@ class Side:
         return (local - params["local_mean"]) * (params["local_w"] / params["local_scale"])
 
     def residual(self, params, combined, local, u):
-        """The physical residual of a combined column, weighted by `trust_weight` on the rows u."""
+        """The physical residual of a combined column, times the side's `residual_gain`, weighted by
+        `trust_weight` on the rows u."""
         r = (self.local_term(params, local) + combined) * params["out_scale"] + params["out_mean"]
+        r = r * params["residual_gain"]
         return r * self.trust_weight(params, u) if self.trust else r
 
     def trust_weight(self, params, u):

@@ -2,7 +2,7 @@
 
 The run folder (written under a hidden name and renamed at the end) holds ``manifest.json``
 (format, version, recipe, dataset hash, config, each side's structure, every file's SHA-256) and
-per side: ``{side}.params.npz`` (standardisation, linear member, blend weights),
+per side: ``{side}.params.npz`` (standardisation, linear member, blend weights, residual gain),
 ``{side}.nets.msgpack`` (the networks), ``{side}.prophet.json`` (the Prophet model),
 ``{side}.trees.npz`` (K-Means centres and the forest as arrays), ``{side}.meta.ubj`` (the XGBoost
 combination when chosen); plus ``metrics.json`` and ``metrics.md``. Nothing is pickled; a
@@ -259,6 +259,7 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
         s = manifest["sides"][name]
         with np.load(io.BytesIO(data[f"{name}.params.npz"]), allow_pickle=False) as z:
             p = {k: jnp.asarray(z[k]) for k in z.files}
+        p.setdefault("residual_gain", jnp.float32(1.0))   # runs written before it existed: the same channel
         p["nets"] = jax.tree.map(jnp.asarray, serialization.msgpack_restore(data[f"{name}.nets.msgpack"]))
         members = []
         for m in s["members"]:

@@ -146,3 +146,28 @@ def plot_pass_time_curve(curve: dict, path) -> None:
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
     plt.close(fig)
+
+
+def plot_drift(rows: list[dict], path, title: str = "") -> None:
+    """Position tracking over the horizon, one line per channel: the RMS of x_m − x_s in each
+    window, and the mean over rollouts of each window's |mean offset| (a channel that drifts has
+    a rising offset; one that only jitters has a flat one)."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), squeeze=False)
+    for j, r in enumerate(rows):
+        style = dict(color=COLOURS[j % len(COLOURS)], linestyle=STYLES[j % len(STYLES)], marker="o", markersize=3,
+                     label=r["channel"])
+        t = np.asarray(r["window_centre_s"])
+        axes[0, 0].plot(t, r["position_rms_m"], **style)
+        axes[0, 1].plot(t, r["mean_abs_offset_m"], **style)
+    for ax, ylabel in ((axes[0, 0], "position RMS in the window [m]"),
+                       (axes[0, 1], "mean |offset of x_m − x_s| [m]")):
+        ax.set_xlabel("time [s] (window centre)")
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    handles, labels = axes[0, 0].get_legend_handles_labels()     # below both panels: clear of every line
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(rows), 4), fontsize=8)
+    fig.suptitle(textwrap.fill(title, 150), fontsize=9)
+    fig.tight_layout(rect=(0, 0.06 * (1 + (len(rows) - 1) // 4), 1, 1))
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)

@@ -25,9 +25,11 @@ def plot_history(history: list[dict], best_iteration: int, path, title: str = ""
                  reference: dict | None = None) -> None:
     """Left: the loss of every training batch and its (unweighted) terms; middle: the same on the
     fixed held-out set, with the offline fit's level and the iterate kept; right: the held-out
-    tracking terms on a linear scale beside the modified wave channel's (`reference`). `path` is a
-    file name or a binary file object (PNG)."""
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.4))
+    tracking terms on a linear scale beside the modified wave channel's (`reference`); last, where
+    the history has them, each side's residual gain. `path` is a file name or a binary file object
+    (PNG)."""
+    gains = [h["residual_gain"] for h in history if "residual_gain" in h]
+    fig, axes = plt.subplots(1, 4 if gains else 3, figsize=(20 if gains else 16, 4.4))
     train = [h for h in history if "train" in h]
     if train:
         _curves(axes[0], [h["iteration"] for h in train], [h["train"] for h in train])
@@ -55,6 +57,16 @@ def plot_history(history: list[dict], best_iteration: int, path, title: str = ""
     axes[2].set_title("held-out tracking terms (linear scale)", fontsize=9)
     axes[2].legend(fontsize=7, loc="best")
     axes[2].grid(alpha=0.3)
+    if gains:
+        steps = [h["iteration"] for h in history if "residual_gain" in h]
+        for side, (color, style) in zip(gains[0], (("tab:purple", "-"), ("tab:brown", "--"))):
+            axes[3].plot(steps, [g[side] for g in gains], style, color=color, marker="o", ms=3, label=side)
+        axes[3].axvline(best_iteration, color="tab:green", ls=(0, (1, 3)), lw=1.5, label=f"kept: iteration {best_iteration}")
+        axes[3].set_ylim(0, max(1.05, max(max(g.values()) for g in gains) * 1.05))
+        axes[3].set_ylabel("residual gain (1 as fitted, 0 the wave law)")
+        axes[3].set_title("residual gain per side", fontsize=9)
+        axes[3].legend(fontsize=7, loc="best")
+        axes[3].grid(alpha=0.3)
     for ax in axes:
         ax.set_xlabel("iteration")
     note = "" if weights is None else (f"loss = {weights[0]:g}·position + {weights[1]:g}·force + "
