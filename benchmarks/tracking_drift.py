@@ -1,16 +1,17 @@
 """Does a channel's position tracking drift over the horizon? Position error per time window.
 
-    python benchmarks/tracking_drift.py --run RUN [--run RUN@GAIN ...] [--data PATH.h5]
+    python benchmarks/tracking_drift.py --run RUN [--run RUN@G | RUN@GM:GS ...] [--data PATH.h5]
         [--rollouts 128] [--duration 60] [--window 10] [--pass-time 0.02] [--seed 1]
 
 Every channel runs inside the passivity controller, on `verify`'s held-out forces and draws of
 `--seed` (`verify.closed_loop.held_out_rollouts`), under the training disturbance: the modified
 wave channel, observed-wave, and each `--run` behind the held-noise observer at `--pass-time`
 (the deployment of `verify --observer`). ``RUN@G`` multiplies both sides' residual gains by G
-(`learned.model.Side`: at 0 the exact wave law), to see how much of the learned residual the loop
-wants. Per channel and window: the RMS of x_m − x_s and the mean over rollouts of the window's
-|mean of x_m − x_s| (the slow offset). A channel whose offset grows with time drifts, and then a
-pooled RMS depends on the horizon it is measured over. Writes
+(`learned.model.Side`: at 0 the exact wave law), ``RUN@GM:GS`` the master's by GM and the slave's
+by GS, to see how much of each learned residual the loop wants. Per channel and window: the RMS
+of x_m − x_s and the mean over rollouts of the window's |mean of x_m − x_s| (the slow offset). A
+channel whose offset grows with time drifts, and then a pooled RMS depends on the horizon it is
+measured over. Writes
 benchmarks/results/tracking_drift.json and .png.
 """
 
@@ -35,10 +36,18 @@ from teleop_jax.sim.observer import behind_observer  # noqa: E402
 from teleop_jax.verify.closed_loop import default_conditions, held_out_rollouts  # noqa: E402
 
 
-def with_gain(channel, factor: float):
-    """`channel` (a causal learned channel) with both residual gains times `factor`."""
-    return channel.replace(params={side: dict(p, residual_gain=p["residual_gain"] * factor)
+def with_gains(channel, factors: dict):
+    """`channel` (a causal learned channel) with each side's residual gain times `factors[side]`."""
+    return channel.replace(params={side: dict(p, residual_gain=p["residual_gain"] * factors[side])
                                    for side, p in channel.params.items()})
+
+
+def gain_factors(text: str) -> dict:
+    """"G" (both sides) or "GM:GS" (master, slave) as {side: factor}."""
+    parts = [float(x) for x in text.split(":")]
+    if len(parts) not in (1, 2):
+        raise SystemExit(f"--run RUN@{text}: give one factor or master:slave")
+    return {"master": parts[0], "slave": parts[-1]}
 
 
 def windows(error, steps: int, dt: float) -> dict:
@@ -52,14 +61,15 @@ def windows(error, steps: int, dt: float) -> dict:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", action="append", default=[], metavar="RUN[@GAIN]",
-                        help="a network-causal run, optionally with a factor on its residual gains (repeatable)")
+    parser.add_argument("--run", action="append", default=[], metavar="RUN[@G|@GM:GS]",
+                        help="a network-causal run, optionally with factors on its residual gains (repeatable)")
     parser.add_argument("--data", help="the dataset whose disturbance and plant to use (default: the paper preset)")
     parser.add_argument("--rollouts", type=int, default=128)
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--window", type=float, default=10.0, help="seconds per window")
     parser.add_argument("--pass-time", type=float, default=0.02, help="the observer's pass time for the runs [s]")
-    parser.add_argument("--seed", type=int, default=1, help="held-out rollouts of this seed (1: not verify's reported 0)")
+    parser.add_argument("--seed", type=int, default=1,
+                        help="held-out rollouts of this seed (1: not verify's reported 0)")
     parser.add_argument("--out", default="benchmarks/results/tracking_drift.json")
     parser.add_argument("--plot", default="benchmarks/results/tracking_drift.png")
     args = parser.parse_args()
@@ -76,7 +86,7 @@ def main():
         path, _, factor = spec.partition("@")
         learned = channel_of_run(path, cfg.dt)
         if factor:
-            learned = with_gain(learned, float(factor))
+            learned = with_gains(learned, gain_factors(factor))
         observed = behind_observer(learned, pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
         channels[f"{Path(path).name}{'@' + factor if factor else ''} behind the observer+pc"] = \
             PassivityControlled.around(observed)

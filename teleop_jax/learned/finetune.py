@@ -34,8 +34,8 @@ member and the local gain do move by default: in the loop they set much of the c
 (the local gain is a direct feedthrough of the own port sample, so it moves the implicit step's
 pole); `learn` without them keeps them as fitted (`--freeze-linear`). The residual gain has its own
 learning rate (`gain_learning_rate`): the networks' rate moves it by about 1e-2 in 30 Adam steps,
-and on the Table 4 run the loop tracked best with the residual at about half its offline size
-(`docs/channels.md`). At gain 0 the side is the exact wave law, so the loop can drop what it does
+and a scan by hand on the fine-tuned Table 4 run found the loop tracking best with about half of
+its residual (`docs/channels.md`). At gain 0 the side is the exact wave law, so the loop can drop what it does
 not want of the learned part. With an ``xgboost`` combination the columns enter trees (piecewise
 constant: zero gradient), so only the local gain and the residual gain move on that side;
 `trainable_summary` says what does.

@@ -61,7 +61,8 @@ def plot_history(history: list[dict], best_iteration: int, path, title: str = ""
         steps = [h["iteration"] for h in history if "residual_gain" in h]
         for side, (color, style) in zip(gains[0], (("tab:purple", "-"), ("tab:brown", "--"))):
             axes[3].plot(steps, [g[side] for g in gains], style, color=color, marker="o", ms=3, label=side)
-        axes[3].axvline(best_iteration, color="tab:green", ls=(0, (1, 3)), lw=1.5, label=f"kept: iteration {best_iteration}")
+        axes[3].axvline(best_iteration, color="tab:green", ls=(0, (1, 3)), lw=1.5,
+                        label=f"kept: iteration {best_iteration}")
         axes[3].set_ylim(0, max(1.05, max(max(g.values()) for g in gains) * 1.05))
         axes[3].set_ylabel("residual gain (1 as fitted, 0 the wave law)")
         axes[3].set_title("residual gain per side", fontsize=9)
