@@ -84,12 +84,13 @@ def main():
                 "observed-wave+pc": registry.make("observed-wave+pc", noise_sample_time=cfg.noise_sample_time)}
     for spec in args.run:
         path, _, factor = spec.partition("@")
-        learned = channel_of_run(path, cfg.dt)
+        learned, label = channel_of_run(path, cfg.dt), Path(path).name
         if factor:
-            learned = with_gains(learned, gain_factors(factor))
+            factors = gain_factors(factor)
+            learned = with_gains(learned, factors)
+            label += f", residual gains × {factors['master']:g} master, × {factors['slave']:g} slave"
         observed = behind_observer(learned, pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
-        channels[f"{Path(path).name}{'@' + factor if factor else ''} behind the observer+pc"] = \
-            PassivityControlled.around(observed)
+        channels[f"{label}, behind the observer+pc"] = PassivityControlled.around(observed)
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
     drive = build_drive(force, main_condition, setup)
     config = setup.sim_config(main_condition, record=("x_m", "x_s"))

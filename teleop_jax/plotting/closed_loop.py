@@ -166,8 +166,9 @@ def plot_drift(rows: list[dict], path, title: str = "") -> None:
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     handles, labels = axes[0, 0].get_legend_handles_labels()     # below both panels: clear of every line
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(rows), 4), fontsize=8)
+    columns = min(len(rows), 2 if max(map(len, labels)) > 40 else 4)
+    fig.legend(handles, labels, loc="lower center", ncol=columns, fontsize=8)
     fig.suptitle(textwrap.fill(title, 150), fontsize=9)
-    fig.tight_layout(rect=(0, 0.06 * (1 + (len(rows) - 1) // 4), 1, 1))
+    fig.tight_layout(rect=(0, 0.05 * (1 + (len(rows) - 1) // columns), 1, 1))
     save_figure(fig, path, dpi=110)
     plt.close(fig)
