@@ -43,7 +43,7 @@ def with_gains(channel, factors: dict):
 
 
 def gain_factors(text: str) -> dict:
-    """"G" (both sides) or "GM:GS" (master, slave) as {side: factor}."""
+    """`G` (both sides) or `GM:GS` (master, slave) as {side: factor}."""
     parts = [float(x) for x in text.split(":")]
     if len(parts) not in (1, 2):
         raise SystemExit(f"--run RUN@{text}: give one factor or master:slave")
