@@ -268,7 +268,6 @@ def test_a_run_keeps_its_trust_range_and_older_runs_load_as_trusted_everywhere(c
 
 
 def test_runs_written_before_the_residual_gain_load_with_gain_one(causal_run, tmp_path):
-    import hashlib
     import io
     import shutil
 
@@ -285,7 +284,7 @@ def test_runs_written_before_the_residual_gain_load_with_gain_one(causal_run, tm
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
         (older / name).write_bytes(buffer.getvalue())
-        manifest["files"][name] = hashlib.sha256(buffer.getvalue()).hexdigest()
+        manifest["files"][name] = causal._sha(buffer.getvalue())
     (older / "manifest.json").write_text(json.dumps(manifest))
     channel, _ = causal.load(older)
     assert all(float(p["residual_gain"]) == 1.0 for p in channel.params.values())
