@@ -33,6 +33,26 @@ def data_config(path=None):
     return preset("paper")
 
 
+def learned_channel(spec: str, dt: float):
+    """(channel, label) of a run spec ``RUN``, ``RUN@G`` (both sides' residual gains times G) or
+    ``RUN@GM:GS`` (the master's times GM, the slave's times GS; `learned.model.Side`: at 0 a side is
+    the exact wave law), to see how much of each learned residual the loop wants."""
+    from teleop_jax.learned.load import channel_of_run
+
+    path, _, text = spec.partition("@")
+    channel, label = channel_of_run(path, dt), Path(path).name
+    if not text:
+        return channel, label
+    try:
+        parts = [float(x) for x in text.split(":")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2):
+        raise SystemExit(f"--run {spec}: after @ give one factor G or master:slave factors GM:GS")
+    label += f", residual gains × {parts[0]:g} master, × {parts[-1]:g} slave"
+    return channel.scaled_residuals(parts[0], parts[-1]), label
+
+
 def write_results(path, results: dict) -> None:
     """Atomically write `results` as JSON to `path` and say so."""
     from teleop_jax.io.atomic import write_text

@@ -27,27 +27,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's
 
 import numpy as np  # noqa: E402
 
-from common import data_config, write_results  # noqa: E402
+from common import data_config, learned_channel, write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.evaluate import build_drive  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_drift  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict, simulate  # noqa: E402
 from teleop_jax.sim.observer import behind_observer  # noqa: E402
 from teleop_jax.verify.closed_loop import default_conditions, held_out_rollouts  # noqa: E402
-
-
-def with_gains(channel, factors: dict):
-    """`channel` (a causal learned channel) with each side's residual gain times `factors[side]`."""
-    return channel.replace(params={side: dict(p, residual_gain=p["residual_gain"] * factors[side])
-                                   for side, p in channel.params.items()})
-
-
-def gain_factors(text: str) -> dict:
-    """`G` (both sides) or `GM:GS` (master, slave) as {side: factor}."""
-    parts = [float(x) for x in text.split(":")]
-    if len(parts) not in (1, 2):
-        raise SystemExit(f"--run RUN@{text}: give one factor or master:slave")
-    return {"master": parts[0], "slave": parts[-1]}
 
 
 def windows(error, steps: int, dt: float) -> dict:
@@ -76,19 +62,12 @@ def main():
     if args.rollouts < 1 or not 0 < args.window <= args.duration:
         parser.error("--rollouts must be >= 1 and 0 < --window <= --duration")
 
-    from teleop_jax.learned.load import channel_of_run
-
     cfg = data_config(args.data)
     main_condition, _ = default_conditions(cfg)
     channels = {"modified-wave+pc": registry.make("modified-wave+pc"),
                 "observed-wave+pc": registry.make("observed-wave+pc", noise_sample_time=cfg.noise_sample_time)}
     for spec in args.run:
-        path, _, factor = spec.partition("@")
-        learned, label = channel_of_run(path, cfg.dt), Path(path).name
-        if factor:
-            factors = gain_factors(factor)
-            learned = with_gains(learned, factors)
-            label += f", residual gains × {factors['master']:g} master, × {factors['slave']:g} slave"
+        learned, label = learned_channel(spec, cfg.dt)
         observed = behind_observer(learned, pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
         channels[f"{label}, behind the observer+pc"] = PassivityControlled.around(observed)
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)

@@ -495,7 +495,8 @@ def _train_paper(data, out, *, preset, params, learners, folds, gap, window, str
 def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int | None = None,
            duration: float | None = None, extra_rollouts: int | None = None, extra_duration: float | None = None,
            seed: int = 0, trust: tuple | None = None, observer: bool = False,
-           observer_pass_time: float | str | None = None, overwrite: bool = False, quiet: bool = False) -> dict:
+           observer_pass_time: float | str | None = None, select_gains: bool = False, overwrite: bool = False,
+           quiet: bool = False) -> dict:
     """Evidence about a trained channel, and the channel in the closed loop beside the modified wave
     channel (with `observer`, also behind the held-noise observer, beside `observed-wave`); writes
     verify.json, verify.md and the figures into `out` (default: the run folder).
@@ -504,7 +505,9 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     channel's behind the observer (None: observed-wave's), or ``"auto"``: chosen by
     `closed_loop.select_pass_time` on rollouts of seed `seed` + 1, not the report's own. `trust`
     replaces a causal run's own lateness range of its residual (`CausalChannel.with_trust`; None
-    keeps it)."""
+    keeps it). `select_gains` (a causal run behind the observer) first chooses how much of each
+    side's residual to deploy (`closed_loop.select_residual_gains`, on those same rollouts) and
+    runs the closed loop with it."""
     from .io.atomic import check_output
     from .learned.load import recipe_of
 
@@ -522,10 +525,14 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     check_output(out_dir / "verify.json", overwrite=overwrite, what="verification")
     kw = dict(data=data, out=out_dir, quick=quick, sizes=(rollouts, duration, extra_rollouts, extra_duration),
               seed=seed, observer=_observer_setting(observer, observer_pass_time), quiet=quiet)
+    if select_gains and kw["observer"] is False:
+        raise UserError("--select-gains chooses the residual gains behind the observer: add --observer or "
+                        "--observer-pass-time")
     if recipe_of(run_dir) == "causal":
-        return _verify_causal(run_dir, trust=trust, **kw)
-    if trust is not None:
-        raise UserError("--trust applies to network-causal runs only (a paper-recipe run has no residual on a law)")
+        return _verify_causal(run_dir, trust=trust, select_gains=select_gains, **kw)
+    if trust is not None or select_gains:
+        raise UserError("--trust and --select-gains apply to network-causal runs only (a paper-recipe run has no "
+                        "residual on a law)")
     return _verify_paper(run_dir, **kw)
 
 
@@ -559,7 +566,7 @@ def _stage_timer(quiet: bool):
 
 
 def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer, quiet: bool,
-                   trust) -> dict:
+                   trust, select_gains: bool = False) -> dict:
     import jax
 
     from .ensemble import run as runlib
@@ -598,7 +605,7 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, o
     result["jacobians"] = evidence.jacobians(channel, cdata, k_jac, 16 if quick else 128)
     say("latency: of one loop step")
     result["latency"] = evidence.latency(channel, params, SimConfig(n_steps=1, dt=cfg.dt, max_delay=cfg.max_delay))
-    result["closed_loop"] = _closed_loop(cfg, channel, sizes, quick, seed, say, out, observer)
+    result["closed_loop"] = _closed_loop(cfg, channel, sizes, quick, seed, say, out, observer, select_gains)
     say("report")
     result["stage_s"], result["seconds"] = stages, time.perf_counter() - start
     result["plots"] = list(result["closed_loop"]["plots"])
@@ -704,13 +711,16 @@ def _observer_setting(observer: bool, pass_time) -> bool | float | str:
     return value
 
 
-def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Path, observer=False) -> dict:
+def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Path, observer=False,
+                 select_gains: bool = False) -> dict:
     """The run's channel beside the modified wave channel, each with and without the controller,
     under the default conditions on held-out inputs: the main conditions at ``sizes["main"]``
     (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted.
     With `observer` (False, the learned channel's pass time in s, or "auto": `select_pass_time`
     on the main size's rollouts of seed `seed` + 1, at most 64), also the run's channel behind the
-    held-noise observer, and `observed-wave`."""
+    held-noise observer, and `observed-wave`; with `select_gains` then also the factors on the
+    run's residual gains (`select_residual_gains`, the same rollouts), which every row of the run's
+    channel uses."""
     from .learned.load import NOT_CAUSAL
     from .plotting.closed_loop import plot_rollout_per_channel, plot_tracking
     from .sim import params_from_dict
@@ -728,11 +738,28 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
         selection = closed_loop.select_pass_time(learned, cfg, params, rollouts=n_rollouts, duration=duration,
                                                  seed=seed + closed_loop.SELECTION_SEED, progress=say)
         observer = selection["pass_time"]
+    gain_selection = None
+    if select_gains:
+        n_rollouts, duration = sizes["main"]
+        n_rollouts = min(n_rollouts, closed_loop.SELECTION_ROLLOUTS)
+        say(f"residual gains: how much of each side's residual to deploy, on {n_rollouts} rollouts × {duration:g} s "
+            f"of seed {seed + closed_loop.SELECTION_SEED}")
+        gain_selection = closed_loop.select_residual_gains(learned, cfg, params, pass_time=observer,
+                                                           rollouts=n_rollouts, duration=duration,
+                                                           seed=seed + closed_loop.SELECTION_SEED, progress=say)
+        learned = learned.scaled_residuals(gain_selection["factors"]["master"], gain_selection["factors"]["slave"])
     on = observer is not False
     channels = closed_loop.compared_channels(learned, observer_sample_time=cfg.noise_sample_time if on else None,
                                              observer_pass_time=observer if on else PASS_TIME)
     force_seed = int(cfg.seed) + closed_loop.FORCE_SEED + int(seed)
     notes = {} if learned.causal else {"learned": NOT_CAUSAL}
+    if gain_selection:
+        g = gain_selection["factors"]
+        notes["learned"] = (f"residual gains × {g['master']:g} (master), × {g['slave']:g} (slave): chosen among "
+                            f"factors {', '.join(format(x, 'g') for x in closed_loop.GAIN_FACTORS)} per side on "
+                            f"{gain_selection['rollouts']} rollouts × {gain_selection['duration_s']:g} s of seed "
+                            f"{gain_selection['seed']}, behind the observer inside the controller, by the worst "
+                            "rollout; every row of the run's channel (bare, behind the observer) deploys them")
     if on:
         obs = channels[closed_loop.OBSERVED]
         tried = ", ".join(format(r["pass_time"], "g") for r in selection["rows"]) if selection else ""
@@ -742,9 +769,9 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
         notes[closed_loop.OBSERVED] = (f"behind the held-noise observer: the run's channel on each port's clean estimate "
                                        f"plus its noise high-passed at {obs.pass_time:g} s{chosen}, with a "
                                        f"{obs.charge:g} J energy reserve per port (docs/channels.md); `observed-wave` "
-                                       f"is the modified wave law behind it, at {PASS_TIME:g} s")
+                                       f"is the modified wave law behind it, at the same pass time")
     loop = {"rows": [], "pc_effect": [], "force_seed": force_seed, "sizes": {}, "notes": notes, "plots": [],
-            "seconds": 0.0, "pass_time_selection": selection}
+            "seconds": 0.0, "pass_time_selection": selection, "gain_selection": gain_selection}
     for group, conditions in groups.items():
         if not conditions:
             continue

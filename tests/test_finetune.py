@@ -137,7 +137,7 @@ def test_a_residual_gain_of_zero_is_the_exact_wave_law(tiny64):
 
     channel, batch, config = tiny64
     weights = ft.FinetuneConfig().weights
-    zeroed = {side: dict(p, residual_gain=jnp.float64(0.0)) for side, p in channel.params.items()}
+    zeroed = channel.scaled_residuals(0.0, 0.0).params
     analytic = zero_residual_channel(channel.nominal)
     analytic = analytic.replace(params=ft.cast(analytic.params, jnp.float64))
     at_zero = ft.jit_score(zeroed, channel, batch, config, weights)
@@ -146,6 +146,26 @@ def test_a_residual_gain_of_zero_is_the_exact_wave_law(tiny64):
     for key in ("loss", "position", "force", "passivity"):
         np.testing.assert_allclose(float(at_zero[key]), float(expected[key]), rtol=1e-12, atol=1e-300, err_msg=key)
     assert abs(float(learned["loss"]) - float(expected["loss"])) > 1e-6 * float(expected["loss"])   # gain 1 differs
+
+
+def test_the_residual_gains_deployed_are_chosen_by_the_worst_rollout_on_other_rollouts():
+    """`select_residual_gains` scores every (master, slave) pair of factors on the residual gains,
+    behind the observer inside the controller, on the selection seed's rollouts, and keeps the pair
+    whose worst rollout tracks best."""
+    from teleop_jax.errors import UserError
+    from teleop_jax.verify.closed_loop import select_residual_gains
+
+    channel = tiny_channel()
+    chosen = select_residual_gains(channel, preset("small"), paper_params(), pass_time=0.02, factors=(1.0, 0.0, 1.0),
+                                   rollouts=2, duration=0.5, seed=1)
+    rows = chosen["rows"]
+    assert [(r["factors"]["master"], r["factors"]["slave"]) for r in rows] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert chosen["factors"] == min(rows, key=lambda r: r["position_rms_worst_m"])["factors"] and chosen["seed"] == 1
+    assert len({r["position_rms_worst_m"] for r in rows}) == 4          # each side's residual moves the loop
+    assert all(r["share_passive"] == 1.0 for r in rows)                # inside the controller
+    assert float(channel.scaled_residuals(0.5, 2.0).params["slave"]["residual_gain"]) == 2.0
+    with pytest.raises(UserError, match="factors"):
+        select_residual_gains(channel, preset("small"), paper_params(), pass_time=0.02, factors=(-1.0,))
 
 
 @pytest.mark.parametrize("combination", ["select", "blend"])

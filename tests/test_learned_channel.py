@@ -311,3 +311,23 @@ def test_a_run_trusted_everywhere_scores_its_columns_with_the_sums_older_runs_st
     old = (sd.analytic[trajectories][rows, steps] + (local_term + cols[:, 1]) * float(params["out_scale"])
            + float(params["out_mean"]))
     np.testing.assert_array_equal(got["linear"][:, 0], old)
+
+
+def test_verify_chooses_the_residual_gains_it_deploys(causal_run, tmp_path):
+    """`verify --select-gains` scores every pair of factors on the residual gains behind the observer,
+    keeps the pair whose worst rollout tracks best, runs every row of the run's channel with it and
+    says so in verify.json and verify.md."""
+    from teleop_jax.verify.closed_loop import GAIN_FACTORS
+
+    out = tmp_path / "verify"
+    assert main(["verify", str(causal_run), "--quick", "--rollouts", "2", "--duration", "0.3", "--out", str(out),
+                 "--observer-pass-time", "0.02", "--select-gains", "--quiet"]) == 0
+    loop = json.loads((out / "verify.json").read_text())["closed_loop"]
+    chosen = loop["gain_selection"]
+    assert len(chosen["rows"]) == len(GAIN_FACTORS) ** 2 and chosen["pass_time"] == 0.02 and chosen["seed"] == 1
+    assert chosen["factors"] == min(chosen["rows"], key=lambda r: r["position_rms_worst_m"])["factors"]
+    note = loop["notes"]["learned"]
+    assert f"× {chosen['factors']['master']:g} (master), × {chosen['factors']['slave']:g} (slave)" in note
+    assert all(r["share_passive"] == 1.0 for r in loop["rows"] if r["channel"].endswith("+pc"))
+    assert "(chosen)" in (out / "verify.md").read_text().split("select_residual_gains")[1]
+    assert main(["verify", str(causal_run), "--quick", "--out", str(tmp_path / "r"), "--select-gains"]) == 2

@@ -74,7 +74,7 @@ def test_verify_quick_writes_the_report_with_finite_numbers(run_dir, tmp_path, c
             assert r["share_passive"] == 1.0, r                      # the controller's guarantee
     assert "not network-causal" in result["closed_loop"]["notes"]["learned"]
     note = result["closed_loop"]["notes"]["observed-learned"]
-    assert "held-noise observer" in note and "high-passed at 0.02 s" in note and "at 0.1 s" in note
+    assert "held-noise observer" in note and "high-passed at 0.02 s" in note and "at the same pass time" in note
     # every number that must exist is finite (None marks 'not computed' / no finite value)
     required = [p for p, v in _numbers({k: result[k] for k in ("paper_metrics", "equivalence", "modulus", "latency")})]
     assert required and all(math.isfinite(v) for _, v in _numbers(result) if v is not None)

@@ -1,5 +1,7 @@
 """Lipschitz estimates and passivity checks against explicit references."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -105,6 +107,17 @@ def test_error_sources_put_the_wave_channels_error_on_the_noise_at_m1():
     assert rms["training disturbance"] > 2 * rms["jitter only"]
     assert rms["training disturbance, noise on M1 only"] == pytest.approx(rms["training disturbance"], rel=0.05)
     assert rms["training disturbance, noise on N2 only"] == pytest.approx(rms["jitter only"], rel=0.05)
+
+    # in contact: the same draws, every condition's plant with K_e (the error a channel has there
+    # without any disturbance is the ideal network's row)
+    contact = error_source_conditions(cfg, 0.19)
+    assert [c.name for c in contact] == [name + ", contact" for name in conditions]
+    free = list(conditions.values())
+    assert all(c.env_stiffness == 0.19 and dataclasses.replace(c, env_stiffness=0.0, name=f.name) == f
+               for c, f in zip(contact, free))
+    from teleop_jax.errors import UserError
+    with pytest.raises(UserError, match="env_stiffness"):
+        error_source_conditions(cfg, -1.0)
 
 
 def test_evaluate_steps_a_delay_line_channel_in_groups_and_gets_the_whole_batchs_summary(monkeypatch):

@@ -48,6 +48,10 @@ def add_parser(sub) -> None:
                         "observed-wave's), or `auto`: of 0, 0.01, 0.02, 0.05 and 0.1 s the one whose worst "
                         "rollout tracks best for this channel inside the controller, on up to 64 rollouts of seed "
                         "SEED + 1, not those of the report")
+    p.add_argument("--select-gains", action="store_true",
+                   help="a network-causal run behind the observer: first choose how much of each side's learned "
+                        "residual to deploy (factors 0, 0.5, 1 on its gain; 0 is the exact wave law) by the worst "
+                        "rollout on the pass time's selection rollouts, then run every closed loop with it")
     p.add_argument("--overwrite", action="store_true", help="replace an existing verify.json / verify.md in --out")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run)
@@ -87,7 +91,8 @@ def run(args) -> int:
                     duration=args.duration, extra_rollouts=args.extra_rollouts, extra_duration=args.extra_duration,
                     seed=args.seed, trust=trust_of(args.trust),
                     observer=args.observer or args.observer_pass_time is not None,
-                    observer_pass_time=args.observer_pass_time, overwrite=args.overwrite,
+                    observer_pass_time=args.observer_pass_time, select_gains=args.select_gains,
+                    overwrite=args.overwrite,
                     quiet=args.quiet)
     if not args.quiet:
         out = Path(args.out) if args.out else Path(args.run_dir)

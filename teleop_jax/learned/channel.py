@@ -78,6 +78,13 @@ class CausalChannel(ChannelBase):
         return self.replace(master=dataclasses.replace(self.master, trust=trust),
                             slave=dataclasses.replace(self.slave, trust=trust))
 
+    def scaled_residuals(self, master: float = 1.0, slave: float = 1.0) -> "CausalChannel":
+        """The same channel with each side's `residual_gain` times its factor (`model.Side`: at 0
+        that side is the exact modified wave law through its playout buffer)."""
+        factors = {"master": master, "slave": slave}
+        return self.replace(params={side: dict(p, residual_gain=p["residual_gain"] * factors[side])
+                                    for side, p in self.params.items()})
+
     @property
     def trust(self) -> tuple:
         return self.master.trust

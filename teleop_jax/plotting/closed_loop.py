@@ -106,9 +106,11 @@ def plot_tracking(rows: list[dict], path, title: str = "") -> None:
             ax.set_xlim(0, values.max() * 1.08)
         ax.grid(alpha=0.3, axis="x")
     axes[0, 1].set_yticklabels([])
-    axes[0, 0].legend(fontsize=7, loc="lower right")
+    # below both panels: inside one it covers the bars of the last condition
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=min(len(labels), 5))
     fig.suptitle(textwrap.fill(title, 150), fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.5 / fig.get_figheight(), 1, 1))
     save_figure(fig, path, dpi=110)
     plt.close(fig)
 

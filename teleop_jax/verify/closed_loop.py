@@ -12,6 +12,7 @@ stable), the ideal network, twice the delay, ten times the noise, and an operato
 
 from __future__ import annotations
 
+import math
 import time
 
 import jax
@@ -22,7 +23,7 @@ from teleop_jax import channels as registry
 from teleop_jax.errors import UserError
 from teleop_jax.evaluate import Condition, Setup, evaluate, public, records_of, worst_rollout
 from teleop_jax.sim import PassivityControlled
-from teleop_jax.sim.observer import PASS_TIME, behind_observer
+from teleop_jax.sim.observer import PASS_TIME, behind_observer, observed_wave
 
 CONTACT_STIFFNESS = 0.19     # N/m: stable with the paper's gains (the slave goes unstable above ~0.2)
 OPERATOR = dict(operator_damping=2.0, operator_stiffness=10.0)   # N·s/m, N/m: a light grip
@@ -72,21 +73,28 @@ def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition
     return [free], extra
 
 
-def error_source_conditions(data_config) -> list[Condition]:
+def error_source_conditions(data_config, env_stiffness: float = 0.0) -> list[Condition]:
     """The training disturbance taken apart, to say where a channel's tracking error comes from: the
     ideal network, jitter alone, noise alone, the whole disturbance, and the whole disturbance with
     the noise on one port only (M1 at the master, N2 at the slave). Same draws in every condition
-    (`build_drive`), so each difference is that part's effect alone."""
+    (`build_drive`), so each difference is that part's effect alone. With `env_stiffness` K_e > 0
+    every condition is in contact with that stiffness (names end in ", contact"): the ideal
+    network's row is then the error a channel has in contact without any disturbance."""
+    if not (math.isfinite(env_stiffness) and env_stiffness >= 0):
+        raise UserError(f"env_stiffness must be a finite K_e >= 0 N/m, got {env_stiffness!r}")
     t0, jv, npow = data_config.delay, data_config.jitter_variance, data_config.noise_power
     npow = npow if npow > 0 else 1.0
-    return [Condition(delay=t0, name="ideal network"),
-            Condition(delay=t0, jitter_variance=jv, name="jitter only"),
-            Condition(delay=t0, noise_power=npow, name="noise only"),
-            Condition(delay=t0, jitter_variance=jv, noise_power=npow, name="training disturbance"),
-            Condition(delay=t0, jitter_variance=jv, noise_power=npow, noise_ports=(1.0, 0.0),
-                      name="training disturbance, noise on M1 only"),
-            Condition(delay=t0, jitter_variance=jv, noise_power=npow, noise_ports=(0.0, 1.0),
-                      name="training disturbance, noise on N2 only")]
+    base = dict(delay=t0, env_stiffness=float(env_stiffness))
+    suffix = ", contact" if env_stiffness else ""
+    named = lambda name, **kw: Condition(**base, **kw, name=name + suffix)
+    return [named("ideal network"),
+            named("jitter only", jitter_variance=jv),
+            named("noise only", noise_power=npow),
+            named("training disturbance", jitter_variance=jv, noise_power=npow),
+            named("training disturbance, noise on M1 only", jitter_variance=jv, noise_power=npow,
+                  noise_ports=(1.0, 0.0)),
+            named("training disturbance, noise on N2 only", jitter_variance=jv, noise_power=npow,
+                  noise_ports=(0.0, 1.0))]
 
 
 OBSERVED = "observed-learned"   # verify --observer: the learned channel behind the held-noise observer
@@ -99,16 +107,19 @@ def compared_channels(learned, label: str = "learned", observer_sample_time: flo
                       observer_pass_time: float = PASS_TIME) -> dict:
     """The learned channel and the modified wave channel, each with and without the controller;
     with `observer_sample_time` (the noise's, in s) also the learned channel behind the held-noise
-    observer (`sim.observer`, passing its noise high-passed at `observer_pass_time` s) and the
-    registry's `observed-wave`, each ± controller."""
+    observer (`sim.observer`, passing its noise high-passed at `observer_pass_time` s) and
+    `observed-wave` at that same pass time, each ± controller: the two then differ by the learned
+    part alone (the pass time moves the tracking more than the learned residual does: inside the
+    controller at 1 024 × 60 s, observed-wave tracks at 0.298 m with τ = 0.1 s, the registry's,
+    and 0.259 m with 0.02 s; `docs/channels.md`)."""
     pc = registry.PC_SUFFIX
     channels = {label: learned, label + pc: PassivityControlled.around(learned),
                 "modified-wave": registry.make("modified-wave"), "modified-wave" + pc: registry.make("modified-wave" + pc)}
     if observer_sample_time is not None:
         observed = behind_observer(learned, pass_time=observer_pass_time, sample_time=observer_sample_time)
         channels |= {OBSERVED: observed, OBSERVED + pc: PassivityControlled.around(observed)}
-        channels |= {name: registry.make(name, noise_sample_time=observer_sample_time)
-                     for name in ("observed-wave", "observed-wave" + pc)}
+        wave = observed_wave(pass_time=observer_pass_time, sample_time=observer_sample_time)
+        channels |= {"observed-wave": wave, "observed-wave" + pc: PassivityControlled.around(wave)}
     return channels
 
 
@@ -118,7 +129,7 @@ def select_pass_time(channel, data_config, params, *, taus=PASS_TIMES, rollouts:
     """The observer's pass time for `channel`, chosen on rollouts it is not then reported on: of
     `channel` behind the observer inside the passivity controller (the deployment the closed-loop
     target is about), under the training disturbance on the held-out rollouts of `seed`, the τ of
-    `taus` whose *worst* rollout tracks best (fewer diverged first; ties to the lower pooled RMS).
+    `taus` whose *worst* rollout tracks best (`_by_worst_rollout`).
 
     Why the worst and not the pooled RMS: a small τ withholds more noise, so the bare channel
     loses energy more often and the controller must act; where it acts often it decouples the
@@ -129,17 +140,54 @@ def select_pass_time(channel, data_config, params, *, taus=PASS_TIMES, rollouts:
     taus = sorted({float(t) for t in taus})
     if not taus or any(not t >= 0 for t in taus):
         raise UserError(f"pass times must be >= 0 s, got {taus}")
+    candidates = {t: behind_observer(channel, pass_time=t, sample_time=data_config.noise_sample_time) for t in taus}
+    best, rows = _by_worst_rollout(candidates, "pass_time", data_config, params, rollouts, duration, seed, progress)
+    return {"pass_time": best, "seed": int(seed), "rollouts": rollouts, "duration_s": duration, "rows": rows}
+
+
+GAIN_FACTORS = (0.0, 0.5, 1.0)   # per side: the factors on the residual gains `select_residual_gains` tries
+
+
+def select_residual_gains(channel, data_config, params, *, pass_time: float, factors=GAIN_FACTORS,
+                          rollouts: int = SELECTION_ROLLOUTS, duration: float = 60.0, seed: int = SELECTION_SEED,
+                          progress=None) -> dict:
+    """How much of each side's learned residual to deploy, chosen as `select_pass_time` chooses
+    the pass time: every pair (master, slave) of `factors` on the residual gains of `channel` (a
+    network-causal learned channel; `learned.model.Side`: at 0 a side is the exact wave law),
+    behind the observer at `pass_time` inside the controller, on the held-out rollouts of `seed`;
+    the pair whose worst rollout tracks best.
+
+    Why: fine-tuning scores 6–30 s rollouts against the ideal trajectories, and there the
+    master's residual helps; over a minute it lets x_m wander from x_s in a few rollouts
+    (`benchmarks/tracking_drift.py`), which the pooled figure at 1 024 × 60 s is then made of.
+    Returns ``{"factors": {"master", "slave"}, "pass_time", "seed", "rollouts", "duration_s",
+    "rows"}`` with one row per pair."""
+    factors = sorted({float(f) for f in factors})
+    if not factors or any(not 0 <= f < np.inf for f in factors):
+        raise UserError(f"residual gain factors must be finite and >= 0, got {factors}")
+    candidates = {(fm, fs): behind_observer(channel.scaled_residuals(fm, fs), pass_time=pass_time,
+                                            sample_time=data_config.noise_sample_time)
+                  for fm in factors for fs in factors}
+    best, rows = _by_worst_rollout(candidates, "factors", data_config, params, rollouts, duration, seed, progress)
+    for row in rows:
+        row["factors"] = dict(zip(("master", "slave"), row["factors"]))
+    return {"factors": dict(zip(("master", "slave"), best)), "pass_time": float(pass_time), "seed": int(seed),
+            "rollouts": rollouts, "duration_s": duration, "rows": rows}
+
+
+def _by_worst_rollout(candidates: dict, key: str, data_config, params, rollouts, duration, seed, progress):
+    """(the key of the best, one row per candidate with its key under `key`): each candidate
+    channel inside the controller under the training disturbance on the held-out rollouts of
+    `seed`; best = fewest diverged, then the lowest worst-rollout RMS, then the lowest pooled."""
     setup, force = held_out_rollouts(data_config, rollouts, duration, seed)
     conditions = default_conditions(data_config, quick=True)[0][:1]          # the training disturbance
-    channels = {f"τ={t:g}": PassivityControlled.around(behind_observer(
-        channel, pass_time=t, sample_time=data_config.noise_sample_time)) for t in taus}
-    rows = [dict(public(r), pass_time=t) for t, r in zip(taus, evaluate(channels, conditions, force, params, setup,
-                                                                       progress=progress))]
+    channels = {f"{key}={k}": PassivityControlled.around(c) for k, c in candidates.items()}
+    rows = [dict(public(r), **{key: k}) for k, r in zip(candidates, evaluate(channels, conditions, force, params,
+                                                                              setup, progress=progress))]
     finite = lambda x: x if np.isfinite(x) else np.inf
     best = min(rows, key=lambda r: (r["share_diverged"], finite(r["position_rms_worst_m"]),
                                     finite(r["position_rms_m"])))
-    return {"pass_time": best["pass_time"], "seed": int(seed), "rollouts": rollouts, "duration_s": duration,
-            "rows": rows}
+    return best[key], rows
 
 
 def run(channels: dict, conditions, force, params, setup: Setup, *, learned: str = "learned", progress=None) -> dict:
@@ -194,6 +242,19 @@ def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
         for r in selection["rows"]:
             mark = " (chosen)" if r["pass_time"] == selection["pass_time"] else ""
             lines.append(f"| {r['pass_time']:g}{mark} | {f(r['position_rms_m'])} / {f(r['position_rms_worst_m'])} | "
+                         f"{100 * r['share_passive']:.1f} % | {100 * r['share_diverged']:.1f} % |")
+    gains = cl.get("gain_selection")
+    if gains:
+        lines += ["", f"How much of each side's residual to deploy, chosen on {gains['rollouts']} rollouts × "
+                      f"{gains['duration_s']:g} s of seed {gains['seed']} under the training disturbance, behind the "
+                      f"observer at {gains['pass_time']:g} s inside the controller, by its worst rollout "
+                      "(`select_residual_gains`; factor 0: that side is the exact wave law):", "",
+                  "| factor on the master's / slave's residual gain | position RMS [m] (pooled / worst rollout) | "
+                  "passive | diverged |", "|---|---|---|---|"]
+        for r in gains["rows"]:
+            mark = " (chosen)" if r["factors"] == gains["factors"] else ""
+            lines.append(f"| {r['factors']['master']:g} / {r['factors']['slave']:g}{mark} | "
+                         f"{f(r['position_rms_m'])} / {f(r['position_rms_worst_m'])} | "
                          f"{100 * r['share_passive']:.1f} % | {100 * r['share_diverged']:.1f} % |")
     lines += ["", "| condition | rollouts × s | channel | passive | min E [J] (worst / median) | diverged | "
               "position RMS [m] (pooled / worst) | force RMS [N] (pooled / worst) |", "|---|---|---|---|---|---|---|---|"]
