@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from teleop_jax.errors import UserError
 from teleop_jax.signals import forces, make_drive
 from teleop_jax.sim import SimConfig, WindowChannel, paper_params, simulate
 from teleop_jax.verify import (integral_passivity, jacobian_spectral_norm, jacobian_spectral_norms,
@@ -115,7 +116,6 @@ def test_error_sources_put_the_wave_channels_error_on_the_noise_at_m1():
     free = list(conditions.values())
     assert all(c.env_stiffness == 0.19 and dataclasses.replace(c, env_stiffness=0.0, name=f.name) == f
                for c, f in zip(contact, free))
-    from teleop_jax.errors import UserError
     with pytest.raises(UserError, match="env_stiffness"):
         error_source_conditions(cfg, -1.0)
 
