@@ -43,13 +43,14 @@ from teleop_jax.evaluate import build_drive, evaluate, public, records_of  # noq
 from teleop_jax.plotting.closed_loop import plot_tracking  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
 from teleop_jax.sim.observer import behind_observer  # noqa: E402
-from teleop_jax.verify.closed_loop import OBSERVED, error_source_conditions, held_out_rollouts  # noqa: E402
+from teleop_jax.verify.closed_loop import (CONTACT_SUFFIX, OBSERVED, error_source_conditions,  # noqa: E402
+                                          held_out_rollouts)
 
 
 def noise_reaching_n1(channels, conditions, force, params, setup, n: int) -> dict:
     """Per channel: RMS of N1(whole disturbance) − N1(noise on N2 only) [N] over rollouts 0..n−1,
     and the RMS of b·n_M1 on the same rollouts (what the wave law's local term carries)."""
-    whole, n2_only = (next(c for c in conditions if c.name.startswith(name))
+    whole, n2_only = (next(c for c in conditions if c.name.removesuffix(CONTACT_SUFFIX) == name)
                       for name in ("training disturbance", "training disturbance, noise on N2 only"))
     indices = list(range(n))
     a = records_of(channels, whole, force, params, setup, indices, record=("N1",))

@@ -729,24 +729,18 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
 
     groups = dict(zip(("main", "extra"), closed_loop.default_conditions(cfg, quick)))
     params = params_from_dict(dict(cfg.params))
-    selection = None
+    selection = gain_selection = None
+    # both choices are made on the main size's rollouts (at most 64) of another seed than the report's
+    chooser = dict(rollouts=min(sizes["main"][0], closed_loop.SELECTION_ROLLOUTS), duration=sizes["main"][1],
+                   seed=seed + closed_loop.SELECTION_SEED, progress=say)
+    on_what = f"on {chooser['rollouts']} rollouts × {chooser['duration']:g} s of seed {chooser['seed']}"
     if observer == "auto":
-        n_rollouts, duration = sizes["main"]
-        n_rollouts = min(n_rollouts, closed_loop.SELECTION_ROLLOUTS)
-        say(f"observer: its pass time for the run's channel, on {n_rollouts} rollouts × {duration:g} s of "
-            f"seed {seed + closed_loop.SELECTION_SEED}")
-        selection = closed_loop.select_pass_time(learned, cfg, params, rollouts=n_rollouts, duration=duration,
-                                                 seed=seed + closed_loop.SELECTION_SEED, progress=say)
+        say(f"observer: its pass time for the run's channel, {on_what}")
+        selection = closed_loop.select_pass_time(learned, cfg, params, **chooser)
         observer = selection["pass_time"]
-    gain_selection = None
     if select_gains:
-        n_rollouts, duration = sizes["main"]
-        n_rollouts = min(n_rollouts, closed_loop.SELECTION_ROLLOUTS)
-        say(f"residual gains: how much of each side's residual to deploy, on {n_rollouts} rollouts × {duration:g} s "
-            f"of seed {seed + closed_loop.SELECTION_SEED}")
-        gain_selection = closed_loop.select_residual_gains(learned, cfg, params, pass_time=observer,
-                                                           rollouts=n_rollouts, duration=duration,
-                                                           seed=seed + closed_loop.SELECTION_SEED, progress=say)
+        say(f"residual gains: how much of each side's residual to deploy, {on_what}")
+        gain_selection = closed_loop.select_residual_gains(learned, cfg, params, pass_time=observer, **chooser)
         learned = learned.scaled_residuals(gain_selection["factors"]["master"], gain_selection["factors"]["slave"])
     on = observer is not False
     channels = closed_loop.compared_channels(learned, observer_sample_time=cfg.noise_sample_time if on else None,

@@ -106,11 +106,8 @@ def plot_tracking(rows: list[dict], path, title: str = "") -> None:
             ax.set_xlim(0, values.max() * 1.08)
         ax.grid(alpha=0.3, axis="x")
     axes[0, 1].set_yticklabels([])
-    # below both panels: inside one it covers the bars of the last condition
-    handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=min(len(labels), 5))
     fig.suptitle(textwrap.fill(title, 150), fontsize=9)
-    fig.tight_layout(rect=(0, 0.5 / fig.get_figheight(), 1, 1))
+    _legend_below(fig, axes[0, 0], 5)      # inside a panel it covers the bars of the last condition
     save_figure(fig, path, dpi=110)
     plt.close(fig)
 
@@ -167,10 +164,18 @@ def plot_drift(rows: list[dict], path, title: str = "") -> None:
         ax.set_ylabel(ylabel)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-    handles, labels = axes[0, 0].get_legend_handles_labels()     # below both panels: clear of every line
-    columns = min(len(rows), 2 if max(map(len, labels)) > 40 else 4)
-    fig.legend(handles, labels, loc="lower center", ncol=columns, fontsize=8)
     fig.suptitle(textwrap.fill(title, 150), fontsize=9)
-    fig.tight_layout(rect=(0, 0.05 * (1 + (len(rows) - 1) // columns), 1, 1))
+    long_labels = max(len(r["channel"]) for r in rows) > 40
+    _legend_below(fig, axes[0, 0], 2 if long_labels else 4)      # clear of every line
     save_figure(fig, path, dpi=110)
     plt.close(fig)
+
+
+def _legend_below(fig, ax, columns: int) -> None:
+    """`ax`'s legend below every panel of `fig`, in up to `columns` columns, and the panels laid
+    out above it with room for each of its rows (about 0.21 in per row at font size 8)."""
+    handles, labels = ax.get_legend_handles_labels()
+    columns = max(1, min(len(labels), columns))
+    fig.legend(handles, labels, loc="lower center", ncol=columns, fontsize=8)
+    rows = -(-len(labels) // columns)
+    fig.tight_layout(rect=(0, min(0.5, (0.08 + 0.21 * rows) / fig.get_figheight()), 1, 1))

@@ -27,6 +27,7 @@ from teleop_jax.sim.observer import PASS_TIME, behind_observer, observed_wave
 
 CONTACT_STIFFNESS = 0.19     # N/m: stable with the paper's gains (the slave goes unstable above ~0.2)
 OPERATOR = dict(operator_damping=2.0, operator_stiffness=10.0)   # N·s/m, N/m: a light grip
+CONTACT_SUFFIX = ", contact"   # ends the names of `error_source_conditions` in contact
 FORCE_SEED, DRAW_SEED = 10_000, 20_000   # verify's held-out forces and draws: offsets from the dataset's seed
 
 
@@ -85,7 +86,7 @@ def error_source_conditions(data_config, env_stiffness: float = 0.0) -> list[Con
     t0, jv, npow = data_config.delay, data_config.jitter_variance, data_config.noise_power
     npow = npow if npow > 0 else 1.0
     base = dict(delay=t0, env_stiffness=float(env_stiffness))
-    suffix = ", contact" if env_stiffness else ""
+    suffix = CONTACT_SUFFIX if env_stiffness else ""
     named = lambda name, **kw: Condition(**base, **kw, name=name + suffix)
     return [named("ideal network"),
             named("jitter only", jitter_variance=jv),
