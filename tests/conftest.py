@@ -50,20 +50,6 @@ jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 
 
-# The modules that take longest, longest first (seconds per module from `--durations` of the
-# suite on 2 cores, 2026-12-20: 190, 163, 129, 126, 119, 90, 70; every other module under 40). The
-# two workers each take the next module as they free up, so starting with the long ones evens out
-# their finishing times; xdist's own order (most tests first) put most of these last, where one
-# worker ran on alone. `scripts/test.sh` keeps this order (`--no-loadscope-reorder`).
-SLOWEST_MODULES = ("test_demo.py", "test_sim_adjoint.py", "test_learned_channel.py", "test_finetune.py",
-                   "test_verify_cli.py", "test_design.py", "test_tune.py")
-
-
-def pytest_collection_modifyitems(session, config, items):
-    rank = {name: i for i, name in enumerate(SLOWEST_MODULES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))      # stable: each module's own order kept
-
-
 def pytest_sessionfinish(session):
     if _OWNS_CACHE:      # after every worker has finished
         shutil.rmtree(_CACHE, ignore_errors=True)
@@ -113,10 +99,15 @@ def causal_run(causal_dataset, tmp_path_factory):
     return out
 
 
-# The slowest modules first (measured, 2026-12-19), so that the workers, which take whole modules
-# (`--dist loadscope`), do not end on one long module while the other core idles.
-SLOWEST_FIRST = ("test_demo", "test_tune", "test_sim_adjoint", "test_verify_cli", "test_learned_channel",
-                 "test_design", "test_sim_block", "test_channels", "test_ensemble_jax", "test_finetune")
+# The modules that take longest, longest first (seconds per module from `--durations` of the suite
+# on 2 cores, 2026-12-20: test_demo 117, test_sim_adjoint 88, test_learned_channel 81,
+# test_verify_cli 79, test_tune 74, test_finetune 69, test_design 55, test_sim_block 46; every
+# other module under 25). The two workers, which take whole modules (`--dist loadscope`), each take
+# the next module as they free up, so starting with the long ones evens out their finishing times;
+# xdist's own order (most tests first) put most of these last, where one worker ran on alone.
+# `scripts/test.sh` keeps this order (`--no-loadscope-reorder`).
+SLOWEST_FIRST = ("test_demo", "test_sim_adjoint", "test_learned_channel", "test_verify_cli", "test_tune",
+                 "test_finetune", "test_design", "test_sim_block", "test_sim_api", "test_channels")
 
 
 def pytest_collection_modifyitems(items):

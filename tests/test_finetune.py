@@ -11,6 +11,7 @@ import pytest
 
 from teleop_jax.cli import main
 from teleop_jax.data.config import preset
+from teleop_jax.errors import UserError
 from teleop_jax.learned import finetune as ft
 from teleop_jax.learned.channel import CausalChannel
 from teleop_jax.learned.model import Member, Side
@@ -152,7 +153,6 @@ def test_the_residual_gains_deployed_are_chosen_by_the_worst_rollout_on_other_ro
     """`select_residual_gains` scores every (master, slave) pair of factors on the residual gains,
     behind the observer inside the controller, on the selection seed's rollouts, and keeps the pair
     whose worst rollout tracks best."""
-    from teleop_jax.errors import UserError
     from teleop_jax.verify.closed_loop import select_residual_gains
 
     channel = tiny_channel()
@@ -267,3 +267,22 @@ def test_the_command_refuses_a_paper_recipe_run(tmp_path, capsys):
 def test_bad_settings_are_one_line_errors(bad):
     with pytest.raises(ValueError):
         ft.FinetuneConfig(**bad)
+
+
+def test_the_transparency_target_scores_the_loops_own_tracking():
+    """`target="transparency"` measures x_m − x_s and F_h − F_e, each relative to the ideal master's
+    signal; the default measures each signal against the ideal. A loop that tracks perfectly but is
+    not the ideal response scores 0 on the one and not on the other."""
+    t = jnp.linspace(0.0, 1.0, 50)[None]
+    ideal = {"x_m": 2.0 * t, "x_s": 1.5 * t, "F_h": jnp.ones_like(t), "F_e": 0.5 * t, "E": jnp.ones_like(t)}
+    tracking = {"x_m": 3.0 * t, "x_s": 3.0 * t, "F_h": 2.0 * t, "F_e": 2.0 * t, "E": jnp.ones_like(t)}
+    status = jnp.array([-1])
+    own = ft.terms_of(tracking, status, ideal, ft.LossWeights(target="transparency"))
+    assert float(own["position"]) == 0.0 and float(own["force"]) == 0.0
+    versus = ft.terms_of(tracking, status, ideal, ft.LossWeights())
+    assert float(versus["position"]) > 0.1 and float(versus["force"]) > 0.1
+    lagging = dict(tracking, x_s=2.0 * t)                              # x_m − x_s = t, against x_m* = 2t
+    assert float(ft.terms_of(lagging, status, ideal, ft.LossWeights(target="transparency"))["position"]) == \
+        pytest.approx(0.25)
+    with pytest.raises(UserError, match="unknown loss target"):
+        ft.FinetuneConfig(target="nope")

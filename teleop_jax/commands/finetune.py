@@ -39,6 +39,12 @@ def add_parser(sub) -> None:
     p.add_argument("--eval-horizon", type=float, default=0.0, metavar="S",
                    help="seconds per rollout of the selection set (default 0: the training horizon). A residual "
                         "that drifts slowly shows on tens of seconds, not on a few")
+    p.add_argument("--target", default="ideal", metavar="ideal|transparency",
+                   help="what the loss's tracking terms measure: 'ideal', each signal's error against the ideal "
+                        "(constant-delay, noise-free) response (default), or 'transparency', the loop's own "
+                        "tracking x_m − x_s and F_h − F_e, as verify reports it")
+    p.add_argument("--force-weight", type=float, default=1.0, metavar="W",
+                   help="weight of the loss's force term (the position term has weight 1; default 1)")
     p.add_argument("--freeze-linear", action="store_true",
                    help="keep the linear member and the local gain as fitted (networks, blend weights and the "
                         "residual gains move)")
@@ -97,7 +103,8 @@ def run(args) -> int:
     cfg = ft.FinetuneConfig(iterations=args.iterations, batch=args.batch, horizon=args.horizon,
                             learning_rate=args.learning_rate, gain_learning_rate=args.gain_learning_rate,
                             seed=args.seed, eval_rollouts=args.eval_rollouts, eval_horizon=args.eval_horizon,
-                            learn=learn, observer_pass_time=args.observer_pass_time)
+                            learn=learn, observer_pass_time=args.observer_pass_time, target=args.target,
+                            force_weight=args.force_weight)
     fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
     ckpt = checkpoint_path(out)
     if ckpt.exists() and not args.fresh:
@@ -212,7 +219,8 @@ def _command(args) -> str:
              "--batch", str(args.batch), "--horizon", f"{args.horizon:g}", "--learning-rate", f"{args.learning_rate:g}",
              "--gain-learning-rate", f"{args.gain_learning_rate:g}", "--seed", str(args.seed), "--eval-rollouts",
              str(args.eval_rollouts), "--eval-horizon", f"{args.eval_horizon:g}", "--report-rollouts",
-             str(args.report_rollouts), "--report-duration", f"{args.report_duration:g}"]
+             str(args.report_rollouts), "--report-duration", f"{args.report_duration:g}", "--target", args.target,
+             "--force-weight", f"{args.force_weight:g}"]
     words += (["--freeze-linear"] * bool(args.freeze_linear) + ["--freeze-gain"] * bool(args.freeze_gain)
               + ["--no-controller"] * bool(args.no_controller))
     words += ["--observer-pass-time", f"{args.observer_pass_time:g}"] if args.observer_pass_time is not None else []

@@ -25,6 +25,15 @@ gains), so the force term is not identically zero. What it can measure is limite
 without operator impedance F_h = F* whatever the channel (its error is 0), and F_e = K_e·x_s, so
 the force term is half the slave's relative position error over the contact rollouts.
 
+**Or the loop's own tracking** (`target="transparency"`, `finetune --target transparency`): the
+position term is Σ(x_m − x_s)² / Σ x_m*² and the force term Σ(F_h − F_e)² / Σ F_h*², what `verify`
+reports, rather than each signal's distance from the ideal response; each rollout's ratio, averaged
+over the rollouts, so that the contact rollouts, whose errors are ten times the free ones', do not
+drown them. The ideal response itself does not track perfectly (in contact it is 97 % of the wave
+channel's error, `docs/verify.md`), so the two targets disagree: the default asks the channel to
+reproduce the undisturbed loop, this one to beat it. In free space F_h − F_e = F* whatever the channel, so there the force term is a
+constant with no gradient.
+
 **What moves.** The float leaves named in `FinetuneConfig.learn` (default: the linear member
 `lin_w`, `lin_b`, the local gain `local_w`, the blend weights, every network parameter under
 `nets`, and each side's `residual_gain`, the scalar on its whole residual, 1 as fitted); the
@@ -116,6 +125,7 @@ class FinetuneConfig:
     position_weight: float = 1.0
     force_weight: float = 1.0
     passivity_weight: float = 10.0
+    target: str = "ideal"             # what the tracking terms measure (`TARGETS`)
     learn: tuple = LEARNABLE
     eval_rollouts: int = 16
     eval_horizon: float = 0.0         # s; 0: the training horizon
@@ -134,6 +144,8 @@ class FinetuneConfig:
             raise UserError(f"contact_share must be in [0, 1], got {self.contact_share}")
         if min(self.position_weight, self.force_weight, self.passivity_weight) < 0:
             raise UserError("the loss weights must be >= 0")
+        if self.target not in TARGETS:
+            raise UserError(f"unknown loss target {self.target!r}; choose from {', '.join(TARGETS)}")
         if self.observer_pass_time is not None and not self.observer_pass_time >= 0:
             raise UserError(f"the observer's pass time must be >= 0 s, got {self.observer_pass_time}")
         unknown = [k for k in self.learn if k not in LEARNABLE]
@@ -146,8 +158,9 @@ class FinetuneConfig:
         return (float(self.learning_rate), float(self.clip_norm), tuple(self.learn), float(self.gain_learning_rate))
 
     @property
-    def weights(self) -> tuple:
-        return (float(self.position_weight), float(self.force_weight), float(self.passivity_weight))
+    def weights(self) -> "LossWeights":
+        return LossWeights(float(self.position_weight), float(self.force_weight), float(self.passivity_weight),
+                           self.target)
 
     @property
     def eval_seconds(self) -> float:
@@ -323,26 +336,67 @@ def heldout_batch(data_config, plant, cfg: FinetuneConfig, config) -> Batch:
 
 # --------------------------------------------------------------------------- the loss
 
-def terms_of(records, status, ideal, weights) -> dict:
-    """The loss and its terms from a rollout's records against the ideal ones (see the module doc);
-    `weights` = (position, force, passivity)."""
-    ok = jnp.isfinite(records["E"])
-    diff = lambda name: jnp.where(ok, records[name] - ideal[name], 0.0)
+class LossWeights(NamedTuple):
+    """The loss's weights and what its tracking terms measure (a static argument of the compiled step)."""
+
+    position: float = 1.0
+    force: float = 1.0
+    passivity: float = 1.0
+    target: str = "ideal"
+
+
+def _against_ideal(records, ideal, ok):
+    """(position, force): each signal's error against the ideal response, Σ(x − x*)² / Σ x*² pooled
+    over the batch and averaged over the signals whose ideal is not identically zero (the module doc)."""
     tiny = jnp.finfo(records["E"].dtype).tiny
 
     def relative(names):
-        """Mean over the signals whose ideal is not identically zero of Σ(x − x*)² / Σ x*²."""
         power = [jnp.sum(ideal[n] ** 2) for n in names]
-        errors = [jnp.sum(diff(n) ** 2) / jnp.maximum(p, tiny) for n, p in zip(names, power)]
+        errors = [jnp.sum(jnp.where(ok, records[n] - ideal[n], 0.0) ** 2) / jnp.maximum(p, tiny)
+                  for n, p in zip(names, power)]
         count = sum((p > tiny).astype(errors[0].dtype) for p in power)
         return sum(errors) / jnp.maximum(count, 1.0)
 
-    position = relative(("x_m", "x_s"))
-    force = relative(("F_h", "F_e"))
+    return relative(("x_m", "x_s")), relative(("F_h", "F_e"))
+
+
+def _transparency(records, ideal, ok):
+    """(position, force): the loop's own tracking, x_m − x_s and F_h − F_e (what `verify` reports),
+    each rollout's relative to its ideal master's signal (x_m*, F_h*) and then averaged over the
+    rollouts, so that contact rollouts, whose errors are ten times the free ones', do not drown those."""
+    tiny = jnp.finfo(records["E"].dtype).tiny
+
+    def per_rollout(a, b, reference):
+        power = jnp.sum(ideal[reference] ** 2, axis=-1)
+        error = jnp.sum(jnp.where(ok, records[a] - records[b], 0.0) ** 2, axis=-1) / jnp.maximum(power, tiny)
+        live = power > tiny
+        return jnp.sum(jnp.where(live, error, 0.0)) / jnp.maximum(jnp.sum(live), 1)
+
+    return per_rollout("x_m", "x_s", "x_m"), per_rollout("F_h", "F_e", "F_h")
+
+
+# What the tracking terms of the loss measure (`FinetuneConfig.target`, `finetune --target`), and
+# how finetune.md says it.
+TARGETS = {"ideal": _against_ideal, "transparency": _transparency}
+TARGET_TEXT = {
+    "ideal": "The loss is measured against the ideal response (the same force and plant at the constant nominal "
+             "delay, no noise, modified wave channel): *position* and *force* are relative squared tracking errors "
+             "(x_m, x_s; F_h, F_e).",
+    "transparency": "The loss measures the loop's own tracking (`--target transparency`): *position* is each "
+                    "rollout's Σ(x_m − x_s)² relative to its ideal Σx_m*², *force* the same for F_h − F_e against "
+                    "F_h*, each averaged over the rollouts (the ideal response: the same force and plant at the "
+                    "constant nominal delay, no noise, modified wave channel).",
+}
+
+
+def terms_of(records, status, ideal, weights: LossWeights) -> dict:
+    """The loss and its terms from a rollout's records against the ideal ones (see the module doc)."""
+    ok = jnp.isfinite(records["E"])
+    tiny = jnp.finfo(records["E"].dtype).tiny
+    position, force = TARGETS[weights.target](records, ideal, ok)
     negative = jnp.where(ok, jnp.maximum(-records["E"], 0.0), 0.0)
     passivity = jnp.mean(negative) / jnp.maximum(jnp.mean(jnp.abs(ideal["E"])), tiny)
-    wx, wf, we = weights
-    loss = wx * position + wf * force + we * passivity
+    loss = weights.position * position + weights.force * force + weights.passivity * passivity
     return {"loss": loss, "position": position, "force": force, "passivity": passivity,
             "diverged": jnp.mean((status >= 0).astype(records["E"].dtype))}
 
@@ -596,7 +650,7 @@ def compare(channels: dict, data_config, plant, rollouts: int, duration: float, 
             row = dict(name=name, channel=label, **public(summarise(tally_of(r), pick(status))))
             if versus:
                 terms = terms_of(r, jnp.asarray(pick(status)), {k: pick(v) for k, v in batch.ideal.items()},
-                                 (1.0, 1.0, 1.0))
+                                 LossWeights())
                 row["versus_ideal"] = {k: float(terms[k]) for k in ("position", "force", "passivity")}
             rows.append(row)
 
@@ -641,10 +695,8 @@ def markdown(report: dict) -> str:
              f"{cfg['position_weight']:g}·position + {cfg['force_weight']:g}·force + "
              f"{cfg['passivity_weight']:g}·passivity; {result['seconds']:.0f} s"
              + (f" (resumed after iteration {resumed})" if resumed is not None else "") + ".", "",
-             "The loss is measured against the ideal response (the same force and plant at the constant nominal "
-             "delay, no noise, modified wave channel): *position* and *force* are relative squared tracking errors "
-             "(x_m, x_s; F_h, F_e), *passivity* the time-mean of the negative channel energy relative to the "
-             "ideal's energy scale (`teleop_jax/learned/finetune.py`).", "",
+             TARGET_TEXT[cfg.get("target", "ideal")] + " *Passivity* is the time-mean of the negative channel "
+             "energy relative to the ideal's energy scale (`teleop_jax/learned/finetune.py`).", "",
              f"What moved: {moved}. The standardisation constants, trees, Prophet and the combination stay as fitted.",
              ""]
     kept = result["history"][result["best_iteration"]].get("residual_gain")
