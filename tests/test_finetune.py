@@ -284,5 +284,11 @@ def test_the_transparency_target_scores_the_loops_own_tracking():
     lagging = dict(tracking, x_s=2.0 * t)                              # x_m − x_s = t, against x_m* = 2t
     assert float(ft.terms_of(lagging, status, ideal, ft.LossWeights(target="transparency"))["position"]) == \
         pytest.approx(0.25)
+    # two rollouts weigh the same, however large their signals: (0.25 + 0.0025) / 2, not pooled
+    two = lambda r: jnp.concatenate([r, 10.0 * r])
+    ideal2, lagging2 = ({k: two(v) for k, v in d.items()} for d in (ideal, lagging))
+    lagging2["x_s"] = lagging2["x_m"] - jnp.concatenate([t, t])          # x_m − x_s = t in both
+    position = ft.terms_of(lagging2, jnp.array([-1, -1]), ideal2, ft.LossWeights(target="transparency"))["position"]
+    assert float(position) == pytest.approx((0.25 + 0.0025) / 2)
     with pytest.raises(UserError, match="unknown loss target"):
         ft.FinetuneConfig(target="nope")
