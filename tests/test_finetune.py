@@ -269,9 +269,10 @@ def test_bad_settings_are_one_line_errors(bad):
         ft.FinetuneConfig(**bad)
 
 
-def test_the_transparency_target_scores_the_loops_own_tracking():
+def test_the_transparency_targets_score_the_loops_own_tracking():
     """`target="transparency"` measures x_m − x_s and F_h − F_e, each relative to the ideal master's
-    signal; the default measures each signal against the ideal. A loop that tracks perfectly but is
+    signal, `target="wave"` relative to the wave channel's own tracking; the default measures each
+    signal against the ideal. A loop that tracks perfectly but is
     not the ideal response scores 0 on the one and not on the other."""
     t = jnp.linspace(0.0, 1.0, 50)[None]
     ideal = {"x_m": 2.0 * t, "x_s": 1.5 * t, "F_h": jnp.ones_like(t), "F_e": 0.5 * t, "E": jnp.ones_like(t)}
@@ -290,5 +291,9 @@ def test_the_transparency_target_scores_the_loops_own_tracking():
     lagging2["x_s"] = lagging2["x_m"] - jnp.concatenate([t, t])          # x_m − x_s = t in both
     position = ft.terms_of(lagging2, jnp.array([-1, -1]), ideal2, ft.LossWeights(target="transparency"))["position"]
     assert float(position) == pytest.approx((0.25 + 0.0025) / 2)
+    # target "wave": each rollout's tracking against the wave channel's on it (here its gap is 2t and 20t)
+    wave = {"position": jnp.array([jnp.sum((2.0 * t) ** 2), jnp.sum((20.0 * t) ** 2)]), "force": jnp.ones(2)}
+    versus_wave = ft.terms_of(lagging2, jnp.array([-1, -1]), ideal2, ft.LossWeights(target="wave"), wave)
+    assert float(versus_wave["position"]) == pytest.approx((0.25 + 0.0025) / 2)
     with pytest.raises(UserError, match="unknown loss target"):
         ft.FinetuneConfig(target="nope")

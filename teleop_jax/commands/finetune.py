@@ -39,10 +39,11 @@ def add_parser(sub) -> None:
     p.add_argument("--eval-horizon", type=float, default=0.0, metavar="S",
                    help="seconds per rollout of the selection set (default 0: the training horizon). A residual "
                         "that drifts slowly shows on tens of seconds, not on a few")
-    p.add_argument("--target", default="ideal", metavar="ideal|transparency",
+    p.add_argument("--target", default="ideal", metavar="ideal|transparency|wave",
                    help="what the loss's tracking terms measure: 'ideal', each signal's error against the ideal "
-                        "(constant-delay, noise-free) response (default), or 'transparency', the loop's own "
-                        "tracking x_m − x_s and F_h − F_e, as verify reports it")
+                        "(constant-delay, noise-free) response (default); 'transparency', the loop's own "
+                        "tracking x_m − x_s and F_h − F_e, as verify reports it, relative to the ideal master's "
+                        "signal; 'wave', that tracking relative to the modified wave channel's on the same rollout")
     p.add_argument("--force-weight", type=float, default=1.0, metavar="W",
                    help="weight of the loss's force term (the position term has weight 1; default 1)")
     p.add_argument("--freeze-linear", action="store_true",

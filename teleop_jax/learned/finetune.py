@@ -31,8 +31,11 @@ reports, rather than each signal's distance from the ideal response; each rollou
 over the rollouts, so that the contact rollouts, whose errors are ten times the free ones', do not
 drown them. The ideal response itself does not track perfectly (in contact it is 97 % of the wave
 channel's error, `docs/verify.md`), so the two targets disagree: the default asks the channel to
-reproduce the undisturbed loop, this one to beat it. In free space F_h − F_e = F* whatever the channel, so there the force term is a
-constant with no gradient.
+reproduce the undisturbed loop, this one to beat it. In free space F_h − F_e = F* whatever the
+channel, so there the force term is a constant with no gradient. With `target="wave"` each
+rollout's tracking is taken relative to the modified wave channel's on the same rollout and
+disturbance (`Batch.wave`, one more forward rollout per batch): the squared ratio in which issue
+11 states its targets, on one scale for free space and contact.
 
 **What moves.** The float leaves named in `FinetuneConfig.learn` (default: the linear member
 `lin_w`, `lin_b`, the local gain `local_w`, the blend weights, every network parameter under
@@ -253,6 +256,8 @@ class Batch:
     plant: Any            # sim.Params, env_stiffness (B,): free space or contact per rollout
     drive: Any            # sim.Drive under the disturbance
     ideal: dict           # x_m, x_s, F_h, F_e, E (B, N) of the ideal loop
+    wave: dict            # the modified wave channel under the same disturbance, per rollout (B,):
+                          # Σ(x_m − x_s)² as "position" and Σ(F_h − F_e)² as "force"
 
 
 def sim_config(data_config, n_steps: int, dtype: str = "float32"):
@@ -295,11 +300,14 @@ def draw_batch(data_config, plant, force, contact, key, config, drives=None) -> 
     check_drive(drive, config)
     stiffness = jnp.where(jnp.asarray(contact), CONTACT_STIFFNESS, jnp.asarray(plant.env_stiffness, jnp.float32))
     plant = plant.replace(env_stiffness=jnp.asarray(stiffness, config.dtype))
-    records, status = simulate(plant, ideal_drive, config, registry.make("modified-wave"))
+    wave = registry.make("modified-wave")
+    records, status = simulate(plant, ideal_drive, config, wave)
     if (np.asarray(status) >= 0).any():
         raise UserError("the ideal loop (modified wave channel, constant delay, no noise) diverged on a fine-tuning "
                         "batch; the plant is unstable in contact with these gains")
-    return Batch(plant, drive, {k: records[k] for k in SIGNALS})
+    disturbed, _ = simulate(plant, drive, config, wave)
+    gap = lambda a, b: jnp.nansum((disturbed[a] - disturbed[b]) ** 2, axis=-1)
+    return Batch(plant, drive, {k: records[k] for k in SIGNALS}, {"position": gap("x_m", "x_s"), "force": gap("F_h", "F_e")})
 
 
 @functools.partial(jax.jit, static_argnames=("data_config",))
@@ -345,7 +353,7 @@ class LossWeights(NamedTuple):
     target: str = "ideal"
 
 
-def _against_ideal(records, ideal, ok):
+def _against_ideal(records, ideal, wave, ok):
     """(position, force): each signal's error against the ideal response, Σ(x − x*)² / Σ x*² pooled
     over the batch and averaged over the signals whose ideal is not identically zero (the module doc)."""
     tiny = jnp.finfo(records["E"].dtype).tiny
@@ -360,7 +368,7 @@ def _against_ideal(records, ideal, ok):
     return relative(("x_m", "x_s")), relative(("F_h", "F_e"))
 
 
-def _transparency(records, ideal, ok):
+def _transparency(records, ideal, wave, ok):
     """(position, force): the loop's own tracking, x_m − x_s and F_h − F_e (what `verify` reports),
     each rollout's relative to its ideal master's signal (x_m*, F_h*) and then averaged over the
     rollouts, so that contact rollouts, whose errors are ten times the free ones', do not drown those."""
@@ -375,9 +383,22 @@ def _transparency(records, ideal, ok):
     return per_rollout("x_m", "x_s", "x_m"), per_rollout("F_h", "F_e", "F_h")
 
 
+def _versus_wave(records, ideal, wave, ok):
+    """(position, force): each rollout's Σ(x_m − x_s)² (Σ(F_h − F_e)²) relative to the modified wave
+    channel's on the same rollout under the same disturbance, averaged over the rollouts: the squared
+    ratio that issue 11's targets are stated in, the same scale for free space and contact."""
+    tiny = jnp.finfo(records["E"].dtype).tiny
+
+    def per_rollout(a, b, name):
+        error = jnp.sum(jnp.where(ok, records[a] - records[b], 0.0) ** 2, axis=-1)
+        return jnp.mean(error / jnp.maximum(wave[name], tiny))
+
+    return per_rollout("x_m", "x_s", "position"), per_rollout("F_h", "F_e", "force")
+
+
 # What the tracking terms of the loss measure (`FinetuneConfig.target`, `finetune --target`), and
 # how finetune.md says it.
-TARGETS = {"ideal": _against_ideal, "transparency": _transparency}
+TARGETS = {"ideal": _against_ideal, "transparency": _transparency, "wave": _versus_wave}
 TARGET_TEXT = {
     "ideal": "The loss is measured against the ideal response (the same force and plant at the constant nominal "
              "delay, no noise, modified wave channel): *position* and *force* are relative squared tracking errors "
@@ -386,14 +407,18 @@ TARGET_TEXT = {
                     "rollout's Σ(x_m − x_s)² relative to its ideal Σx_m*², *force* the same for F_h − F_e against "
                     "F_h*, each averaged over the rollouts (the ideal response: the same force and plant at the "
                     "constant nominal delay, no noise, modified wave channel).",
+    "wave": "The loss measures the loop's own tracking against the modified wave channel's (`--target wave`): "
+            "*position* is each rollout's Σ(x_m − x_s)² relative to the wave channel's on the same rollout and "
+            "disturbance, *force* the same for F_h − F_e, each averaged over the rollouts.",
 }
 
 
-def terms_of(records, status, ideal, weights: LossWeights) -> dict:
-    """The loss and its terms from a rollout's records against the ideal ones (see the module doc)."""
+def terms_of(records, status, ideal, weights: LossWeights, wave=None) -> dict:
+    """The loss and its terms from a rollout's records against the ideal ones, or the wave channel's
+    tracking per rollout (`Batch.wave`, for the target "wave"; see the module doc)."""
     ok = jnp.isfinite(records["E"])
     tiny = jnp.finfo(records["E"].dtype).tiny
-    position, force = TARGETS[weights.target](records, ideal, ok)
+    position, force = TARGETS[weights.target](records, ideal, wave, ok)
     negative = jnp.where(ok, jnp.maximum(-records["E"], 0.0), 0.0)
     passivity = jnp.mean(negative) / jnp.maximum(jnp.mean(jnp.abs(ideal["E"])), tiny)
     loss = weights.position * position + weights.force * force + weights.passivity * passivity
@@ -406,7 +431,7 @@ def loss_terms(params, channel, batch: Batch, config, weights) -> dict:
     from ..sim import rollout
 
     records, status = rollout(batch.plant, batch.drive, config, with_params(channel, params))
-    return terms_of(records, status, batch.ideal, weights)
+    return terms_of(records, status, batch.ideal, weights, batch.wave)
 
 
 def _loss(params, channel, batch, config, weights):
@@ -545,7 +570,7 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
     from .. import channels as registry
 
     reference = _floats(terms_of(*simulate_records(registry.make("modified-wave"), held_out, eval_config),
-                                 held_out.ideal, weights))
+                                 held_out.ideal, weights, held_out.wave))
     say(f"held-out set: {cfg.eval_rollouts} rollouts × {cfg.eval_seconds:g} s; the modified wave channel scores "
         f"{_line(reference)}")
     if resumed is None:
