@@ -307,7 +307,8 @@ def draw_batch(data_config, plant, force, contact, key, config, drives=None) -> 
                         "batch; the plant is unstable in contact with these gains")
     disturbed, _ = simulate(plant, drive, config, wave)
     gap = lambda a, b: jnp.nansum((disturbed[a] - disturbed[b]) ** 2, axis=-1)
-    return Batch(plant, drive, {k: records[k] for k in SIGNALS}, {"position": gap("x_m", "x_s"), "force": gap("F_h", "F_e")})
+    return Batch(plant, drive, {k: records[k] for k in SIGNALS},
+                 {"position": gap("x_m", "x_s"), "force": gap("F_h", "F_e")})
 
 
 @functools.partial(jax.jit, static_argnames=("data_config",))
