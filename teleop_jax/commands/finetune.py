@@ -44,6 +44,8 @@ def add_parser(sub) -> None:
                         "(constant-delay, noise-free) response (default); 'transparency', the loop's own "
                         "tracking x_m − x_s and F_h − F_e, as verify reports it, relative to the ideal master's "
                         "signal; 'wave', that tracking relative to the modified wave channel's on the same rollout")
+    p.add_argument("--contact-share", type=float, default=0.5, metavar="F",
+                   help="share of every batch and of the selection set in contact (K_e = 0.19 N/m; default 0.5)")
     p.add_argument("--force-weight", type=float, default=1.0, metavar="W",
                    help="weight of the loss's force term (the position term has weight 1; default 1)")
     p.add_argument("--freeze-linear", action="store_true",
@@ -105,7 +107,7 @@ def run(args) -> int:
                             learning_rate=args.learning_rate, gain_learning_rate=args.gain_learning_rate,
                             seed=args.seed, eval_rollouts=args.eval_rollouts, eval_horizon=args.eval_horizon,
                             learn=learn, observer_pass_time=args.observer_pass_time, target=args.target,
-                            force_weight=args.force_weight)
+                            force_weight=args.force_weight, contact_share=args.contact_share)
     fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
     ckpt = checkpoint_path(out)
     if ckpt.exists() and not args.fresh:
@@ -221,7 +223,7 @@ def _command(args) -> str:
              "--gain-learning-rate", f"{args.gain_learning_rate:g}", "--seed", str(args.seed), "--eval-rollouts",
              str(args.eval_rollouts), "--eval-horizon", f"{args.eval_horizon:g}", "--report-rollouts",
              str(args.report_rollouts), "--report-duration", f"{args.report_duration:g}", "--target", args.target,
-             "--force-weight", f"{args.force_weight:g}"]
+             "--force-weight", f"{args.force_weight:g}", "--contact-share", f"{args.contact_share:g}"]
     words += (["--freeze-linear"] * bool(args.freeze_linear) + ["--freeze-gain"] * bool(args.freeze_gain)
               + ["--no-controller"] * bool(args.no_controller))
     words += ["--observer-pass-time", f"{args.observer_pass_time:g}"] if args.observer_pass_time is not None else []
