@@ -166,6 +166,11 @@ class FinetuneConfig:
                            self.target)
 
     @property
+    def wave_reference(self) -> bool:
+        """Whether the loss needs the wave channel's tracking on each batch (`Batch.wave`)."""
+        return self.target == "wave"
+
+    @property
     def eval_seconds(self) -> float:
         return self.eval_horizon or self.horizon
 
@@ -256,8 +261,8 @@ class Batch:
     plant: Any            # sim.Params, env_stiffness (B,): free space or contact per rollout
     drive: Any            # sim.Drive under the disturbance
     ideal: dict           # x_m, x_s, F_h, F_e, E (B, N) of the ideal loop
-    wave: dict            # the modified wave channel under the same disturbance, per rollout (B,):
-                          # Σ(x_m − x_s)² as "position" and Σ(F_h − F_e)² as "force"
+    wave: dict | None = None   # the modified wave channel under the same disturbance, per rollout (B,):
+                               # Σ(x_m − x_s)² as "position" and Σ(F_h − F_e)² as "force" (target "wave")
 
 
 def sim_config(data_config, n_steps: int, dtype: str = "float32"):
@@ -288,11 +293,12 @@ def contact_mask(n: int, share: float) -> np.ndarray:
     return np.arange(n) >= n - int(round(n * share))
 
 
-def draw_batch(data_config, plant, force, contact, key, config, drives=None) -> Batch:
+def draw_batch(data_config, plant, force, contact, key, config, drives=None, wave_reference=False) -> Batch:
     """The batch of operator forces `force` (B, N) under the training disturbance drawn from `key`
     (the draws of `evaluate.build_drive` for the same key, to float rounding), or given as
     `drives` = (disturbed, ideal); the plant `plant` with K_e = 0.19 N/m where `contact`; and the
-    ideal records (constant T0, no noise, modified wave channel)."""
+    ideal records (constant T0, no noise, modified wave channel); with `wave_reference` also the
+    modified wave channel's tracking under the disturbance (`Batch.wave`, one more rollout)."""
     from .. import channels as registry
     from ..sim import check_drive, simulate
 
@@ -305,10 +311,12 @@ def draw_batch(data_config, plant, force, contact, key, config, drives=None) -> 
     if (np.asarray(status) >= 0).any():
         raise UserError("the ideal loop (modified wave channel, constant delay, no noise) diverged on a fine-tuning "
                         "batch; the plant is unstable in contact with these gains")
+    batch = Batch(plant, drive, {k: records[k] for k in SIGNALS})
+    if not wave_reference:
+        return batch
     disturbed, _ = simulate(plant, drive, config, wave)
     gap = lambda a, b: jnp.nansum((disturbed[a] - disturbed[b]) ** 2, axis=-1)
-    return Batch(plant, drive, {k: records[k] for k in SIGNALS},
-                 {"position": gap("x_m", "x_s"), "force": gap("F_h", "F_e")})
+    return batch.replace(wave={"position": gap("x_m", "x_s"), "force": gap("F_h", "F_e")})
 
 
 @functools.partial(jax.jit, static_argnames=("data_config",))
@@ -332,7 +340,8 @@ def training_batch(data_config, plant, cfg: FinetuneConfig, iteration: int, conf
     key = jax.random.fold_in(jax.random.PRNGKey(int(data_config.seed) + TRAIN_SEED + int(cfg.seed)), iteration)
     k_force, k_draw = jax.random.split(key)
     force = forces(data_config, k_force, cfg.batch, config.n_steps)
-    return draw_batch(data_config, plant, force, contact_mask(cfg.batch, cfg.contact_share), k_draw, config)
+    return draw_batch(data_config, plant, force, contact_mask(cfg.batch, cfg.contact_share), k_draw, config,
+                      wave_reference=cfg.wave_reference)
 
 
 def heldout_batch(data_config, plant, cfg: FinetuneConfig, config) -> Batch:
@@ -340,7 +349,7 @@ def heldout_batch(data_config, plant, cfg: FinetuneConfig, config) -> Batch:
     s0 = int(data_config.seed)
     force = forces(data_config, jax.random.PRNGKey(s0 + EVAL_FORCE_SEED), cfg.eval_rollouts, config.n_steps)
     return draw_batch(data_config, plant, force, contact_mask(cfg.eval_rollouts, cfg.contact_share),
-                      jax.random.PRNGKey(s0 + EVAL_DRAW_SEED), config)
+                      jax.random.PRNGKey(s0 + EVAL_DRAW_SEED), config, wave_reference=cfg.wave_reference)
 
 
 # --------------------------------------------------------------------------- the loss
