@@ -49,8 +49,12 @@ def learned_channel(spec: str, dt: float):
         parts = []
     if len(parts) not in (1, 2):
         raise SystemExit(f"--run {spec}: after @ give one factor G or master:slave factors GM:GS")
-    label += f", residual gains × {parts[0]:g} master, × {parts[-1]:g} slave"
-    return channel.scaled_residuals(parts[0], parts[-1]), label
+    return channel.scaled_residuals(parts[0], parts[-1]), label + gains_label(parts[0], parts[-1])
+
+
+def gains_label(master: float, slave: float) -> str:
+    """What a channel label gets when its residual gains are scaled by these factors."""
+    return f", residual gains × {master:g} master, × {slave:g} slave"
 
 
 def write_results(path, results: dict) -> None:

@@ -46,7 +46,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's teleop_jax
 
-from common import data_config, learned_channel, write_results  # noqa: E402
+from common import data_config, gains_label, learned_channel, write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.evaluate import evaluate, public  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_pass_time_curve, plot_tracking  # noqa: E402
@@ -198,7 +198,7 @@ def main():
             print(f"residual gain factors master:slave (position RMS pooled / worst rollout): {tried}; chosen by the "
                   f"worst, {chosen['master']:g}:{chosen['slave']:g}")
             learned = learned.scaled_residuals(chosen["master"], chosen["slave"])
-            run_label += f", residual gains × {chosen['master']:g} master, × {chosen['slave']:g} slave (selected)"
+            run_label += gains_label(chosen["master"], chosen["slave"]) + " (selected)"
     rows = scenarios(cfg, params, args.rollouts, args.duration, args.extra_rollouts, args.extra_duration, args.seed,
                      learned, pass_time, args.only.split(",") if args.only else None)
     print("\nscenarios: position RMS [m], force RMS [N], share passive")

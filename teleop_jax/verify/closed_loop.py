@@ -233,6 +233,13 @@ def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
              "max|E|) (float rounding) and not diverged. `+pc`: inside the two-port passivity controller.", ""]
     for name, note in notes.items():
         lines.append(f"* **{name}**: {note}")
+
+    def candidate_row(label, r, chosen):
+        """One candidate of a selection (`_by_worst_rollout`'s rows) as a table row."""
+        return (f"| {label}{' (chosen)' if chosen else ''} | {f(r['position_rms_m'])} / "
+                f"{f(r['position_rms_worst_m'])} | {100 * r['share_passive']:.1f} % | "
+                f"{100 * r['share_diverged']:.1f} % |")
+
     selection = cl.get("pass_time_selection")
     if selection:
         lines += ["", f"The observer's pass time for the run's channel, chosen on {selection['rollouts']} rollouts × "
@@ -240,10 +247,8 @@ def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
                       "inside the controller, by its worst rollout (`select_pass_time`):", "",
                   "| pass time τ [s] | position RMS [m] (pooled / worst rollout) | passive | diverged |",
                   "|---|---|---|---|"]
-        for r in selection["rows"]:
-            mark = " (chosen)" if r["pass_time"] == selection["pass_time"] else ""
-            lines.append(f"| {r['pass_time']:g}{mark} | {f(r['position_rms_m'])} / {f(r['position_rms_worst_m'])} | "
-                         f"{100 * r['share_passive']:.1f} % | {100 * r['share_diverged']:.1f} % |")
+        lines += [candidate_row(f"{r['pass_time']:g}", r, r["pass_time"] == selection["pass_time"])
+                  for r in selection["rows"]]
     gains = cl.get("gain_selection")
     if gains:
         lines += ["", f"How much of each side's residual to deploy, chosen on {gains['rollouts']} rollouts × "
@@ -252,11 +257,8 @@ def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
                       "(`select_residual_gains`; factor 0: that side is the exact wave law):", "",
                   "| factor on the master's / slave's residual gain | position RMS [m] (pooled / worst rollout) | "
                   "passive | diverged |", "|---|---|---|---|"]
-        for r in gains["rows"]:
-            mark = " (chosen)" if r["factors"] == gains["factors"] else ""
-            lines.append(f"| {r['factors']['master']:g} / {r['factors']['slave']:g}{mark} | "
-                         f"{f(r['position_rms_m'])} / {f(r['position_rms_worst_m'])} | "
-                         f"{100 * r['share_passive']:.1f} % | {100 * r['share_diverged']:.1f} % |")
+        lines += [candidate_row(f"{r['factors']['master']:g} / {r['factors']['slave']:g}", r,
+                                r["factors"] == gains["factors"]) for r in gains["rows"]]
     lines += ["", "| condition | rollouts × s | channel | passive | min E [J] (worst / median) | diverged | "
               "position RMS [m] (pooled / worst) | force RMS [N] (pooled / worst) |", "|---|---|---|---|---|---|---|---|"]
     for r in cl["rows"]:
