@@ -39,20 +39,33 @@ def tiny_channel(dtype=jnp.float32, seed=0):
     return CausalChannel(params, sides["master"], sides["slave"], 0.1, 0.0)
 
 
-def tiny_batch(dtype="float32", n=2, seconds=0.3, contact_share=0.5):
+def tiny_batch(dtype="float32", n=2, seconds=0.3, contact_share=0.5, operator_share=0.5):
     data_config = preset("small")
     config = ft.sim_config(data_config, int(round(seconds / data_config.dt)), dtype)
     force = ft.forces(data_config, jax.random.PRNGKey(5), n, config.n_steps)
     batch = ft.draw_batch(data_config, paper_params().astype(dtype), force, ft.contact_mask(n, contact_share),
-                          jax.random.PRNGKey(6), config)
+                          jax.random.PRNGKey(6), config, operator=ft.operator_mask(n, operator_share))
     return batch, config
 
 
 @pytest.fixture(scope="module")
 def tiny64():
-    """The tiny channel and a batch in float64: both tests below use them (and share the compiled
-    forward loss, `jit_score`)."""
+    """The tiny channel and a batch in float64, rollout 0 with the operator impedance and rollout 1
+    in contact: the tests below use them (and share the compiled forward loss, `jit_score`), so the
+    gradient check runs through both."""
     return (tiny_channel(jnp.float64), *tiny_batch("float64"))
+
+
+def test_the_batch_puts_the_operator_impedance_and_the_contact_where_asked(tiny64):
+    """Rollout 0 has verify's operator impedance (F_h = F* − B_h·v_m − K_h·x_m ≠ F*, so the force
+    term depends on the channel in free space), rollout 1 contact and a rigid-free operator (F_h = F*)."""
+    _, batch, _ = tiny64
+    plant, force, f_h = batch.plant, np.asarray(batch.drive.force), np.asarray(batch.ideal["F_h"])
+    assert np.asarray(plant.operator_damping).tolist() == [2.0, 0.0]
+    assert np.asarray(plant.operator_stiffness).tolist() == [10.0, 0.0]
+    assert np.asarray(plant.env_stiffness).tolist() == [0.0, 0.19]
+    assert np.abs(f_h[0] - force[0]).max() > 1e-3 * np.abs(force[0]).max()
+    np.testing.assert_allclose(f_h[1], force[1], rtol=1e-12, atol=1e-12)
 
 
 def test_a_fine_tuning_step_lowers_the_loss_on_a_tiny_closed_loop(tiny64):
@@ -263,7 +276,7 @@ def test_the_command_refuses_a_paper_recipe_run(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("bad", [dict(batch=0), dict(horizon=0.0), dict(learn=("mean",)), dict(contact_share=2.0),
-                                 dict(observer_pass_time=-0.1)])
+                                 dict(operator_share=-0.5), dict(observer_pass_time=-0.1)])
 def test_bad_settings_are_one_line_errors(bad):
     with pytest.raises(ValueError):
         ft.FinetuneConfig(**bad)

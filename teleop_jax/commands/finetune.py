@@ -46,6 +46,10 @@ def add_parser(sub) -> None:
                         "signal; 'wave', that tracking relative to the modified wave channel's on the same rollout")
     p.add_argument("--contact-share", type=float, default=0.5, metavar="F",
                    help="share of every batch and of the selection set in contact (K_e = 0.19 N/m; default 0.5)")
+    p.add_argument("--operator-share", type=float, default=0.0, metavar="F",
+                   help="share of every batch and of the selection set with verify's operator impedance "
+                        "(B_h = 2 N·s/m, K_h = 10 N/m: F_h then depends on the channel, so the force term has a "
+                        "gradient in free space; the first rollouts, they may overlap the contact ones; default 0)")
     p.add_argument("--force-weight", type=float, default=1.0, metavar="W",
                    help="weight of the loss's force term (the position term has weight 1; default 1)")
     p.add_argument("--freeze-linear", action="store_true",
@@ -107,7 +111,8 @@ def run(args) -> int:
                             learning_rate=args.learning_rate, gain_learning_rate=args.gain_learning_rate,
                             seed=args.seed, eval_rollouts=args.eval_rollouts, eval_horizon=args.eval_horizon,
                             learn=learn, observer_pass_time=args.observer_pass_time, target=args.target,
-                            force_weight=args.force_weight, contact_share=args.contact_share)
+                            force_weight=args.force_weight, contact_share=args.contact_share,
+                            operator_share=args.operator_share)
     fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
     ckpt = checkpoint_path(out)
     if ckpt.exists() and not args.fresh:
@@ -223,7 +228,8 @@ def _command(args) -> str:
              "--gain-learning-rate", f"{args.gain_learning_rate:g}", "--seed", str(args.seed), "--eval-rollouts",
              str(args.eval_rollouts), "--eval-horizon", f"{args.eval_horizon:g}", "--report-rollouts",
              str(args.report_rollouts), "--report-duration", f"{args.report_duration:g}", "--target", args.target,
-             "--force-weight", f"{args.force_weight:g}", "--contact-share", f"{args.contact_share:g}"]
+             "--force-weight", f"{args.force_weight:g}", "--contact-share", f"{args.contact_share:g}",
+             "--operator-share", f"{args.operator_share:g}"]
     words += (["--freeze-linear"] * bool(args.freeze_linear) + ["--freeze-gain"] * bool(args.freeze_gain)
               + ["--no-controller"] * bool(args.no_controller))
     words += ["--observer-pass-time", f"{args.observer_pass_time:g}"] if args.observer_pass_time is not None else []

@@ -23,7 +23,10 @@ E(t) = ∫(M1·N1 − M2·N2)dt, relative to the ideal's energy scale. A share `
 batch is in contact (K_e = 0.19 N/m, the contact that `verify` runs, stable with the paper's
 gains), so the force term is not identically zero. What it can measure is limited by the plant:
 without operator impedance F_h = F* whatever the channel (its error is 0), and F_e = K_e·x_s, so
-the force term is half the slave's relative position error over the contact rollouts.
+the force term is half the slave's relative position error over the contact rollouts. A share
+`operator_share` of every batch (the first rollouts; they may overlap the contact ones) has the
+operator impedance of `verify`'s *operator impedance* condition (B_h = 2 N·s/m, K_h = 10 N/m), so
+F_h = F* − B_h·v_m − K_h·x_m depends on the channel and the force term has a gradient in free space.
 
 **Or the loop's own tracking** (`target="transparency"`, `finetune --target transparency`): the
 position term is Σ(x_m − x_s)² / Σ x_m*² and the force term Σ(F_h − F_e)² / Σ F_h*², what `verify`
@@ -64,8 +67,8 @@ own at `gain_learning_rate`, unclipped (two scalars). A step whose loss or gradi
 finite is skipped (``step_taken`` false in the history).
 
 **Selection.** Before the first step and after every step the channel is scored on a fixed
-held-out set (`eval_rollouts` × `eval_horizon`, forces and draws from their own seeds, half in
-contact as in training), with the same loss; the iterate kept is the best on that set, first by
+held-out set (`eval_rollouts` × `eval_horizon`, forces and draws from their own seeds, the same
+shares in contact and with operator impedance as in training), with the same loss; the iterate kept is the best on that set, first by
 share of diverged rollouts, then by loss. If no step improves on the offline fit, the offline fit
 is what comes out.
 
@@ -103,7 +106,8 @@ from flax import struct
 
 from ..errors import UserError
 from ..verify.closed_loop import (CONTACT_STIFFNESS,    # 0.19 N/m: the contact verify runs
-                                  FORCE_SEED, default_conditions, held_out_rollouts)
+                                  FORCE_SEED, OPERATOR,  # verify's operator impedance
+                                  default_conditions, held_out_rollouts)
 
 LEARNABLE = ("lin_w", "lin_b", "local_w", "blend", "nets", "residual_gain")
 GAIN = "residual_gain"                # its own learning rate (`FinetuneConfig.gain_learning_rate`)
@@ -125,6 +129,7 @@ class FinetuneConfig:
     clip_norm: float = 1.0            # on the global gradient norm of the learnable leaves
     seed: int = 0
     contact_share: float = 0.5        # of every batch (and of the held-out set), in contact
+    operator_share: float = 0.0       # of every batch (and of the held-out set), with operator impedance
     position_weight: float = 1.0
     force_weight: float = 1.0
     passivity_weight: float = 10.0
@@ -143,8 +148,9 @@ class FinetuneConfig:
             raise UserError(f"the horizon must be > 0 s, got {self.horizon}")
         if not (self.learning_rate > 0 and self.gain_learning_rate > 0 and self.clip_norm > 0):
             raise UserError("learning_rate, gain_learning_rate and clip_norm must be > 0")
-        if not 0.0 <= self.contact_share <= 1.0:
-            raise UserError(f"contact_share must be in [0, 1], got {self.contact_share}")
+        for name in ("contact_share", "operator_share"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise UserError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if min(self.position_weight, self.force_weight, self.passivity_weight) < 0:
             raise UserError("the loss weights must be >= 0")
         if self.target not in TARGETS:
@@ -293,19 +299,30 @@ def contact_mask(n: int, share: float) -> np.ndarray:
     return np.arange(n) >= n - int(round(n * share))
 
 
-def draw_batch(data_config, plant, force, contact, key, config, drives=None, wave_reference=False) -> Batch:
+def operator_mask(n: int, share: float) -> np.ndarray:
+    """The first round(n · share) rollouts with the operator impedance."""
+    return np.arange(n) < int(round(n * share))
+
+
+def draw_batch(data_config, plant, force, contact, key, config, drives=None, wave_reference=False,
+               operator=None) -> Batch:
     """The batch of operator forces `force` (B, N) under the training disturbance drawn from `key`
     (the draws of `evaluate.build_drive` for the same key, to float rounding), or given as
-    `drives` = (disturbed, ideal); the plant `plant` with K_e = 0.19 N/m where `contact`; and the
-    ideal records (constant T0, no noise, modified wave channel); with `wave_reference` also the
-    modified wave channel's tracking under the disturbance (`Batch.wave`, one more rollout)."""
+    `drives` = (disturbed, ideal); the plant `plant` with K_e = 0.19 N/m where `contact` and
+    verify's operator impedance where `operator` (B,) (default: nowhere); and the ideal records
+    (constant T0, no noise, modified wave channel); with `wave_reference` also the modified wave
+    channel's tracking under the disturbance (`Batch.wave`, one more rollout)."""
     from .. import channels as registry
     from ..sim import check_drive, simulate
 
     drive, ideal_drive = drives or _drives(data_config, key, jnp.asarray(force, jnp.float32))
     check_drive(drive, config)
-    stiffness = jnp.where(jnp.asarray(contact), CONTACT_STIFFNESS, jnp.asarray(plant.env_stiffness, jnp.float32))
-    plant = plant.replace(env_stiffness=jnp.asarray(stiffness, config.dtype))
+    where = lambda mask, value, name: jnp.where(jnp.asarray(mask), jnp.asarray(value, config.dtype),
+                                                jnp.asarray(getattr(plant, name), config.dtype))
+    per_rollout = {"env_stiffness": where(contact, CONTACT_STIFFNESS, "env_stiffness")}
+    if operator is not None:
+        per_rollout.update({name: where(operator, value, name) for name, value in OPERATOR.items()})
+    plant = plant.replace(**per_rollout)
     wave = registry.make("modified-wave")
     records, status = simulate(plant, ideal_drive, config, wave)
     if (np.asarray(status) >= 0).any():
@@ -341,7 +358,7 @@ def training_batch(data_config, plant, cfg: FinetuneConfig, iteration: int, conf
     k_force, k_draw = jax.random.split(key)
     force = forces(data_config, k_force, cfg.batch, config.n_steps)
     return draw_batch(data_config, plant, force, contact_mask(cfg.batch, cfg.contact_share), k_draw, config,
-                      wave_reference=cfg.wave_reference)
+                      wave_reference=cfg.wave_reference, operator=operator_mask(cfg.batch, cfg.operator_share))
 
 
 def heldout_batch(data_config, plant, cfg: FinetuneConfig, config) -> Batch:
@@ -349,7 +366,8 @@ def heldout_batch(data_config, plant, cfg: FinetuneConfig, config) -> Batch:
     s0 = int(data_config.seed)
     force = forces(data_config, jax.random.PRNGKey(s0 + EVAL_FORCE_SEED), cfg.eval_rollouts, config.n_steps)
     return draw_batch(data_config, plant, force, contact_mask(cfg.eval_rollouts, cfg.contact_share),
-                      jax.random.PRNGKey(s0 + EVAL_DRAW_SEED), config, wave_reference=cfg.wave_reference)
+                      jax.random.PRNGKey(s0 + EVAL_DRAW_SEED), config, wave_reference=cfg.wave_reference,
+                      operator=operator_mask(cfg.eval_rollouts, cfg.operator_share))
 
 
 # --------------------------------------------------------------------------- the loss
@@ -658,47 +676,49 @@ def tally_of(records):
 def compare(channels: dict, data_config, plant, rollouts: int, duration: float, *, progress=None) -> dict:
     """Every channel (label → channel) on the same held-out rollouts: those of
     ``verify --rollouts ROLLOUTS --duration DURATION`` (its held-out forces, and its draws through
-    `evaluate.build_drive`: the same in free space and in contact), under the training disturbance
-    in free space and in contact, summarised by `evaluate.summarise` (tracking RMS, share passive,
-    ...), with each channel's loss terms against the ideal response on those very rollouts, and
-    the ideal response itself (the modified wave channel on the ideal network) for reference. One
-    simulation per channel (free space and contact in one batch, recorded)."""
+    `evaluate.build_drive`: the same in every condition), under the training disturbance in free
+    space, in contact and with verify's operator impedance (where force tracking depends on the
+    channel), summarised by `evaluate.summarise` (tracking RMS, share passive, ...), with each
+    channel's loss terms against the ideal response on those very rollouts, and the ideal response
+    itself (the modified wave channel on the ideal network) for reference. One simulation per
+    channel (the three conditions in one batch, recorded)."""
     from ..evaluate import Condition, build_drive, public, summarise
 
     say = progress or (lambda message: None)
     c = data_config
     setup, force = held_out_rollouts(c, rollouts, duration)
     config = sim_config(c, setup.n_steps)
-    conditions, _ = default_conditions(c, quick=True)   # training disturbance: free space, contact
+    free, contact = default_conditions(c, quick=True)[0]              # the training disturbance
+    conditions = [free, contact, dataclasses.replace(free, **OPERATOR, name="training disturbance, operator impedance")]
     names = tuple(x.name for x in conditions)
-    ideal = [Condition(delay=c.delay)] * 2
+    ideal = [Condition(delay=c.delay)] * len(conditions)
     drives = (build_drive(force, conditions, setup), build_drive(force, ideal, setup))
-    contact = np.arange(2 * rollouts) >= rollouts
-    free = plant.replace(**conditions[0].plant())             # verify's plants: free space, then K_e only
-    batch = draw_batch(c, free, jnp.concatenate([force, force]), contact, None, config, drives)
+    part_of = np.repeat(np.arange(len(conditions)), rollouts)          # condition-major, as build_drive
+    batch = draw_batch(c, plant.replace(**free.plant()), jnp.tile(force, (len(conditions), 1)), part_of == 1, None,
+                       config, drives, operator=part_of == 2)         # verify's plants, per condition
     rows = []
 
     def add(label, records, status, versus, names=names):
-        for part, name in zip((~contact, contact), names):
-            pick = lambda a: np.asarray(a)[part]
-            r = {k: pick(v) for k, v in records.items()}
+        for k, name in enumerate(names):
+            pick = lambda a: np.asarray(a)[part_of == k]
+            r = {key: pick(v) for key, v in records.items()}
             row = dict(name=name, channel=label, **public(summarise(tally_of(r), pick(status))))
             if versus:
-                terms = terms_of(r, jnp.asarray(pick(status)), {k: pick(v) for k, v in batch.ideal.items()},
+                terms = terms_of(r, jnp.asarray(pick(status)), {key: pick(v) for key, v in batch.ideal.items()},
                                  LossWeights())
-                row["versus_ideal"] = {k: float(terms[k]) for k in ("position", "force", "passivity")}
+                row["versus_ideal"] = {key: float(terms[key]) for key in ("position", "force", "passivity")}
             rows.append(row)
 
     for label, channel in channels.items():
         start = time.perf_counter()
         records, status = simulate_records(channel, batch, config)
         jax.block_until_ready(status)
-        say(f"{label}: {2 * rollouts} held-out rollouts × {duration:g} s (free space and contact), "
+        say(f"{label}: {len(part_of)} held-out rollouts × {duration:g} s (free space, contact, operator impedance), "
             f"{time.perf_counter() - start:.1f} s")
         add(label, records, status, True)
     ideal_rows = len(rows)
-    add("modified-wave", batch.ideal, np.full(2 * rollouts, -1, np.int32), False,
-        ("ideal network (constant T0, no noise)", "ideal network, contact"))
+    add("modified-wave", batch.ideal, np.full(len(part_of), -1, np.int32), False,
+        tuple(n.replace("training disturbance", "ideal network (constant T0, no noise)") for n in names))
     return {"rollouts": rollouts, "duration_s": duration, "force_seed": int(c.seed) + FORCE_SEED,
             "draw_seed": setup.seed, "rows": rows[:ideal_rows], "ideal_network": rows[ideal_rows:]}
 
@@ -725,7 +745,10 @@ def markdown(report: dict) -> str:
     lines = [f"# Closed-loop fine-tuning of `{report['source']}`", "", f"`{report['command']}`", "",
              f"{result['iterations']} iterations of {cfg['batch']} rollouts × {cfg['horizon']:g} s under the training "
              f"disturbance ({report['disturbance']}), {100 * cfg['contact_share']:.0f} % in contact "
-             f"(K_e = {CONTACT_STIFFNESS} N/m); Adam, learning rate {cfg['learning_rate']:g} (residual gains "
+             f"(K_e = {CONTACT_STIFFNESS} N/m)"
+             + (f", {100 * cfg['operator_share']:.0f} % with the operator impedance (B_h = "
+                f"{OPERATOR['operator_damping']:g} N·s/m, K_h = {OPERATOR['operator_stiffness']:g} N/m)"
+                if cfg.get("operator_share") else "") + f"; Adam, learning rate {cfg['learning_rate']:g} (residual gains "
              f"{cfg['gain_learning_rate']:g}), gradient norm clipped at {cfg['clip_norm']:g}; loss = "
              f"{cfg['position_weight']:g}·position + {cfg['force_weight']:g}·force + "
              f"{cfg['passivity_weight']:g}·passivity; {result['seconds']:.0f} s"
@@ -774,7 +797,8 @@ def markdown(report: dict) -> str:
         o, t, w = (by.get((name, c)) for c in ("offline", "fine-tuned", "modified-wave"))
         if o and t and w:
             lines.append(f"* {name}: position RMS {f(o['position_rms_m'])} → {f(t['position_rms_m'])} m (modified "
-                         f"wave {f(w['position_rms_m'])} m); vs ideal {f(o['versus_ideal']['position'])} → "
+                         f"wave {f(w['position_rms_m'])} m); force RMS {f(o['force_rms_N'])} → {f(t['force_rms_N'])} N "
+                         f"(modified wave {f(w['force_rms_N'])} N); vs ideal {f(o['versus_ideal']['position'])} → "
                          f"{f(t['versus_ideal']['position'])} (modified wave {f(w['versus_ideal']['position'])}); "
                          f"passive {100 * o['share_passive']:.1f} → {100 * t['share_passive']:.1f} % without the "
                          "controller.")
