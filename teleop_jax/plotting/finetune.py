@@ -11,6 +11,10 @@ import numpy as np  # noqa: E402
 STYLES = {"loss": ("k", "-", 2.0, "loss (weighted sum)"), "position": ("tab:blue", "--", 1.2, "position term"),
           "force": ("tab:orange", "-.", 1.2, "force term"), "passivity": ("tab:red", ":", 1.5, "passivity term")}
 
+# What the tracking terms are relative to, per loss target (`learned.finetune.TARGETS`).
+YLABEL = {"ideal": "vs the ideal response", "transparency": "own tracking vs the ideal master's",
+          "wave": "own tracking vs the wave channel's"}
+
 
 def _curves(ax, iterations, terms: list[dict], names=tuple(STYLES), log: bool = True) -> None:
     for name in names:
@@ -47,7 +51,8 @@ def plot_history(history: list[dict], best_iteration: int, path, title: str = ""
     for ax in axes[:2]:
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
-    axes[0].set_ylabel("vs the ideal response (dimensionless)")
+    target = getattr(weights, "target", "ideal")
+    axes[0].set_ylabel(YLABEL[target] + "\n(dimensionless)")
     _curves(axes[2], iterations, held, ("position", "force"), log=False)
     if reference:
         for name in ("position", "force"):
