@@ -68,9 +68,9 @@ finite is skipped (``step_taken`` false in the history).
 
 **Selection.** Before the first step and after every step the channel is scored on a fixed
 held-out set (`eval_rollouts` × `eval_horizon`, forces and draws from their own seeds, the same
-shares in contact and with operator impedance as in training), with the same loss; the iterate kept is the best on that set, first by
-share of diverged rollouts, then by loss. If no step improves on the offline fit, the offline fit
-is what comes out.
+shares in contact and with operator impedance as in training), with the same loss; the iterate
+kept is the best on that set, first by share of diverged rollouts, then by loss. If no step
+improves on the offline fit, the offline fit is what comes out.
 
 **Seeds** (`data_config.seed` s0 is the dataset's, which drew its forces from PRNGKey(s0)):
 training batch i draws forces and disturbances from ``fold_in(PRNGKey(s0 + 40 000 + seed), i)``;
@@ -748,8 +748,9 @@ def markdown(report: dict) -> str:
              f"(K_e = {CONTACT_STIFFNESS} N/m)"
              + (f", {100 * cfg['operator_share']:.0f} % with the operator impedance (B_h = "
                 f"{OPERATOR['operator_damping']:g} N·s/m, K_h = {OPERATOR['operator_stiffness']:g} N/m)"
-                if cfg.get("operator_share") else "") + f"; Adam, learning rate {cfg['learning_rate']:g} (residual gains "
-             f"{cfg['gain_learning_rate']:g}), gradient norm clipped at {cfg['clip_norm']:g}; loss = "
+                if cfg.get("operator_share") else "")
+             + f"; Adam, learning rate {cfg['learning_rate']:g} (residual gains {cfg['gain_learning_rate']:g}), "
+             f"gradient norm clipped at {cfg['clip_norm']:g}; loss = "
              f"{cfg['position_weight']:g}·position + {cfg['force_weight']:g}·force + "
              f"{cfg['passivity_weight']:g}·passivity; {result['seconds']:.0f} s"
              + (f" (resumed after iteration {resumed})" if resumed is not None else "") + ".", "",
@@ -797,9 +798,10 @@ def markdown(report: dict) -> str:
         o, t, w = (by.get((name, c)) for c in ("offline", "fine-tuned", "modified-wave"))
         if o and t and w:
             lines.append(f"* {name}: position RMS {f(o['position_rms_m'])} → {f(t['position_rms_m'])} m (modified "
-                         f"wave {f(w['position_rms_m'])} m); force RMS {f(o['force_rms_N'])} → {f(t['force_rms_N'])} N "
-                         f"(modified wave {f(w['force_rms_N'])} N); vs ideal {f(o['versus_ideal']['position'])} → "
-                         f"{f(t['versus_ideal']['position'])} (modified wave {f(w['versus_ideal']['position'])}); "
+                         f"wave {f(w['position_rms_m'])} m); force RMS {f(o['force_rms_N'])} → "
+                         f"{f(t['force_rms_N'])} N (modified wave {f(w['force_rms_N'])} N); vs ideal "
+                         f"{f(o['versus_ideal']['position'])} → {f(t['versus_ideal']['position'])} (modified wave "
+                         f"{f(w['versus_ideal']['position'])}); "
                          f"passive {100 * o['share_passive']:.1f} → {100 * t['share_passive']:.1f} % without the "
                          "controller.")
     r2 = lambda m, o: m["stack"]["standardised"][o]["r2"]
