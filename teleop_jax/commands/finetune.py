@@ -212,7 +212,7 @@ def _files(source, cfg, params, result, report, old_metrics, rescored, record) -
     png = io.BytesIO()
     plot_history(result["history"], result["best_iteration"], png,
                  title=f"closed-loop fine-tuning of {source.name}: {cfg.batch} rollouts × {cfg.horizon:g} s per step",
-                 weights=cfg.weights, reference=result.get("modified_wave"))
+                 weights=cfg.weights, reference=result.get("modified_wave"), scale=ft.TARGET_SCALE[cfg.target])
     files[causal.METRICS_JSON] = dumps(to_jsonable(metrics)).encode()
     files[causal.METRICS_MD] = "\n".join(md).encode()
     files["finetune.json"] = dumps(to_jsonable(report)).encode()

@@ -332,8 +332,9 @@ def draw_batch(data_config, plant, force, contact, key, config, drives=None, wav
     if not wave_reference:
         return batch
     disturbed, _ = simulate(plant, drive, config, wave)
-    gap = lambda a, b: jnp.nansum((disturbed[a] - disturbed[b]) ** 2, axis=-1)
-    return batch.replace(wave={"position": gap("x_m", "x_s"), "force": gap("F_h", "F_e")})
+    ok = jnp.isfinite(disturbed["E"])
+    return batch.replace(wave={"position": _gap(disturbed, "x_m", "x_s", ok),
+                               "force": _gap(disturbed, "F_h", "F_e", ok)})
 
 
 @functools.partial(jax.jit, static_argnames=("data_config",))
@@ -381,6 +382,11 @@ class LossWeights(NamedTuple):
     target: str = "ideal"
 
 
+def _gap(records, a, b, ok):
+    """Each rollout's Σ(a − b)² over its healthy steps `ok` (B,): the loop's own tracking error."""
+    return jnp.sum(jnp.where(ok, records[a] - records[b], 0.0) ** 2, axis=-1)
+
+
 def _against_ideal(records, ideal, wave, ok):
     """(position, force): each signal's error against the ideal response, Σ(x − x*)² / Σ x*² pooled
     over the batch and averaged over the signals whose ideal is not identically zero (the module doc)."""
@@ -404,7 +410,7 @@ def _transparency(records, ideal, wave, ok):
 
     def per_rollout(a, b, reference):
         power = jnp.sum(ideal[reference] ** 2, axis=-1)
-        error = jnp.sum(jnp.where(ok, records[a] - records[b], 0.0) ** 2, axis=-1) / jnp.maximum(power, tiny)
+        error = _gap(records, a, b, ok) / jnp.maximum(power, tiny)
         live = power > tiny
         return jnp.sum(jnp.where(live, error, 0.0)) / jnp.maximum(jnp.sum(live), 1)
 
@@ -418,15 +424,16 @@ def _versus_wave(records, ideal, wave, ok):
     tiny = jnp.finfo(records["E"].dtype).tiny
 
     def per_rollout(a, b, name):
-        error = jnp.sum(jnp.where(ok, records[a] - records[b], 0.0) ** 2, axis=-1)
-        return jnp.mean(error / jnp.maximum(wave[name], tiny))
+        return jnp.mean(_gap(records, a, b, ok) / jnp.maximum(wave[name], tiny))
 
     return per_rollout("x_m", "x_s", "position"), per_rollout("F_h", "F_e", "force")
 
 
-# What the tracking terms of the loss measure (`FinetuneConfig.target`, `finetune --target`), and
-# how finetune.md says it.
+# What the tracking terms of the loss measure (`FinetuneConfig.target`, `finetune --target`), how
+# finetune.md says it, and what finetune.png's loss axis is relative to.
 TARGETS = {"ideal": _against_ideal, "transparency": _transparency, "wave": _versus_wave}
+TARGET_SCALE = {"ideal": "vs the ideal response", "transparency": "own tracking vs the ideal master's",
+                "wave": "own tracking vs the wave channel's"}
 TARGET_TEXT = {
     "ideal": "The loss is measured against the ideal response (the same force and plant at the constant nominal "
              "delay, no noise, modified wave channel): *position* and *force* are relative squared tracking errors "

@@ -11,10 +11,6 @@ import numpy as np  # noqa: E402
 STYLES = {"loss": ("k", "-", 2.0, "loss (weighted sum)"), "position": ("tab:blue", "--", 1.2, "position term"),
           "force": ("tab:orange", "-.", 1.2, "force term"), "passivity": ("tab:red", ":", 1.5, "passivity term")}
 
-# What the tracking terms are relative to, per loss target (`learned.finetune.TARGETS`).
-YLABEL = {"ideal": "vs the ideal response", "transparency": "own tracking vs the ideal master's",
-          "wave": "own tracking vs the wave channel's"}
-
 
 def _curves(ax, iterations, terms: list[dict], names=tuple(STYLES), log: bool = True) -> None:
     for name in names:
@@ -26,11 +22,12 @@ def _curves(ax, iterations, terms: list[dict], names=tuple(STYLES), log: bool = 
 
 
 def plot_history(history: list[dict], best_iteration: int, path, title: str = "", weights=None,
-                 reference: dict | None = None) -> None:
+                 reference: dict | None = None, scale: str = "vs the ideal response") -> None:
     """Left: the loss of every training batch and its (unweighted) terms; middle: the same on the
     fixed held-out set, with the offline fit's level and the iterate kept; right: the held-out
     tracking terms on a linear scale beside the modified wave channel's (`reference`); last, where
-    the history has them, each side's residual gain. `path` is a file name or a binary file object
+    the history has them, each side's residual gain. `scale` says what the terms are relative to
+    (`learned.finetune.TARGET_SCALE`). `path` is a file name or a binary file object
     (PNG)."""
     gains = [h["residual_gain"] for h in history if "residual_gain" in h]
     fig, axes = plt.subplots(1, 4 if gains else 3, figsize=(20 if gains else 16, 4.4))
@@ -51,8 +48,7 @@ def plot_history(history: list[dict], best_iteration: int, path, title: str = ""
     for ax in axes[:2]:
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
-    target = getattr(weights, "target", "ideal")
-    axes[0].set_ylabel(YLABEL[target] + "\n(dimensionless)")
+    axes[0].set_ylabel(scale + "\n(dimensionless)")
     _curves(axes[2], iterations, held, ("position", "force"), log=False)
     if reference:
         for name in ("position", "force"):
