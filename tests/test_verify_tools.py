@@ -151,3 +151,48 @@ def test_the_tracking_figure_marks_diverged_and_not_passive_rollouts(tmp_path, m
             dict(row, condition="b", channel="learned+pc", share_diverged=0.05)]
     figures.plot_tracking(rows, tmp_path / "tracking.png", title="a title " * 40)
     assert sorted(texts) == sorted(["89 % passive"] * 2 + ["5 % diverged"] * 2)
+
+
+def test_the_slave_travel_the_force_target_needs_reaches_it_exactly():
+    """Scaling a contact's slave travel to `slave_travel_needed` (F_e = K_e·x_s, the alignment
+    unchanged by a scale) gives force tracking RMS equal to the target; a target below what any
+    travel at that alignment reaches is inf."""
+    from teleop_jax.verify.closed_loop import contact_row, slave_travel_needed
+
+    rng = np.random.default_rng(0)
+    stiffness, t = 0.19, np.linspace(0.0, 20.0, 4001)
+    F_h = 50.0 * np.sin(t)[None] + rng.normal(0.0, 5.0, (3, t.size))
+    x_s = -(20.0 * np.sin(t - 0.8)[None] + rng.normal(0.0, 1.0, (3, t.size)))   # lagging: alignment < 1
+    x_m = 0.5 * x_s
+    records = dict(x_m=x_m, x_s=x_s, F_h=F_h, F_e=stiffness * x_s)
+    status = np.array([-1, -1, 7])                            # the third rollout diverged: left out
+    row = contact_row(records, status)
+    assert row["share_diverged"] == pytest.approx(1 / 3)
+    assert row["position_rms_m"] == pytest.approx(0.5 * row["x_s_rms_m"])
+    assert -1.0 < row["alignment"] < 0.0                     # x_s pushes against F_h here
+    records = dict(records, x_s=-x_s, x_m=-x_m, F_e=-stiffness * x_s)
+    row = contact_row(records, status)
+    assert 0.0 < row["alignment"] < 1.0
+    target = 0.99 * row["force_rms_N"]
+    needed = slave_travel_needed(row, target, stiffness)
+    force_at = lambda travel: contact_row(dict(records, x_s=records["x_s"] * travel / row["x_s_rms_m"],
+                                               F_e=records["F_e"] * travel / row["x_s_rms_m"]), status)["force_rms_N"]
+    assert force_at(needed) == pytest.approx(target, rel=1e-9)
+    assert force_at(0.99 * needed) > target                  # the least such travel, not the far root
+    assert slave_travel_needed(row, 0.5 * row["F_h_rms_N"], stiffness) == np.inf   # beyond c|F_h|'s reach
+
+
+def test_the_contact_tradeoff_figure_shades_the_target_regions(tmp_path, monkeypatch):
+    from teleop_jax.plotting import closed_loop as figures
+
+    labels = []
+    monkeypatch.setattr(figures, "save_figure", lambda fig, path, dpi: labels.extend(
+        t.get_text() for legend in fig.legends for t in legend.get_texts()))
+    row = dict(position_rms_m=3.3, force_rms_N=50.1, x_m_rms_m=0.9, x_s_rms_m=3.7)
+    rows = [dict(row, channel="wave"), dict(row, channel="learned", position_rms_m=1.5, force_rms_N=50.3, x_s_rms_m=1.9)]
+    target = dict(position_rms_m=1.65, force_rms_N=50.1, x_s_rms_m=3.6, x_m_rms_m=1.95, alignment=0.53)
+    figures.plot_contact_tradeoff(rows, target, tmp_path / "tradeoff.png", title="contact")
+    assert labels[:2] == ["wave", "learned"] and "both targets possible only here" in labels
+    labels.clear()
+    figures.plot_contact_tradeoff(rows, dict(target, x_s_rms_m=np.inf, x_m_rms_m=np.inf), tmp_path / "t.png")
+    assert "both targets possible only here" not in labels and "force target" in labels

@@ -171,10 +171,68 @@ def plot_drift(rows: list[dict], path, title: str = "") -> None:
     plt.close(fig)
 
 
-def _legend_below(fig, ax, columns: int) -> None:
-    """`ax`'s legend below every panel of `fig`, in up to `columns` columns, and the panels laid
-    out above it with room for each of its rows (about 0.21 in per row at font size 8)."""
-    handles, labels = ax.get_legend_handles_labels()
+MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "*", "h", "p")
+
+
+def plot_contact_tradeoff(rows: list[dict], target: dict, path, title: str = "") -> None:
+    """Contact tracking, one marker per channel in three planes: position against force tracking
+    RMS, with the target box (both at or below `target`'s) shaded; the slave's travel (RMS of x_s)
+    against force tracking, with the travel the force target needs (`target["x_s_rms_m"]`); and
+    the master's travel against the slave's, with the region where both targets can hold shaded:
+    slave travel at least that, and master travel at least the slave's less the position target
+    (where it is shorter, |x_m − x_s| ≥ |x_s| − |x_m| misses the position target)."""
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.8), squeeze=False)
+    planes = (("position_rms_m", "force_rms_N", "position tracking RMS, x_m − x_s [m]", "force tracking RMS, F_h − F_e [N]"),
+              ("x_s_rms_m", "force_rms_N", "slave travel, RMS of x_s [m]", "force tracking RMS, F_h − F_e [N]"),
+              ("x_s_rms_m", "x_m_rms_m", "slave travel, RMS of x_s [m]", "master travel, RMS of x_m [m]"))
+    colours = COLOURS + ("black", "gold", "navy", "lime")
+    for ax, (x, y, xlabel, ylabel) in zip(axes[0], planes):
+        for j, r in enumerate(rows):
+            ax.plot(r[x], r[y], linestyle="none", marker=MARKERS[j % len(MARKERS)], markersize=7,
+                    color=colours[j % len(colours)], markeredgecolor="black", markeredgewidth=0.4, label=r["channel"])
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    box = dict(color="tab:green", alpha=0.15)
+    force_span = max(r["force_rms_N"] for r in rows) - target["force_rms_N"]
+    for ax in axes[0, :2]:                           # room below the force target, so the box shows
+        ax.set_ylim(bottom=min(ax.get_ylim()[0], target["force_rms_N"] - 0.3 * force_span))
+    ax = axes[0, 0]
+    (lo_x, _), (lo_y, _) = ax.get_xlim(), ax.get_ylim()
+    ax.fill_between([lo_x, target["position_rms_m"]], lo_y, target["force_rms_N"], **box,
+                    label="targets: position ≤ 50 %, force ≤ 100 % of the wave channel's")
+    ax.set_xlim(left=lo_x)
+    ax = axes[0, 1]
+    ax.axhline(target["force_rms_N"], color="tab:green", linewidth=1, label="force target")
+    if np.isfinite(target["x_s_rms_m"]):
+        ax.axvline(target["x_s_rms_m"], color="tab:green", linewidth=1, linestyle="--",
+                   label=f"slave travel the force target needs at alignment {target['alignment']:.2f}")
+        ax.set_xlim(right=max(ax.get_xlim()[1], 1.05 * target["x_s_rms_m"]))
+    ax = axes[0, 2]
+    hi = max(ax.get_xlim()[1], ax.get_ylim()[1], 1.15 * target["x_s_rms_m"] if np.isfinite(target["x_s_rms_m"]) else 0)
+    lo = 0.0                                         # travel is an RMS
+    ax.plot([lo, hi], [lo, hi], color="black", linewidth=0.8, linestyle=":", label="x_m = x_s")
+    if np.isfinite(target["x_s_rms_m"]):
+        xs = np.array([target["x_s_rms_m"], hi])
+        ax.fill_between(xs, np.maximum(xs - target["position_rms_m"], lo), hi, **box,
+                        label="both targets possible only here")
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(lo, hi)
+    fig.suptitle(textwrap.fill(title, 160), fontsize=9)
+    _legend_below(fig, axes[0], 4)     # the markers, the target box and lines
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def _legend_below(fig, axes, columns: int) -> None:
+    """The legend of `axes` (one panel, or several: each label once) below every panel of `fig`, in
+    up to `columns` columns, and the panels laid out above it with room for each of its rows (about
+    0.21 in per row at font size 8)."""
+    entries: dict = {}
+    for ax in np.atleast_1d(axes):
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(label, handle)
+    handles, labels = list(entries.values()), list(entries)
     columns = max(1, min(len(labels), columns))
     fig.legend(handles, labels, loc="lower center", ncol=columns, fontsize=8)
     rows = -(-len(labels) // columns)

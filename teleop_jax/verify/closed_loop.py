@@ -98,6 +98,37 @@ def error_source_conditions(data_config, env_stiffness: float = 0.0) -> list[Con
                   noise_ports=(0.0, 1.0))]
 
 
+CONTACT_SIGNALS = ("x_m", "x_s", "F_h", "F_e")   # what `contact_row` reads
+
+
+def _rms(a) -> float:
+    return float(np.sqrt(np.mean(np.square(a))))
+
+
+def contact_row(records: dict, status) -> dict:
+    """Tracking and travel in one contact condition (`benchmarks/contact_tradeoff.py`): the RMS of
+    x_m − x_s and F_h − F_e (verify's tracking), of x_m, x_s, F_h and F_e, and the alignment of F_e
+    with F_h, <F_h, F_e> / (|F_h| |F_e|); all pooled over the healthy rollouts' steps, as
+    `evaluate.summarise` pools."""
+    healthy = np.asarray(status) < 0
+    r = {k: np.asarray(records[k], np.float64)[healthy] for k in CONTACT_SIGNALS}
+    return {"position_rms_m": _rms(r["x_m"] - r["x_s"]), "force_rms_N": _rms(r["F_h"] - r["F_e"]),
+            "x_m_rms_m": _rms(r["x_m"]), "x_s_rms_m": _rms(r["x_s"]), "F_h_rms_N": _rms(r["F_h"]),
+            "F_e_rms_N": _rms(r["F_e"]),
+            "alignment": float(np.mean(r["F_h"] * r["F_e"]) / (_rms(r["F_h"]) * _rms(r["F_e"]))),
+            "share_diverged": float(1 - healthy.mean())}
+
+
+def slave_travel_needed(row: dict, force_target: float, stiffness: float) -> float:
+    """The least RMS of x_s [m] with which a channel of `row`'s F_h and alignment c
+    (`contact_row`) reaches force tracking RMS `force_target` T, where F_e = K_e·x_s (a wall
+    without damping): |F_h − F_e|² = |F_h|² − 2c|F_h||F_e| + |F_e|² ≤ T² needs
+    |F_e| ≥ c|F_h| − √(c²|F_h|² − |F_h|² + T²). inf where no |F_e| reaches T at that alignment."""
+    h, c = row["F_h_rms_N"], row["alignment"]
+    disc = (c * h) ** 2 - (h ** 2 - force_target ** 2)
+    return float((c * h - math.sqrt(disc)) / stiffness) if disc >= 0 and c > 0 else math.inf
+
+
 OBSERVED = "observed-learned"   # verify --observer: the learned channel behind the held-noise observer
 PASS_TIMES = (0.0, 0.01, 0.02, 0.05, 0.1)   # s: the pass times `select_pass_time` tries
 SELECTION_SEED = 1              # offset of the rollouts a pass time is chosen on (verify reports on seed 0)
