@@ -4,7 +4,7 @@
         [--frontier-rollouts 256] [--frontier-duration 20] [--rollouts 1024] [--duration 60]
         [--extra-rollouts 128] [--extra-duration 20] [--skip-curve] [--quick]
         [--run-pass-time auto|S] [--select-gains] [--select-rollouts 64] [--select-duration 60]
-        [--only NAME,...]
+        [--only NAME,...] [--condition NAME ...]
 
 The held-noise observer (`teleop_jax.sim.observer`) estimates the held noise on each port from
 that port's own history and passes on the clean estimate plus the noise high-passed at time
@@ -18,8 +18,7 @@ constant τ. Two parts, every channel on the same held-out operator inputs and d
    lowest energy, beside the modified wave channel with and without the controller. τ = 0 passes
    no noise, τ = inf all of it (the modified wave channel itself).
 2. **The scenarios** of `verify` (the training disturbance at `--rollouts` × `--duration`, the
-   issue's size; contact, the ideal network, twice the delay, ten times the noise and an operator
-   impedance at `--extra-rollouts` × `--extra-duration`) for the registered `observed-wave` and
+   issue's size; `default_conditions`' others at `--extra-rollouts` × `--extra-duration`) for the registered `observed-wave` and
    the modified wave channel, each with and without the controller; with `--run`, also the run's
    channel bare and behind the observer (`verify --observer`'s channels). Its pass time there is
    `--run-pass-time`; `auto` (the default) first chooses it for that channel
@@ -90,11 +89,17 @@ def pass_time_curve(taus, cfg, params, n, duration, seed) -> dict:
 
 
 def scenarios(cfg, params, n, duration, n_extra, extra_duration, seed, learned=None, pass_time=PASS_TIME,
-              only=None) -> list[dict]:
+              only=None, conditions=None) -> list[dict]:
     """Part 2: verify's conditions for observed-wave and the modified wave channel, ± controller;
     with a `learned` channel, verify --observer's channels (it bare and behind the observer too,
-    there at `pass_time`); `only`: the names to keep."""
+    there at `pass_time`); `only`: the channel names to keep, `conditions` the condition names."""
     main, extra = default_conditions(cfg)
+    if conditions:
+        unknown = set(conditions) - {c.name for c in main + extra}
+        if unknown:
+            raise SystemExit(f"--condition: no condition {sorted(unknown)}; there are "
+                             + "; ".join(c.name for c in main + extra))
+        main, extra = ([c for c in group if c.name in conditions] for group in (main, extra))
     if learned is not None:
         channels = compared_channels(learned, observer_sample_time=cfg.noise_sample_time, observer_pass_time=pass_time)
     else:
@@ -105,16 +110,18 @@ def scenarios(cfg, params, n, duration, n_extra, extra_duration, seed, learned=N
         if unknown:
             raise SystemExit(f"--only: no channel {sorted(unknown)}; there are {', '.join(channels)}")
         channels = {k: v for k, v in channels.items() if k in only}
-    return (_rows(channels, main, n, duration, cfg, params, seed)
-            + (_rows(channels, extra, n_extra, extra_duration, cfg, params, seed) if n_extra else []))
+    return ((_rows(channels, main, n, duration, cfg, params, seed) if main else [])
+            + (_rows(channels, extra, n_extra, extra_duration, cfg, params, seed) if n_extra and extra else []))
 
 
-def scenario_title(args, pass_time=None, run_label=None) -> str:
-    others = f", the others {args.extra_rollouts} × {args.extra_duration:g} s" if args.extra_rollouts else ""
+def scenario_title(rows, args, pass_time=None, run_label=None) -> str:
+    sizes: dict = {}
+    for r in rows:                                   # each condition once, grouped by its size
+        sizes.setdefault((r["rollouts"], r["duration_s"]), {})[r["condition"]] = None
     run = (f"the run {run_label} and observed-wave, both behind the observer at τ = {pass_time:g} s,"
            if run_label else "observed-wave")
-    return (f"{run} beside the modified wave channel, verify's held-out "
-            f"rollouts (seed {args.seed}): training disturbance {args.rollouts} × {args.duration:g} s{others}")
+    return (f"{run} beside the modified wave channel, verify's held-out rollouts (seed {args.seed}): "
+            + "; ".join(f"{' / '.join(names)}: {n} × {d:g} s" for (n, d), names in sizes.items()))
 
 
 def _print_curve(curve):
@@ -150,6 +157,10 @@ def main():
     parser.add_argument("--select-rollouts", type=int, default=SELECTION_ROLLOUTS)
     parser.add_argument("--select-duration", type=float, default=60.0)
     parser.add_argument("--only", default=None, metavar="NAME,...", help="scenario channels to keep")
+    parser.add_argument("--condition", action="append", default=[], metavar="NAME",
+                        help="a scenario condition to keep (repeatable; default: all), e.g. 'contact, operator "
+                             "impedance'; the training disturbance runs at --rollouts × --duration, the others at "
+                             "--extra-rollouts × --extra-duration")
     parser.add_argument("--quick", action="store_true", help="32 × 10 s everywhere, for a look")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="benchmarks/results/noise_rejection.json")
@@ -200,12 +211,12 @@ def main():
             learned = learned.scaled_residuals(chosen["master"], chosen["slave"])
             run_label += gains_label(chosen["master"], chosen["slave"]) + " (selected)"
     rows = scenarios(cfg, params, args.rollouts, args.duration, args.extra_rollouts, args.extra_duration, args.seed,
-                     learned, pass_time, args.only.split(",") if args.only else None)
+                     learned, pass_time, args.only.split(",") if args.only else None, args.condition)
     print("\nscenarios: position RMS [m], force RMS [N], share passive")
     for r in rows:
         print(f"  {r['condition']:34s} {r['channel']:20s} {r['rollouts']:5d} × {r['duration_s']:4g} s  "
               f"{r['position_rms_m']:8.4f} {r['force_rms_N']:9.3f} {r['share_passive']:5.0%}")
-    plot_tracking(rows, args.scenario_plot, title=scenario_title(args, pass_time, run_label))
+    plot_tracking(rows, args.scenario_plot, title=scenario_title(rows, args, pass_time, run_label))
     print(f"wrote {args.scenario_plot}")
     write_results(args.out, {"dataset": args.data or "paper preset", "run": args.run, "seed": args.seed,
                              "load": os.getloadavg(), "seconds": time.perf_counter() - start, "curve": curve,

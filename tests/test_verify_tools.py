@@ -196,3 +196,27 @@ def test_the_contact_tradeoff_figure_shades_the_target_regions(tmp_path, monkeyp
     labels.clear()
     figures.plot_contact_tradeoff(rows, dict(target, x_s_rms_m=np.inf, x_m_rms_m=np.inf), tmp_path / "t.png")
     assert "both targets possible only here" not in labels and "force target" in labels
+
+
+def test_only_the_contact_with_the_operators_impedance_lets_the_channel_move_f_h():
+    """verify's two contact conditions: with the rigid-free operator F_h is the commanded force
+    whatever the channel; with the operator's impedance it depends on the channel."""
+    from teleop_jax import channels as registry
+    from teleop_jax.data.config import preset
+    from teleop_jax.evaluate import records_of
+    from teleop_jax.verify.closed_loop import CONTACT_STIFFNESS, OPERATOR, default_conditions, held_out_rollouts
+
+    cfg = preset("paper")
+    _, extra = default_conditions(cfg)
+    rigid, held = (next(c for c in extra if c.name == name)
+                   for name in ("training disturbance, contact", "contact, operator impedance"))
+    assert held.env_stiffness == rigid.env_stiffness == CONTACT_STIFFNESS
+    assert (held.operator_damping, held.operator_stiffness) == (OPERATOR["operator_damping"], OPERATOR["operator_stiffness"])
+    setup, force = held_out_rollouts(cfg, 2, 0.5)
+    channels = {name: registry.make(name) for name in ("modified-wave", "wave")}
+    f_h = {c.name: {name: records[0]["F_h"] for name, records in
+                    records_of(channels, c, force, paper_params(), setup, [0, 1], record=("F_h",)).items()}
+           for c in (rigid, held)}
+    assert np.array_equal(f_h[rigid.name]["wave"], f_h[rigid.name]["modified-wave"])
+    assert np.array_equal(f_h[rigid.name]["wave"], np.asarray(force, np.float32))
+    assert np.max(np.abs(f_h[held.name]["wave"] - f_h[held.name]["modified-wave"])) > 1e-3

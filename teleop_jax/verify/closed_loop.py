@@ -7,11 +7,13 @@ one summary), and picks the worst learned rollout per condition for a figure.
 
 `default_conditions(data_config, ...)` are the scenarios that tell channels apart: the training
 disturbance (in free space and in contact with K_e = 0.19 N/m, which the paper's gains keep
-stable), the ideal network, twice the delay, ten times the noise, and an operator impedance.
+stable), the ideal network, twice the delay, ten times the noise, an operator impedance, and
+contact with that impedance.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -58,8 +60,14 @@ def held_out_rollouts(data_config, n: int, duration: float, seed: int = 0) -> tu
 def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition], list[Condition]]:
     """(main, extra) conditions. `main` — the training disturbance — runs at the full size (1 024
     rollouts × 60 s for a causal run); `extra` at a reduced one: contact with K_e = 0.19 N/m under
-    the training disturbance, the ideal network, twice the delay, ten times the noise, and an
-    operator impedance. With `quick`, the training disturbance in free space and in contact."""
+    the training disturbance, the ideal network, twice the delay, ten times the noise, an operator
+    impedance, and contact with that operator impedance. With `quick`, the training disturbance in
+    free space and in contact.
+
+    Why contact twice: with a rigid-free operator F_h = F* whatever the channel, so force tracking
+    in contact is F* − K_e·x_s and gets better only as the slave presses further, even by drifting
+    away from the master (`benchmarks/contact_tradeoff.py`); with the operator's impedance F_h
+    depends on what the master feels, as in free space under that impedance."""
     t0, jv, npow = data_config.delay, data_config.jitter_variance, data_config.noise_power
     train = dict(delay=t0, jitter_variance=jv, noise_power=npow)
     free = Condition(**train, name="training disturbance")
@@ -70,7 +78,8 @@ def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition
              Condition(delay=2 * t0, jitter_variance=jv, noise_power=npow, name="twice the delay"),
              Condition(delay=t0, jitter_variance=jv, noise_power=10 * npow if npow > 0 else 1.0,
                        name="ten times the noise"),
-             Condition(**train, **OPERATOR, name="operator impedance")]
+             Condition(**train, **OPERATOR, name="operator impedance"),
+             dataclasses.replace(contact, **OPERATOR, name="contact, operator impedance")]
     return [free], extra
 
 
