@@ -52,6 +52,28 @@ def learned_channel(spec: str, dt: float):
     return channel.scaled_residuals(parts[0], parts[-1]), label + gains_label(parts[0], parts[-1])
 
 
+def add_run_arguments(parser) -> None:
+    """`--run` (repeatable, as `learned_channel` reads it) and `--data`, for the scripts that put
+    runs beside the wave channels in closed loop."""
+    parser.add_argument("--run", action="append", default=[], metavar="RUN[@G|@GM:GS]",
+                        help="a network-causal run, optionally with factors on its residual gains (repeatable)")
+    parser.add_argument("--data", help="the dataset whose disturbance and plant to use (default: the paper preset)")
+
+
+def deployed_runs(specs, data_config, pass_time: float, suffix: str = "") -> dict:
+    """{label + suffix: channel} of each run spec as `verify --observer` deploys it: behind the
+    held-noise observer at `pass_time` s, on the dataset's noise clock, inside the passivity controller."""
+    from teleop_jax.sim import PassivityControlled
+    from teleop_jax.sim.observer import behind_observer
+
+    out = {}
+    for spec in specs:
+        learned, label = learned_channel(spec, data_config.dt)
+        observed = behind_observer(learned, pass_time=pass_time, sample_time=data_config.noise_sample_time)
+        out[label + suffix] = PassivityControlled.around(observed)
+    return out
+
+
 def gains_label(master: float, slave: float) -> str:
     """What a channel label gets when its residual gains are scaled by these factors."""
     return f", residual gains × {master:g} master, × {slave:g} slave"

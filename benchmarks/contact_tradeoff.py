@@ -30,12 +30,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's teleop_jax
 
-from common import data_config, learned_channel, write_results  # noqa: E402
+from common import add_run_arguments, data_config, deployed_runs, write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.evaluate import build_drive  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_contact_tradeoff  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict, simulate  # noqa: E402
-from teleop_jax.sim.observer import behind_observer, observed_wave  # noqa: E402
+from teleop_jax.sim.observer import observed_wave  # noqa: E402
 from teleop_jax.verify.closed_loop import (CONTACT_SIGNALS, contact_row, default_conditions,  # noqa: E402
                                           held_out_rollouts, slave_travel_needed)
 
@@ -44,9 +44,7 @@ WAVE = "modified-wave+pc"       # the channel the issue's targets are relative t
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", action="append", default=[], metavar="RUN[@G|@GM:GS]",
-                        help="a network-causal run, optionally with factors on its residual gains (repeatable)")
-    parser.add_argument("--data", help="the dataset whose disturbance and plant to use (default: the paper preset)")
+    add_run_arguments(parser)
     parser.add_argument("--rollouts", type=int, default=128)
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--pass-time", type=float, default=0.02, help="the observer's pass time [s]")
@@ -64,10 +62,7 @@ def main():
                                                                 or c.operator_damping)][:1]
     wave = observed_wave(pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
     channels = {WAVE: registry.make(WAVE), "observed-wave+pc": PassivityControlled.around(wave)}
-    for spec in args.run:
-        learned, label = learned_channel(spec, cfg.dt)
-        observed = behind_observer(learned, pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
-        channels[label] = PassivityControlled.around(observed)
+    channels |= deployed_runs(args.run, cfg, args.pass_time)
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
     drive = build_drive(force, contact, setup)
     config = setup.sim_config(contact, record=CONTACT_SIGNALS)

@@ -27,12 +27,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's
 
 import numpy as np  # noqa: E402
 
-from common import data_config, learned_channel, write_results  # noqa: E402
+from common import add_run_arguments, data_config, deployed_runs, write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.evaluate import build_drive  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_drift  # noqa: E402
-from teleop_jax.sim import PassivityControlled, params_from_dict, simulate  # noqa: E402
-from teleop_jax.sim.observer import behind_observer  # noqa: E402
+from teleop_jax.sim import params_from_dict, simulate  # noqa: E402
 from teleop_jax.verify.closed_loop import default_conditions, held_out_rollouts  # noqa: E402
 
 
@@ -47,9 +46,7 @@ def windows(error, steps: int, dt: float) -> dict:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", action="append", default=[], metavar="RUN[@G|@GM:GS]",
-                        help="a network-causal run, optionally with factors on its residual gains (repeatable)")
-    parser.add_argument("--data", help="the dataset whose disturbance and plant to use (default: the paper preset)")
+    add_run_arguments(parser)
     parser.add_argument("--rollouts", type=int, default=128)
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--window", type=float, default=10.0, help="seconds per window")
@@ -66,10 +63,7 @@ def main():
     main_condition, _ = default_conditions(cfg)
     channels = {"modified-wave+pc": registry.make("modified-wave+pc"),
                 "observed-wave+pc": registry.make("observed-wave+pc", noise_sample_time=cfg.noise_sample_time)}
-    for spec in args.run:
-        learned, label = learned_channel(spec, cfg.dt)
-        observed = behind_observer(learned, pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
-        channels[f"{label}, behind the observer+pc"] = PassivityControlled.around(observed)
+    channels |= deployed_runs(args.run, cfg, args.pass_time, suffix=", behind the observer+pc")
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
     drive = build_drive(force, main_condition, setup)
     config = setup.sim_config(main_condition, record=("x_m", "x_s"))
