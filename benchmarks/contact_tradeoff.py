@@ -1,4 +1,4 @@
-"""Position against force tracking in contact: where each channel sits, and why force tracking follows the slave's travel.
+"""Position against force tracking in contact, and why force tracking there follows the slave's travel.
 
     python benchmarks/contact_tradeoff.py --run RUN [--run RUN ...] [--data PATH.h5]
         [--rollouts 128] [--duration 20] [--pass-time 0.02] [--seed 0]

@@ -18,8 +18,9 @@ constant τ. Two parts, every channel on the same held-out operator inputs and d
    lowest energy, beside the modified wave channel with and without the controller. τ = 0 passes
    no noise, τ = inf all of it (the modified wave channel itself).
 2. **The scenarios** of `verify` (the training disturbance at `--rollouts` × `--duration`, the
-   issue's size; `default_conditions`' others at `--extra-rollouts` × `--extra-duration`) for the registered `observed-wave` and
-   the modified wave channel, each with and without the controller; with `--run`, also the run's
+   issue's size; `default_conditions`' others at `--extra-rollouts` × `--extra-duration`; the
+   ones named by `--condition`, if given) for the registered `observed-wave` and the modified wave
+   channel, each with and without the controller; with `--run`, also the run's
    channel bare and behind the observer (`verify --observer`'s channels). Its pass time there is
    `--run-pass-time`; `auto` (the default) first chooses it for that channel
    (`verify.closed_loop.select_pass_time`: inside the controller, on `--select-rollouts` ×

@@ -189,7 +189,8 @@ def test_the_contact_tradeoff_figure_shades_the_target_regions(tmp_path, monkeyp
     monkeypatch.setattr(figures, "save_figure", lambda fig, path, dpi: labels.extend(
         t.get_text() for legend in fig.legends for t in legend.get_texts()))
     row = dict(position_rms_m=3.3, force_rms_N=50.1, x_m_rms_m=0.9, x_s_rms_m=3.7)
-    rows = [dict(row, channel="wave"), dict(row, channel="learned", position_rms_m=1.5, force_rms_N=50.3, x_s_rms_m=1.9)]
+    rows = [dict(row, channel="wave"),
+            dict(row, channel="learned", position_rms_m=1.5, force_rms_N=50.3, x_s_rms_m=1.9)]
     target = dict(position_rms_m=1.65, force_rms_N=50.1, x_s_rms_m=3.6, x_m_rms_m=1.95, alignment=0.53)
     figures.plot_contact_tradeoff(rows, target, tmp_path / "tradeoff.png", title="contact")
     assert labels[:2] == ["wave", "learned"] and "both targets possible only here" in labels
@@ -211,7 +212,8 @@ def test_only_the_contact_with_the_operators_impedance_lets_the_channel_move_f_h
     rigid, held = (next(c for c in extra if c.name == name)
                    for name in ("training disturbance, contact", "contact, operator impedance"))
     assert held.env_stiffness == rigid.env_stiffness == CONTACT_STIFFNESS
-    assert (held.operator_damping, held.operator_stiffness) == (OPERATOR["operator_damping"], OPERATOR["operator_stiffness"])
+    assert dataclasses.replace(held, name=rigid.name, **{k: 0.0 for k in OPERATOR}) == rigid
+    assert {k: getattr(held, k) for k in OPERATOR} == OPERATOR
     setup, force = held_out_rollouts(cfg, 2, 0.5)
     channels = {name: registry.make(name) for name in ("modified-wave", "wave")}
     f_h = {c.name: {name: records[0]["F_h"] for name, records in

@@ -182,9 +182,10 @@ def plot_contact_tradeoff(rows: list[dict], target: dict, path, title: str = "")
     slave travel at least that, and master travel at least the slave's less the position target
     (where it is shorter, |x_m − x_s| ≥ |x_s| − |x_m| misses the position target)."""
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.8), squeeze=False)
-    planes = (("position_rms_m", "force_rms_N", "position tracking RMS, x_m − x_s [m]", "force tracking RMS, F_h − F_e [N]"),
-              ("x_s_rms_m", "force_rms_N", "slave travel, RMS of x_s [m]", "force tracking RMS, F_h − F_e [N]"),
-              ("x_s_rms_m", "x_m_rms_m", "slave travel, RMS of x_s [m]", "master travel, RMS of x_m [m]"))
+    force, slave = "force tracking RMS, F_h − F_e [N]", "slave travel, RMS of x_s [m]"
+    planes = (("position_rms_m", "force_rms_N", "position tracking RMS, x_m − x_s [m]", force),
+              ("x_s_rms_m", "force_rms_N", slave, force),
+              ("x_s_rms_m", "x_m_rms_m", slave, "master travel, RMS of x_m [m]"))
     colours = COLOURS + ("black", "gold", "navy", "lime")
     for ax, (x, y, xlabel, ylabel) in zip(axes[0], planes):
         for j, r in enumerate(rows):
