@@ -60,8 +60,8 @@ def main():
     # F_h = F* and F_e = K_e·x_s (what `slave_travel_needed` assumes): no operator impedance, no wall damping
     contact = [c for c in extra if c.env_stiffness > 0 and not (c.env_damping or c.operator_stiffness
                                                                 or c.operator_damping)][:1]
-    wave = observed_wave(pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
-    channels = {WAVE: registry.make(WAVE), "observed-wave+pc": PassivityControlled.around(wave)}
+    observed = observed_wave(pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
+    channels = {WAVE: registry.make(WAVE), "observed-wave+pc": PassivityControlled.around(observed)}
     channels |= deployed_runs(args.run, cfg, args.pass_time)
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
     drive = build_drive(force, contact, setup)

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .signals import make_drive
-from .sim import Drive, Params, SimConfig, simulate, simulate_tally
+from .sim import Drive, Params, SimConfig, Tally, simulate, simulate_tally
 
 PLANT = ("env_damping", "env_stiffness", "operator_damping", "operator_stiffness")
 PASSIVE_RELATIVE = 1e-6   # τ = PASSIVE_RELATIVE · max(1 J, max_t |E|)
@@ -146,6 +146,22 @@ def summarise(tally, status) -> dict:
             "min_energy_J": float(np.min(min_energy)), "median_min_energy_J": float(np.median(min_energy)),
             "share_passive": float(np.mean(passive)), "share_diverged": float(np.mean(~ok)),
             "_min_energy": min_energy, "_status": status, "_position_rms": per_rollout_pos}
+
+
+def tally_of(records):
+    """`sim.Tally` of recorded rollouts (B, N) of x_m, x_s, F_h, F_e and E: the statistics
+    `sim.tally_rollout` accumulates, over the healthy steps (records are NaN after divergence), for
+    `summarise`."""
+    r = {k: np.asarray(v, np.float64) for k, v in records.items()}
+    ok = np.isfinite(r["E"])
+    total = lambda x: np.where(ok, x, 0.0).sum(axis=1)
+    energy = np.where(ok, r["E"], np.nan)
+    last = np.where(ok.any(axis=1), ok.shape[1] - 1 - np.argmax(ok[:, ::-1], axis=1), 0)
+    final = np.where(ok.any(axis=1), r["E"][np.arange(ok.shape[0]), last], 0.0)
+    with np.errstate(all="ignore"):
+        return Tally(ok.sum(axis=1), total((r["x_m"] - r["x_s"]) ** 2), total((r["F_h"] - r["F_e"]) ** 2),
+                     np.where(ok.any(axis=1), np.nanmin(energy, axis=1), np.inf),
+                     np.where(ok.any(axis=1), np.nanmax(energy, axis=1), -np.inf), final)
 
 
 def public(summary: dict) -> dict:

@@ -164,7 +164,7 @@ def test_the_slave_travel_the_force_target_needs_reaches_it_exactly():
     F_h = 50.0 * np.sin(t)[None] + rng.normal(0.0, 5.0, (3, t.size))
     x_s = -(20.0 * np.sin(t - 0.8)[None] + rng.normal(0.0, 1.0, (3, t.size)))   # lagging: alignment < 1
     x_m = 0.5 * x_s
-    records = dict(x_m=x_m, x_s=x_s, F_h=F_h, F_e=stiffness * x_s)
+    records = dict(x_m=x_m, x_s=x_s, F_h=F_h, F_e=stiffness * x_s, E=np.zeros_like(x_s))
     status = np.array([-1, -1, 7])                            # the third rollout diverged: left out
     row = contact_row(records, status)
     assert row["share_diverged"] == pytest.approx(1 / 3)

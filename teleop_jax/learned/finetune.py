@@ -663,23 +663,6 @@ def _checkpoint(path, params, opt_state, best_params, iteration, history, best, 
 
 # --------------------------------------------------------------------------- the comparison
 
-def tally_of(records):
-    """`sim.Tally` of recorded rollouts (B, N): the statistics `sim.tally_rollout` accumulates,
-    over the healthy steps (records are NaN after divergence), for `evaluate.summarise`."""
-    from ..sim import Tally
-
-    r = {k: np.asarray(v, np.float64) for k, v in records.items()}
-    ok = np.isfinite(r["E"])
-    total = lambda x: np.where(ok, x, 0.0).sum(axis=1)
-    energy = np.where(ok, r["E"], np.nan)
-    last = np.where(ok.any(axis=1), ok.shape[1] - 1 - np.argmax(ok[:, ::-1], axis=1), 0)
-    final = np.where(ok.any(axis=1), r["E"][np.arange(ok.shape[0]), last], 0.0)
-    with np.errstate(all="ignore"):
-        return Tally(ok.sum(axis=1), total((r["x_m"] - r["x_s"]) ** 2), total((r["F_h"] - r["F_e"]) ** 2),
-                     np.where(ok.any(axis=1), np.nanmin(energy, axis=1), np.inf),
-                     np.where(ok.any(axis=1), np.nanmax(energy, axis=1), -np.inf), final)
-
-
 def compare(channels: dict, data_config, plant, rollouts: int, duration: float, *, progress=None) -> dict:
     """Every channel (label → channel) on the same held-out rollouts: those of
     ``verify --rollouts ROLLOUTS --duration DURATION`` (its held-out forces, and its draws through
@@ -689,7 +672,7 @@ def compare(channels: dict, data_config, plant, rollouts: int, duration: float, 
     channel's loss terms against the ideal response on those very rollouts, and the ideal response
     itself (the modified wave channel on the ideal network) for reference. One simulation per
     channel (the three conditions in one batch, recorded)."""
-    from ..evaluate import Condition, build_drive, public, summarise
+    from ..evaluate import Condition, build_drive, public, summarise, tally_of
 
     say = progress or (lambda message: None)
     c = data_config

@@ -23,7 +23,7 @@ import numpy as np
 
 from teleop_jax import channels as registry
 from teleop_jax.errors import UserError
-from teleop_jax.evaluate import Condition, Setup, evaluate, public, records_of, worst_rollout
+from teleop_jax.evaluate import Condition, Setup, evaluate, public, records_of, summarise, tally_of, worst_rollout
 from teleop_jax.sim import PassivityControlled
 from teleop_jax.sim.observer import PASS_TIME, behind_observer, observed_wave
 
@@ -107,7 +107,7 @@ def error_source_conditions(data_config, env_stiffness: float = 0.0) -> list[Con
                   noise_ports=(0.0, 1.0))]
 
 
-CONTACT_SIGNALS = ("x_m", "x_s", "F_h", "F_e")   # what `contact_row` reads
+CONTACT_SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")   # what `contact_row` reads
 
 
 def _rms(a) -> float:
@@ -115,17 +115,18 @@ def _rms(a) -> float:
 
 
 def contact_row(records: dict, status) -> dict:
-    """Tracking and travel in one contact condition (`benchmarks/contact_tradeoff.py`): the RMS of
-    x_m − x_s and F_h − F_e (verify's tracking), of x_m, x_s, F_h and F_e, and the alignment of F_e
-    with F_h, <F_h, F_e> / (|F_h| |F_e|); all pooled over the healthy rollouts' steps, as
-    `evaluate.summarise` pools."""
-    healthy = np.asarray(status) < 0
-    r = {k: np.asarray(records[k], np.float64)[healthy] for k in CONTACT_SIGNALS}
-    return {"position_rms_m": _rms(r["x_m"] - r["x_s"]), "force_rms_N": _rms(r["F_h"] - r["F_e"]),
+    """Tracking and travel in one contact condition (`benchmarks/contact_tradeoff.py`): verify's
+    tracking RMS of x_m − x_s and F_h − F_e and share diverged (`evaluate.summarise` of the records'
+    tally), and, pooled the same way over the healthy rollouts, the RMS of x_m, x_s, F_h and F_e and
+    the alignment of F_e with F_h, <F_h, F_e> / (|F_h| |F_e|)."""
+    summary = summarise(tally_of(records), status)
+    healthy = summary["_status"] < 0
+    r = {k: np.asarray(records[k], np.float64)[healthy] for k in ("x_m", "x_s", "F_h", "F_e")}
+    return {**{k: summary[k] for k in ("position_rms_m", "force_rms_N")},
             "x_m_rms_m": _rms(r["x_m"]), "x_s_rms_m": _rms(r["x_s"]), "F_h_rms_N": _rms(r["F_h"]),
             "F_e_rms_N": _rms(r["F_e"]),
             "alignment": float(np.mean(r["F_h"] * r["F_e"]) / (_rms(r["F_h"]) * _rms(r["F_e"]))),
-            "share_diverged": float(1 - healthy.mean())}
+            "share_diverged": summary["share_diverged"]}
 
 
 def slave_travel_needed(row: dict, force_target: float, stiffness: float) -> float:
