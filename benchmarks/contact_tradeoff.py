@@ -1,7 +1,7 @@
 """Position against force tracking in contact, and why force tracking there follows the slave's travel.
 
     python benchmarks/contact_tradeoff.py --run RUN [--run RUN ...] [--data PATH.h5]
-        [--rollouts 128] [--duration 20] [--pass-time 0.02] [--seed 0]
+        [--rollouts 128] [--duration 20] [--pass-time 0.02] [--seed 0] [--condition NAME]
 
 `verify`'s contact condition (K_e = 0.19 N/m under the training disturbance, rigid-free operator)
 on its held-out forces and draws of `--seed` (0: the rollouts `verify` and
@@ -16,7 +16,10 @@ F_h is the commanded force F* whatever the channel, so F_h − F_e = F* − K_e�
 can only get better by the slave pressing further into the wall, and the RMS of F_h is the error
 of a slave that never touches it. The figure shows the three planes this puts each channel in:
 position against force tracking (the issue's target box shaded), the slave's travel against
-force tracking, and the master's travel against the slave's.
+force tracking, and the master's travel against the slave's. `--condition` picks another of
+verify's contact conditions without wall damping (F_e = K_e·x_s), e.g. 'contact, operator
+impedance': there F_h depends on the channel, and the travel the force target needs is each
+row's at its own F_h.
 Writes benchmarks/results/contact_tradeoff.json and .png.
 """
 
@@ -49,6 +52,8 @@ def main():
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--pass-time", type=float, default=0.02, help="the observer's pass time [s]")
     parser.add_argument("--seed", type=int, default=0, help="held-out rollouts of this seed (0: verify's reported)")
+    parser.add_argument("--condition", default="training disturbance, contact",
+                        help="which of verify's contact conditions without wall damping (default: %(default)s)")
     parser.add_argument("--out", default="benchmarks/results/contact_tradeoff.json")
     parser.add_argument("--plot", default="benchmarks/results/contact_tradeoff.png")
     args = parser.parse_args()
@@ -57,9 +62,11 @@ def main():
 
     cfg = data_config(args.data)
     _, extra = default_conditions(cfg)
-    # F_h = F* and F_e = K_e·x_s (what `slave_travel_needed` assumes): no operator impedance, no wall damping
-    contact = [c for c in extra if c.env_stiffness > 0 and not (c.env_damping or c.operator_stiffness
-                                                                or c.operator_damping)][:1]
+    # F_e = K_e·x_s (what `slave_travel_needed` assumes): no wall damping
+    usable = [c.name for c in extra if c.env_stiffness > 0 and not c.env_damping]
+    if args.condition not in usable:
+        parser.error(f"--condition must be one of {usable}, got {args.condition!r}")
+    contact = [c for c in extra if c.name == args.condition]
     observed = observed_wave(pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
     channels = {WAVE: registry.make(WAVE), "observed-wave+pc": PassivityControlled.around(observed)}
     channels |= deployed_runs(args.run, cfg, args.pass_time)
@@ -92,8 +99,10 @@ def main():
           f"x_s >= {target['x_s_rms_m']:.2f} m, and with the position target RMS x_m >= {target['x_m_rms_m']:.2f} m "
           f"(measured: x_m {min(r['x_m_rms_m'] for r in rows):.2f}–{max(r['x_m_rms_m'] for r in rows):.2f} m)")
     c = contact[0]
-    title = (f"contact, K_e = {stiffness:g} N/m, under the training disturbance (T0 {c.delay:g} s, jitter variance "
-             f"{c.jitter_variance:g} s², noise power {c.noise_power:g}), rigid-free operator (F_h = F*): "
+    operator = (f"operator B_h = {c.operator_damping:g} N·s/m, K_h = {c.operator_stiffness:g} N/m"
+                if c.operator_damping or c.operator_stiffness else "rigid-free operator (F_h = F*)")
+    title = (f"{c.name}, K_e = {stiffness:g} N/m (T0 {c.delay:g} s, jitter variance "
+             f"{c.jitter_variance:g} s², noise power {c.noise_power:g}), {operator}: "
              f"{args.rollouts} held-out rollouts × {args.duration:g} s "
              f"(seed {args.seed}), every channel inside the passivity controller; runs and observed-wave behind the "
              f"observer at τ = {args.pass_time:g} s")

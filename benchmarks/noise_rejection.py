@@ -119,8 +119,16 @@ def scenario_title(rows, args, pass_time=None, run_label=None) -> str:
     sizes: dict = {}
     for r in rows:                                   # each condition once, grouped by its size
         sizes.setdefault((r["rollouts"], r["duration_s"]), {})[r["condition"]] = None
-    run = (f"the run {run_label} and observed-wave, both behind the observer at τ = {pass_time:g} s,"
-           if run_label else "observed-wave")
+    names = {r["channel"] for r in rows}
+    has = lambda prefix: any(n.startswith(prefix) for n in names)
+    shown = [f"the run {run_label}"] * bool(run_label and (has("learned") or has("observed-learned")))
+    shown += ["observed-wave"] * has("observed-wave")
+    behind = [who for who, prefix in (("the run's channel", "observed-learned"), ("observed-wave", "observed-wave"))
+              if has(prefix)]
+    run = " and ".join(shown) or "the channels"
+    if behind:       # only what is in the rows (`--only` may leave the observed channels out)
+        at = f" at τ = {pass_time:g} s" if pass_time is not None else ""
+        run += f" ({' and '.join(behind)} behind the observer{at})"
     return (f"{run} beside the modified wave channel, verify's held-out rollouts (seed {args.seed}): "
             + "; ".join(f"{' / '.join(names)}: {n} × {d:g} s" for (n, d), names in sizes.items()))
 

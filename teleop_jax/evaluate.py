@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .signals import make_drive
-from .sim import Drive, Params, SimConfig, Tally, simulate, simulate_tally
+from .sim import PARAM_NAMES, Drive, Params, SimConfig, Tally, simulate, simulate_tally
 
 PLANT = ("env_damping", "env_stiffness", "operator_damping", "operator_stiffness")
 PASSIVE_RELATIVE = 1e-6   # τ = PASSIVE_RELATIVE · max(1 J, max_t |E|)
@@ -57,21 +57,31 @@ class Condition:
     operator_stiffness: float = 0.0   # K_h [N/m]
     name: str = ""                    # a label for reports ("training disturbance", ...)
     noise_ports: tuple = (1.0, 1.0)   # scale of the noise on (M1, N2): (1, 0) leaves N2 clean
+    gains: tuple = ()                 # (name, value) pairs replacing loop gains (`Params` fields): a design's
 
     def __post_init__(self):
         ports = tuple(float(x) for x in self.noise_ports)
         if len(ports) != 2 or not all(math.isfinite(x) and x >= 0 for x in ports):
             raise ValueError(f"noise_ports must be two finite scales >= 0 for (M1, N2), got {self.noise_ports!r}")
         object.__setattr__(self, "noise_ports", ports)
+        gains = tuple((str(k), float(v)) for k, v in dict(self.gains).items())
+        bad = [k for k, v in gains if k not in PARAM_NAMES or k in PLANT or not math.isfinite(v)]
+        if bad:
+            raise ValueError(f"gains must be finite values of loop parameters other than {PLANT}, got {bad}")
+        object.__setattr__(self, "gains", gains)
 
     def plant(self) -> dict:
-        return {k: float(getattr(self, k)) for k in PLANT}
+        """What this condition replaces in the loop's parameters: the environment, the operator and
+        any `gains`."""
+        return {**{k: float(getattr(self, k)) for k in PLANT}, **dict(self.gains)}
 
     def describe(self) -> str:
         parts = [f"T0 {self.delay:g} s", f"jitter var {self.jitter_variance:g} s²", f"noise power {self.noise_power:g}"]
         if self.noise_ports != (1.0, 1.0):
             parts.append("noise on M1 × {:g}, on N2 × {:g}".format(*self.noise_ports))
-        parts += [f"{k} {v:g}" for k, v in self.plant().items() if v]
+        parts += [f"{k} {float(getattr(self, k)):g}" for k in PLANT if getattr(self, k)]
+        if self.gains:
+            parts.append("gains " + " ".join(f"{k}={v:.4g}" for k, v in self.gains))
         return (f"{self.name}: " if self.name else "") + ", ".join(parts)
 
     def as_dict(self) -> dict:

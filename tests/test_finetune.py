@@ -111,6 +111,27 @@ def test_a_step_behind_the_observer_lowers_the_loss_there(tiny64):
     assert ft.with_params(in_loop, params).inner.params is params
 
 
+def test_a_step_inside_the_controller_lowers_the_loss_there(tiny64):
+    """`--inside-controller`: the loop runs the channel inside the two-port controller (around the
+    observer where there is one), and a step lowers the loss of that deployment."""
+    from teleop_jax.sim import PassivityControlled
+
+    channel, batch, config = tiny64
+    cfg = ft.FinetuneConfig(learning_rate=1e-2, inside_controller=True)
+    in_loop = ft.deployed(channel, preset("small"), cfg)
+    assert isinstance(in_loop, PassivityControlled) and in_loop.inner is channel
+    observed = ft.deployed(channel, preset("small"), ft.FinetuneConfig(inside_controller=True, observer_pass_time=0.02))
+    assert observed.inner.inner is channel
+    weights = cfg.weights
+    before = ft.jit_score(channel.params, in_loop, batch, config, weights)
+    opt_state = ft.optimiser(cfg.optimiser, channel.params).init(channel.params)
+    params = ft.jit_step(channel.params, opt_state, in_loop, batch, config, weights, cfg.optimiser).params
+    after = ft.jit_score(params, in_loop, batch, config, weights)
+    assert float(after["loss"]) < float(before["loss"]) * (1 - 1e-4)
+    assert float(after["passivity"]) <= 1e-9            # the controller keeps E >= 0 whatever the step did
+    assert ft.with_params(in_loop, params).inner.params is params
+
+
 def test_closed_loop_gradients_match_finite_differences_in_float64(tiny64):
     channel, batch, config = tiny64
     cfg = ft.FinetuneConfig(learning_rate=1e-2)             # the step test's settings: its compiled step

@@ -222,3 +222,35 @@ def test_only_the_contact_with_the_operators_impedance_lets_the_channel_move_f_h
     assert np.array_equal(f_h[rigid.name]["wave"], f_h[rigid.name]["modified-wave"])
     assert np.array_equal(f_h[rigid.name]["wave"], np.asarray(force, np.float32))
     assert np.max(np.abs(f_h[held.name]["wave"] - f_h[held.name]["modified-wave"])) > 1e-3
+
+
+def test_the_stiff_contact_runs_on_the_designed_gains_where_the_papers_diverge():
+    """verify's stiff contact replaces the loop's gains by the design's: the modified wave channel
+    stays healthy there, and the same condition with the paper's gains diverges. A gain that is not
+    a loop parameter, or one that is the plant's own, is refused."""
+    from teleop_jax import channels as registry
+    from teleop_jax.data.config import preset
+    from teleop_jax.evaluate import Condition, evaluate
+    from teleop_jax.sim.params import DESIGNED_GAINS
+    from teleop_jax.verify.closed_loop import STIFF_CONTACT, default_conditions, held_out_rollouts
+
+    cfg = preset("paper")
+    stiff = next(c for c in default_conditions(cfg)[1] if c.gains)
+    rigid_free = {"operator_damping": 0.0, "operator_stiffness": 0.0}
+    assert dict(stiff.gains) == DESIGNED_GAINS and stiff.plant() == {**STIFF_CONTACT, **DESIGNED_GAINS, **rigid_free}
+    paper = dataclasses.replace(stiff, gains=(), name="paper gains")
+    setup, force = held_out_rollouts(cfg, 2, 2.0)
+    rows = {r["name"]: r for r in evaluate({"modified-wave": registry.make("modified-wave")}, [stiff, paper], force,
+                                           paper_params(), setup)}
+    assert rows[stiff.name]["share_diverged"] == 0.0 and np.isfinite(rows[stiff.name]["position_rms_m"])
+    assert rows["paper gains"]["share_diverged"] == 1.0
+    for gains in ({"no_such_gain": 1.0}, {"env_stiffness": 1.0}, {"b": float("nan")}):
+        with pytest.raises(ValueError, match="gains"):
+            Condition(delay=0.1, gains=tuple(gains.items()))
+    # the dataset config for training a channel on that loop is that very loop
+    from pathlib import Path
+    from teleop_jax.data.config import load_config
+    designed = load_config(Path(__file__).parents[1] / "configs" / "data-designed-contact.toml")
+    assert dict(designed.params) == {**DESIGNED_GAINS, **STIFF_CONTACT}
+    assert (designed.delay, designed.jitter_variance, designed.noise_power) == (cfg.delay, cfg.jitter_variance,
+                                                                                 cfg.noise_power)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shlex
 import sys
@@ -64,6 +65,9 @@ def add_parser(sub) -> None:
                    help="fine-tune behind the held-noise observer at this pass time (the deployment of verify "
                         "--observer-pass-time S); the comparison then runs both channels behind it, beside "
                         "observed-wave")
+    p.add_argument("--inside-controller", action="store_true",
+                   help="fine-tune the channel inside the two-port passivity controller, as verify's +pc rows "
+                        "deploy it (the gradient then sees what the controller corrects; slower per step)")
     p.add_argument("--no-controller", action="store_true",
                    help="leave the channels inside the passivity controller (+pc) out of the comparison (faster)")
     p.add_argument("--data", default=None, metavar="PATH.h5", help="the run's dataset (default: the path it recorded)")
@@ -97,6 +101,8 @@ def run(args) -> int:
         raise UserError("--out must differ from RUN")
     if args.report_rollouts < 1 or not args.report_duration > 0:
         raise UserError("--report-rollouts must be >= 1 and --report-duration > 0")
+    if args.inside_controller and args.no_controller:
+        raise UserError("--no-controller would leave out of the comparison the +pc rows that --inside-controller tunes")
     start = time.perf_counter()
 
     def say(message):
@@ -112,7 +118,7 @@ def run(args) -> int:
                             seed=args.seed, eval_rollouts=args.eval_rollouts, eval_horizon=args.eval_horizon,
                             learn=learn, observer_pass_time=args.observer_pass_time, target=args.target,
                             force_weight=args.force_weight, contact_share=args.contact_share,
-                            operator_share=args.operator_share)
+                            operator_share=args.operator_share, inside_controller=args.inside_controller)
     fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
     ckpt = checkpoint_path(out)
     if ckpt.exists() and not args.fresh:
@@ -139,7 +145,9 @@ def run(args) -> int:
     from .. import channels as registry
 
     # both as they run in the loop (behind the observer where it was fine-tuned there), each ± controller
-    mine = {"offline": ft.deployed(channel, dcfg, cfg), "fine-tuned": ft.deployed(tuned, dcfg, cfg)}
+    # (the +pc rows are the deployment `--inside-controller` tunes)
+    bare = dataclasses.replace(cfg, inside_controller=False)
+    mine = {"offline": ft.deployed(channel, dcfg, bare), "fine-tuned": ft.deployed(tuned, dcfg, bare)}
     references = ["modified-wave"] + ["observed-wave"] * (cfg.observer_pass_time is not None)
     channels = {}
     for label, value in mine.items():
@@ -231,7 +239,7 @@ def _command(args) -> str:
              "--force-weight", f"{args.force_weight:g}", "--contact-share", f"{args.contact_share:g}",
              "--operator-share", f"{args.operator_share:g}"]
     words += (["--freeze-linear"] * bool(args.freeze_linear) + ["--freeze-gain"] * bool(args.freeze_gain)
-              + ["--no-controller"] * bool(args.no_controller))
+              + ["--no-controller"] * bool(args.no_controller) + ["--inside-controller"] * bool(args.inside_controller))
     words += ["--observer-pass-time", f"{args.observer_pass_time:g}"] if args.observer_pass_time is not None else []
     words += ["--data", str(args.data)] if args.data else []
     return " ".join(shlex.quote(w) for w in words)

@@ -23,7 +23,9 @@ def param_names_help() -> str:
 
 
 def add_common_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="paper", help="parameter preset: 'paper' or a params.toml file")
+    p.add_argument("--preset", default="paper",
+                   help="parameter preset: 'paper', 'designed' (the gains of `teleop-jax design` for stiff "
+                        "contact, docs/design.md) or a params.toml file")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override one parameter (repeatable), e.g. --set env_stiffness=0.1; names: "
                         + param_names_help())

@@ -36,7 +36,8 @@ def add_parser(sub) -> None:
                         "dataset's trajectory length for a paper-recipe run)")
     p.add_argument("--extra-rollouts", type=int, default=None,
                    help="rollouts per other condition (contact, ideal network, twice the delay, ten times the "
-                        "noise, operator impedance); default 128 for a causal run (not run with --quick)")
+                        "noise, operator impedance, contact with it, stiff contact on the designed gains); "
+                        "default 128 for a causal run (not run with --quick)")
     p.add_argument("--extra-duration", type=float, default=None, help="their length in s (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling and of the held-out inputs")
     add_trust_argument(p)

@@ -138,6 +138,7 @@ class FinetuneConfig:
     eval_rollouts: int = 16
     eval_horizon: float = 0.0         # s; 0: the training horizon
     observer_pass_time: float | None = None   # s: in the loop behind the held-noise observer; None: bare
+    inside_controller: bool = False   # the loop runs the channel inside the two-port passivity controller
 
     def __post_init__(self):
         for name in ("iterations", "batch", "eval_rollouts"):
@@ -234,13 +235,18 @@ def trainable_summary(channel, learn=LEARNABLE) -> dict:
 
 
 def deployed(channel, data_config, cfg: FinetuneConfig):
-    """What the loop runs: `channel`, or with `cfg.observer_pass_time` it behind the held-noise
-    observer on the dataset's noise clock (`sim.observer.behind_observer`)."""
-    if cfg.observer_pass_time is None:
-        return channel
+    """What the loop runs: `channel`; with `cfg.observer_pass_time` it behind the held-noise
+    observer on the dataset's noise clock (`sim.observer.behind_observer`); with
+    `cfg.inside_controller` that inside the two-port passivity controller
+    (`PassivityControlled.around`, the `+pc` channel verify reports), so that what is tuned is
+    what is deployed rather than what the controller then corrects."""
+    from ..sim import PassivityControlled
     from ..sim.observer import behind_observer
 
-    return behind_observer(channel, pass_time=float(cfg.observer_pass_time), sample_time=data_config.noise_sample_time)
+    if cfg.observer_pass_time is not None:
+        channel = behind_observer(channel, pass_time=float(cfg.observer_pass_time),
+                                  sample_time=data_config.noise_sample_time)
+    return PassivityControlled.around(channel) if cfg.inside_controller else channel
 
 
 def with_params(channel, params):
@@ -572,10 +578,10 @@ def _floats(terms) -> dict:
 def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fingerprint_: str = "",
         fresh: bool = False, progress: Callable[[str], None] | None = None) -> dict:
     """Fine-tune `channel` (a `CausalChannel`) under the disturbance of `data_config` (the
-    training dataset's config) on the plant `plant` (`sim.Params`), in the loop bare or behind the
-    observer (`deployed`). Returns ``{"params": best, "history": [...], "before": held-out terms
-    of the offline fit, "after": of the best iterate, "best_iteration", "resumed_from", "seconds",
-    "modified_wave": its held-out terms}``; with `checkpoint` (a path) it resumes from and writes a
+    training dataset's config) on the plant `plant` (`sim.Params`), in the loop bare, behind the
+    observer, inside the controller, or both (`deployed`). Returns ``{"params": best, "history":
+    [...], "before": held-out terms of the offline fit, "after": of the best iterate,
+    "best_iteration", "resumed_from", "seconds", "modified_wave": its held-out terms}``; with `checkpoint` (a path) it resumes from and writes a
     checkpoint (see the module doc)."""
     say = progress or (lambda message: None)
     start = time.perf_counter()
@@ -757,6 +763,10 @@ def markdown(report: dict) -> str:
                   "training batches, the selection set and the comparison's *offline* and *fine-tuned* rows all run "
                   "the channel behind it; *observed-wave* is the modified wave law behind it at its registered "
                   "settings.", ""]
+    if cfg.get("inside_controller"):
+        lines += ["Inside the two-port passivity controller (`--inside-controller`): the training batches and the "
+                  "selection set run the channel inside it, so the comparison's *fine-tuned+pc* row is the "
+                  "deployment that was tuned.", ""]
     lines += [f"## Held-out selection set ({cfg['eval_rollouts']} rollouts × {report['eval_seconds']:g} s, own seeds)",
               "", "| | loss | position | force | passivity | diverged |", "|---|---|---|---|---|---|"]
     rows = [("offline fit (iteration 0)", before), (f"kept: iteration {result['best_iteration']}", after)]

@@ -64,7 +64,21 @@ def paper_params() -> Params:
     return Params()
 
 
-PRESETS = {"paper": paper_params}
+# Gains of `teleop-jax design` for contact: the gradient design of `python benchmarks/design.py`
+# (docs/design.md, 2026-12-18; free space and contact with K_e = 0.5, 1 and B_e = 0.5 with K_e = 10 N/m,
+# 1 024 conditions × 20 s, objective 0.5215, `benchmarks/results/design.json`). Stable in each of those
+# contacts, where the paper's (1 + C5) < 0 makes the slave diverge above K_e ≈ 0.2 N/m.
+DESIGNED_GAINS = {"c1_p": 0.6568546295166016, "c1_i": 0.9987552762031555, "c2": 1.1226954460144043,
+                  "c3": 0.001853983849287033, "c4_p": -1.4091551303863525, "c4_i": -0.9391188621520996,
+                  "c5": -0.7534264326095581, "c6": 0.7767626047134399, "b": 1.1319503784179688}
+
+
+def designed_params() -> Params:
+    """The paper's plant and local controllers with `DESIGNED_GAINS`."""
+    return Params(**DESIGNED_GAINS)
+
+
+PRESETS = {"paper": paper_params, "designed": designed_params}
 
 
 def params_from_dict(values: dict, base: Params | None = None) -> Params:

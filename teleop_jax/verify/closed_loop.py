@@ -7,8 +7,8 @@ one summary), and picks the worst learned rollout per condition for a figure.
 
 `default_conditions(data_config, ...)` are the scenarios that tell channels apart: the training
 disturbance (in free space and in contact with K_e = 0.19 N/m, which the paper's gains keep
-stable), the ideal network, twice the delay, ten times the noise, an operator impedance, and
-contact with that impedance.
+stable), the ideal network, twice the delay, ten times the noise, an operator impedance, contact
+with that impedance, and stiff contact with the loop's gains from `teleop-jax design`.
 """
 
 from __future__ import annotations
@@ -26,8 +26,10 @@ from teleop_jax.errors import UserError
 from teleop_jax.evaluate import Condition, Setup, evaluate, public, records_of, summarise, tally_of, worst_rollout
 from teleop_jax.sim import PassivityControlled
 from teleop_jax.sim.observer import PASS_TIME, behind_observer, observed_wave
+from teleop_jax.sim.params import DESIGNED_GAINS
 
 CONTACT_STIFFNESS = 0.19     # N/m: stable with the paper's gains (the slave goes unstable above ~0.2)
+STIFF_CONTACT = dict(env_damping=0.5, env_stiffness=10.0)   # N·s/m, N/m: the stiffest contact of the design
 OPERATOR = dict(operator_damping=2.0, operator_stiffness=10.0)   # N·s/m, N/m: a light grip
 CONTACT_SUFFIX = ", contact"   # ends the names of `error_source_conditions` in contact
 FORCE_SEED, DRAW_SEED = 10_000, 20_000   # verify's held-out forces and draws: offsets from the dataset's seed
@@ -61,8 +63,10 @@ def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition
     """(main, extra) conditions. `main` — the training disturbance — runs at the full size (1 024
     rollouts × 60 s for a causal run); `extra` at a reduced one: contact with K_e = 0.19 N/m under
     the training disturbance, the ideal network, twice the delay, ten times the noise, an operator
-    impedance, and contact with that operator impedance. With `quick`, the training disturbance in
-    free space and in contact.
+    impedance, contact with that operator impedance, and stiff contact (`STIFF_CONTACT`, 50 times
+    stiffer) under the training disturbance with the loop's gains from `design`
+    (`sim.params.DESIGNED_GAINS`), with which the paper's gains diverge. With `quick`, the training
+    disturbance in free space and in contact.
 
     Why contact twice: with a rigid-free operator F_h = F* whatever the channel, so force tracking
     in contact is F* − K_e·x_s and gets better only as the slave presses further, even by drifting
@@ -79,7 +83,9 @@ def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition
              Condition(delay=t0, jitter_variance=jv, noise_power=10 * npow if npow > 0 else 1.0,
                        name="ten times the noise"),
              Condition(**train, **OPERATOR, name="operator impedance"),
-             dataclasses.replace(contact, **OPERATOR, name="contact, operator impedance")]
+             dataclasses.replace(contact, **OPERATOR, name="contact, operator impedance"),
+             Condition(**train, **STIFF_CONTACT, gains=tuple(DESIGNED_GAINS.items()),
+                       name="stiff contact, designed gains")]
     return [free], extra
 
 
