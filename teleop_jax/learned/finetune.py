@@ -581,8 +581,8 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
     training dataset's config) on the plant `plant` (`sim.Params`), in the loop bare, behind the
     observer, inside the controller, or both (`deployed`). Returns ``{"params": best, "history":
     [...], "before": held-out terms of the offline fit, "after": of the best iterate,
-    "best_iteration", "resumed_from", "seconds", "modified_wave": its held-out terms}``; with `checkpoint` (a path) it resumes from and writes a
-    checkpoint (see the module doc)."""
+    "best_iteration", "resumed_from", "seconds", "modified_wave": its held-out terms}``; with
+    `checkpoint` (a path) it resumes from and writes a checkpoint (see the module doc)."""
     say = progress or (lambda message: None)
     start = time.perf_counter()
     steps = int(round(cfg.horizon / data_config.dt))
