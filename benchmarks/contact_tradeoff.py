@@ -66,14 +66,14 @@ def main():
     usable = [c.name for c in extra if c.env_stiffness > 0 and not c.env_damping]
     if args.condition not in usable:
         parser.error(f"--condition must be one of {usable}, got {args.condition!r}")
-    contact = [c for c in extra if c.name == args.condition]
+    condition = next(c for c in extra if c.name == args.condition)
     observed = observed_wave(pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
     channels = {WAVE: registry.make(WAVE), "observed-wave+pc": PassivityControlled.around(observed)}
     channels |= deployed_runs(args.run, cfg, args.pass_time)
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
-    drive = build_drive(force, contact, setup)
-    config = setup.sim_config(contact, record=CONTACT_SIGNALS)
-    plant = params_from_dict(dict(cfg.params)).replace(**contact[0].plant())
+    drive = build_drive(force, [condition], setup)
+    config = setup.sim_config([condition], record=CONTACT_SIGNALS)
+    plant = params_from_dict(dict(cfg.params)).replace(**condition.plant())
     start, rows = time.perf_counter(), []
     for name, channel in channels.items():
         t0 = time.perf_counter()
@@ -83,7 +83,7 @@ def main():
         print(f"{name:40s} position {row['position_rms_m']:.3f} m, force {row['force_rms_N']:.2f} N; "
               f"RMS x_m {row['x_m_rms_m']:.2f} m, x_s {row['x_s_rms_m']:.2f} m, F_e {row['F_e_rms_N']:.3f} N "
               f"(F_h {row['F_h_rms_N']:.2f} N, alignment {row['alignment']:.3f}; {row['seconds']:.0f} s)", flush=True)
-    wave, stiffness = rows[0], contact[0].env_stiffness
+    wave, stiffness = rows[0], condition.env_stiffness
     target = {"position_rms_m": 0.5 * wave["position_rms_m"], "force_rms_N": wave["force_rms_N"]}
     for row in rows:
         row["x_s_rms_needed_m"] = slave_travel_needed(row, target["force_rms_N"], stiffness)
@@ -98,11 +98,10 @@ def main():
           f"at the best alignment measured ({best['alignment']:.3f}, {best['channel']}) the force target needs RMS "
           f"x_s >= {target['x_s_rms_m']:.2f} m, and with the position target RMS x_m >= {target['x_m_rms_m']:.2f} m "
           f"(measured: x_m {min(r['x_m_rms_m'] for r in rows):.2f}–{max(r['x_m_rms_m'] for r in rows):.2f} m)")
-    c = contact[0]
-    operator = (f"operator B_h = {c.operator_damping:g} N·s/m, K_h = {c.operator_stiffness:g} N/m"
-                if c.operator_damping or c.operator_stiffness else "rigid-free operator (F_h = F*)")
-    title = (f"{c.name}, K_e = {stiffness:g} N/m (T0 {c.delay:g} s, jitter variance "
-             f"{c.jitter_variance:g} s², noise power {c.noise_power:g}), {operator}: "
+    operator = (f"operator B_h = {condition.operator_damping:g} N·s/m, K_h = {condition.operator_stiffness:g} N/m"
+                if condition.operator_damping or condition.operator_stiffness else "rigid-free operator (F_h = F*)")
+    title = (f"{condition.name}, K_e = {stiffness:g} N/m (T0 {condition.delay:g} s, jitter variance "
+             f"{condition.jitter_variance:g} s², noise power {condition.noise_power:g}), {operator}: "
              f"{args.rollouts} held-out rollouts × {args.duration:g} s "
              f"(seed {args.seed}), every channel inside the passivity controller; runs and observed-wave behind the "
              f"observer at τ = {args.pass_time:g} s")
@@ -110,7 +109,7 @@ def main():
     print(f"wrote {args.plot}")
     write_results(args.out, {"dataset": args.data or "paper preset", "runs": args.run, "seed": args.seed,
                              "rollouts": args.rollouts, "duration_s": args.duration, "pass_time_s": args.pass_time,
-                             "condition": contact[0].as_dict(), "target": target, "load": os.getloadavg(),
+                             "condition": condition.as_dict(), "target": target, "load": os.getloadavg(),
                              "seconds": time.perf_counter() - start, "rows": rows})
 
 

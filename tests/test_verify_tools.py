@@ -228,8 +228,10 @@ def test_the_stiff_contact_runs_on_the_designed_gains_where_the_papers_diverge()
     """verify's stiff contact replaces the loop's gains by the design's: the modified wave channel
     stays healthy there, and the same condition with the paper's gains diverges. A gain that is not
     a loop parameter, or one that is the plant's own, is refused."""
+    from pathlib import Path
+
     from teleop_jax import channels as registry
-    from teleop_jax.data.config import preset
+    from teleop_jax.data.config import load_config, preset
     from teleop_jax.evaluate import Condition, evaluate
     from teleop_jax.sim.params import DESIGNED_GAINS
     from teleop_jax.verify.closed_loop import STIFF_CONTACT, default_conditions, held_out_rollouts
@@ -248,8 +250,6 @@ def test_the_stiff_contact_runs_on_the_designed_gains_where_the_papers_diverge()
         with pytest.raises(ValueError, match="gains"):
             Condition(delay=0.1, gains=tuple(gains.items()))
     # the dataset config for training a channel on that loop is that very loop
-    from pathlib import Path
-    from teleop_jax.data.config import load_config
     designed = load_config(Path(__file__).parents[1] / "configs" / "data-designed-contact.toml")
     assert dict(designed.params) == {**DESIGNED_GAINS, **STIFF_CONTACT}
     assert (designed.delay, designed.jitter_variance, designed.noise_power) == (cfg.delay, cfg.jitter_variance,
