@@ -29,6 +29,14 @@ def _learned(run: str | None = None, dt: float | None = None, **_):
     return channel_of_run(run, dt)
 
 
+def _deployed(run: str | None = None, dt: float | None = None, **_):
+    if not run:
+        raise UserError("channel 'deployed' needs a trained run (--run RUN, or run = \"RUN\" in a config)")
+    from .deploy import deployed_of_run
+
+    return deployed_of_run(run, dt)
+
+
 def _fir_wave(**_):
     from .design.fir import FIRWaveChannel, identity_taps
 
@@ -42,6 +50,9 @@ REGISTRY: dict[str, Callable[..., Any]] = {
     # the modified wave law behind the held-noise observer, on the noise's clock (default 0.1 s)
     "observed-wave": lambda noise_sample_time=0.1, **_: observed_wave(sample_time=noise_sample_time),
     "learned": _learned,
+    # the run's deployment (`teleop_jax.deploy`): its selected residual behind the observer inside the
+    # controller, and its analytic part on loops it was not trained for
+    "deployed": _deployed,
 }
 BUILTIN = ("modified-wave", "wave", "pure-delay")   # the analytic laws, needing no context
 

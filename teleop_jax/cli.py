@@ -18,7 +18,7 @@ import traceback
 from .errors import UserError
 
 # Command modules, imported lazily so that `teleop-jax --help` stays fast.
-COMMANDS = ["simulate", "demo", "generate", "data", "design", "sweep", "train", "finetune", "predict", "tune", "verify",
+COMMANDS = ["simulate", "demo", "generate", "data", "design", "sweep", "train", "deploy", "finetune", "predict", "tune", "verify",
             "paper"]
 
 BUG_HINT = ("this is a bug in teleop-jax, not a mistake of yours: please report it with the command line and "

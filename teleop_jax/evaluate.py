@@ -155,7 +155,8 @@ def summarise(tally, status) -> dict:
             "force_rms_N": pooled(t.force_sq), "force_rms_worst_N": worst(per_rollout_force),
             "min_energy_J": float(np.min(min_energy)), "median_min_energy_J": float(np.median(min_energy)),
             "share_passive": float(np.mean(passive)), "share_diverged": float(np.mean(~ok)),
-            "_min_energy": min_energy, "_status": status, "_position_rms": per_rollout_pos}
+            "_min_energy": min_energy, "_status": status, "_position_rms": per_rollout_pos,
+            "_position_sq": t.position_sq, "_force_sq": t.force_sq, "_steps": t.steps}
 
 
 def tally_of(records):
@@ -220,11 +221,12 @@ def evaluate(channels: Mapping[str, object], conditions: Sequence[Condition], fo
             tally, status = simulate_tally(params.replace(**chunk[0].plant()), drive, config, channel)
             jax.block_until_ready(status)
             seconds = time.perf_counter() - start
+            reason = getattr(channel, "fallback_reason", lambda _: None)(params.replace(**chunk[0].plant()))
             for j, i in enumerate(indices):
                 part = slice(j * n_inputs, (j + 1) * n_inputs)
                 summary = summarise(jax.tree.map(lambda a: a[part], tally), status[part])
                 rows[(label, i)] = dict(conditions[i].as_dict(), channel=label, **summary,
-                                        seconds=seconds / len(indices))
+                                        seconds=seconds / len(indices), **({"fallback": reason} if reason else {}))
     return [rows[(label, i)] for label in channels for i in range(len(conditions))]
 
 

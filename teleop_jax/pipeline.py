@@ -360,16 +360,30 @@ def _registry(progress: _Progress, configs: dict, n_folds: int):
 
 def train(data, out, *, recipe: str = "causal", preset: str = "small", params=None, learners=None, folds: int = 5,
           gap: int | None = None, window: int | None = None, stride: int | None = None, seed: int = 0,
-          overwrite: bool = False, quiet: bool = False) -> dict:
+          overwrite: bool = False, quiet: bool = False, deploy: str | None = None) -> dict:
     """Fit the learned channel on `data` and write the run folder `out` atomically (models, manifest,
     metrics.json, metrics.md). `recipe`: ``causal`` (`teleop_jax.learned`: each side knows only what
     has arrived) or ``paper`` (the paper's stacked regression on both ports' current windows).
-    `params`: a parameter file (JSON / TOML, e.g. tune's)."""
+    `params`: a parameter file (JSON / TOML, e.g. tune's). `deploy` (causal recipe): then deploy the
+    run (`teleop_jax.deploy`) with the settings of that file, ``"default"`` for
+    ``configs/deploy.toml``'s; None or ``"off"``: the fit alone."""
     if recipe == "causal":
-        return _train_causal(data, out, preset=preset, params=params, learners=learners, folds=folds, window=window,
-                             stride=stride, seed=seed, overwrite=overwrite, quiet=quiet)
+        from . import deploy as deployment
+
+        settings = deploy if isinstance(deploy, deployment.DeploySettings) else (
+            None if deploy in (None, "off") else deployment.read_settings(None if deploy == "default" else deploy))
+        if settings is not None:
+            deployment.check_settings(settings)             # a bad file is refused before the fit
+        result = _train_causal(data, out, preset=preset, params=params, learners=learners, folds=folds,
+                               window=window, stride=stride, seed=seed, overwrite=overwrite, quiet=quiet)
+        if settings is not None:
+            result["deployment"] = deployment.deploy(out, settings=settings, data=data, quiet=quiet)
+        return result
     if recipe != "paper":
         raise UserError(f"unknown recipe {recipe!r}; choose causal or paper")
+    if deploy not in (None, "off", "default"):
+        raise UserError("--deploy applies to the causal recipe (a paper-recipe run has no analytic part): "
+                        "pass --deploy off")
     return _train_paper(data, out, preset=preset, params=params, learners=learners, folds=folds, gap=gap,
                         window=window, stride=stride, seed=seed, overwrite=overwrite, quiet=quiet)
 
@@ -605,7 +619,13 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, o
     result["jacobians"] = evidence.jacobians(channel, cdata, k_jac, 16 if quick else 128)
     say("latency: of one loop step")
     result["latency"] = evidence.latency(channel, params, SimConfig(n_steps=1, dt=cfg.dt, max_delay=cfg.max_delay))
-    result["closed_loop"] = _closed_loop(cfg, channel, sizes, quick, seed, say, out, observer, select_gains)
+    deployed = None
+    if manifest.get("deployment"):
+        from .deploy import deployed_of_run
+
+        deployed = deployed_of_run(str(run_dir), cfg.dt)
+    result["closed_loop"] = _closed_loop(cfg, channel, sizes, quick, seed, say, out, observer, select_gains,
+                                         deployed)
     say("report")
     result["stage_s"], result["seconds"] = stages, time.perf_counter() - start
     result["plots"] = list(result["closed_loop"]["plots"])
@@ -711,8 +731,25 @@ def _observer_setting(observer: bool, pass_time) -> bool | float | str:
     return value
 
 
+def deployed_rivals(deployed, noise_sample_time: float, observer_on: bool, observer_pass_time) -> dict:
+    """The deployment and what it must beat beyond the modified wave channel: `observed-wave` at the
+    deployment's pass time, inside the controller (and bare, unless the verify's observer rows
+    already hold it at that pass time)."""
+    from .channels import PC_SUFFIX
+    from .sim import PassivityControlled
+    from .sim.observer import observed_wave
+
+    record = deployed.record
+    out = {"deployed": deployed}
+    if record["pass_time"] is not None and not (observer_on and observer_pass_time == record["pass_time"]):
+        wave = observed_wave(pass_time=record["pass_time"], sample_time=noise_sample_time)
+        label = f"observed-wave@{record['pass_time']:g}s"
+        out |= {label: wave, label + PC_SUFFIX: PassivityControlled.around(wave)}
+    return out
+
+
 def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Path, observer=False,
-                 select_gains: bool = False) -> dict:
+                 select_gains: bool = False, deployed=None) -> dict:
     """The run's channel beside the modified wave channel, each with and without the controller,
     under the default conditions on held-out inputs: the main conditions at ``sizes["main"]``
     (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted.
@@ -723,6 +760,7 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
     channel uses."""
     from .learned.load import NOT_CAUSAL
     from .plotting.closed_loop import plot_rollout_per_channel, plot_tracking
+    from .plotting.leaderboard import plot_leaderboard
     from .sim import params_from_dict
     from .sim.observer import PASS_TIME
     from .verify import closed_loop
@@ -745,6 +783,9 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
     on = observer is not False
     channels = closed_loop.compared_channels(learned, observer_sample_time=cfg.noise_sample_time if on else None,
                                              observer_pass_time=observer if on else PASS_TIME)
+    if deployed is not None:
+        # the run's deployment beside the best analytic channel: the same law behind the same observer
+        channels |= deployed_rivals(deployed, cfg.noise_sample_time, on, observer)
     force_seed = int(cfg.seed) + closed_loop.FORCE_SEED + int(seed)
     notes = {} if learned.causal else {"learned": NOT_CAUSAL}
     if gain_selection:
@@ -764,8 +805,12 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
                                        f"plus its noise high-passed at {obs.pass_time:g} s{chosen}, with a "
                                        f"{obs.charge:g} J energy reserve per port (docs/channels.md); `observed-wave` "
                                        f"is the modified wave law behind it, at the same pass time")
+    if deployed is not None:
+        from .deploy import describe
+
+        notes["deployed"] = f"the run's deployment: {describe(deployed.record)} (deploy.md)"
     loop = {"rows": [], "pc_effect": [], "force_seed": force_seed, "sizes": {}, "notes": notes, "plots": [],
-            "seconds": 0.0, "pass_time_selection": selection, "gain_selection": gain_selection}
+            "seconds": 0.0, "pass_time_selection": selection, "gain_selection": gain_selection, "leaderboard": []}
     for group, conditions in groups.items():
         if not conditions:
             continue
@@ -776,6 +821,7 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
             r["duration_s"] = duration
         loop["rows"] += part["rows"]
         loop["pc_effect"] += part["pc_effect"]
+        loop["leaderboard"] += part["leaderboard"]
         loop["sizes"][group] = {"rollouts": n_rollouts, "duration_s": duration}
         loop["seconds"] += part["seconds"]
         for w in part["worst"]:
@@ -788,6 +834,9 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
                   title="closed-loop tracking on held-out inputs (" + "; ".join(
                       f"{k}: {v['rollouts']} rollouts × {v['duration_s']:g} s" for k, v in loop["sizes"].items()) + ")")
     loop["plots"].append("verify_tracking.png")
+    plot_leaderboard(loop["leaderboard"], out / "verify_leaderboard.png",
+                     title="every channel against the modified wave channel on the same held-out rollouts")
+    loop["plots"].insert(0, "verify_leaderboard.png")
     if params.env_stiffness == 0 and params.env_damping == 0:
         loop["free_space_note"] = ("In free space F_e = 0, so the force RMS there is the RMS of the operator force "
                                    "F_h (equal for every channel without operator impedance); the contact and "
@@ -905,6 +954,22 @@ QUICK_DATA = {"n_trajectories": "8", "duration": "1.0", "window": "20", "stride"
 # The demo's dataset: the small preset with more of it. The causal recipe learns what the noise
 # does to the loop, and 8 trajectories × 2 s (160 noise draws) are too few to generalise from.
 DEMO_DATA = {"n_trajectories": 16, "duration": 4.0}
+
+
+def _demo_deploy(learn_preset: str):
+    """The recipe of `configs/deploy.toml` at the demo's size (fewer fine-tuning steps, a smaller
+    selection); at the tests' `tiny` learners, a token one that runs every step."""
+    from .deploy import DeploySettings, Selection
+
+    base = DeploySettings()
+    if learn_preset == "tiny":
+        return DeploySettings(pass_time=base.pass_time, selection=Selection(factors=(0.0, 1.0), rollouts=2, duration=0.5),
+                              finetune=dict(base.finetune, iterations=1, batch=2, horizon=0.3, eval_rollouts=2))
+    return DeploySettings(pass_time=base.pass_time, finetune=dict(base.finetune, iterations=20, eval_rollouts=8),
+                          selection=Selection(rollouts=16, duration=10.0))
+
+
+DEMO_VERIFY = {"small": (32, 10.0)}      # closed-loop rollouts × s of the demo's verify (else verify --quick's)
 
 
 def paper_pipeline(out, *, quick: bool = False, seed: int = 0, quiet: bool = False) -> tuple[Path, Path, Path]:
@@ -1132,12 +1197,48 @@ def _sweep_config(sweep_config, out: Path) -> Path:
     return path
 
 
+def _headline(run_dir: Path) -> list[str]:
+    """The demo's result first: the deployed channel against the modified wave channel and the best
+    analytic channel, offline (deploy.json) and in closed loop (verify's leaderboard)."""
+    from .io.jsonfile import read_json
+
+    lines = []
+    try:
+        deployment = read_json(run_dir / "deploy.json") if (run_dir / "deploy.json").is_file() else None
+        verified = read_json(run_dir / "verify.json") if (run_dir / "verify.json").is_file() else None
+    except UserError:
+        return lines
+    if deployment:
+        from .deploy import describe
+
+        off = deployment["offline"]
+        r2 = lambda k: f"N1 {100 * off[k]['N1']:.2f} %, M2 {100 * off[k]['M2']:.2f} %" if k in off else "–"  # noqa: E731
+        lines += [f"**Deployed channel**: {describe(deployment)}.", "",
+                  f"Offline test R²: deployed {r2('stack')}; its analytic part {r2('analytic')}; the wave channel "
+                  f"{r2('wave')}.", ""]
+    board = (verified or {}).get("closed_loop", {}).get("leaderboard") or []
+    shown = [e for e in board if e["channel"] in ("deployed", "modified-wave+pc")
+             or e["channel"].startswith("observed-wave") and e["channel"].endswith("+pc")]
+    if shown:
+        sizes = verified["closed_loop"]["sizes"]
+        size = "; ".join(f"{v['rollouts']} rollouts × {v['duration_s']:g} s" for v in sizes.values())
+        cell = lambda x: "–" if x["ratio"] is None else f"{x['ratio']:.3f} [{x['low']:.3f}, {x['high']:.3f}]"  # noqa: E731
+        lines += [f"Closed loop on held-out operator forces ({size}), position tracking RMS relative to the "
+                  "modified wave channel on the same rollouts (paired 95 % interval; below 1 is better):", "",
+                  "| condition | channel | position ratio | passive |", "|---|---|---|---|"]
+        lines += [f"| {e['condition']} | {e['channel']} | {cell(e['position'])} | {100 * e['share_passive']:.0f} % |"
+                  for e in shown]
+        lines += ["", "Every channel of the comparison: [run/verify.md](run/verify.md) (the leaderboard).", ""]
+    return lines
+
+
 def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_trials: int = 3,
          learn_preset: str = "small", data_overrides: dict | None = None, sweep_config=None, fresh: bool = False,
-         quiet: bool = False) -> dict:
+         quiet: bool = False, deploy=None) -> dict:
     """The whole pipeline on the small preset, each stage in a subfolder of `out`, and `report.md`
     linking each stage's report. A stage whose output is complete (for the responses: of the same
-    duration and seed) is kept, so a killed demo rerun resumes; `fresh` redoes all."""
+    duration and seed) is kept, so a killed demo rerun resumes; `fresh` redoes all. `deploy`: the
+    run's deploy settings (default `_demo_deploy(learn_preset)`; "off": the fit alone)."""
     from .data.config import config_from_dict, preset
     from .io.atomic import check_output, write_text
     from .io.jsonfile import read_json, write_json
@@ -1178,9 +1279,11 @@ def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_tria
                  storage=f"sqlite:///{db}", seed=seed, overwrite=True, quiet=quiet)
         elif stage == "train":
             train(data, run_dir, recipe="causal", preset=learn_preset, params=best if best.exists() else None,
-                  seed=seed, overwrite=True, quiet=quiet)
+                  seed=seed, overwrite=True, quiet=quiet, deploy=_demo_deploy(learn_preset) if deploy is None else deploy)
         elif stage == "verify":
-            verify(run_dir, data=data, quick=True, seed=seed, overwrite=True, quiet=quiet)
+            rollouts, seconds = DEMO_VERIFY.get(learn_preset, (None, None))
+            verify(run_dir, data=data, quick=True, rollouts=rollouts, duration=seconds, seed=seed, overwrite=True,
+                   quiet=quiet)
         elif stage == "sweep":
             sweep(_sweep_config(sweep_config, out), out / "sweep", fresh=fresh, quiet=quiet)
         elif stage == "paper":
@@ -1199,7 +1302,7 @@ def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_tria
     write_json(out / "demo.json", {"stages_s": timings, "total_s": sum(timings.values())})
     rows = [f"| {name} | [{path}]({path}) | {what} | {timings[name]:.1f} |"
             for name, (path, what) in REPORTS.items() if name in timings and (out / path).exists()]
-    report = ["# teleop-jax demo", "",
+    report = ["# teleop-jax demo", "", *_headline(run_dir),
               "The whole pipeline on the embedded small default. Each stage's own report:", "",
               "| stage | report | what | wall time [s] |", "|---|---|---|---|", *rows, "",
               f"This run: {total:.1f} s; the times above are each stage's last real run (a stage whose "

@@ -95,7 +95,9 @@ def causal_run(causal_dataset, tmp_path_factory):
     from teleop_jax.cli import main
 
     out = tmp_path_factory.mktemp("causal_run") / "run"
-    assert main(["train", "--data", str(causal_dataset), "--out", str(out), "--preset", "tiny", "--quiet"]) == 0
+    # the fit alone: tests/test_deploy.py deploys a copy of it with tiny settings
+    assert main(["train", "--data", str(causal_dataset), "--out", str(out), "--preset", "tiny", "--quiet",
+                 "--deploy", "off"]) == 0
     return out
 
 

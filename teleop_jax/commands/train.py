@@ -35,6 +35,10 @@ def add_parser(sub) -> None:
                         "(default: the dataset's)")
     p.add_argument("--stride", type=int, default=None, help="window stride (default: the dataset's)")
     p.add_argument("--seed", type=int, default=0, help="seed of every learner")
+    p.add_argument("--deploy", default="default", metavar="FILE|off",
+                   help="causal recipe: after the fit, deploy the run (`teleop-jax deploy`: fine-tuning inside the "
+                        "controller, then the residual kept only where it beats its analytic part on held-out "
+                        "rollouts) with the settings of FILE; 'default': configs/deploy.toml's; 'off': the fit alone")
     p.add_argument("--quiet", action="store_true", help="no progress bars and no summary")
     p.set_defaults(func=run)
 
@@ -48,12 +52,16 @@ def run(args) -> int:
         raise UserError("--learners names no learner")
     result = train(args.data, args.out, recipe=args.recipe, preset=args.preset, params=args.params, learners=learners,
                    folds=args.folds, gap=args.gap, window=args.window, stride=args.stride, seed=args.seed,
-                   overwrite=args.overwrite, quiet=args.quiet)
+                   overwrite=args.overwrite, quiet=args.quiet, deploy=args.deploy)
     if not args.quiet and args.recipe == "causal":
         m = result["test"]["metrics"]
         r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.4f}" for o in ("N1", "M2"))  # noqa: E731
         print(f"wrote {args.out}: test R² (N1/M2) stack {r2('stack')}, linear {r2('linear')}, analytic part "
               f"{r2('analytic')}, wave channel {r2('wave')}; trained in {result['train_s']:.1f} s")
+        if result.get("deployment"):
+            from ..deploy import describe
+
+            print(f"deployed: {describe(result['deployment'])} (deploy.md)")
     elif not args.quiet:
         m = result["test"]["metrics"]
         r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.4f}" for o in runlib.OUTPUT_NAMES)  # noqa: E731

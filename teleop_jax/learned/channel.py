@@ -100,8 +100,9 @@ def zero_residual_channel(nominal: float) -> "CausalChannel":
     from .model import Side
 
     zero, one = jnp.float32(0.0), jnp.float32(1.0)
-    empty = {"mean": jnp.zeros(feat.N_FEATURES), "scale": jnp.ones(feat.N_FEATURES), "out_mean": zero,
-             "out_scale": zero, "lin_w": jnp.zeros(feat.N_FEATURES), "lin_b": zero, "local_w": zero,
+    zeros = jnp.zeros(feat.N_FEATURES, jnp.float32)          # float32 as trained, also under --x64
+    empty = {"mean": zeros, "scale": jnp.ones(feat.N_FEATURES, jnp.float32), "out_mean": zero,
+             "out_scale": zero, "lin_w": zeros, "lin_b": zero, "local_w": zero,
              "local_mean": zero, "local_scale": one, "residual_gain": one, "nets": {}}
     sides = {name: Side(name, 1, ()) for name in feat.SIDES}
     return CausalChannel({name: empty for name in feat.SIDES}, sides["master"], sides["slave"], float(nominal))

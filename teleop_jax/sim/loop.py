@@ -450,18 +450,27 @@ def check_drive(drive: Drive, config: SimConfig) -> None:
             raise UserError(f"the {name} holds non-finite values")
 
 
+def for_loop(channel, params: Params):
+    """The channel that runs on the loop of `params`: `channel` itself, or what a value with a
+    ``for_loop(params)`` method (a deployment guarding the loops it was trained for) says."""
+    if channel is None:
+        return default_channel()
+    hook = getattr(channel, "for_loop", None)
+    return channel if hook is None else hook(params)
+
+
 def simulate(params: Params, drive: Drive, config: SimConfig, channel=None):
     """The public jit boundary over `rollout`: only `config` and the channel's static settings fix
     the program, so new parameter, force, delay, noise or channel-parameter values reuse it. The
     drive is checked first (`check_drive`)."""
     check_drive(drive, config)
-    return _rollout_jit(params, drive, config, default_channel() if channel is None else channel)
+    return _rollout_jit(params, drive, config, for_loop(channel, params))
 
 
 def simulate_tally(params: Params, drive: Drive, config: SimConfig, channel=None):
     """The jit boundary over `tally_rollout` (the drive is checked first)."""
     check_drive(drive, config)
-    return _tally_jit(params, drive, config, default_channel() if channel is None else channel)
+    return _tally_jit(params, drive, config, for_loop(channel, params))
 
 
 def describe_status(status) -> list[str]:

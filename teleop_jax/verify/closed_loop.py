@@ -27,6 +27,7 @@ from teleop_jax.evaluate import Condition, Setup, evaluate, public, records_of, 
 from teleop_jax.sim import PassivityControlled
 from teleop_jax.sim.observer import PASS_TIME, behind_observer, observed_wave
 from teleop_jax.sim.params import DESIGNED_GAINS
+from teleop_jax.verify import leaderboard
 
 CONTACT_STIFFNESS = 0.19     # N/m: stable with the paper's gains (the slave goes unstable above ~0.2)
 STIFF_CONTACT = dict(env_damping=0.5, env_stiffness=10.0)   # N·s/m, N/m: the stiffest contact of the design
@@ -265,8 +266,9 @@ def run(channels: dict, conditions, force, params, setup: Setup, *, learned: str
                           records={k: ({n: (v if n == "t" else v[0]) for n, v in r.items()}, int(s[0]))
                                    for k, (r, s) in recs.items()}))
     label = lambda j: conditions[j % len(conditions)].name or conditions[j % len(conditions)].describe()
+    board = leaderboard.entries(rows, [c.name or c.describe() for c in conditions])
     return {"rows": [dict(public(r), condition=label(j)) for j, r in enumerate(rows)], "pc_effect": effect,
-            "worst": worst, "seconds": time.perf_counter() - start}
+            "worst": worst, "leaderboard": board, "seconds": time.perf_counter() - start}
 
 
 def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
@@ -280,6 +282,8 @@ def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
              "max|E|) (float rounding) and not diverged. `+pc`: inside the two-port passivity controller.", ""]
     for name, note in notes.items():
         lines.append(f"* **{name}**: {note}")
+    if cl.get("leaderboard"):
+        lines += [""] + leaderboard.markdown(cl["leaderboard"])
 
     def candidate_row(label, r, chosen):
         """One candidate of a selection (`_by_worst_rollout`'s rows) as a table row."""

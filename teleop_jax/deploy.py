@@ -1,0 +1,437 @@
+"""The deployed channel: what `train` hands a user, never worse than the law it replaces.
+
+A network-causal run is the modified wave law through playout buffers (its *analytic part*) plus a
+learned residual per side. `deploy` turns a run into the channel that goes into the loop:
+
+1. **Fine-tune** the run in closed loop where it will be deployed (`learned.finetune`: behind the
+   held-noise observer, inside the two-port passivity controller), with the settings that won in
+   the project's experiments (`configs/deploy.toml`; the defaults below are the same values).
+2. **Select** on held-out closed-loop rollouts (their own seed: not the ones `verify` reports
+   on) how much of each side's residual to keep: a factor per side on the fitted and on the
+   fine-tuned residual, with the analytic part (both factors 0) always a candidate. A candidate
+   is *admissible* only if, in every selection condition, it diverges no more often and tracks
+   position no worse than the analytic part does on the same rollouts (and force no worse where
+   the operator's impedance makes force depend on the channel). Of the admissible ones the lowest
+   mean position RMS relative to the analytic part wins, so where the residual does not help the
+   deployment *is* its analytic part.
+3. **Guard** the loops it was trained for: the dataset's gains, and an environment and operator
+   no stiffer or more damped than the training and the fine-tuning saw (`Envelope`). On any
+   other loop the deployment runs its analytic part, with a warning that says so
+   (`Deployed.for_loop`, which `sim.simulate` and `evaluate` call).
+
+The record goes into the run's manifest (``deployment``), the fine-tuned parameters into
+``deployed.{side}.params.npz`` / ``.nets.msgpack`` (the run's fitted files stay as they were, so
+its offline metrics still reproduce), the selection into ``deploy.json`` / ``deploy.md``.
+`deployed_of_run(run)` rebuilds the deployment; the registry knows it as ``deployed``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import UserError
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "deploy.toml"
+PLANT_FIELDS = ("env_damping", "env_stiffness", "operator_damping", "operator_stiffness")
+SELECTION_SEED = 2      # offset of the selection's held-out rollouts (verify reports on 0, its own choices on 1)
+ANALYTIC = "analytic"
+
+
+class FallbackWarning(UserWarning):
+    """A deployed channel ran its analytic part on a loop it was not trained for."""
+
+
+# --------------------------------------------------------------------------- settings
+
+@dataclasses.dataclass(frozen=True)
+class Selection:
+    factors: tuple = (0.0, 0.5, 1.0)      # per side, on the residual gain; 0 (the analytic part) always tried
+    rollouts: int = 32
+    duration: float = 20.0                # s
+    conditions: tuple = ("training disturbance", "training disturbance, contact", "operator impedance")
+
+
+@dataclasses.dataclass(frozen=True)
+class DeploySettings:
+    """The recipe after `train`: fine-tuning inside the controller behind the observer, then the selection."""
+
+    pass_time: float | None = 0.1         # s: behind the held-noise observer at this pass time; None: no observer
+    finetune: dict = dataclasses.field(default_factory=lambda: dict(
+        iterations=30, batch=8, horizon=6.0, eval_rollouts=16, target="wave", contact_share=0.25,
+        operator_share=0.25, force_weight=3.0))
+    selection: Selection = Selection()
+
+    def finetune_config(self):
+        """The `learned.finetune.FinetuneConfig` of these settings (in the loop where it is deployed)."""
+        from .learned.finetune import FinetuneConfig
+
+        try:
+            return FinetuneConfig(**self.finetune, observer_pass_time=self.pass_time, inside_controller=True)
+        except TypeError as err:
+            raise UserError(f"[finetune]: {err}") from None
+
+    def as_dict(self) -> dict:
+        return {"pass_time": self.pass_time, "finetune": dict(self.finetune),
+                "selection": dataclasses.asdict(self.selection)}
+
+
+def read_settings(path=None) -> DeploySettings:
+    """The settings of a TOML file (tables ``[deploy]``, ``[finetune]``, ``[selection]``); without
+    `path` the defaults. Unknown keys are an error naming them."""
+    if path is None:
+        return DeploySettings()
+    from .io.toml import read_toml
+
+    table = read_toml(path, "deploy config")
+    unknown = sorted(set(table) - {"deploy", "finetune", "selection"})
+    if unknown:
+        raise UserError(f"{path}: unknown table(s) {unknown}; known: deploy, finetune, selection")
+    base = DeploySettings()
+    deploy = dict(table.get("deploy", {}))
+    bad = sorted(set(deploy) - {"pass_time"})
+    if bad:
+        raise UserError(f"{path}: unknown key(s) {bad} in [deploy]; known: pass_time")
+    pass_time = deploy.get("pass_time", base.pass_time)
+    if pass_time is not None and pass_time in ("none", "off"):
+        pass_time = None
+    try:
+        selection = dataclasses.replace(base.selection, **{k: tuple(v) if isinstance(v, list) else v
+                                                           for k, v in table.get("selection", {}).items()})
+    except TypeError as err:
+        raise UserError(f"{path}: [selection]: {err}") from None
+    settings = DeploySettings(pass_time=None if pass_time is None else float(pass_time),
+                              finetune=dict(base.finetune, **table.get("finetune", {})), selection=selection)
+    check_settings(settings)
+    return settings
+
+
+def settings_from_dict(d: dict) -> DeploySettings:
+    """The settings of `DeploySettings.as_dict` (a run's deployment record) back."""
+    selection = Selection(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["selection"].items()})
+    return DeploySettings(pass_time=d["pass_time"], finetune=dict(d["finetune"]), selection=selection)
+
+
+def check_settings(s: DeploySettings) -> None:
+    if s.pass_time is not None and not (math.isfinite(s.pass_time) and s.pass_time >= 0):
+        raise UserError(f"[deploy] pass_time must be a number of seconds >= 0, got {s.pass_time!r}")
+    sel = s.selection
+    if not sel.factors or any(not (math.isfinite(float(f)) and f >= 0) for f in sel.factors):
+        raise UserError(f"[selection] factors must be finite numbers >= 0, got {list(sel.factors)}")
+    if sel.rollouts < 1 or not sel.duration > 0:
+        raise UserError("[selection] rollouts must be >= 1 and duration > 0 s")
+    if not sel.conditions:
+        raise UserError("[selection] conditions must name at least one of verify's conditions")
+    if int(s.finetune.get("iterations", 0)) < 0:
+        raise UserError("[finetune] iterations must be >= 0 (0: no fine-tuning)")
+    s.finetune_config()
+
+
+# --------------------------------------------------------------------------- the guard
+
+@dataclasses.dataclass(frozen=True)
+class Envelope:
+    """The loops a deployment was trained for: exactly these gains, and each plant field between 0
+    and its largest trained value."""
+
+    gains: tuple                  # (name, value) of every loop parameter that is not the plant
+    plant_max: tuple              # (name, largest trained value) of `PLANT_FIELDS`
+
+    @classmethod
+    def of(cls, params, finetune=None) -> "Envelope":
+        """The dataset's loop `params` (`sim.Params`), widened by what fine-tuning's batches held."""
+        from .sim import PARAM_NAMES
+        from .verify.closed_loop import CONTACT_STIFFNESS, OPERATOR
+
+        plant = {k: float(getattr(params, k)) for k in PLANT_FIELDS}
+        if finetune is not None and finetune.iterations > 0:
+            if finetune.contact_share > 0:
+                plant["env_stiffness"] = max(plant["env_stiffness"], CONTACT_STIFFNESS)
+            if finetune.operator_share > 0:
+                for k, v in OPERATOR.items():
+                    plant[k] = max(plant[k], float(v))
+        gains = tuple((k, float(getattr(params, k))) for k in PARAM_NAMES if k not in PLANT_FIELDS)
+        return cls(gains, tuple(plant.items()))
+
+    def reason(self, params) -> str | None:
+        """Why the loop of `params` is outside this envelope, or None inside it."""
+        try:
+            values = {k: float(getattr(params, k)) for k in dict(self.gains) | dict(self.plant_max)}
+        except TypeError:       # traced: a gradient through the loop's parameters
+            raise UserError("a deployed channel checks the loop it runs on: give it concrete loop parameters "
+                            "(differentiate the bare channel instead)") from None
+        changed = [k for k, v in self.gains if not math.isclose(values[k], v, rel_tol=1e-6, abs_tol=1e-12)]
+        if changed:
+            return "gains " + ", ".join(f"{k} = {values[k]:.4g} (trained {dict(self.gains)[k]:.4g})" for k in changed)
+        beyond = [k for k, top in self.plant_max if not 0 <= values[k] <= top * (1 + 1e-9) + 1e-12]
+        if beyond:
+            return ", ".join(f"{k} = {values[k]:.4g} (trained 0 to {dict(self.plant_max)[k]:.4g})" for k in beyond)
+        return None
+
+    def as_dict(self) -> dict:
+        return {"gains": dict(self.gains), "plant_max": dict(self.plant_max)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Envelope":
+        return cls(tuple((k, float(v)) for k, v in d["gains"].items()),
+                   tuple((k, float(v)) for k, v in d["plant_max"].items()))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Deployed:
+    """A deployment: the channel for the loops of `envelope`, and its analytic part for any other.
+    Not itself a channel: `for_loop(params)` says which channel runs on the loop of `params`."""
+
+    trained: Any
+    fallback: Any
+    envelope: Envelope
+    record: dict = dataclasses.field(default_factory=dict)    # the manifest's deployment record
+
+    @property
+    def group(self):
+        return getattr(self.trained, "group", 0)
+
+    def fallback_reason(self, params) -> str | None:
+        return self.envelope.reason(params)
+
+    def for_loop(self, params):
+        reason = self.fallback_reason(params)
+        if reason is None:
+            return self.trained
+        warnings.warn(f"the deployed channel was not trained for this loop ({reason}): it runs its analytic part "
+                      "(the modified wave law through its playout buffers)", FallbackWarning, stacklevel=3)
+        return self.fallback
+
+
+def in_the_loop(channel, pass_time: float | None, noise_sample_time: float):
+    """`channel` as deployed: behind the held-noise observer (unless `pass_time` is None), inside
+    the two-port passivity controller."""
+    from .sim import PassivityControlled
+    from .sim.observer import behind_observer
+
+    if pass_time is not None:
+        channel = behind_observer(channel, pass_time=float(pass_time), sample_time=noise_sample_time)
+    return PassivityControlled.around(channel)
+
+
+def deployment(channel, record: dict) -> Deployed:
+    """The `Deployed` of a causal channel by a deployment record: its residuals scaled by the
+    record's factors (master, slave), placed as the record says."""
+    from .learned.channel import zero_residual_channel
+
+    f, where = record["factors"], (record["pass_time"], float(record["noise_sample_time"]))
+    scaled = channel.scaled_residuals(f["master"], f["slave"])
+    return Deployed(in_the_loop(scaled, *where), in_the_loop(zero_residual_channel(channel.nominal), *where),
+                    Envelope.from_dict(record["envelope"]), record)
+
+
+# --------------------------------------------------------------------------- the selection
+
+def _conditions(data_config, names):
+    from .verify.closed_loop import default_conditions
+
+    main, extra = default_conditions(data_config)
+    known = {c.name: c for c in main + extra}
+    missing = [n for n in names if n not in known]
+    if missing:
+        raise UserError(f"[selection] conditions {missing} are not verify's; known: {', '.join(known)}")
+    return [known[n] for n in names]
+
+
+def select(bases: dict, data_config, params, settings: DeploySettings, *, progress=None) -> dict:
+    """Choose the deployment among the analytic part and, for every causal channel of `bases`
+    (label → `CausalChannel`), each pair of residual factors (module doc, step 2). Returns
+    ``{"base", "factors", "rows", "conditions", "rollouts", "duration_s", "seed"}``; `rows` has
+    one entry per candidate with its per-condition figures and ratios to the analytic part."""
+    from .evaluate import evaluate
+    from .learned.channel import zero_residual_channel
+    from .verify.closed_loop import OPERATOR, held_out_rollouts
+
+    sel = settings.selection
+    conditions = _conditions(data_config, sel.conditions)
+    setup, force = held_out_rollouts(data_config, sel.rollouts, sel.duration, seed=SELECTION_SEED)
+    factors = sorted({float(f) for f in sel.factors} | {0.0})
+    nominal = next(iter(bases.values())).nominal
+    candidates = {(ANALYTIC, 0.0, 0.0): zero_residual_channel(nominal)}
+    for label, base in bases.items():
+        for fm, fs in itertools.product(factors, factors):
+            if (fm, fs) != (0.0, 0.0):
+                candidates[(label, fm, fs)] = base.scaled_residuals(fm, fs)
+    name = lambda key: f"{key[0]} × ({key[1]:g}, {key[2]:g})"      # noqa: E731
+    channels = {name(k): in_the_loop(c, settings.pass_time, data_config.noise_sample_time)
+                for k, c in candidates.items()}
+    rows = evaluate(channels, conditions, force, params, setup, progress=progress)
+    n = len(conditions)
+    by = {label: rows[i * n:(i + 1) * n] for i, label in enumerate(channels)}
+    ref = by[name((ANALYTIC, 0.0, 0.0))]
+    operator = lambda c: all(c[k] == v for k, v in OPERATOR.items())      # noqa: E731
+    table = []
+    for key in candidates:
+        mine = by[name(key)]
+        ratios, ok = [], True
+        for c, r, a in zip(conditions, mine, ref):
+            pos = r["position_rms_m"] / a["position_rms_m"] if a["position_rms_m"] > 0 else math.inf
+            pos = pos if math.isfinite(pos) else math.inf
+            force_ratio = r["force_rms_N"] / a["force_rms_N"] if a["force_rms_N"] > 0 else 1.0
+            ok &= r["share_diverged"] <= a["share_diverged"] and pos <= 1.0
+            ok &= not (operator(c.as_dict()) and not force_ratio <= 1.0)
+            ratios.append({"condition": c.name, "position_rms_m": r["position_rms_m"],
+                           "force_rms_N": r["force_rms_N"], "share_diverged": r["share_diverged"],
+                           "share_passive": r["share_passive"], "position_ratio": pos, "force_ratio": force_ratio})
+        table.append({"base": key[0], "factors": {"master": key[1], "slave": key[2]}, "admissible": bool(ok),
+                      "score": float(np.mean([x["position_ratio"] for x in ratios])), "conditions": ratios})
+    best = min((r for r in table if r["admissible"]), key=lambda r: r["score"])
+    return {"base": best["base"], "factors": best["factors"], "rows": table, "conditions": list(sel.conditions),
+            "rollouts": sel.rollouts, "duration_s": sel.duration, "seed": SELECTION_SEED}
+
+
+# --------------------------------------------------------------------------- the stage
+
+DEPLOYED_PREFIX = "deployed."     # the fine-tuned parameters' files: deployed.{side}.params.npz, ...
+
+
+def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet: bool = False) -> dict:
+    """Fine-tune, select and record the deployment of the network-causal run `run_dir` in place
+    (module doc). Returns the record written into the manifest."""
+    import jax
+
+    from .ensemble import run as runlib
+    from .io.jsonfile import dumps, to_jsonable
+    from .learned import finetune as ft
+    from .learned import run as causal
+    from .learned.data import causal_data
+    from .sim import params_from_dict
+
+    settings = settings or DeploySettings()
+    check_settings(settings)
+    run_dir = Path(run_dir)
+    manifest = causal.read_manifest(run_dir)
+    if not causal.is_causal(manifest):
+        raise UserError(f"{run_dir} is a paper-recipe run: only a network-causal run has an analytic part to "
+                        "deploy on (train --recipe causal)")
+    start = time.perf_counter()
+
+    def say(message):
+        if not quiet:
+            import sys
+
+            print(f"[deploy {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
+
+    channel, manifest = causal.load(run_dir)
+    info = manifest["dataset"]
+    data = Path(data or info["path"])
+    if not data.is_file():
+        raise UserError(f"dataset {data} not found: deploying draws the run's training disturbance from it (pass --data)")
+    ds, prep = runlib.load_data(data, info["window"], info["stride"])
+    if ds.meta["content_hash"] != info["content_hash"]:
+        raise UserError(f"{data} is not the dataset {run_dir} was trained on (content hash differs)")
+    dcfg = ds.config
+    plant = params_from_dict(dict(dcfg.params))
+    ft_cfg = settings.finetune_config()
+    bases = {"fitted": channel}
+    tuned_record = None
+    if ft_cfg.iterations > 0:
+        say(f"fine-tuning inside the controller{'' if settings.pass_time is None else ' behind the observer'}: "
+            f"{ft_cfg.iterations} iterations of {ft_cfg.batch} rollouts × {ft_cfg.horizon:g} s")
+        result = ft.run(channel, dcfg, plant, ft_cfg, progress=say)
+        bases["fine-tuned"] = channel.replace(params=jax.tree.map(lambda a: a.astype("float32"), result["params"]))
+        tuned_record = {k: result[k] for k in ("before", "after", "best_iteration", "seconds", "modified_wave")}
+    sel = settings.selection
+    say(f"selection: {1 + len(bases) * (len(set(sel.factors) | {0.0}) ** 2 - 1)} candidates × "
+        f"{len(sel.conditions)} conditions × {sel.rollouts} rollouts × {sel.duration:g} s")
+    chosen = select(bases, dcfg, plant, settings, progress=say)
+    base = bases.get(chosen["base"], channel)
+    factors = chosen["factors"] if chosen["base"] != ANALYTIC else {"master": 0.0, "slave": 0.0}
+    envelope = Envelope.of(plant, ft_cfg)
+    say("offline test metrics of the deployment")
+    cdata = causal_data(ds, prep, manifest["config"]["n_folds"])
+    offline = causal.score(base.scaled_residuals(factors["master"], factors["slave"]), cdata, prep.target_scaler)
+    record = {"base": chosen["base"], "factors": factors, "pass_time": settings.pass_time, "controller": True,
+              "noise_sample_time": float(dcfg.noise_sample_time),
+              "envelope": envelope.as_dict(), "settings": settings.as_dict(), "finetune": tuned_record,
+              "selection": {k: v for k, v in chosen.items() if k != "rows"},
+              "offline": {k: {out: offline["metrics"][k]["standardised"][out]["r2"] for out in ("N1", "M2")}
+                          for k in ("stack", "analytic", "wave") if k in offline["metrics"]},
+              "seconds": time.perf_counter() - start}
+    files = {}
+    if chosen["base"] == "fine-tuned":
+        for side in ("master", "slave"):
+            files.update(causal.params_files(DEPLOYED_PREFIX + side, base.params[side]))
+    report = dict(record, rows=chosen["rows"])
+    files["deploy.json"] = dumps(to_jsonable(report)).encode()
+    files["deploy.md"] = markdown(report).encode()
+    causal.save_derived(run_dir, run_dir, files, {"deployment": record})
+    say(f"deployed: {describe(record)}")
+    return record
+
+
+def describe(record: dict) -> str:
+    f = record["factors"]
+    where = "inside the passivity controller" + ("" if record["pass_time"] is None else
+                                                 f", behind the observer at {record['pass_time']:g} s")
+    if record["base"] == ANALYTIC:
+        return f"the analytic part alone (no learned residual helped on the held-out rollouts), {where}"
+    return f"the {record['base']} residual × {f['master']:g} (master), × {f['slave']:g} (slave), {where}"
+
+
+def markdown(report: dict) -> str:
+    sel = report["selection"]
+    lines = ["# Deployment", "", f"Deployed: {describe(report)}.", "",
+             f"Chosen on {sel['rollouts']} held-out rollouts × {sel['duration_s']:g} s (seed offset {sel['seed']}, "
+             "not verify's) per condition. A candidate is admissible when, in every condition, it diverges no more "
+             "often and tracks position no worse than the analytic part (and force no worse under operator "
+             "impedance); the admissible one with the lowest mean position ratio wins.", "",
+             "| candidate | admissible | mean position ratio | " + " | ".join(sel["conditions"]) + " |",
+             "|---|---|---|" + "---|" * len(sel["conditions"])]
+    for r in report["rows"]:
+        cells = [f"{c['position_ratio']:.3f} ({c['position_rms_m']:.4g} m)" for c in r["conditions"]]
+        chosen = r["base"] == report["base"] and r["factors"] == report["factors"]
+        lines.append(f"| {r['base']} × ({r['factors']['master']:g}, {r['factors']['slave']:g})"
+                     f"{' **chosen**' if chosen else ''} | {'yes' if r['admissible'] else 'no'} | {r['score']:.3f} | "
+                     + " | ".join(cells) + " |")
+    off = report["offline"]
+    lines += ["", "Offline test R² (standardised): " + "; ".join(
+        f"{k} N1 {100 * v['N1']:.2f} %, M2 {100 * v['M2']:.2f} %" for k, v in off.items()), "",
+        "Trained for: gains " + ", ".join(f"{k} = {v:.4g}" for k, v in report["envelope"]["gains"].items())
+        + "; plant up to " + ", ".join(f"{k} {v:g}" for k, v in report["envelope"]["plant_max"].items())
+        + ". On any other loop the deployment runs its analytic part.", ""]
+    return "\n".join(lines)
+
+
+def deployed_base(run, dt: float | None = None):
+    """(the causal channel whose residuals the deployment of run folder `run` scales, its record):
+    the run's fit, or its fine-tuned parameters (`deploy`)."""
+    import jax
+    import jax.numpy as jnp
+    from flax import serialization
+
+    from .learned import run as causal
+    from .learned.load import channel_of_run
+
+    manifest = causal.read_manifest(run)
+    record = manifest.get("deployment")
+    if not record:
+        raise UserError(f"{run} has no deployment: run `teleop-jax deploy {run}` (train makes one by default)")
+    channel = channel_of_run(str(run), dt)          # checks every file of the manifest against its SHA-256
+    if record["base"] == "fine-tuned":
+        params = {}
+        for side in ("master", "slave"):
+            stem = Path(run) / f"{DEPLOYED_PREFIX}{side}"
+            with np.load(f"{stem}.params.npz", allow_pickle=False) as z:
+                p = {k: jnp.asarray(z[k]) for k in z.files}
+            p["nets"] = jax.tree.map(jnp.asarray, serialization.msgpack_restore(Path(f"{stem}.nets.msgpack").read_bytes()))
+            params[side] = p
+        channel = channel.replace(params=params)
+    return channel, record
+
+
+def deployed_of_run(run, dt: float | None = None) -> Deployed:
+    """The deployment recorded in a causal run folder (`deploy`)."""
+    return deployment(*deployed_base(run, dt))

@@ -1,0 +1,168 @@
+"""The deployment (`teleop_jax/deploy.py`): never worse than the analytic part it replaces, guarded
+on loops it was not trained for, reproducible from its config; and the leaderboard's paired intervals."""
+
+import shutil
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from teleop_jax import deploy
+from teleop_jax.cli import main
+from teleop_jax.data.config import preset
+from teleop_jax.errors import UserError
+from teleop_jax.evaluate import Condition, Setup, evaluate
+from teleop_jax.sim import paper_params
+from teleop_jax.verify import leaderboard
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = deploy.DeploySettings(pass_time=0.1, selection=deploy.Selection(factors=(0.0, 1.0), rollouts=2, duration=0.5),
+                             finetune=dict(deploy.DeploySettings().finetune, iterations=0))
+
+
+def test_the_shipped_config_is_the_default():
+    """configs/deploy.toml spells out `DeploySettings()`: `train` deploys with either."""
+    assert deploy.read_settings(ROOT / "configs" / "deploy.toml") == deploy.DeploySettings()
+
+
+@pytest.mark.parametrize("text, match", [("[nope]\n", "unknown table"), ("[selection]\nfactors = [-1.0]\n", "factors"),
+                                         ("[finetune]\nwobble = 1\n", "finetune"),
+                                         ("[deploy]\npass_time = -1.0\n", "pass_time")])
+def test_bad_deploy_configs_are_one_line_errors(tmp_path, text, match):
+    path = tmp_path / "d.toml"
+    path.write_text(text)
+    with pytest.raises(UserError, match=match):
+        deploy.read_settings(path)
+
+
+def _overfit_channel(window=3):
+    """A tiny learned channel whose residual is built to overfit: a linear member on the last
+    `window` feature rows with large random weights (what a member fitted to noise looks like),
+    which in the loop only adds error."""
+    from teleop_jax.learned.channel import CausalChannel
+    from teleop_jax.learned.model import Side
+
+    sides, params = {}, {}
+    for i, name in enumerate(("master", "slave")):
+        f32 = lambda x: jnp.asarray(x, jnp.float32)     # noqa: E731
+        params[name] = {"mean": f32(np.zeros(5)), "scale": f32([5.0, 50.0, 0.03, 0.03, 50.0]), "out_mean": f32(0.0),
+                        "out_scale": f32(0.5),
+                        "lin_w": f32(200.0 * jax.random.normal(jax.random.PRNGKey(i), (window * 5,))),
+                        "lin_b": f32(0.0), "local_w": f32(0.1), "local_mean": f32(0.0), "local_scale": f32(1.0),
+                        "residual_gain": f32(1.0), "nets": {}}
+        sides[name] = Side(name, window, (), "select", 1)
+    return CausalChannel(params, sides["master"], sides["slave"], 0.1, 0.0)
+
+
+def test_a_member_built_to_overfit_leaves_the_deployment_equal_to_the_analytic_law():
+    channel = _overfit_channel()
+    chosen = deploy.select({"fitted": channel}, preset("small"), paper_params(), TINY)
+    assert chosen["base"] == deploy.ANALYTIC and chosen["factors"] == {"master": 0.0, "slave": 0.0}
+    rows = {(r["base"], r["factors"]["master"], r["factors"]["slave"]): r for r in chosen["rows"]}
+    assert set(rows) == {("analytic", 0.0, 0.0), ("fitted", 0.0, 1.0), ("fitted", 1.0, 0.0), ("fitted", 1.0, 1.0)}
+    assert not any(r["admissible"] for k, r in rows.items() if k[0] == "fitted")
+    assert rows[("fitted", 1.0, 1.0)]["score"] > 1.0          # it diverges or tracks worse
+    # the deployment of that choice is the analytic law itself: same records as the zero-residual channel
+    from teleop_jax.learned.channel import zero_residual_channel
+
+    record = {"factors": chosen["factors"], "pass_time": 0.1, "noise_sample_time": 0.1,
+              "envelope": deploy.Envelope.of(paper_params()).as_dict()}
+    deployed = deploy.deployment(channel, record)
+    analytic = deploy.in_the_loop(zero_residual_channel(channel.nominal), 0.1, 0.1)
+    setup = Setup(duration=0.3, seed=3)
+    cond = [Condition(delay=0.1, jitter_variance=0.001, noise_power=1.0)]
+    force = 50.0 * jax.random.normal(jax.random.PRNGKey(0), (2, setup.n_steps))
+    a, b = evaluate({"deployed": deployed, "analytic": analytic}, cond, force, paper_params(), setup)
+    assert a["position_rms_m"] == b["position_rms_m"] and a["force_rms_N"] == b["force_rms_N"]
+
+
+def test_a_run_deployed_on_other_gains_falls_back_with_a_message():
+    channel = _overfit_channel()
+    record = {"factors": {"master": 1.0, "slave": 1.0}, "pass_time": None, "noise_sample_time": 0.1,
+              "envelope": deploy.Envelope.of(paper_params()).as_dict()}
+    deployed = deploy.deployment(channel, record)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert deployed.for_loop(paper_params()) is deployed.trained        # its own loop: no message
+    for other, what in ((paper_params().replace(c1_p=2.0), "c1_p"), (paper_params().replace(env_stiffness=10.0),
+                                                                    "env_stiffness")):
+        with pytest.warns(deploy.FallbackWarning, match=what):
+            assert deployed.for_loop(other) is deployed.fallback
+    # evaluate runs the fallback there and says so in the row; the trained loop's row has no such note
+    setup = Setup(duration=0.2, seed=1)
+    force = 20.0 * jax.random.normal(jax.random.PRNGKey(1), (2, setup.n_steps))
+    gains = Condition(delay=0.1, gains=(("c1_p", 2.0),), name="other gains")
+    with pytest.warns(deploy.FallbackWarning):
+        own, moved = evaluate({"d": deployed}, [Condition(delay=0.1, name="own"), gains], force, paper_params(), setup)
+    assert "fallback" not in own and "c1_p" in moved["fallback"]
+    fallback, = evaluate({"f": deployed.fallback}, [gains], force, paper_params(), setup)
+    assert fallback["position_rms_m"] == moved["position_rms_m"]
+    # fine-tuning in contact and under the operator's impedance widens what it was trained for
+    from teleop_jax.learned.finetune import FinetuneConfig
+
+    cfg = FinetuneConfig(iterations=1, contact_share=0.5, operator_share=0.5)
+    wide = deploy.Envelope.of(paper_params(), cfg)
+    assert wide.reason(paper_params().replace(env_stiffness=0.19, operator_damping=2.0, operator_stiffness=10.0)) is None
+
+
+def test_the_default_config_reproduces_the_selection_recorded_in_the_run(causal_run, tmp_path):
+    """`teleop-jax deploy` records its selection and settings in the run; the settings read back
+    choose the same deployment, and the registry's `deployed` channel runs it."""
+    run = tmp_path / "run"
+    shutil.copytree(causal_run, run)
+    config = tmp_path / "tiny.toml"
+    config.write_text("[deploy]\npass_time = 0.1\n[finetune]\niterations = 1\nbatch = 2\nhorizon = 0.3\n"
+                      "eval_rollouts = 2\n[selection]\nfactors = [0.0, 1.0]\nrollouts = 2\nduration = 0.5\n")
+    assert main(["deploy", str(run), "--config", str(config), "--quiet"]) == 0
+    from teleop_jax.learned import run as causal
+
+    manifest = causal.read_manifest(run)
+    record = manifest["deployment"]
+    assert (run / "deploy.md").is_file() and deploy.settings_from_dict(record["settings"]) == deploy.read_settings(config)
+    assert record["base"] in ("analytic", "fitted", "fine-tuned")
+    causal.load(run)                                  # every file, the deployed parameters too, matches its SHA
+    # the same settings on the same run choose the same deployment again
+    from teleop_jax.data import load_dataset
+    from teleop_jax.learned.load import channel_of_run
+    from teleop_jax.sim import params_from_dict
+
+    data_config = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config
+    bases = {"fitted": channel_of_run(str(run))}
+    if record["base"] == "fine-tuned":
+        bases["fine-tuned"] = deploy.deployed_base(run)[0]
+    again = deploy.select(bases, data_config, params_from_dict(dict(data_config.params)),
+                          deploy.settings_from_dict(record["settings"]))
+    assert (again["base"], again["factors"]) == (record["base"], record["factors"])
+    from teleop_jax import channels as registry
+
+    deployed = registry.make("deployed", run=str(run))
+    assert deployed.record == record and deployed.for_loop(params_from_dict(dict(data_config.params))) is deployed.trained
+
+
+def test_the_leaderboards_intervals_come_from_paired_rollouts():
+    """A channel whose error is half the reference's on every rollout has the ratio 0.5 with an
+    interval of width 0 (paired: each resample takes the same rollouts of both), though the rollouts'
+    errors spread over a decade; a rollout diverged in either is left out of both."""
+    rng = np.random.default_rng(0)
+    steps = np.full(64, 100.0)
+    ref_sq = rng.uniform(0.1, 10.0, 64) * steps
+    status = -np.ones(64, int)
+    ref = {"_position_sq": ref_sq, "_force_sq": ref_sq, "_steps": steps, "_status": status}
+    half = dict(ref, _position_sq=0.25 * ref_sq, _status=status.copy())
+    half["_status"][3] = 10                               # diverged: out of both sums
+    x = leaderboard.paired_ratio(half, ref, "_position_sq")
+    assert x["rollouts"] == 63 and x["ratio"] == pytest.approx(0.5, rel=1e-12)
+    assert x["high"] - x["low"] < 1e-12
+    # unpaired (an independent channel of the same spread) the interval is wide
+    other = dict(ref, _position_sq=0.25 * rng.permutation(ref_sq) * rng.uniform(0.5, 2.0, 64))
+    y = leaderboard.paired_ratio(other, ref, "_position_sq")
+    assert y["high"] - y["low"] > 0.1
+    # from evaluate's rows: one entry per (condition, channel) against the modified wave channel
+    rows = [dict(ref, channel=c, n=64, position_rms_m=1.0, force_rms_N=1.0, share_passive=1.0, share_diverged=0.0)
+            for c in ("modified-wave", "x")]
+    table = leaderboard.entries(rows, ["free"])
+    assert [e["channel"] for e in table] == ["modified-wave", "x"] and table[1]["position"]["ratio"] == 1.0
+    assert "| free | x | 1.000 [1.000, 1.000]" in "\n".join(leaderboard.markdown(table))
