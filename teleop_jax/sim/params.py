@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from importlib import resources
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -64,13 +65,17 @@ def paper_params() -> Params:
     return Params()
 
 
-# Gains of `teleop-jax design` for contact: the gradient design of `python benchmarks/design.py`
-# (docs/design.md, 2026-12-18; free space and contact with K_e = 0.5, 1 and B_e = 0.5 with K_e = 10 N/m,
-# 1 024 conditions × 20 s, objective 0.5215, `benchmarks/results/design.json`). Stable in each of those
-# contacts, where the paper's (1 + C5) < 0 makes the slave diverge above K_e ≈ 0.2 N/m.
-DESIGNED_GAINS = {"c1_p": 0.6568546295166016, "c1_i": 0.9987552762031555, "c2": 1.1226954460144043,
-                  "c3": 0.001853983849287033, "c4_p": -1.4091551303863525, "c4_i": -0.9391188621520996,
-                  "c5": -0.7534264326095581, "c6": 0.7767626047134399, "b": 1.1319503784179688}
+def _shipped_preset(name: str) -> dict[str, float]:
+    """The `[params]` table of `presets/NAME.toml`, shipped inside the package. Parsed with `tomllib`
+    as `load_preset` does: the simulator imports nothing of `teleop_jax.io` (tests/test_layers.py)."""
+    text = resources.files(__package__).joinpath("presets", f"{name}.toml").read_text(encoding="utf-8")
+    return {key: float(value) for key, value in tomllib.loads(text)["params"].items()}
+
+
+# Gains of `teleop-jax design` for contact (presets/designed.toml says where they come from). Stable
+# in the contacts they were designed for, where the paper's (1 + C5) < 0 makes the slave diverge
+# above K_e ≈ 0.2 N/m.
+DESIGNED_GAINS = _shipped_preset("designed")
 
 
 def designed_params() -> Params:
