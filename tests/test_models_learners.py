@@ -7,9 +7,9 @@ from teleop_jax.errors import UserError
 from teleop_jax.models import learners, metrics
 from teleop_jax.models.config import CNNLSTMConfig, CNNLSTMLearnerConfig, LSTMConfig, LSTMKMRFConfig, TrainConfig
 from teleop_jax.models.presets import learner_configs
+from teleop_jax.models.toy import toy_split
 
 TINY = learner_configs("tiny")          # the one tiny preset (also `train --preset tiny`)
-from teleop_jax.models.toy import toy_split
 
 # the same tiny configs and shapes as test_models_train / test_ensemble_stack: compiles are shared
 
