@@ -3,7 +3,7 @@
 filter on the slave's received wave: 40 parameters, `teleop_jax.design.fir`).
 
     python benchmarks/design_fir.py                       # writes benchmarks/results/design-fir.json
-    python benchmarks/design_fir.py --fir-taps 0 --out benchmarks/results/design-9-equal-wall.json
+    python benchmarks/design_fir.py --fir-taps 0 --out /tmp/design-9-equal-wall.json
 
 The gradient method runs `--iterations` iterations; its wall time (compile excluded) is the
 budget CMA-ES gets: trials until its own evaluations have used that much wall time.

@@ -8,7 +8,7 @@ batch 256 × 20 s at dt = 1 ms, the design's seven signals recorded every 10th s
     python benchmarks/gradient.py                  # writes benchmarks/results/gradient.json
     python benchmarks/gradient.py --batch 64 --seconds 5 --out /tmp/gradient.json   # smaller
     python benchmarks/gradient.py --seconds 5 --blocks 0 --max-delay 0.25 0.5 2.0 \
-        --out benchmarks/results/gradient-buffer.json   # reverse-mode cost against the delay lines' length
+        --out /tmp/gradient-buffer.json   # reverse-mode cost against the delay lines' length
     python benchmarks/gradient.py --seconds 5 --blocks 0 --backward-blocks 1 4 16 64 \
         --out /tmp/gradient-backward-blocks.json        # the line adjoint's backward blocks (SimConfig.backward_block)
 """

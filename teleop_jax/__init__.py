@@ -10,7 +10,7 @@ __version__ = "0.1.0"
 # recurrent networks) as one kernel launch per fused operation per iteration, unless the loop moves
 # fewer bytes than this option, in which case the whole loop is compiled into one function. XLA's
 # default (1 KiB) leaves every loop of this package on the per-kernel path; the threshold below
-# hoists them all. Measured on 2 cores (README, "Benchmarks"): the step loop 9x faster at batch 1,
+# hoists them all. Measured on 2 cores (docs/performance.md): the step loop 9x faster at batch 1,
 # up to 2.5x at batch 256. A loop the one-function emitter cannot take stays on the per-kernel
 # path: one that holds a scatter (the line adjoint keeps its scatters out of its inner loop). Set the
 # option in XLA_FLAGS yourself (XLA's default:
