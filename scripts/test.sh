@@ -10,4 +10,6 @@ bash scripts/setup.sh
 # The slowest modules go first (tests/conftest.py), in that order (--no-loadscope-reorder).
 # Measured on 2 idle cores in a fresh clone, 2026-12-20: 8 min 46 s (289 tests; 10 min 35 s for 288
 # that morning in xdist's order, with a 40 s adjoint case since dropped).
+# The lint first (ruff, configured in pyproject.toml; .pre-commit-config.yaml runs the same check).
+.venv/bin/ruff check .
 exec .venv/bin/python -m pytest -q -n "${TEST_WORKERS:-2}" --dist loadscope --no-loadscope-reorder "$@"

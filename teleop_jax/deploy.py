@@ -245,11 +245,36 @@ def _conditions(data_config, names):
     return [known[n] for n in names]
 
 
-def select(bases: dict, data_config, params, settings: DeploySettings, *, progress=None) -> dict:
+def validation_parts(bases: dict, cdata) -> dict:
+    """Per base (label → `CausalChannel`): (analytic, residual, target), each (n, 2) for (N1, M2)
+    at every usable step of the dataset's validation slice (never the test part), the streaming
+    functions scanned over its trajectories. A residual factor f gives analytic + f·residual
+    (the residual is linear in its gain), so every candidate's offline score is free."""
+    from .learned.run import test_predictions
+
+    steps = np.argwhere(cdata.bands["validation"] & cdata.usable)
+    view = dataclasses.replace(cdata, test_steps=steps)
+    out = {}
+    for label, base in bases.items():
+        p = test_predictions(base, view, columns=False)
+        out[label] = (p["analytic"], p["stack"] - p["analytic"], p["target"])
+    return out
+
+
+def _r2(pred, target) -> list[float]:
+    pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
+    ss = np.sum((target - target.mean(axis=0)) ** 2, axis=0)
+    return (1.0 - np.sum((pred - target) ** 2, axis=0) / ss).tolist()
+
+
+def select(bases: dict, data_config, params, settings: DeploySettings, *, offline: dict | None = None,
+           progress=None) -> dict:
     """Choose the deployment among the analytic part and, for every causal channel of `bases`
-    (label → `CausalChannel`), each pair of residual factors (module doc, step 2). Returns
-    ``{"base", "factors", "rows", "conditions", "rollouts", "duration_s", "seed"}``; `rows` has
-    one entry per candidate with its per-condition figures and ratios to the analytic part."""
+    (label → `CausalChannel`), each pair of residual factors (module doc, step 2). With `offline`
+    (`validation_parts` of the same bases) a candidate must also score no worse than the analytic
+    part on the validation slice, output by output. Returns ``{"base", "factors", "rows",
+    "conditions", "rollouts", "duration_s", "seed"}``; `rows` has one entry per candidate with its
+    per-condition figures and ratios to the analytic part."""
     from .evaluate import evaluate
     from .learned.channel import zero_residual_channel
     from .verify.closed_loop import OPERATOR, held_out_rollouts
@@ -285,8 +310,15 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, progre
             ratios.append({"condition": c.name, "position_rms_m": r["position_rms_m"],
                            "force_rms_N": r["force_rms_N"], "share_diverged": r["share_diverged"],
                            "share_passive": r["share_passive"], "position_ratio": pos, "force_ratio": force_ratio})
-        table.append({"base": key[0], "factors": {"master": key[1], "slave": key[2]}, "admissible": bool(ok),
-                      "score": float(np.mean([x["position_ratio"] for x in ratios])), "conditions": ratios})
+        row = {"base": key[0], "factors": {"master": key[1], "slave": key[2]},
+               "score": float(np.mean([x["position_ratio"] for x in ratios])), "conditions": ratios}
+        if offline:
+            analytic, residual, target = offline[key[0] if key[0] != ANALYTIC else next(iter(offline))]
+            floor = _r2(analytic, target)
+            mine = _r2(analytic + residual * np.array([key[1], key[2]]), target)
+            row["validation_r2"] = dict(zip(("N1", "M2"), mine))
+            ok &= all(m >= f for m, f in zip(mine, floor))
+        table.append(dict(row, admissible=bool(ok)))
     best = min((r for r in table if r["admissible"]), key=lambda r: r["score"])
     return {"base": best["base"], "factors": best["factors"], "rows": table, "conditions": list(sel.conditions),
             "rollouts": sel.rollouts, "duration_s": sel.duration, "seed": SELECTION_SEED}
@@ -346,12 +378,12 @@ def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet:
     sel = settings.selection
     say(f"selection: {1 + len(bases) * (len(set(sel.factors) | {0.0}) ** 2 - 1)} candidates × "
         f"{len(sel.conditions)} conditions × {sel.rollouts} rollouts × {sel.duration:g} s")
-    chosen = select(bases, dcfg, plant, settings, progress=say)
+    cdata = causal_data(ds, prep, manifest["config"]["n_folds"])
+    chosen = select(bases, dcfg, plant, settings, offline=validation_parts(bases, cdata), progress=say)
     base = bases.get(chosen["base"], channel)
     factors = chosen["factors"] if chosen["base"] != ANALYTIC else {"master": 0.0, "slave": 0.0}
     envelope = Envelope.of(plant, ft_cfg)
     say("offline test metrics of the deployment")
-    cdata = causal_data(ds, prep, manifest["config"]["n_folds"])
     offline = causal.score(base.scaled_residuals(factors["master"], factors["slave"]), cdata, prep.target_scaler)
     record = {"base": chosen["base"], "factors": factors, "pass_time": settings.pass_time, "controller": True,
               "noise_sample_time": float(dcfg.noise_sample_time),
@@ -387,11 +419,15 @@ def markdown(report: dict) -> str:
              f"Chosen on {sel['rollouts']} held-out rollouts × {sel['duration_s']:g} s (seed offset {sel['seed']}, "
              "not verify's) per condition. A candidate is admissible when, in every condition, it diverges no more "
              "often and tracks position no worse than the analytic part (and force no worse under operator "
-             "impedance); the admissible one with the lowest mean position ratio wins.", "",
-             "| candidate | admissible | mean position ratio | " + " | ".join(sel["conditions"]) + " |",
-             "|---|---|---|" + "---|" * len(sel["conditions"])]
+             "impedance), and scores no worse offline on the validation slice, output by output; the admissible "
+             "one with the lowest mean position ratio wins. Cells: position RMS relative to the analytic part's "
+             "(and in metres).", "",
+             "| candidate | admissible | mean position ratio | " + " | ".join(sel["conditions"])
+             + " | validation R² N1 / M2 |", "|---|---|---|" + "---|" * len(sel["conditions"]) + "---|"]
     for r in report["rows"]:
         cells = [f"{c['position_ratio']:.3f} ({c['position_rms_m']:.4g} m)" for c in r["conditions"]]
+        v = r.get("validation_r2")
+        cells.append(f"{100 * v['N1']:.2f} / {100 * v['M2']:.2f} %" if v else "–")
         chosen = r["base"] == report["base"] and r["factors"] == report["factors"]
         lines.append(f"| {r['base']} × ({r['factors']['master']:g}, {r['factors']['slave']:g})"
                      f"{' **chosen**' if chosen else ''} | {'yes' if r['admissible'] else 'no'} | {r['score']:.3f} | "

@@ -758,6 +758,7 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
     held-noise observer, and `observed-wave`; with `select_gains` then also the factors on the
     run's residual gains (`select_residual_gains`, the same rollouts), which every row of the run's
     channel uses."""
+    from .channels import PC_SUFFIX
     from .learned.load import NOT_CAUSAL
     from .plotting.closed_loop import plot_rollout_per_channel, plot_tracking
     from .plotting.leaderboard import plot_leaderboard
@@ -784,7 +785,9 @@ def _closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Pa
     channels = closed_loop.compared_channels(learned, observer_sample_time=cfg.noise_sample_time if on else None,
                                              observer_pass_time=observer if on else PASS_TIME)
     if deployed is not None:
-        # the run's deployment beside the best analytic channel: the same law behind the same observer
+        # the run's deployment beside the best analytic channel: the same law behind the same observer;
+        # the bare fit stays (its passivity is evidence), the fit inside the controller is the deployment's job
+        channels.pop("learned" + PC_SUFFIX, None)
         channels |= deployed_rivals(deployed, cfg.noise_sample_time, on, observer)
     force_seed = int(cfg.seed) + closed_loop.FORCE_SEED + int(seed)
     notes = {} if learned.causal else {"learned": NOT_CAUSAL}

@@ -133,8 +133,15 @@ def test_the_default_config_reproduces_the_selection_recorded_in_the_run(causal_
     bases = {"fitted": channel_of_run(str(run))}
     if record["base"] == "fine-tuned":
         bases["fine-tuned"] = deploy.deployed_base(run)[0]
+    from teleop_jax.ensemble import run as runlib
+    from teleop_jax.learned.data import causal_data
+
+    ds, prep = runlib.load_data(manifest["dataset"]["path"], manifest["dataset"]["window"], manifest["dataset"]["stride"])
+    offline = deploy.validation_parts(bases, causal_data(ds, prep, manifest["config"]["n_folds"]))
     again = deploy.select(bases, data_config, params_from_dict(dict(data_config.params)),
-                          deploy.settings_from_dict(record["settings"]))
+                          deploy.settings_from_dict(record["settings"]), offline=offline)
+    rows = again["rows"]
+    assert all(r["validation_r2"]["N1"] >= rows[0]["validation_r2"]["N1"] for r in rows if r["admissible"])
     assert (again["base"], again["factors"]) == (record["base"], record["factors"])
     from teleop_jax import channels as registry
 
