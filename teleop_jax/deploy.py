@@ -278,6 +278,7 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
     from .evaluate import evaluate
     from .learned.channel import zero_residual_channel
     from .verify.closed_loop import OPERATOR, held_out_rollouts
+    from .verify.leaderboard import paired_ratio
 
     sel = settings.selection
     conditions = _conditions(data_config, sel.conditions)
@@ -302,14 +303,17 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
         mine = by[name(key)]
         ratios, ok = [], True
         for c, r, a in zip(conditions, mine, ref):
-            pos = r["position_rms_m"] / a["position_rms_m"] if a["position_rms_m"] > 0 else math.inf
-            pos = pos if math.isfinite(pos) else math.inf
-            force_ratio = r["force_rms_N"] / a["force_rms_N"] if a["force_rms_N"] > 0 else 1.0
-            ok &= r["share_diverged"] <= a["share_diverged"] and pos <= 1.0
-            ok &= not (operator(c.as_dict()) and not force_ratio <= 1.0)
+            # paired on the same rollouts; "no worse" allows the ratio's own standard error, since
+            # verify then reports on other rollouts
+            pos, force_ = (paired_ratio(r, a, k) for k in ("_position_sq", "_force_sq"))
+            worse = lambda x: not x["ratio"] <= 1.0 + x["se"]       # noqa: E731  (NaN: worse)
+            ok &= r["share_diverged"] <= a["share_diverged"] and not worse(pos)
+            ok &= not (operator(c.as_dict()) and worse(force_))
             ratios.append({"condition": c.name, "position_rms_m": r["position_rms_m"],
                            "force_rms_N": r["force_rms_N"], "share_diverged": r["share_diverged"],
-                           "share_passive": r["share_passive"], "position_ratio": pos, "force_ratio": force_ratio})
+                           "share_passive": r["share_passive"],
+                           "position_ratio": pos["ratio"] if math.isfinite(pos["ratio"]) else math.inf,
+                           "position_se": pos["se"], "force_ratio": force_["ratio"], "force_se": force_["se"]})
         row = {"base": key[0], "factors": {"master": key[1], "slave": key[2]},
                "score": float(np.mean([x["position_ratio"] for x in ratios])), "conditions": ratios}
         if offline:
@@ -418,14 +422,15 @@ def markdown(report: dict) -> str:
     lines = ["# Deployment", "", f"Deployed: {describe(report)}.", "",
              f"Chosen on {sel['rollouts']} held-out rollouts × {sel['duration_s']:g} s (seed offset {sel['seed']}, "
              "not verify's) per condition. A candidate is admissible when, in every condition, it diverges no more "
-             "often and tracks position no worse than the analytic part (and force no worse under operator "
-             "impedance), and scores no worse offline on the validation slice, output by output; the admissible "
-             "one with the lowest mean position ratio wins. Cells: position RMS relative to the analytic part's "
-             "(and in metres).", "",
+             "often and tracks position no worse than the analytic part beyond the paired standard error (and force "
+             "too under operator impedance), and scores no worse offline on the validation slice, output by output; "
+             "the admissible one with the lowest mean position ratio wins. Cells: position RMS relative to the "
+             "analytic part's on the same rollouts ± its paired standard error (force RMS relative likewise).", "",
              "| candidate | admissible | mean position ratio | " + " | ".join(sel["conditions"])
              + " | validation R² N1 / M2 |", "|---|---|---|" + "---|" * len(sel["conditions"]) + "---|"]
     for r in report["rows"]:
-        cells = [f"{c['position_ratio']:.3f} ({c['position_rms_m']:.4g} m)" for c in r["conditions"]]
+        cells = [f"{c['position_ratio']:.3f} ± {c['position_se']:.3f} (force {c['force_ratio']:.3f})"
+                 for c in r["conditions"]]
         v = r.get("validation_r2")
         cells.append(f"{100 * v['N1']:.2f} / {100 * v['M2']:.2f} %" if v else "–")
         chosen = r["base"] == report["base"] and r["factors"] == report["factors"]

@@ -1139,6 +1139,12 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
         # verify.md again, from verify.json, naming the figures as they are called here
         write_text(out / "verify.md", verify_report.markdown(verify_result, figure_names=renamed))
         written["verify"] = ["verify.md"]
+        board = verify_result.get("closed_loop", {}).get("leaderboard")
+        if board:                    # the one table: every channel against the modified wave channel
+            from .verify.leaderboard import markdown as leaderboard_markdown
+
+            write_text(out / "leaderboard.md", "\n".join(leaderboard_markdown(board)))
+            written["leaderboard"] = ["leaderboard.md"]
 
     total = time.perf_counter() - start
     lines = ["# The paper's tables and figures, from our runs", "",
@@ -1158,7 +1164,7 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
             png = [f for f in files if f.endswith(".png")]
             lines += [f"### {key[4:].replace('_', ' ')}", "", *[f"![{key}]({f})" for f in png],
                       " · ".join(f"[{f}]({f})" for f in files), ""]
-    for key in ("sweep", "verify"):
+    for key in ("leaderboard", "sweep", "verify"):
         if key in written:
             lines += [f"[{key}.md]({key}.md)", ""]
     lines += [f"Written in {total:.1f} s."]

@@ -23,10 +23,21 @@ def plot_leaderboard(table: list[dict], path, reference: str = "modified-wave", 
     conditions = list(dict.fromkeys(e["condition"] for e in table))
     channels = list(dict.fromkeys(e["channel"] for e in table))
     by = {(e["channel"], e["condition"]): e for e in table}
+    # force tracking the same for every channel (a rigid operator in free space or soft contact:
+    # F_h = F* whatever the channel) needs no panel of its own
+    forces = np.array([e["force"]["ratio"] for e in table], np.float64)
+    panels = [("position", "position tracking RMS")]
+    if not np.allclose(forces[np.isfinite(forces)], 1.0, rtol=0, atol=5e-4):
+        panels.append(("force", "force tracking RMS"))
+    elif not title:
+        title = "force tracking RMS is the same for every channel here (within 0.05 %)"
+    else:
+        title += "; force tracking RMS is the same for every channel here (within 0.05 %)"
     width = max(8.0, 1.55 * len(conditions) + 2.5)
-    fig, axes = plt.subplots(2, 1, figsize=(width, 2 * (0.55 * len(channels) + 1.2) + 0.8), squeeze=False)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(width, len(panels) * (0.55 * len(channels) + 1.2) + 0.8),
+                             squeeze=False)
     norm = TwoSlopeNorm(vmin=-np.log2(SPAN), vcenter=0.0, vmax=np.log2(SPAN))
-    for ax, key, what in ((axes[0, 0], "position", "position tracking RMS"), (axes[1, 0], "force", "force tracking RMS")):
+    for ax, (key, what) in zip(axes[:, 0], panels):
         ratio = np.array([[by[(ch, c)][key]["ratio"] if (ch, c) in by else np.nan for c in conditions]
                           for ch in channels])
         with np.errstate(divide="ignore", invalid="ignore"):

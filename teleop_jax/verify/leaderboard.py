@@ -27,13 +27,14 @@ def _pooled_ratio(num_sq, num_steps, den_sq, den_steps, index=None):
 
 
 def paired_ratio(mine: dict, reference: dict, key: str, *, resamples: int = BOOTSTRAP, seed: int = 0) -> dict:
-    """{"ratio", "low", "high", "rollouts"}: the ratio of `key`'s pooled RMS (``_position_sq`` or
-    ``_force_sq`` of two `evaluate` rows on the same rollouts) over the rollouts healthy in both, and
-    its paired bootstrap interval at `LEVEL`. NaN where no rollout is healthy in both or the
-    reference's error is 0."""
+    """{"ratio", "low", "high", "se", "rollouts"}: the ratio of `key`'s pooled RMS (``_position_sq``
+    or ``_force_sq`` of two `evaluate` rows on the same rollouts) over the rollouts healthy in both,
+    its paired bootstrap interval at `LEVEL` and standard error. NaN where no rollout is healthy in
+    both or the reference's error is 0."""
     ok = (np.asarray(mine["_status"]) < 0) & (np.asarray(reference["_status"]) < 0)
     idx = np.flatnonzero(ok)
-    nan = {"ratio": float("nan"), "low": float("nan"), "high": float("nan"), "rollouts": int(idx.size)}
+    nan = {"ratio": float("nan"), "low": float("nan"), "high": float("nan"), "se": float("nan"),
+           "rollouts": int(idx.size)}
     if idx.size == 0:
         return nan
     a = [np.asarray(x, np.float64)[idx] for x in (mine[key], mine["_steps"], reference[key], reference["_steps"])]
@@ -43,7 +44,8 @@ def paired_ratio(mine: dict, reference: dict, key: str, *, resamples: int = BOOT
     draws = np.random.default_rng(seed).integers(0, idx.size, size=(resamples, idx.size))
     boot = _pooled_ratio(*a, index=draws)
     low, high = np.nanquantile(boot, [(1 - LEVEL) / 2, (1 + LEVEL) / 2])
-    return {"ratio": ratio, "low": float(low), "high": float(high), "rollouts": int(idx.size)}
+    return {"ratio": ratio, "low": float(low), "high": float(high), "se": float(np.nanstd(boot)),
+            "rollouts": int(idx.size)}
 
 
 def entries(rows: list[dict], condition_names: list[str], reference: str = REFERENCE) -> list[dict]:
