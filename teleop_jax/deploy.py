@@ -7,8 +7,9 @@ learned residual per side. `deploy` turns a run into the channel that goes into 
    held-noise observer, inside the two-port passivity controller), with the settings that won in
    the project's experiments (`configs/deploy.toml`; the defaults below are the same values).
 2. **Select** on held-out closed-loop rollouts (their own seed: not the ones `verify` reports
-   on) how much of each side's residual to keep: a factor per side on the fitted and on the
-   fine-tuned residual, with the analytic part (both factors 0) always a candidate. A candidate
+   on) how much of each side's residual to keep: a factor per side on the fitted residual, on the
+   linear member alone and on the fine-tuned residual, with the analytic part (both factors 0)
+   always a candidate. A candidate
    is *admissible* only if, in every selection condition, it diverges no more often and tracks
    position no worse than the analytic part does on the same rollouts (and force no worse where
    the operator's impedance makes force depend on the channel). Of the admissible ones the lowest
@@ -331,6 +332,17 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
 # --------------------------------------------------------------------------- the stage
 
 DEPLOYED_PREFIX = "deployed."     # the fine-tuned parameters' files: deployed.{side}.params.npz, ...
+LINEAR = "linear"                 # the base that keeps the linear member alone of the fit
+
+
+def linear_only(channel):
+    """`channel` with each side's combination replaced by its linear member alone (column 1 of
+    `model.Side.columns`; the members are pruned away): the cheapest residual the fit has."""
+    sides, params = {}, {}
+    for name in ("master", "slave"):
+        side = dataclasses.replace(getattr(channel, name), combination="select", choice=1, meta=None)
+        sides[name], params[name] = side.pruned(channel.params[name])
+    return channel.replace(params=params, master=sides["master"], slave=sides["slave"])
 
 
 def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet: bool = False) -> dict:
@@ -371,7 +383,7 @@ def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet:
     dcfg = ds.config
     plant = params_from_dict(dict(dcfg.params))
     ft_cfg = settings.finetune_config()
-    bases = {"fitted": channel}
+    bases = {"fitted": channel, LINEAR: linear_only(channel)}
     tuned_record = None
     if ft_cfg.iterations > 0:
         say(f"fine-tuning inside the controller{'' if settings.pass_time is None else ' behind the observer'}: "
@@ -461,6 +473,8 @@ def deployed_base(run, dt: float | None = None):
     if not record:
         raise UserError(f"{run} has no deployment: run `teleop-jax deploy {run}` (train makes one by default)")
     channel = channel_of_run(str(run), dt)          # checks every file of the manifest against its SHA-256
+    if record["base"] == LINEAR:
+        channel = linear_only(channel)
     if record["base"] == "fine-tuned":
         params = {}
         for side in ("master", "slave"):

@@ -63,6 +63,7 @@ def test_a_member_built_to_overfit_leaves_the_deployment_equal_to_the_analytic_l
     assert chosen["base"] == deploy.ANALYTIC and chosen["factors"] == {"master": 0.0, "slave": 0.0}
     rows = {(r["base"], r["factors"]["master"], r["factors"]["slave"]): r for r in chosen["rows"]}
     assert set(rows) == {("analytic", 0.0, 0.0), ("fitted", 0.0, 1.0), ("fitted", 1.0, 0.0), ("fitted", 1.0, 1.0)}
+    assert deploy.linear_only(channel).master.members == () and deploy.linear_only(channel).master.choice == 1
     assert not any(r["admissible"] for k, r in rows.items() if k[0] == "fitted")
     assert rows[("fitted", 1.0, 1.0)]["score"] > 1.0          # it diverges or tracks worse
     # the deployment of that choice is the analytic law itself: same records as the zero-residual channel
