@@ -32,6 +32,7 @@ class Scenario:
     jitter: tuple[float, float] | None    # (variance s², sample time s)
     noise: tuple[float, float] | None     # (power, sample time s)
     warnings: tuple[str, ...] = ()        # what is allowed but doubtful (a coarse dt)
+    network: object = None                # None: interpolated lines; else a packet network (`sim.packets`)
 
 
 def check_dt(dt: float, name: str = "dt") -> str | None:
@@ -116,7 +117,7 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
                    overrides: dict | None = None,
                    record: tuple[str, ...] | None = None, decimate: int = 1, x64: bool = False,
                    passivity_control: bool = False, seed: int = 0, force_name: str = "force",
-                   delay_name: str = "delay") -> Scenario:
+                   delay_name: str = "delay", network=None) -> Scenario:
     """Every setting checked (a `UserError` names the first bad one) and the forces drawn.
 
     `force`: a generator spec (``step:amplitude=1,t0=1``) or an (N,) / (B, N) array at `dt`;
@@ -124,11 +125,15 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
     `jitter`: (variance s², sample time s) of held Gaussian delay jitter; `noise`: (power, sample
     time s) of band-limited white noise on M1 and N2; `channel`: a registered channel name
     (`teleop_jax.channels`; `learned` needs `run`, a training run folder), inside the passivity
-    controller with `passivity_control`; `max_delay`: the delay-line capacity (default
-    2 s or the largest delay given, jitter included). `force_name` / `delay_name` name a given array
-    in messages (e.g. the file it came from)."""
+    controller with `passivity_control`; `network`: a packet network (`sim.packets.PacketNetwork`
+    or `Trace`; None, the interpolated lines), whose ages are recorded too (`age_f`, `age_b`) when
+    `record` is not given; `max_delay`: the delay-line capacity (default 2 s or the largest delay
+    given, jitter included, or the oldest sample a trace leaves a side holding). `force_name` /
+    `delay_name` name a given array in messages (e.g. the file it came from)."""
     from . import channels
     from .sim import SimConfig
+    from .sim.loop import AGE_SIGNALS, SIGNALS
+    from .sim.packets import Trace
 
     notes = tuple(w for w in (check_dt(dt),) if w)
     spec = channels.check_name(channel + (channels.PC_SUFFIX if passivity_control else ""))
@@ -146,11 +151,16 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
         raise UserError(f"decimate {decimate} must divide the number of steps {n_steps} "
                         f"(duration / dt); e.g. {_divisor_near(n_steps, decimate)}")
     profile, value = delay_profile(delay, n_batch, n_steps, what=delay_name if np.ndim(delay) else "delay")
-    largest = float(np.max(profile)) if profile is not None else value
+    applied = largest = float(np.max(profile)) if profile is not None else value
     if jitter is not None:
         largest += 5 * math.sqrt(jitter[0])
+    if isinstance(network, Trace):          # the trace's delays replace `delay` (`Trace.apply`)
+        applied = largest = max(float(network.delay.max()), network.max_age(n_steps, dt))
+        profile, value = None, 0.0
     capacity = max_delay if max_delay is not None else max(2.0, largest)
-    if (float(np.max(profile)) if profile is not None else value) > capacity:
+    if network is not None and not record:
+        record = SIGNALS + AGE_SIGNALS
+    if applied > capacity:
         raise UserError(f"delay {largest:.6g} s is beyond the delay buffer of {capacity:.6g} s (max_delay)")
     try:
         config = SimConfig(n_steps=n_steps, dt=dt, max_delay=capacity, noise_mode=noise_mode, decimate=decimate,
@@ -158,7 +168,7 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
     except ValueError as err:               # SimConfig's own checks (record names, noise mode)
         raise UserError(str(err)) from None
     value_of_channel = channels.make(spec, run=run, dt=dt, **({"noise_sample_time": noise[1]} if noise else {}))
-    return Scenario(params, config, value_of_channel, values, profile, value, jitter, noise, notes)
+    return Scenario(params, config, value_of_channel, values, profile, value, jitter, noise, notes, network)
 
 
 def _divisor_near(n: int, k: int) -> int:
@@ -167,7 +177,17 @@ def _divisor_near(n: int, k: int) -> int:
 
 
 def build_drive(scenario: Scenario, seed: int):
-    """The Drive of a scenario: constant or file delay, plus optional jitter and noise draws."""
+    """The Drive of a scenario: constant or file delay, plus optional jitter and noise draws, on its
+    packet network if it has one (loss draws of their own from `seed`)."""
+    import jax
+
+    drive = _line_drive(scenario, seed)
+    if scenario.network is None:
+        return drive
+    return scenario.network.apply(jax.random.fold_in(jax.random.PRNGKey(seed + 1), 13), drive, scenario.config.dt)
+
+
+def _line_drive(scenario: Scenario, seed: int):
     import jax
     import jax.numpy as jnp
 

@@ -11,9 +11,10 @@ import numpy as np
 
 from ..errors import UserError
 
-SIGNAL_HELP = "t,x_m,v_m,x_s,v_s,F_h,F_e,M1,M2,N1,N2,T_f,T_b,E"
+SIGNAL_HELP = "t,x_m,v_m,x_s,v_s,F_h,F_e,M1,M2,N1,N2,T_f,T_b,E (and age_f,age_b: the age of what each side holds)"
 UNITS = {"x_m": "m", "x_s": "m", "v_m": "m/s", "v_s": "m/s", "E": "J", "F_h": "N", "F_e": "N", "T_f": "s",
-         "T_b": "s", "M1": "N", "M2": "N", "N1": "N", "N2": "N", "t": "s"}
+         "T_b": "s", "M1": "N", "M2": "N", "N1": "N", "N2": "N", "t": "s", "age_f": "s", "age_b": "s"}
+DEFAULT_DELAY = "0.1"
 
 
 def param_names_help() -> str:
@@ -36,14 +37,24 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
                    help="a folder of `teleop-jax train`: the trained channel for --channel learned")
     p.add_argument("--dt", type=float, default=1e-3,
                    help="time step [s]; at most 0.1 s (the loop's fastest pole is a few ms; above 0.01 s a warning)")
-    p.add_argument("--delay", default="0.1",
-                   help="one-way delay [s] in both directions, or a .npy / .csv of shape (N,) or (B, N)")
+    p.add_argument("--delay", default=None,
+                   help=f"one-way delay [s] in both directions (default {DEFAULT_DELAY}), or a .npy / .csv of shape "
+                        "(N,) or (B, N)")
     p.add_argument("--max-delay", type=float, default=None,
                    help="delay-line capacity [s] (default: 2 s, or the largest delay given)")
     p.add_argument("--delay-jitter", default=None, metavar="VARIANCE[,SAMPLE_TIME]",
                    help="Gaussian delay jitter: variance [s^2] drawn every SAMPLE_TIME s (default 2), e.g. 0.001,2")
     p.add_argument("--noise", default=None, metavar="POWER[,SAMPLE_TIME[,MODE]]",
                    help="band-limited white noise on M1 and N2, e.g. 1,0.1,in_loop (mode in_loop or measurement)")
+    p.add_argument("--packet-period", type=int, default=None, metavar="K",
+                   help="send a packet every K steps in each direction (a packet network: each side holds the newest "
+                        "packet that has arrived; records age_f, age_b)")
+    p.add_argument("--loss", default=None, metavar="P[,BURST]",
+                   help="packet loss rate P in [0, 1) per direction (Bernoulli), or with BURST, Gilbert-Elliott losses "
+                        "in bursts of BURST packets on average (implies --packet-period 1 unless given)")
+    p.add_argument("--network", default=None, metavar="TRACE.csv",
+                   help="a measured network trace, one row per packet of one direction (used for both): send time "
+                        "[s], delay [s], lost (0/1); replaces --delay, --delay-jitter, --packet-period and --loss")
     p.add_argument("--passivity-control", action="store_true",
                    help="wrap the channel in a time-domain passivity observer / controller (Hannaford & Ryu)")
     p.add_argument("--seed", type=int, default=0, help="random seed for forces, jitter and noise")
@@ -104,6 +115,42 @@ def _is_file_arg(text: str) -> bool:
     return Path(text).suffix.lower() in (".npy", ".csv", ".txt", ".npz") or Path(text).is_file()
 
 
+def parse_loss(text: str):
+    """The loss model of ``--loss P[,BURST]``: Bernoulli at P, or Gilbert-Elliott with mean burst BURST."""
+    from ..sim.packets import Bernoulli, GilbertElliott
+
+    parts = [s.strip() for s in text.split(",")]
+    try:
+        values = [float(v) for v in parts]
+    except ValueError:
+        raise UserError(f"--loss: not a number in {text!r}; expected P[,BURST]") from None
+    if len(values) not in (1, 2):
+        raise UserError(f"--loss: expected P[,BURST], got {text!r}")
+    try:
+        return Bernoulli(values[0]) if len(values) == 1 else GilbertElliott(values[0], values[1])
+    except UserError as err:
+        raise UserError(f"--loss: {err}") from None
+
+
+def network_from_args(args):
+    """The packet network of the flags (`sim.packets`), or None for the interpolated lines."""
+    from ..io.inputs import load_array
+    from ..sim.packets import Bernoulli, PacketNetwork, Trace
+
+    if getattr(args, "network", None):
+        clash = [flag for flag, value in (("--delay", args.delay), ("--delay-jitter", args.delay_jitter),
+                                          ("--packet-period", args.packet_period), ("--loss", args.loss)) if value]
+        if clash:
+            raise UserError(f"--network gives the delays, send times and losses: drop {', '.join(clash)}")
+        return Trace.from_rows(load_array(args.network, "network trace"), what=f"network trace file {args.network}")
+    if args.packet_period is None and args.loss is None:
+        return None
+    period = 1 if args.packet_period is None else args.packet_period
+    if period < 1:
+        raise UserError(f"--packet-period must be a whole number of steps >= 1, got {period}")
+    return PacketNetwork(period, parse_loss(args.loss) if args.loss is not None else Bernoulli(0.0))
+
+
 def scenario_from_args(args):
     """The `Scenario` of the simulate flags: files read here (the file boundary), the rest typed."""
     from ..io.inputs import load_array
@@ -117,14 +164,16 @@ def scenario_from_args(args):
         raise UserError(f"--decimate must be >= 1, got {args.decimate}")
     jitter, _ = parse_pair(args.delay_jitter, "delay-jitter", 2.0)
     noise, mode = parse_pair(args.noise, "noise", 0.1, allow_mode=True)
+    network = network_from_args(args)
     force = load_array(args.force, "force") if _is_file_arg(args.force) else args.force
+    delay_text = DEFAULT_DELAY if args.delay is None else args.delay
     try:
-        delay = float(args.delay)
+        delay = float(delay_text)
     except ValueError:
-        delay = load_array(args.delay, "delay")
+        delay = load_array(delay_text, "delay")
     else:
         if not (math.isfinite(delay) and delay >= 0):
-            raise UserError(f"--delay must be a finite delay >= 0 s, got {args.delay}")
+            raise UserError(f"--delay must be a finite delay >= 0 s, got {delay_text}")
     record = tuple(s.strip() for s in args.record.split(",")) if args.record else None
     try:
         return build_scenario(force=force, dt=args.dt, duration=args.duration, batch=args.batch, delay=delay,
@@ -133,7 +182,8 @@ def scenario_from_args(args):
                               overrides=parse_overrides(args.set),
                               record=record, decimate=args.decimate, x64=args.x64,
                               passivity_control=args.passivity_control, seed=args.seed,
-                              force_name=f"force file {args.force}", delay_name=f"delay file {args.delay}")
+                              force_name=f"force file {args.force}", delay_name=f"delay file {delay_text}",
+                              network=network)
     except UserError as err:
         text = str(err)
         if text.startswith("decimate "):
@@ -170,7 +220,10 @@ def run(args) -> int:
     if args.plot:
         from ..plotting.rollout import plot_rollout
 
-        plot_rollout(records, 0, title=f"{args.channel}, delay {args.delay} s", path=args.plot,
+        network = scenario.network.describe(scenario.config.dt) if scenario.network is not None else None
+        title = f"{args.channel}, " + (network if getattr(args, "network", None) else
+                                       f"delay {args.delay or DEFAULT_DELAY} s" + (f", {network}" if network else ""))
+        plot_rollout(records, 0, title=title, path=args.plot,
                      status=int(status[0]), dt=scenario.config.dt)
         print(f"wrote {args.plot}")
     message = divergence_message(status, scenario.config.dt)

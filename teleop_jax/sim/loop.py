@@ -43,6 +43,10 @@ SIGNALS: tuple[str, ...] = (
 # What the master and the slave received over the network at each step, for channels that say
 # (the delay-line channels: the backward line read at T_b, the forward line read at T_f).
 RECEIVED_SIGNALS: tuple[str, ...] = ("rx_m", "rx_s")
+# The age [s] of what the slave (age_f) and the master (age_b) use at each step: the delay on an
+# interpolated line, the age of the newest arrived packet on a packet network (`packets.py`).
+AGE_SIGNALS: tuple[str, ...] = ("age_f", "age_b")
+RECORDABLE: tuple[str, ...] = SIGNALS + RECEIVED_SIGNALS + AGE_SIGNALS
 NOISE_MODES = ("in_loop", "measurement")
 
 
@@ -83,9 +87,9 @@ class SimConfig:
             raise UserError(f"max_delay must be >= 0 s, got {self.max_delay}")
         if self.noise_mode not in NOISE_MODES:
             raise UserError(f"unknown noise_mode {self.noise_mode!r}; choose from {', '.join(NOISE_MODES)}")
-        unknown = [s for s in self.record if s not in SIGNALS + RECEIVED_SIGNALS]
+        unknown = [s for s in self.record if s not in RECORDABLE]
         if unknown:
-            raise UserError(f"unknown signal(s) {unknown} to record; known: {', '.join(SIGNALS + RECEIVED_SIGNALS)}")
+            raise UserError(f"unknown signal(s) {unknown} to record; known: {', '.join(RECORDABLE)}")
         if self.decimate < 1 or self.n_steps % self.decimate:
             raise UserError(f"decimate must be >= 1 and divide n_steps={self.n_steps}, got {self.decimate}")
         if self.block < 0 or (self.block and self.block % self.decimate):
@@ -141,6 +145,9 @@ class Drive:
     delay_forward: Held   # (B, H) master → slave delay, seconds
     delay_backward: Held  # (B, H) slave → master delay, seconds
     noise: Held           # (B, H, 2) additive noise on (M1, N2)
+    # None: interpolated delay lines. A `packets.Packets`: a packet network, precomputed (the age
+    # of what each side holds at every step, `packets.PacketNetwork.apply`, `packets.Trace.apply`).
+    packets: Any = None
 
 
 @struct.dataclass
@@ -256,13 +263,18 @@ def _healthy(config: SimConfig, state: LoopState):
     return functools.reduce(jnp.logical_and, within) & jnp.isfinite(state.energy)
 
 
-def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star, t_f, t_b, noise):
+def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star, t_f, t_b, noise, age_f=None,
+         age_b=None):
     """Advance a batch of trajectories one step to t_k = k·dt.
 
-    Every per-trajectory quantity is a (B,) array (`noise` is (B, 2)). Returns the new state and
-    the recorded signals at t_k.
+    Every per-trajectory quantity is a (B,) array (`noise` is (B, 2)). `t_f`, `t_b` are the network
+    delays [s]; on a packet network `age_f`, `age_b` (whole steps) are the ages of what each side
+    holds, and the channel reads its lines at those ages instead (`packets.py`). Returns the new
+    state and the recorded signals at t_k.
     """
-    inputs = (k, f_star, t_f, t_b, noise)
+    t_f_read = t_f if age_f is None else age_f * config.dt
+    t_b_read = t_b if age_b is None else age_b * config.dt
+    inputs = (k, f_star, t_f_read, t_b_read, noise)
     sig, memo = _solve_step(config, params, channel, state, inputs)
     power = sig["M1_port"] * sig["N1"] - sig["M2"] * sig["N2_port"]
     energy, energy_error = add_compensated(state.energy, state.energy_error, config.dt * power)
@@ -274,7 +286,7 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
 
     # After divergence the state is frozen (so nothing overflows into NaN gradients) and records are NaN.
     keep = lambda new, old: jnp.where(ok, new, old)
-    solved = Ports(k, sig["M1_port"], sig["N2_port"], t_f, t_b, config.dt, sig["N1"], sig["M2"])
+    solved = Ports(k, sig["M1_port"], sig["N2_port"], t_f_read, t_b_read, config.dt, sig["N1"], sig["M2"])
     new_state = LoopState(
         x_m=keep(sig["x_m"], state.x_m), v_m=keep(sig["v_m"], state.v_m),
         x_s=keep(sig["x_s"], state.x_s), v_s=keep(sig["v_s"], state.v_s),
@@ -283,7 +295,7 @@ def step(config: SimConfig, params: Params, channel, state: LoopState, k, f_star
         diverged_at=diverged_at, healthy=state.healthy)
     new_state = new_state.replace(healthy=_healthy(config, new_state))
     nan = jnp.asarray(jnp.nan, state.v_m.dtype)
-    values = dict(sig, T_f=t_f, T_b=t_b, E=energy)
+    values = dict(sig, T_f=t_f, T_b=t_b, E=energy, age_f=t_f_read, age_b=t_b_read)
     for name in RECEIVED_SIGNALS:
         if name in config.record:
             if name not in memo:
@@ -302,13 +314,18 @@ def _line_adjoint(config: SimConfig, channel) -> bool:
 
 
 def _step_inputs(drive: Drive):
-    """The drive as tables, and ``per_step(tables, k) -> (f_star, t_f, t_b, noise)`` at step k."""
+    """The drive as tables, and ``per_step(tables, k) -> (f_star, t_f, t_b, noise[, age_f, age_b])``
+    at step k (the ages on a packet network)."""
     holds = [h.hold_steps for h in (drive.delay_forward, drive.delay_backward, drive.noise)]
     tables = (drive.force.T, [h.values.swapaxes(0, 1) for h in (drive.delay_forward, drive.delay_backward, drive.noise)])
+    if drive.packets is not None:
+        tables += ((drive.packets.age_forward.T, drive.packets.age_backward.T),)
 
     def per_step(tables, k):
-        force, held = tables                                # force (N, B): one row per step
-        return (force[k], *[values[jnp.minimum(k // hold, values.shape[0] - 1)] for values, hold in zip(held, holds)])
+        force, held = tables[:2]                            # force (N, B): one row per step
+        ages = tuple(a[k] for a in tables[2]) if len(tables) > 2 else ()
+        return (force[k], *[values[jnp.minimum(k // hold, values.shape[0] - 1)] for values, hold in zip(held, holds)],
+                *ages)
 
     return tables, per_step
 
@@ -330,7 +347,7 @@ def rollout(params: Params, drive: Drive, config: SimConfig, channel=None):
         if "t" in config.record:
             records["t"] = config.times()
         return records, status
-    if config.block and block_path.supports(channel):
+    if config.block and block_path.supports(channel) and drive.packets is None:
         return block_path.block_rollout(params, drive, config, channel)
     dtype = config.dtype
     params = params.astype(dtype)
@@ -430,12 +447,24 @@ _tally_jit = jax.jit(tally_rollout, static_argnames=("config",))
 
 
 def check_drive(drive: Drive, config: SimConfig) -> None:
-    """Refuse a drive the loop would silently distort: delays outside [0, max_delay] (a read past
-    the delay line would be cut short, and the recorded delay would not be the applied one), or
-    non-finite values. Skipped for traced drives (inside a user's jit)."""
-    leaves = (drive.force, drive.delay_forward.values, drive.delay_backward.values, drive.noise.values)
-    if any(isinstance(a, jax.core.Tracer) for a in leaves):
+    """Refuse a drive the loop would silently distort: delays or packet ages outside [0, max_delay]
+    (a read past the delay line would be cut short, and the recorded delay would not be the applied
+    one), or non-finite values. Skipped for traced drives (inside a user's jit)."""
+    if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(drive)):
         return
+    if drive.packets is not None:
+        for name, age in (("forward", drive.packets.age_forward), ("backward", drive.packets.age_backward)):
+            age = np.asarray(age)
+            if age.shape != tuple(drive.force.shape):
+                raise UserError(f"the {name} packet ages have shape {age.shape}, the force {tuple(drive.force.shape)}")
+            if age.size and (not np.isfinite(age).all() or age.min() < 0 or (age != np.round(age)).any()):
+                raise UserError(f"the {name} packet ages must be whole steps >= 0")
+            oldest = float(age.max()) * config.dt if age.size else 0.0
+            if oldest > config.max_delay * (1 + 1e-6):
+                k = np.unravel_index(int(np.argmax(age)), age.shape)[1]
+                raise UserError(f"the {name} line holds a sample {oldest:.6g} s old at t = {k * config.dt:.6g} s "
+                                f"(packet loss), beyond the delay line's capacity max_delay = {config.max_delay:.6g} s: "
+                                "raise max_delay")
     for name, held in (("forward", drive.delay_forward), ("backward", drive.delay_backward)):
         values = np.asarray(held.values)
         if values.size and not np.isfinite(values).all():
