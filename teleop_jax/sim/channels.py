@@ -50,7 +50,9 @@ from . import delay as delay_line
 
 class Ports(NamedTuple):
     """What a channel sees at step k: the port inputs (`Affine` in the unknown velocities for an
-    affine channel), this step's delays (B,) in seconds, the step index and the time step. In
+    affine channel), this step's delays (B,) in seconds at which each side reads its lines (the
+    network's delays; on a packet network the age of the newest packet each side holds, whole
+    steps: `packets.py`), the step index and the time step. In
     `update`, every field holds the solved value and `n1`, `m2` the outputs the ports got."""
 
     k: Any

@@ -1,0 +1,229 @@
+"""Packet loss: tracking and passivity of every registry channel, with and without the passivity
+controller, on a packet network (`teleop_jax.sim.packets`), and what a packet line costs.
+
+    python benchmarks/packet_loss.py [--rollouts 128] [--duration 20] [--run RUN ...] [--data PATH.h5]
+        [--cost-batch 4096] [--cost-steps 2000] [--quick]
+
+1. **Tracking and passivity.** Verify's held-out rollouts (`verify.closed_loop.held_out_rollouts`:
+   operator forces never trained on, draws of their own) under the training disturbance (the
+   paper's held delay jitter and in-loop band-limited noise), each on a packet network with packets
+   every 1 ms and every 10 ms and Bernoulli loss of 0, 10 and 30 % or Gilbert–Elliott loss of 10 %
+   in bursts of 10 packets on average, each direction with its own draws (the same draws for every
+   channel), and on the interpolated delay line for reference. Every registry channel (the
+   learned one with `--run`) bare and inside the controller (``+pc``): position and force tracking
+   RMS, the share of passive rollouts and of diverged ones (`evaluate.summarise`'s definitions),
+   and for the controlled channels what the controller costs in tracking (controlled RMS / bare
+   RMS, where both are healthy).
+2. **Cost.** The step loop's rate (trajectory-steps per second, best of three, compile apart) at
+   `--cost-batch` × `--cost-steps` with every signal recorded (`sim.SIGNALS`, the ages too on the
+   packet line), the simulator benchmark's scenario (`benchmarks/simulator.py`: modified wave
+   channel, jitter, noise, a random force mixture), on the interpolated line and on packet lines,
+   measured in the same run: the ratio is the packet line's step time over the interpolated line's.
+
+Writes benchmarks/results/packet_loss.json and benchmarks/results/packet_loss.png and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's teleop_jax
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common import add_run_arguments, data_config, learned_channel, timed, write_results  # noqa: E402
+from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax.evaluate import Condition, build_drive, public, summarise  # noqa: E402
+from teleop_jax.plotting.packets import plot_packet_loss  # noqa: E402
+from teleop_jax.sim import SIGNALS, PassivityControlled, SimConfig, paper_params, params_from_dict, simulate  # noqa: E402
+from teleop_jax.sim import simulate_tally  # noqa: E402
+from teleop_jax.sim.loop import AGE_SIGNALS  # noqa: E402
+from teleop_jax.sim.packets import Bernoulli, GilbertElliott, PacketNetwork  # noqa: E402
+from teleop_jax.verify.closed_loop import held_out_rollouts  # noqa: E402
+
+OUT = Path(__file__).resolve().parent / "results"
+PERIODS_MS = (1, 10)
+LOSSES = (("bernoulli", Bernoulli(0.0)), ("bernoulli", Bernoulli(0.1)), ("bernoulli", Bernoulli(0.3)),
+          ("gilbert-elliott", GilbertElliott(0.1, 10.0)))
+CAPACITY = 2.0      # s: the lines hold the oldest sample a side may hold (a draw beyond it is refused)
+LOSS_SEED = 30_000  # the loss draws' key, the same for every channel (common random numbers)
+
+
+def channels_of(runs, dt: float) -> dict:
+    """{label: (channel, base label, controlled)}: every registry channel bare and inside the controller."""
+    out = {}
+    names = [n for n in registry.REGISTRY if not registry.needs_run(n)]
+    for name in names:
+        channel = registry.make(name, dt=dt)
+        out[name] = (channel, name, False)
+        out[name + registry.PC_SUFFIX] = (PassivityControlled.around(channel), name, True)
+    for spec in runs:
+        channel, label = learned_channel(spec, dt)
+        out[label] = (channel, label, False)
+        out[label + registry.PC_SUFFIX] = (PassivityControlled.around(channel), label, True)
+    return out
+
+
+def networks(dt: float):
+    """(description, network or None) of every condition: the interpolated line first."""
+    out = [("interpolated line", None)]
+    for period_ms in PERIODS_MS:
+        period = int(round(period_ms * 1e-3 / dt))
+        for kind, loss in LOSSES:
+            out.append((None, PacketNetwork(period, loss)))
+    return out
+
+
+def tracking(args, cfg, params) -> list[dict]:
+    setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, seed=0)
+    condition = Condition(delay=cfg.delay, jitter_variance=cfg.jitter_variance, noise_power=cfg.noise_power,
+                          name="training disturbance")
+    line_drive = build_drive(force, [condition], setup)
+    drives = []
+    for _, network in networks(setup.dt):
+        drive = line_drive if network is None else network.apply(jax.random.PRNGKey(LOSS_SEED), line_drive, setup.dt)
+        drives.append((network, drive))
+    rows = []
+    for label, (channel, base, controlled) in channels_of(args.run, setup.dt).items():
+        config = dataclasses.replace(setup.sim_config([condition], chunk=getattr(channel, "group", 0)),
+                                     max_delay=CAPACITY)
+        for network, drive in drives:
+            start = time.perf_counter()
+            tally, status = simulate_tally(params, drive, config, channel)
+            jax.block_until_ready(status)
+            summary = public(summarise(tally, status))
+            loss = network.loss if network is not None else None
+            row = dict(channel=label, base=base, controlled=controlled,
+                       network="interpolated line" if network is None else network.describe(setup.dt),
+                       period_ms=None if network is None else network.period * setup.dt * 1e3,
+                       loss=None if network is None else ("gilbert-elliott" if isinstance(loss, GilbertElliott)
+                                                          else "bernoulli"),
+                       rate=None if network is None else loss.rate,
+                       burst=None if network is None else loss.mean_burst,
+                       **summary, seconds=time.perf_counter() - start)
+            if network is not None:
+                oldest = max(float(np.max(drive.packets.age_forward)), float(np.max(drive.packets.age_backward)))
+                row["oldest_held_sample_s"] = oldest * setup.dt
+            rows.append(row)
+            print(f"{label:<22} {row['network']:<52} position {row['position_rms_m']:.4g} m, force "
+                  f"{row['force_rms_N']:.4g} N, passive {100 * row['share_passive']:.0f} %, diverged "
+                  f"{100 * row['share_diverged']:.0f} % ({row['seconds']:.1f} s)", flush=True)
+    for row in rows:                                              # what the controller costs in tracking
+        if row["controlled"]:
+            bare = next(r for r in rows if r["base"] == row["base"] and not r["controlled"]
+                        and r["network"] == row["network"])
+            for key in ("position_rms_m", "force_rms_N"):
+                ok = math.isfinite(bare[key]) and math.isfinite(row[key]) and bare[key] > 0
+                row[key.replace("_rms", "_cost").rsplit("_", 1)[0] + "_ratio"] = row[key] / bare[key] if ok else None
+    return rows, setup
+
+
+def realised_loss() -> list[dict]:
+    """The loss models' realised statistics over 10^6 packets per direction."""
+    from teleop_jax.sim.packets import loss_statistics
+
+    out = []
+    for _, loss in LOSSES[1:]:
+        rate, burst = loss_statistics(loss.draw(jax.random.PRNGKey(LOSS_SEED), 10 ** 6))
+        out.append(dict(model=type(loss).__name__, rate=loss.rate, mean_burst=loss.mean_burst, packets=10 ** 6,
+                        realised_rate=rate, realised_mean_burst=burst))
+    return out
+
+
+def cost(batch: int, n_steps: int) -> dict:
+    """The step loop at batch × n_steps, every signal recorded, interpolated line against packet lines."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from simulator import drive_for
+
+    params = paper_params()
+    drive = drive_for(batch, n_steps)
+    config = SimConfig(n_steps=n_steps, dt=1e-3, max_delay=CAPACITY, record=SIGNALS)
+    with_ages = dataclasses.replace(config, record=SIGNALS + AGE_SIGNALS)
+    out = dict(batch=batch, n_steps=n_steps, signals=len(SIGNALS), scenario="benchmarks/simulator.py's: modified "
+               "wave, delay 0.1 s + held jitter N(0, 0.001 s^2), in-loop noise P=1, random force mixture, float32")
+    runs = [("interpolated line", drive, config)]
+    for period, loss in ((1, Bernoulli(0.0)), (10, GilbertElliott(0.1, 10.0))):
+        on_net = PacketNetwork(period, loss).apply(jax.random.PRNGKey(LOSS_SEED), drive, 1e-3)
+        label = PacketNetwork(period, loss).describe(1e-3)
+        runs.append((label, on_net, config))
+        runs.append((label + ", ages recorded too", on_net, with_ages))
+    for label, d, c in runs:
+        first, best = timed(lambda: simulate(params, d, c)[1])
+        out[label] = dict(compile_and_first_run_s=first, run_s=best, steps_per_s=batch * n_steps / best,
+                          load=os.getloadavg()[0])
+        print(f"cost   {label:<64} {batch * n_steps / best:.3g} trajectory-steps/s "
+              f"(best of 3: {best:.2f} s; load {os.getloadavg()[0]:.2f})", flush=True)
+    base = out["interpolated line"]["run_s"]
+    out["ratio_to_interpolated"] = {label: out[label]["run_s"] / base for label, _, _ in runs[1:]}
+    return out
+
+
+def print_table(rows, setup, n):
+    print(f"\n{n} held-out rollouts x {setup.duration:g} s, training disturbance (jitter + in-loop noise)")
+    print("| channel | network | position RMS [m] | force RMS [N] | passive | diverged | controller's cost "
+          "(position, force) |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | --- |")
+    for r in rows:
+        cost_ = ""
+        if r["controlled"]:
+            fmt = lambda x: f"×{x:.3g}" if x is not None else "—"
+            cost_ = f"{fmt(r.get('position_cost_ratio'))}, {fmt(r.get('force_cost_ratio'))}"
+        print(f"| {r['channel']} | {r['network']} | {r['position_rms_m']:.4g} | {r['force_rms_N']:.4g} | "
+              f"{100 * r['share_passive']:.0f} % | {100 * r['share_diverged']:.0f} % | {cost_} |")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rollouts", type=int, default=128)
+    parser.add_argument("--duration", type=float, default=20.0)
+    parser.add_argument("--cost-batch", type=int, default=4096)
+    parser.add_argument("--cost-steps", type=int, default=2000)
+    parser.add_argument("--skip-cost", action="store_true", help="no cost measurement")
+    parser.add_argument("--cost-only", action="store_true", help="only the cost measurement (prints; writes nothing)")
+    parser.add_argument("--quick", action="store_true", help="8 rollouts x 2 s, cost at 256 x 500 (smoke check)")
+    add_run_arguments(parser)
+    parser.add_argument("--out", default=str(OUT / "packet_loss.json"))
+    args = parser.parse_args()
+    if args.quick:
+        args.rollouts, args.duration, args.cost_batch, args.cost_steps = 8, 2.0, 256, 500
+    cfg = data_config(args.data)
+    params = params_from_dict(dict(cfg.params))
+    results = dict(machine=dict(cpu_count=os.cpu_count(), jax=jax.__version__, load_at_start=os.getloadavg()),
+                   rollouts=args.rollouts, duration_s=args.duration, capacity_s=CAPACITY,
+                   learned="none: pass --run RUN for a trained channel" if not args.run else list(args.run))
+    results["loss_statistics"] = realised_loss()
+    for s in results["loss_statistics"]:
+        print(f"loss   {s['model']} rate {s['rate']:g}, mean burst {s['mean_burst']:.3g}: realised "
+              f"{s['realised_rate']:.4f}, mean burst {s['realised_mean_burst']:.3f} over {s['packets']} packets")
+    if not args.skip_cost:
+        results["cost"] = cost(args.cost_batch, args.cost_steps)
+        if args.cost_only:
+            print(results["cost"]["ratio_to_interpolated"])
+            return
+    rows, setup = tracking(args, cfg, params)
+    results["rows"] = rows
+    results["machine"]["load_at_end"] = os.getloadavg()
+    out = Path(args.out)
+    write_results(out, results)
+    png = out.with_suffix(".png")
+    plot_packet_loss([r for r in rows if r["period_ms"] is not None], png,
+                     title=f"{args.rollouts} held-out rollouts × {args.duration:g} s under the training disturbance "
+                           "(delay 0.1 s + held jitter, in-loop noise); dashed: inside the passivity controller")
+    print(f"wrote {png}")
+    print_table(rows, setup, args.rollouts)
+    if "cost" in results:
+        ratios = results["cost"]["ratio_to_interpolated"]
+        print("\ncost: packet line step time / interpolated line's at batch "
+              f"{args.cost_batch} x {args.cost_steps} steps, every signal recorded: "
+              + "; ".join(f"{k}: {v:.2f}" for k, v in ratios.items()))
+
+
+if __name__ == "__main__":
+    main()
