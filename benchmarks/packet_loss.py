@@ -14,7 +14,8 @@ controller, on a packet network (`teleop_jax.sim.packets`), and what a packet li
    RMS, the share of passive rollouts and of diverged ones (`evaluate.summarise`'s definitions),
    and for the controlled channels what the controller costs in tracking (controlled RMS / bare
    RMS, where both are healthy).
-2. **Cost.** The step loop's rate (trajectory-steps per second, best of three, compile apart) at
+2. **Cost.** The step loop's rate (trajectory-steps per second, best of `ROUNDS` interleaved rounds,
+   compile apart) at
    `--cost-batch` × `--cost-steps` with every signal recorded (`sim.SIGNALS`, the ages too on the
    packet line), the simulator benchmark's scenario (`benchmarks/simulator.py`: modified wave
    channel, jitter, noise, a random force mixture), on the interpolated line and on packet lines,
@@ -38,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common import add_run_arguments, data_config, learned_channel, timed, write_results  # noqa: E402
+from common import add_run_arguments, data_config, learned_channel, write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.evaluate import Condition, build_drive, public, summarise  # noqa: E402
 from teleop_jax.plotting.packets import plot_packet_loss  # noqa: E402
@@ -53,7 +54,8 @@ PERIODS_MS = (1, 10)
 LOSSES = (("bernoulli", Bernoulli(0.0)), ("bernoulli", Bernoulli(0.1)), ("bernoulli", Bernoulli(0.3)),
           ("gilbert-elliott", GilbertElliott(0.1, 10.0)))
 CAPACITY = 2.0      # s: the lines hold the oldest sample a side may hold (a draw beyond it is refused)
-LOSS_SEED = 30_000  # the loss draws' key, the same for every channel (common random numbers)
+LOSS_SEED = 30_000
+ROUNDS = 7          # timed rounds of the cost measurement  # the loss draws' key, the same for every channel (common random numbers)
 
 
 def channels_of(runs, dt: float) -> dict:
@@ -154,12 +156,25 @@ def cost(batch: int, n_steps: int) -> dict:
         label = PacketNetwork(period, loss).describe(1e-3)
         runs.append((label, on_net, config))
         runs.append((label + ", ages recorded too", on_net, with_ages))
-    for label, d, c in runs:
-        first, best = timed(lambda: simulate(params, d, c)[1])
-        out[label] = dict(compile_and_first_run_s=first, run_s=best, steps_per_s=batch * n_steps / best,
-                          load=os.getloadavg()[0])
-        print(f"cost   {label:<64} {batch * n_steps / best:.3g} trajectory-steps/s "
-              f"(best of 3: {best:.2f} s; load {os.getloadavg()[0]:.2f})", flush=True)
+    # Compiled first, then timed in interleaved rounds (best of `ROUNDS` each): the machine is
+    # shared, and a burst of load then hits every variant alike rather than one.
+    calls = {label: (lambda d=d, c=c: simulate(params, d, c)[1]) for label, d, c in runs}
+    first = {}
+    for label, call in calls.items():
+        start = time.perf_counter()
+        jax.block_until_ready(call())
+        first[label] = time.perf_counter() - start
+    best = dict.fromkeys(calls, float("inf"))
+    for _ in range(ROUNDS):
+        for label, call in calls.items():
+            start = time.perf_counter()
+            jax.block_until_ready(call())
+            best[label] = min(best[label], time.perf_counter() - start)
+    for label in calls:
+        out[label] = dict(compile_and_first_run_s=first[label], run_s=best[label],
+                          steps_per_s=batch * n_steps / best[label], load=os.getloadavg()[0])
+        print(f"cost   {label:<64} {batch * n_steps / best[label]:.3g} trajectory-steps/s "
+              f"(best of {ROUNDS}: {best[label]:.3f} s; load {os.getloadavg()[0]:.2f})", flush=True)
     base = out["interpolated line"]["run_s"]
     out["ratio_to_interpolated"] = {label: out[label]["run_s"] / base for label, _, _ in runs[1:]}
     return out

@@ -187,3 +187,22 @@ def test_bad_packet_flags_are_one_line_errors(args, message, capsys):
                 else ["simulate", "--duration", "0.2", *args])
     err = capsys.readouterr().err
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("name", ["modified-wave", "fir-wave", "observed-wave+pc"])
+def test_a_side_sees_a_change_only_once_a_packet_sent_after_it_has_arrived(name):
+    """Network causality on a lossy packet line: push the operator force from k0 on; the slave's M2
+    and x_s stay bit-identical until the first step that holds a packet sent at k0 or later."""
+    k0, n = 200, 500
+    channel = registry.make(name, dt=DT)
+    config = SimConfig(n_steps=n, max_delay=0.5, dtype="float64", record=("M2", "x_s"))
+    drive = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), _drive(batch=1, n_steps=n, delay=0.02))
+    drive = PacketNetwork(4, GilbertElliott(0.3, 5.0)).apply(jax.random.PRNGKey(7), drive, DT)
+    base, _ = simulate(paper_params(), drive, config, channel)
+    pushed, _ = simulate(paper_params(), drive.replace(force=drive.force.at[:, k0:].add(5.0)), config, channel)
+    held_since = np.arange(n) - np.asarray(drive.packets.age_forward[0])
+    first_arrival = int(np.argmax(held_since >= k0))
+    assert first_arrival >= k0 + 20                                     # the delay at least
+    for key in ("M2", "x_s"):
+        differs = np.flatnonzero(np.asarray(base[key][0]) != np.asarray(pushed[key][0]))
+        assert differs.size and differs[0] >= first_arrival, (key, differs[:1], first_arrival)
