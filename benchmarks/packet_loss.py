@@ -180,8 +180,7 @@ def cost(batch: int, n_steps: int) -> dict:
     return out
 
 
-def print_table(rows, setup, n):
-    print(f"\n{n} held-out rollouts x {setup.duration:g} s, training disturbance (jitter + in-loop noise)")
+def print_table(rows):
     print("| channel | network | position RMS [m] | force RMS [N] | passive | diverged | controller's cost "
           "(position, force) |")
     print("| --- | --- | ---: | ---: | ---: | ---: | --- |")
@@ -202,12 +201,19 @@ def main():
     parser.add_argument("--cost-steps", type=int, default=2000)
     parser.add_argument("--skip-cost", action="store_true", help="no cost measurement")
     parser.add_argument("--cost-only", action="store_true", help="only the cost measurement (prints; writes nothing)")
+    parser.add_argument("--replot", action="store_true", help="only the figure and the table, from the JSON of --out")
     parser.add_argument("--quick", action="store_true", help="8 rollouts x 2 s, cost at 256 x 500 (smoke check)")
     add_run_arguments(parser)
     parser.add_argument("--out", default=str(OUT / "packet_loss.json"))
     args = parser.parse_args()
     if args.quick:
         args.rollouts, args.duration, args.cost_batch, args.cost_steps = 8, 2.0, 256, 500
+    out = Path(args.out)
+    if args.replot:
+        from teleop_jax.io.jsonfile import read_json
+
+        report(read_json(out), out.with_suffix(".png"))
+        return
     cfg = data_config(args.data)
     params = params_from_dict(dict(cfg.params))
     results = dict(machine=dict(cpu_count=os.cpu_count(), jax=jax.__version__, load_at_start=os.getloadavg()),
@@ -224,20 +230,31 @@ def main():
             return
     rows, setup = tracking(args, cfg, params)
     results["rows"] = rows
+    results["condition"] = setup_text(setup, cfg)
     results["machine"]["load_at_end"] = os.getloadavg()
-    out = Path(args.out)
     write_results(out, results)
-    png = out.with_suffix(".png")
-    plot_packet_loss([r for r in rows if r["period_ms"] is not None], png,
-                     title=f"{args.rollouts} held-out rollouts × {args.duration:g} s under the training disturbance "
-                           "(delay 0.1 s + held jitter, in-loop noise); dashed: inside the passivity controller")
+    report(results, out.with_suffix(".png"))
+
+
+def setup_text(setup, cfg) -> str:
+    return (f"held-out rollouts x {setup.duration:g} s, training disturbance: delay {cfg.delay:g} s + held jitter "
+            f"N(0, {cfg.jitter_variance:g} s^2) every {setup.jitter_sample_time:g} s, {setup.noise_mode} noise power "
+            f"{cfg.noise_power:g} every {setup.noise_sample_time:g} s, free space")
+
+
+def report(results: dict, png) -> None:
+    """The figure and the table of a results dict."""
+    rows, n, duration = results["rows"], results["rollouts"], results["duration_s"]
+    plot_packet_loss([r for r in rows if r["period_ms"] is not None], png, free_space=True,
+                     title=f"{n} held-out rollouts × {duration:g} s under the training disturbance (delay 0.1 s + "
+                           "held jitter, in-loop noise), free space; dashed: inside the passivity controller")
     print(f"wrote {png}")
-    print_table(rows, setup, args.rollouts)
+    print(f"\n{n} {results.get('condition', '')}")
+    print_table(rows)
     if "cost" in results:
-        ratios = results["cost"]["ratio_to_interpolated"]
-        print("\ncost: packet line step time / interpolated line's at batch "
-              f"{args.cost_batch} x {args.cost_steps} steps, every signal recorded: "
-              + "; ".join(f"{k}: {v:.2f}" for k, v in ratios.items()))
+        c = results["cost"]
+        print(f"\ncost: packet line step time / interpolated line's at batch {c['batch']} x {c['n_steps']} steps, "
+              "every signal recorded: " + "; ".join(f"{k}: {v:.2f}" for k, v in c["ratio_to_interpolated"].items()))
 
 
 if __name__ == "__main__":

@@ -10,18 +10,21 @@ import matplotlib.pyplot as plt  # noqa: E402
 from ..io.atomic import save_figure  # noqa: E402
 from .closed_loop import COLOURS  # noqa: E402
 
-METRICS = (("position_rms_m", "position tracking RMS x_m − x_s [m]", True),
-           ("force_rms_N", "force tracking RMS F_h − F_e [N]\n(in free space F_e = 0: the operator's force)", True),
-           ("share_passive", "share of passive rollouts [%]", False))
+METRICS = (("position_rms_m", "position RMS x_m − x_s [m]", True),
+           ("force_rms_N", "force RMS F_h − F_e [N]", True),
+           ("share_passive", "passive rollouts [%]", False))
+FREE_SPACE_NOTE = "free space: F_e = 0, so F_h − F_e is the operator's force,\nthe same for every channel"
 
 
-def plot_packet_loss(rows: list[dict], path, title: str = "") -> None:
+def plot_packet_loss(rows: list[dict], path, title: str = "", free_space: bool = False) -> None:
     """One column per packet period, one row per metric; x the loss rate [%]. Each channel has a
     colour, solid bare and dashed inside the passivity controller; Bernoulli losses are joined by
     lines, Gilbert–Elliott (bursty) losses are open markers. Diverged conditions (no healthy
     rollout) leave a gap in the tracking rows. `rows`: dicts with ``channel``, ``base`` (the channel
     without the controller), ``controlled``, ``period_ms``, ``loss`` ('bernoulli' or
-    'gilbert-elliott'), ``rate``, ``burst`` and the metrics."""
+    'gilbert-elliott'), ``rate``, ``burst`` and the metrics. Channels drawn later are drawn thinner,
+    so that one with the same numbers as an earlier one leaves it visible. `free_space` notes on the
+    force row that it is the operator's force."""
     periods = sorted({r["period_ms"] for r in rows})
     bases = list(dict.fromkeys(r["base"] for r in rows))
     fig, axes = plt.subplots(len(METRICS), len(periods), figsize=(5.2 * len(periods) + 2.8, 9.0), sharex=True,
@@ -34,7 +37,8 @@ def plot_packet_loss(rows: list[dict], path, title: str = "") -> None:
                     mine = [r for r in rows if r["period_ms"] == period and r["base"] == base
                             and r["controlled"] == controlled]
                     value = lambda r: 100 * r[key] if key == "share_passive" else r[key]
-                    style = dict(color=COLOURS[c % len(COLOURS)], linestyle="--" if controlled else "-")
+                    style = dict(color=COLOURS[c % len(COLOURS)], linestyle="--" if controlled else "-",
+                                 linewidth=max(3.2 - 0.5 * c, 0.8))
                     line = sorted((r for r in mine if r["loss"] == "bernoulli"), key=lambda r: r["rate"])
                     ax.plot([100 * r["rate"] for r in line], [value(r) for r in line], marker="o", markersize=4,
                             label=f"{base}{' + controller' if controlled else ''}" if (i, j) == (0, 0) else None,
@@ -46,6 +50,8 @@ def plot_packet_loss(rows: list[dict], path, title: str = "") -> None:
                 ax.set_yscale("log")
             else:
                 ax.set_ylim(-5, 105)
+            if key == "force_rms_N" and free_space:
+                ax.text(0.03, 0.06, FREE_SPACE_NOTE, transform=ax.transAxes, fontsize=8, color="0.3")
             ax.grid(True, alpha=0.3)
             if j == 0:
                 ax.set_ylabel(label)
