@@ -41,10 +41,9 @@ import numpy as np  # noqa: E402
 
 from common import add_run_arguments, data_config, learned_channel, write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
-from teleop_jax.evaluate import Condition, build_drive, public, summarise  # noqa: E402
+from teleop_jax.evaluate import Condition, build_drive, evaluate, public  # noqa: E402
 from teleop_jax.plotting.packets import plot_packet_loss  # noqa: E402
 from teleop_jax.sim import SIGNALS, PassivityControlled, SimConfig, paper_params, params_from_dict, simulate  # noqa: E402
-from teleop_jax.sim import simulate_tally  # noqa: E402
 from teleop_jax.sim.loop import AGE_SIGNALS  # noqa: E402
 from teleop_jax.sim.packets import Bernoulli, GilbertElliott, PacketNetwork  # noqa: E402
 from teleop_jax.verify.closed_loop import held_out_rollouts  # noqa: E402
@@ -73,58 +72,49 @@ def channels_of(runs, dt: float) -> dict:
     return out
 
 
-def networks(dt: float):
-    """(description, network or None) of every condition: the interpolated line first."""
-    out = [("interpolated line", None)]
+def conditions_of(cfg, dt: float) -> list:
+    """The training disturbance on the interpolated line (for reference), then on every network."""
+    train = dict(delay=cfg.delay, jitter_variance=cfg.jitter_variance, noise_power=cfg.noise_power)
+    out = [Condition(**train, name="interpolated line")]
     for period_ms in PERIODS_MS:
-        period = int(round(period_ms * 1e-3 / dt))
-        for kind, loss in LOSSES:
-            out.append((None, PacketNetwork(period, loss)))
+        for _, loss in LOSSES:
+            network = PacketNetwork(int(round(period_ms * 1e-3 / dt)), loss)
+            out.append(Condition(**train, network=network, name=network.describe(dt)))
     return out
 
 
 def tracking(args, cfg, params) -> list[dict]:
+    """`evaluate` of every channel under every condition: one row per (channel, condition)."""
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, seed=0)
-    condition = Condition(delay=cfg.delay, jitter_variance=cfg.jitter_variance, noise_power=cfg.noise_power,
-                          name="training disturbance")
-    line_drive = build_drive(force, [condition], setup)
-    drives = []
-    for _, network in networks(setup.dt):
-        drive = line_drive if network is None else network.apply(jax.random.PRNGKey(LOSS_SEED), line_drive, setup.dt)
-        drives.append((network, drive))
-    rows = []
-    for label, (channel, base, controlled) in channels_of(args.run, setup.dt).items():
-        config = dataclasses.replace(setup.sim_config([condition], chunk=getattr(channel, "group", 0)),
-                                     max_delay=CAPACITY)
-        for network, drive in drives:
-            start = time.perf_counter()
-            tally, status = simulate_tally(params, drive, config, channel)
-            jax.block_until_ready(status)
-            summary = public(summarise(tally, status))
-            loss = network.loss if network is not None else None
-            row = dict(channel=label, base=base, controlled=controlled,
-                       network="interpolated line" if network is None else network.describe(setup.dt),
-                       period_ms=None if network is None else network.period * setup.dt * 1e3,
-                       loss=None if network is None else ("gilbert-elliott" if isinstance(loss, GilbertElliott)
-                                                          else "bernoulli"),
-                       rate=None if network is None else loss.rate,
-                       burst=None if network is None else loss.mean_burst,
-                       **summary, seconds=time.perf_counter() - start)
-            if network is not None:
-                oldest = max(float(np.max(drive.packets.age_forward)), float(np.max(drive.packets.age_backward)))
-                row["oldest_held_sample_s"] = oldest * setup.dt
-            rows.append(row)
-            print(f"{label:<22} {row['network']:<52} position {row['position_rms_m']:.4g} m, force "
-                  f"{row['force_rms_N']:.4g} N, passive {100 * row['share_passive']:.0f} %, diverged "
-                  f"{100 * row['share_diverged']:.0f} % ({row['seconds']:.1f} s)", flush=True)
-    for row in rows:                                              # what the controller costs in tracking
+    conditions = conditions_of(cfg, setup.dt)
+    channels = channels_of(args.run, setup.dt)
+    rows = evaluate({label: channel for label, (channel, _, _) in channels.items()}, conditions, force, params, setup,
+                    progress=lambda message: print(message, flush=True))
+    oldest = {}
+    for c in conditions[1:]:
+        packets = build_drive(force, [c], setup).packets
+        oldest[c.name] = max(float(np.max(packets.age_forward)), float(np.max(packets.age_backward))) * setup.dt
+    out = []
+    for row in rows:
+        row = public(row)
+        _, base, controlled = channels[row["channel"]]
+        network = next(c.network for c in conditions if c.name == row["name"])
+        loss = None if network is None else network.loss
+        row.update(base=base, controlled=controlled, network=row["name"],
+                   period_ms=None if network is None else network.period * setup.dt * 1e3,
+                   loss=None if network is None else ("gilbert-elliott" if isinstance(loss, GilbertElliott)
+                                                      else "bernoulli"),
+                   rate=None if network is None else loss.rate, burst=None if network is None else loss.mean_burst,
+                   oldest_held_sample_s=oldest.get(row["name"]))
+        out.append(row)
+    for row in out:                                               # what the controller costs in tracking
         if row["controlled"]:
-            bare = next(r for r in rows if r["base"] == row["base"] and not r["controlled"]
+            bare = next(r for r in out if r["base"] == row["base"] and not r["controlled"]
                         and r["network"] == row["network"])
-            for key in ("position_rms_m", "force_rms_N"):
+            for key, name in (("position_rms_m", "position_cost_ratio"), ("force_rms_N", "force_cost_ratio")):
                 ok = math.isfinite(bare[key]) and math.isfinite(row[key]) and bare[key] > 0
-                row[key.replace("_rms", "_cost").rsplit("_", 1)[0] + "_ratio"] = row[key] / bare[key] if ok else None
-    return rows, setup
+                row[name] = row[key] / bare[key] if ok else None
+    return out, setup
 
 
 def realised_loss() -> list[dict]:

@@ -58,6 +58,9 @@ class Condition:
     name: str = ""                    # a label for reports ("training disturbance", ...)
     noise_ports: tuple = (1.0, 1.0)   # scale of the noise on (M1, N2): (1, 0) leaves N2 clean
     gains: tuple = ()                 # (name, value) pairs replacing loop gains (`Params` fields): a design's
+    # A packet network (`sim.packets.PacketNetwork`: send period and loss model, on this condition's
+    # delays); None: the interpolated delay lines.
+    network: object = None
 
     def __post_init__(self):
         ports = tuple(float(x) for x in self.noise_ports)
@@ -82,10 +85,14 @@ class Condition:
         parts += [f"{k} {float(getattr(self, k)):g}" for k in PLANT if getattr(self, k)]
         if self.gains:
             parts.append("gains " + " ".join(f"{k}={v:.4g}" for k, v in self.gains))
+        if self.network is not None:
+            parts.append(self.network.describe())
         return (f"{self.name}: " if self.name else "") + ", ".join(parts)
 
     def as_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        out = dataclasses.asdict(dataclasses.replace(self, network=None))
+        out["network"] = None if self.network is None else self.network.describe()
+        return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,18 +121,29 @@ class Setup:
                          noise_mode=self.noise_mode, dtype=self.dtype, divergence_threshold=1e6, **kw)
 
 
+LOSS_DRAWS = 13     # the packet loss draws' key: `fold_in` of the drive's
+
+
 def build_drive(force, conditions: Sequence[Condition], setup: Setup) -> Drive:
     """The one drive builder: conditions × inputs on the batch axis (condition-major), every
-    condition with the same draws (`make_drive` with one key), scaled by its own variance and power."""
+    condition with the same draws (`make_drive` with one key), scaled by its own variance and power,
+    on its packet network if it has one (loss draws from one key too). The conditions must all have
+    a network or all none (`evaluate` groups them so)."""
     key = jax.random.PRNGKey(setup.seed)
 
     def drive_of(c: Condition) -> Drive:
         drive = make_drive(key, force, setup.dt, delay=c.delay, jitter_variance=c.jitter_variance,
                            jitter_sample_time=setup.jitter_sample_time, noise_power=c.noise_power,
                            noise_sample_time=setup.noise_sample_time, full_tables=True)
-        if c.noise_ports == (1.0, 1.0):
-            return drive
-        return drive.replace(noise=drive.noise.replace(values=drive.noise.values * jnp.asarray(c.noise_ports)[None, None]))
+        if c.noise_ports != (1.0, 1.0):
+            drive = drive.replace(noise=drive.noise.replace(values=drive.noise.values
+                                                            * jnp.asarray(c.noise_ports)[None, None]))
+        if c.network is not None:
+            drive = c.network.apply(jax.random.fold_in(key, LOSS_DRAWS), drive, setup.dt)
+        return drive
+
+    if len({c.network is None for c in conditions}) > 1:
+        raise ValueError("build_drive: give conditions that all have a packet network, or none")
 
     drives = [drive_of(c) for c in conditions]
     f32 = lambda a: jnp.asarray(a, jnp.float32)        # one dtype (no weak types) for every condition
@@ -185,11 +203,26 @@ def worst_rollout(summary: dict) -> int:
     return int(np.argmin(np.where(status >= 0, -np.inf, min_energy)))
 
 
+def sim_config_of(setup: Setup, conditions: Sequence[Condition], drive: Drive, **kw) -> SimConfig:
+    """`setup.sim_config` with lines long enough for the oldest sample a packet network leaves a side
+    holding in `drive`, rounded up to a whole buffer (so that few distinct programs are compiled)."""
+    config = setup.sim_config(conditions, **kw)
+    if drive.packets is None:
+        return config
+    oldest = max(float(jnp.max(drive.packets.age_forward)), float(jnp.max(drive.packets.age_backward))) * setup.dt
+    if oldest <= config.max_delay:
+        return config
+    from .sim.delay import buffer_length
+
+    return dataclasses.replace(config, max_delay=(buffer_length(oldest, setup.dt) - 2) * setup.dt)
+
+
 def _groups(conditions: Sequence[Condition], n_inputs: int, n_steps: int, max_samples: int):
-    """Indices of conditions that share a plant, in chunks of at most `max_samples` steps in all."""
+    """Indices of conditions that share a plant and a kind of line (interpolated or packets), in
+    chunks of at most `max_samples` steps in all."""
     by_plant: dict = {}
     for i, c in enumerate(conditions):
-        by_plant.setdefault(tuple(c.plant().items()), []).append(i)
+        by_plant.setdefault((tuple(c.plant().items()), c.network is None), []).append(i)
     per_chunk = max(1, max_samples // max(1, n_inputs * n_steps))
     for indices in by_plant.values():
         for start in range(0, len(indices), per_chunk):
@@ -210,13 +243,13 @@ def evaluate(channels: Mapping[str, object], conditions: Sequence[Condition], fo
     n_inputs = force.shape[0]
     rows: dict[tuple, dict] = {}
     for label, channel in channels.items():
-        config = setup.sim_config(conditions, chunk=getattr(channel, "group", 0))
         for indices in _groups(conditions, n_inputs, setup.n_steps, max_samples):
             chunk = [conditions[i] for i in indices]
             say(f"{label}: {len(chunk)} condition(s) × {n_inputs} rollouts of {setup.duration:g} s "
                 f"({chunk[0].describe() if len(chunk) == 1 else 'plant ' + str(chunk[0].plant())})")
             start = time.perf_counter()
             drive = build_drive(force, chunk, setup)
+            config = sim_config_of(setup, conditions, drive, chunk=getattr(channel, "group", 0))
             tally, status = simulate_tally(params.replace(**chunk[0].plant()), drive, config, channel)
             jax.block_until_ready(status)
             seconds = time.perf_counter() - start
@@ -234,8 +267,8 @@ def records_of(channels: Mapping[str, object], condition: Condition, force, para
     """The signals of rollouts `indices` of `evaluate`'s batch for one condition, for each channel:
     {label: (records as numpy, status)}, on the very drives `evaluate` used (a rollout's draws
     depend on its place in the batch, so the whole batch's drive is built and the rows taken)."""
-    config = setup.sim_config([condition], record=record)
     drive = build_drive(jnp.asarray(force, jnp.float32), [condition], setup)
+    config = sim_config_of(setup, [condition], drive, record=record)
     rows = jnp.asarray(np.asarray(indices, np.int64))
     drive = jax.tree.map(lambda a: a[rows], drive)
     params = params.replace(**condition.plant())

@@ -206,3 +206,22 @@ def test_a_side_sees_a_change_only_once_a_packet_sent_after_it_has_arrived(name)
     for key in ("M2", "x_s"):
         differs = np.flatnonzero(np.asarray(base[key][0]) != np.asarray(pushed[key][0]))
         assert differs.size and differs[0] >= first_arrival, (key, differs[:1], first_arrival)
+
+
+def test_evaluate_takes_packet_conditions_beside_interpolated_ones():
+    """`evaluate` groups packet conditions apart, draws their losses once for every channel, and a
+    network of packets every step without loss at a whole-step delay scores as the interpolated line."""
+    from teleop_jax.evaluate import Condition, Setup, evaluate
+
+    setup = Setup(duration=0.3)
+    force = jnp.asarray(_drive(batch=3, n_steps=300).force)
+    conditions = [Condition(delay=0.03, noise_power=0.5, name="lines"),
+                  Condition(delay=0.03, noise_power=0.5, network=PacketNetwork(1), name="packets"),
+                  Condition(delay=0.03, noise_power=0.5, network=PacketNetwork(10, GilbertElliott(0.3, 5.0)),
+                            name="lossy")]
+    rows = evaluate({"wave": registry.make("modified-wave")}, conditions, force, paper_params(), setup)
+    lines, packets, lossy = rows
+    assert packets["network"] == "packets every 1 step, 0% loss" and lines["network"] is None
+    for key in ("position_rms_m", "min_energy_J"):
+        assert packets[key] == pytest.approx(lines[key], rel=1e-5, abs=1e-9)
+    assert lossy["position_rms_m"] != pytest.approx(lines["position_rms_m"], rel=1e-6)

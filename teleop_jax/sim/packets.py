@@ -178,11 +178,12 @@ class PacketNetwork:
         if not callable(getattr(self.loss, "draw", None)):
             raise UserError(f"loss model {self.loss!r} has no draw(key, n) method")
 
-    def describe(self, dt: float) -> str:
+    def describe(self, dt: float | None = None) -> str:
         loss = self.loss
         text = (f"Gilbert–Elliott {loss.rate:.0%} loss, mean burst {loss.burst:g}"
                 if isinstance(loss, GilbertElliott) else f"{getattr(loss, 'rate', 0.0):.0%} loss")
-        return f"packets every {self.period * dt * 1e3:g} ms, {text}"
+        every = f"{self.period} step{'s' if self.period > 1 else ''}" if dt is None else f"{self.period * dt * 1e3:g} ms"
+        return f"packets every {every}, {text}"
 
     def lost(self, key, batch: int, n_packets: int):
         """(2, B, P) bool: the loss draws of the forward and the backward direction."""
@@ -270,7 +271,7 @@ class Trace:
     def max_age(self, n_steps: int, dt: float) -> float:
         return float(self.age_steps(n_steps, dt).max()) * dt
 
-    def describe(self, dt: float) -> str:
+    def describe(self, dt: float | None = None) -> str:
         return f"a network trace of {self.send_time.size} packets ({self.lost.mean():.1%} lost)"
 
     def apply(self, key, drive, dt: float):
