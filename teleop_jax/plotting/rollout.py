@@ -16,7 +16,8 @@ def _panel(ax, t, curves, ylabel):
         ax.plot(t, values, style, label=label, linewidth=1.0)
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=7, ncol=len(curves))
+    if curves:                   # a record without this panel's signals leaves it empty
+        ax.legend(loc="upper right", fontsize=7, ncol=len(curves))
 
 
 def mark_divergence(axes, t_div: float, label: str = "diverged") -> None:
@@ -54,10 +55,14 @@ def plot_rollout(records: dict, index: int = 0, title: str = "", path=None, comp
         ax.plot(t, get(records, "E"), label="channel energy E", color="tab:green", linewidth=1.0)
         ax.axhline(0.0, color="k", linewidth=0.5)
         ax.set_ylabel("channel energy E [J]")
-    if "T_f" in records:
+    if "T_f" in records or "age_f" in records:
         twin = ax.twinx()
-        twin.plot(t, 1e3 * get(records, "T_f"), color="tab:purple", linewidth=0.8, label="T_f")
-        twin.set_ylabel("delay T_f [ms]", color="tab:purple")
+        if "T_f" in records:
+            twin.plot(t, 1e3 * get(records, "T_f"), color="tab:purple", linewidth=0.8, label="T_f")
+        if "age_f" in records:    # on a packet network: the age of the sample the slave holds
+            twin.plot(t, 1e3 * get(records, "age_f"), color="tab:orange", linewidth=0.6, label="age_f")
+            twin.legend(loc="lower right", fontsize=7)
+        twin.set_ylabel("delay T_f" + (", age_f" if "age_f" in records else "") + " [ms]", color="tab:purple")
     ax.set_xlabel("time [s]")
     ax.grid(alpha=0.3)
     if status is not None and status >= 0:
