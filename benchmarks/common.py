@@ -37,7 +37,7 @@ def learned_channel(spec: str, dt: float):
     """(channel, label) of a run spec ``RUN``, ``RUN@G`` (both sides' residual gains times G) or
     ``RUN@GM:GS`` (the master's times GM, the slave's times GS; `learned.model.Side`: at 0 a side is
     the exact wave law), to see how much of each learned residual the loop wants."""
-    from teleop_jax.learned.load import channel_of_run
+    from teleop_jax.recipes import channel_of_run
 
     path, _, text = spec.partition("@")
     channel, label = channel_of_run(path, dt), Path(path).name

@@ -1,6 +1,6 @@
 """Benchmark: gradient design against CMA-ES at equal wall time, on the many-parameter problem
 (the four-channel gains left free by exact steady-state tracking, eight, and a 32-tap FIR shaping
-filter on the slave's received wave: 40 parameters, `teleop_jax.design.fir`).
+filter on the slave's received wave: 40 parameters, `teleop_jax.sim.fir`).
 
     python benchmarks/design_fir.py                       # writes benchmarks/results/design-fir.json
     python benchmarks/design_fir.py --fir-taps 0 --out /tmp/design-9-equal-wall.json

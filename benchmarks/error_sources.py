@@ -86,7 +86,7 @@ def main():
     channels = {"modified-wave": registry.make("modified-wave"),
                 "observed-wave": registry.make("observed-wave", noise_sample_time=cfg.noise_sample_time)}
     if args.run:
-        from teleop_jax.learned.load import channel_of_run
+        from teleop_jax.recipes import channel_of_run
         learned = channel_of_run(args.run, cfg.dt)
         learned = learned.with_trust(trust)
         channels = {"learned": learned, "learned" + registry.PC_SUFFIX: PassivityControlled(learned), **channels}

@@ -58,7 +58,7 @@ def main():
     parser.add_argument("--out", default="benchmarks/results/float_rounding.json")
     args = parser.parse_args()
 
-    from teleop_jax.learned.load import channel_of_run
+    from teleop_jax.recipes import channel_of_run
 
     cfg = data_config(args.data)
     params = params_from_dict(dict(cfg.params))

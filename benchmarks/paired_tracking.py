@@ -29,7 +29,7 @@ from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.commands.verify import add_trust_argument, trust_of  # noqa: E402
 from teleop_jax.data.dataset import load_dataset  # noqa: E402
 from teleop_jax.evaluate import evaluate  # noqa: E402
-from teleop_jax.learned.load import channel_of_run  # noqa: E402
+from teleop_jax.recipes import channel_of_run  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
 from teleop_jax.verify.closed_loop import default_conditions, held_out_rollouts  # noqa: E402
 

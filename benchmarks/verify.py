@@ -51,7 +51,7 @@ from common import timed, write_results
 from teleop_jax import channels
 from teleop_jax.evaluate import Setup, build_drive
 from teleop_jax.data.dataset import load_dataset
-from teleop_jax.learned.load import channel_of_run
+from teleop_jax.recipes import channel_of_run
 from teleop_jax.sim import PassivityControlled, params_from_dict, simulate_tally
 from teleop_jax.sim.loop import init_state, step
 from teleop_jax.verify import causal as evidence

@@ -14,17 +14,15 @@ from __future__ import annotations
 from typing import Any, Callable
 
 from .errors import UserError
-from .sim.channels import DelayLineChannel, modified_wave, original_wave, pure_delay
+from .sim.channels import LAWS, DelayLineChannel
 from .sim.observer import observed_wave
-from .sim.passivity import PassivityControlled
-
-PC_SUFFIX = "+pc"
+from .sim.passivity import PC_SUFFIX, PassivityControlled
 
 
 def _learned(run: str | None = None, dt: float | None = None, **_):
     if not run:
         raise UserError("channel 'learned' needs a trained run (--run RUN, or run = \"RUN\" in a config)")
-    from .learned.load import channel_of_run
+    from .recipes import channel_of_run
 
     return channel_of_run(run, dt)
 
@@ -38,15 +36,13 @@ def _deployed(run: str | None = None, dt: float | None = None, **_):
 
 
 def _fir_wave(**_):
-    from .design.fir import FIRWaveChannel, identity_taps
+    from .sim.fir import FIRWaveChannel, identity_taps
 
     return FIRWaveChannel(identity_taps(32))
 
 
 REGISTRY: dict[str, Callable[..., Any]] = {
-    "modified-wave": lambda **_: DelayLineChannel(modified_wave),
-    "wave": lambda **_: DelayLineChannel(original_wave),
-    "pure-delay": lambda **_: DelayLineChannel(pure_delay),
+    **{name: (lambda law: lambda **_: DelayLineChannel(law))(law) for name, law in LAWS.items()},
     # the modified wave law behind the held-noise observer, on the noise's clock (default 0.1 s)
     "observed-wave": lambda noise_sample_time=0.1, **_: observed_wave(sample_time=noise_sample_time),
     "learned": _learned,
@@ -54,7 +50,7 @@ REGISTRY: dict[str, Callable[..., Any]] = {
     # controller, and its analytic part on loops it was not trained for
     "deployed": _deployed,
 }
-BUILTIN = ("modified-wave", "wave", "pure-delay")   # the analytic laws, needing no context
+BUILTIN = tuple(LAWS)   # the analytic laws, needing no context
 
 
 def register(name: str, constructor: Callable[..., Any]) -> None:
@@ -63,7 +59,7 @@ def register(name: str, constructor: Callable[..., Any]) -> None:
     REGISTRY[name] = constructor
 
 
-register("fir-wave", _fir_wave)   # the modified wave with a 32-tap shaping filter at the slave (teleop_jax.design.fir)
+register("fir-wave", _fir_wave)   # the modified wave with a 32-tap shaping filter at the slave (teleop_jax.sim.fir)
 
 
 def check_name(spec: str) -> str:
@@ -75,7 +71,7 @@ def check_name(spec: str) -> str:
 
 
 def needs_run(spec: str) -> bool:
-    return spec.removesuffix(PC_SUFFIX) == "learned"
+    return spec.removesuffix(PC_SUFFIX) in ("learned", "deployed")
 
 
 def make(spec: str, **context):

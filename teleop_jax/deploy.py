@@ -149,7 +149,7 @@ class Envelope:
     def of(cls, params, finetune=None) -> "Envelope":
         """The dataset's loop `params` (`sim.Params`), widened by what fine-tuning's batches held."""
         from .sim import PARAM_NAMES
-        from .verify.closed_loop import CONTACT_STIFFNESS, OPERATOR
+        from .conditions import CONTACT_STIFFNESS, OPERATOR
 
         plant = {k: float(getattr(params, k)) for k in PLANT_FIELDS}
         if finetune is not None and finetune.iterations > 0:
@@ -236,7 +236,7 @@ def deployment(channel, record: dict) -> Deployed:
 # --------------------------------------------------------------------------- the selection
 
 def _conditions(data_config, names):
-    from .verify.closed_loop import default_conditions
+    from .conditions import default_conditions
 
     main, extra = default_conditions(data_config)
     known = {c.name: c for c in main + extra}
@@ -278,7 +278,7 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
     per-condition figures and ratios to the analytic part."""
     from .evaluate import evaluate
     from .learned.channel import zero_residual_channel
-    from .verify.closed_loop import OPERATOR, held_out_rollouts
+    from .conditions import OPERATOR, held_out_rollouts
     from .verify.leaderboard import paired_ratio
 
     sel = settings.selection
@@ -466,13 +466,13 @@ def deployed_base(run, dt: float | None = None):
     from flax import serialization
 
     from .learned import run as causal
-    from .learned.load import channel_of_run
+    from .learned.load import causal_channel
 
     manifest = causal.read_manifest(run)
     record = manifest.get("deployment")
     if not record:
         raise UserError(f"{run} has no deployment: run `teleop-jax deploy {run}` (train makes one by default)")
-    channel = channel_of_run(str(run), dt)          # checks every file of the manifest against its SHA-256
+    channel = causal_channel(str(run), dt)          # checks every file of the manifest against its SHA-256
     if record["base"] == LINEAR:
         channel = linear_only(channel)
     if record["base"] == "fine-tuned":

@@ -74,39 +74,39 @@ def _tex(header, rows, caption: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def table2(metrics: dict, recipe: str = "paper") -> tuple[str, str]:
+def table2(metrics: dict, causal: bool = False) -> tuple[str, str]:
     """Table 2 (test RMSE, MAE, R² per output on z-scored targets, in %), ours beside the paper's.
-    `metrics` is `metrics.json["test"]["metrics"]` of a run of `recipe` (the paper's numbers are
-    of its own, not network-causal, recipe). Returns (Markdown, LaTeX)."""
+    `metrics` is `metrics.json["test"]["metrics"]` of a run, network-causal or not (`causal`; the
+    paper's numbers are of its own, not network-causal, recipe). Returns (Markdown, LaTeX)."""
     header = ["method", "source", "RMSE N1", "RMSE M2", "MAE N1", "MAE M2", "R² N1", "R² M2"]
     rows = []
-    labels = {**LEARNER_LABELS, **BASELINE_LABELS} if recipe == "paper" else CAUSAL_LABELS
+    labels = CAUSAL_LABELS if causal else {**LEARNER_LABELS, **BASELINE_LABELS}
     for name, label in labels.items():
         if name in metrics:
             z = metrics[name]["standardised"]
             rows.append([label, "ours"] + [_pct(z[o][m]) for m in ("rmse", "mae", "r2") for o in OUTPUTS])
         if name in PAPER_TABLE2:
             p = PAPER_TABLE2[name]
-            rows.append([label, "paper" if recipe == "paper" else "paper (its recipe, not causal)"]
+            rows.append([label, "paper (its recipe, not causal)" if causal else "paper"]
                         + [f"{p[m][i]:.3f}%" for m in ("rmse", "mae", "r2") for i in range(2)])
     caption = ("Performance comparison on the test set (z-scored targets, x 100)"
-               + ("" if recipe == "paper" else "; ours network-causal, every test sample"))
+               + ("; ours network-causal, every test sample" if causal else ""))
     return _md(header, rows), _tex(header, rows, caption)
 
 
-def table3(train_s: dict, inference_s: dict, recipe: str = "paper") -> tuple[str, str]:
+def table3(train_s: dict, inference_s: dict, causal: bool = False) -> tuple[str, str]:
     """Table 3 (training and test-inference seconds), ours beside the paper's. For a causal run
     the per-member seconds are both sides' together and the combination is under "meta"."""
     header = ["method", "train ours [s]", "train paper [s]", "inference ours [s]", "inference paper [s]"]
     rows = []
     for name in ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "meta"):
-        label = (LEARNER_LABELS if recipe == "paper" else CAUSAL_LABELS).get(
-            name, "Meta Model (XGBoost)" if recipe == "paper" else "combination (chosen on validation)")
+        label = (CAUSAL_LABELS if causal else LEARNER_LABELS).get(
+            name, "combination (chosen on validation)" if causal else "Meta Model (XGBoost)")
         paper = PAPER_TABLE3[name]
         rows.append([label, _num(train_s.get(name), 5), f"{paper[0]:.3f}", _num(inference_s.get(name), 4),
                      f"{paper[1]:.3f}"])
-    ours_total = sum(train_s.get(n, 0.0) for n in ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "meta")) \
-        if recipe == "paper" else train_s["total"]           # the whole causal train (linear member, folds, choice)
+    ours_total = train_s["total"] if causal else \
+        sum(train_s.get(n, 0.0) for n in ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "meta"))   # causal: the whole train
     rows.append(["Total training time", _num(ours_total, 5), f"{PAPER_TOTAL_TRAINING_S:.3f}", "", ""])
     return _md(header, rows), _tex(header, rows, "Training and inference durations")
 

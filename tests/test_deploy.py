@@ -127,7 +127,7 @@ def test_the_default_config_reproduces_the_selection_recorded_in_the_run(causal_
     causal.load(run)                                  # every file, the deployed parameters too, matches its SHA
     # the same settings on the same run choose the same deployment again
     from teleop_jax.data import load_dataset
-    from teleop_jax.learned.load import channel_of_run
+    from teleop_jax.recipes import channel_of_run
     from teleop_jax.sim import params_from_dict
 
     data_config = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config

@@ -235,7 +235,7 @@ def test_fir_channel_with_the_identity_filter_is_the_modified_wave_and_causal():
     import jax
 
     from teleop_jax import channels
-    from teleop_jax.design.fir import FIRWaveChannel, identity_taps
+    from teleop_jax.sim.fir import FIRWaveChannel, identity_taps
     from teleop_jax.signals import forces, make_drive
     from teleop_jax.sim import SimConfig, simulate
     from test_channels import assert_network_causal

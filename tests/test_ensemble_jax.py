@@ -83,7 +83,7 @@ def test_prophet_linear_trend_seasonality_and_mixed_modes_match_prophet():
     changepoints, a Fourier seasonality (multiplicative) and additive regressors."""
     from teleop_jax.models.config import ProphetConfig
     from teleop_jax.models.learners import _fit_prophet, _prophet_predict
-    from teleop_jax.verify.ensemble_jax import _Prophet
+    from teleop_jax.models.evaluators import ProphetEval
 
     rng = np.random.default_rng(0)
     n = 240
@@ -93,7 +93,7 @@ def test_prophet_linear_trend_seasonality_and_mixed_modes_match_prophet():
     cfg = ProphetConfig(seasonality_mode="multiplicative", regressor_mode="additive", growth="linear",
                         seasonalities=(("half", 0.5, 2),), n_changepoints=4)
     pm, channels = _fit_prophet(cfg, t, x, y)
-    jp = _Prophet(pm, channels)
+    jp = ProphetEval(pm, channels)
     t_new = np.concatenate([t[::7], t[-1] + 0.013 * np.arange(1, 30)])       # in and beyond the history
     x_new = rng.normal(size=(t_new.size, 3)).astype(np.float32)
     ref = _prophet_predict(pm, channels, t_new, x_new)                          # float32 yhat

@@ -227,7 +227,7 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     from teleop_jax.commands.finetune import checkpoint_path
     from teleop_jax.data import load_dataset
     from teleop_jax.learned import run as causal
-    from teleop_jax.learned.load import channel_of_run
+    from teleop_jax.recipes import channel_of_run
     from teleop_jax.sim import params_from_dict
 
     out = tmp_path / "tuned"

@@ -53,6 +53,48 @@ def test_lower_layers_import_nothing_above_them(folder, allowed):
             assert any(module == a or module.startswith(a + ".") for a in allowed), (str(path), module)
 
 
+# Every module of the package on its floor, bottom first: an import goes to its own room (a
+# package, or a top-level module) or to a lower floor, never up and never round in a circle.
+LAYERS = (
+    ("base", {"__init__", "dtypes", "errors", "progress", "reference"}),
+    ("disk and the simulator", {"io", "sim"}),
+    ("signals, figures, the paper's tables", {"signals", "plotting", "publish"}),
+    ("datasets and the one evaluation", {"data", "evaluate"}),
+    ("verify's scenarios, the models", {"conditions", "models"}),
+    ("the paper's stack, the evidence", {"ensemble", "verify"}),
+    ("the network-causal channel", {"learned"}),
+    ("its deployment", {"deploy"}),
+    ("the recipes as values", {"recipes"}),
+    ("channels by name", {"channels"}),
+    ("design, one scenario, sweeps", {"design", "scenario", "sweep"}),
+    ("the stages", {"stages"}),
+    ("the stages by name", {"pipeline"}),
+    ("the command line", {"commands", "cli"}),
+    ("python -m teleop_jax", {"__main__"}),
+)
+
+
+def _room(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "__init__"
+
+
+def test_every_module_sits_on_a_floor_and_imports_only_downwards():
+    floor = {room: i for i, (_, rooms) in enumerate(LAYERS) for room in rooms}
+    modules = {p: ".".join(p.relative_to(PACKAGE.parent).with_suffix("").parts) for p in _modules("")}
+    rooms = {_room(m) for m in modules.values()}
+    assert rooms <= set(floor), f"rooms on no floor of LAYERS: {sorted(rooms - set(floor))}"
+    upward = []
+    for path, module in modules.items():
+        here = _room(module)
+        for target, names in _internal(path):
+            for name in [target] + [f"{target}.{n}" for n in names]:
+                there = _room(name)
+                if name.split(".")[0] == "teleop_jax" and there in floor and there != here and floor[there] >= floor[here]:
+                    upward.append(f"{module} -> {name}")
+    assert not upward, upward
+
+
 def test_only_the_cli_layer_imports_commands():
     for path in _modules(""):
         rel = path.relative_to(PACKAGE)
@@ -77,3 +119,29 @@ def test_public_api_lists_only_existing_names():
         assert len(set(mod.__all__)) == len(mod.__all__), package
         missing = [n for n in mod.__all__ if n not in vars(mod)]
         assert not missing, (package, missing)
+
+
+def test_no_module_imports_itself_round_a_circle():
+    """Module by module (function-local imports included): no import cycle, inside a package either."""
+    modules = {".".join(p.relative_to(PACKAGE.parent).with_suffix("").parts).removesuffix(".__init__"): p
+               for p in _modules("")}
+    edges = {m: {n for target, names in _internal(p) for n in [target, *(f"{target}.{x}" for x in names)]
+                 if n in modules and n != m} for m, p in modules.items()}
+    # a package's __init__ importing its own modules is how a package exports them, not a cycle
+    edges = {m: {n for n in out if not (n.startswith(m + ".") and modules[m].name == "__init__.py")}
+             for m, out in edges.items()}
+    state, cycles = {}, []
+
+    def visit(m, path):
+        state[m] = "open"
+        for n in edges[m]:
+            if state.get(n) == "open":
+                cycles.append(path[path.index(n):] + [n])
+            elif n not in state:
+                visit(n, path + [n])
+        state[m] = "done"
+
+    for m in sorted(modules):
+        if m not in state:
+            visit(m, [m])
+    assert not cycles, cycles[:3]

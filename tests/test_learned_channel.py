@@ -10,8 +10,8 @@ import pytest
 
 from teleop_jax import channels
 from teleop_jax.cli import main
-from teleop_jax.learned import features as feat
-from teleop_jax.learned.load import channel_of_run
+from teleop_jax.sim import received as feat
+from teleop_jax.recipes import channel_of_run
 from teleop_jax.signals import make_drive
 from teleop_jax.sim import PassivityControlled, RECEIVED_SIGNALS, SIGNALS, SimConfig, paper_params, simulate
 from test_channels import assert_network_causal
@@ -314,11 +314,11 @@ def test_a_run_trusted_everywhere_scores_its_columns_with_the_sums_older_runs_st
 
 
 def test_verify_deploys_the_residual_gains_it_chose(causal_run, causal_dataset, monkeypatch, tmp_path):
-    """`verify --select-gains` (`pipeline._closed_loop`) scores every pair of factors on the residual
+    """`verify --select-gains` (`recipes.suite.run_closed_loop`) scores every pair of factors on the residual
     gains behind the observer, keeps the pair whose worst rollout tracks best, runs every row of
     the run's channel with it (the closed loop itself is stubbed out: it is verify's own, tested
     elsewhere) and says so in the report."""
-    from teleop_jax import pipeline
+    from teleop_jax.recipes import suite
     from teleop_jax.data.dataset import load_dataset
     from teleop_jax.plotting import closed_loop as plots
     from teleop_jax.verify import closed_loop
@@ -334,7 +334,7 @@ def test_verify_deploys_the_residual_gains_it_chose(causal_run, causal_dataset, 
     cfg = load_dataset(causal_dataset, verify=False, signals=()).config
     learned = channel_of_run(str(causal_run), cfg.dt)
     sizes = {"main": (2, 0.3), "extra": (2, 0.3)}
-    loop = pipeline._closed_loop(cfg, learned, sizes, True, 0, lambda m: None, tmp_path, 0.02, select_gains=True)
+    loop = suite.run_closed_loop(cfg, learned, sizes, True, 0, lambda m: None, tmp_path, 0.02, select_gains=True)
     chosen = loop["gain_selection"]
     assert len(chosen["rows"]) == len(closed_loop.GAIN_FACTORS) ** 2 and chosen["pass_time"] == 0.02
     assert chosen["seed"] == closed_loop.SELECTION_SEED and chosen["rollouts"] == 2

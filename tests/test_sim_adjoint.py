@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from teleop_jax import channels
-from teleop_jax.design.fir import FIRWaveChannel
+from teleop_jax.sim.fir import FIRWaveChannel
 from teleop_jax.sim import Drive, Held, SimConfig, paper_params, rollout, tally_rollout
 
 N, B = 240, 4

@@ -13,7 +13,7 @@ import pytest
 from teleop_jax.cli import main
 from teleop_jax.signals import forces, make_drive
 from teleop_jax.evaluate import summarise
-from teleop_jax.learned.load import paper_window_channel
+from teleop_jax.recipes.paper import paper_window_channel
 from teleop_jax.sim import PassivityControlled, SimConfig, paper_params, simulate_tally
 
 B_WAVE = 62.1208

@@ -36,10 +36,10 @@ def test_verify_default_toml_is_default_conditions_field_for_field():
 
 def test_verify_default_toml_sizes_are_verifys():
     from teleop_jax.data.config import preset
-    from teleop_jax.pipeline import _sizes
+    from teleop_jax.recipes.suite import sizes_of
 
     sizes = tomllib.loads((ROOT / "verify" / "default.toml").read_text())["sizes"]
-    got = _sizes((None, None, None, None), preset("paper"), quick=False, causal=True)
+    got = sizes_of((None, None, None, None), preset("paper"), quick=False, causal=True)
     assert got == {"main": (sizes["main_rollouts"], sizes["main_duration_s"]),
                    "extra": (sizes["extra_rollouts"], sizes["extra_duration_s"])}
 

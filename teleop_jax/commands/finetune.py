@@ -88,7 +88,7 @@ def run(args) -> int:
     from ..learned import finetune as ft
     from ..learned import run as causal
     from ..learned.data import causal_data
-    from ..learned.load import channel_of_run, recipe_of
+    from ..learned.load import causal_channel, recipe_of
     from ..sim import PassivityControlled, params_from_dict
 
     source, out = Path(args.run_dir), Path(args.out)
@@ -110,7 +110,7 @@ def run(args) -> int:
             print(f"[finetune {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
 
     # the cached loader: repeated commands in one process (tests) share the compiled programs
-    channel, manifest = channel_of_run(str(source)), causal.read_manifest(source)
+    channel, manifest = causal_channel(str(source)), causal.read_manifest(source)
     frozen = ("lin_w", "lin_b", "local_w") * args.freeze_linear + (ft.GAIN,) * args.freeze_gain
     learn = tuple(k for k in ft.LEARNABLE if k not in frozen)
     cfg = ft.FinetuneConfig(iterations=args.iterations, batch=args.batch, horizon=args.horizon,

@@ -44,7 +44,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from ..ensemble import run as runlib
+    from .. import recipes
     from ..pipeline import train
 
     learners = None if args.learners is None else [s.strip() for s in args.learners.split(",") if s.strip()]
@@ -53,20 +53,6 @@ def run(args) -> int:
     result = train(args.data, args.out, recipe=args.recipe, preset=args.preset, params=args.params, learners=learners,
                    folds=args.folds, gap=args.gap, window=args.window, stride=args.stride, seed=args.seed,
                    overwrite=args.overwrite, quiet=args.quiet, deploy=args.deploy)
-    if not args.quiet and args.recipe == "causal":
-        m = result["test"]["metrics"]
-        r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.4f}" for o in ("N1", "M2"))  # noqa: E731
-        print(f"wrote {args.out}: test R² (N1/M2) stack {r2('stack')}, linear {r2('linear')}, analytic part "
-              f"{r2('analytic')}, wave channel {r2('wave')}; trained in {result['train_s']:.1f} s")
-        if result.get("deployment"):
-            from ..deploy import describe
-
-            print(f"deployed: {describe(result['deployment'])} (deploy.md)")
-    elif not args.quiet:
-        m = result["test"]["metrics"]
-        r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.4f}" for o in runlib.OUTPUT_NAMES)  # noqa: E731
-        names = [n for n in m if n not in ("stack", "ridge_baseline", "wave_baseline")]
-        print(f"wrote {args.out}: test R² (N1/M2) stack {r2('stack')}, " + ", ".join(f"{n} {r2(n)}" for n in names)
-              + f", ridge {r2('ridge_baseline')}, wave channel {r2('wave_baseline')}; "
-              f"trained in {result['train_s']['total']:.1f} s")
+    if not args.quiet:
+        print(f"wrote {args.out}: {recipes.named(args.recipe).summary(result)}")
     return 0

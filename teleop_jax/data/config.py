@@ -25,7 +25,7 @@ RECORD_MODES = {
     "learning": ("M1", "M2", "N1", "N2", "T_f", "T_b"),
 }
 # What each side of the network-causal learned channel receives at every step, read off its lines
-# by the channel's own playout logic on the recorded port signals (`learned.features.replay`):
+# by the channel's own playout logic on the recorded port signals (`sim.received.replay`):
 # N2 at the master, the master's wave output w at the slave. Stored when every step is recorded.
 RECEIVED = ("N2_rx", "w_rx")
 
@@ -151,9 +151,9 @@ def validate(c: DataConfig) -> None:
         _fail(f"decimate {c.decimate} must divide the number of steps {c.n_steps}")
     if c.min_frequency >= c.max_frequency:
         _fail(f"min_frequency {c.min_frequency} must be below max_frequency {c.max_frequency}")
-    from ..channels import BUILTIN
-    if c.channel not in BUILTIN:
-        _fail(f"channel must be one of {list(BUILTIN)} (an analytic law generates the data), got {c.channel!r}")
+    from ..sim.channels import LAWS
+    if c.channel not in LAWS:
+        _fail(f"channel must be one of {list(LAWS)} (an analytic law generates the data), got {c.channel!r}")
     if c.noise_mode not in ("in_loop", "measurement"):
         _fail(f"noise_mode must be 'in_loop' or 'measurement', got {c.noise_mode!r}")
     if c.record not in RECORD_MODES:

@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import channels
 from ..signals import forces as force_lib
 from ..signals import profiles
-from ..sim import Drive, Held, SimConfig, params_from_dict, simulate
+from ..sim import DelayLineChannel, Drive, Held, SimConfig, params_from_dict, simulate
+from ..sim.channels import LAWS
 from .config import DataConfig
 
 SCENARIOS = ("ideal", "disturbed")
@@ -66,7 +66,7 @@ def force_generators(config: DataConfig) -> dict:
     }
 
 
-def _force(config: DataConfig, kind_names, key, kind):
+def force_of_kind(config: DataConfig, kind_names, key, kind):
     """F_h*(t) of one trajectory: every kind is drawn (cheap) and the assigned one is selected."""
     # a numpy (concrete) time vector: the spline generator sizes its knots from it
     t = (np.arange(config.n_steps, dtype=np.float64) * config.dt).astype(np.float32)
@@ -87,7 +87,7 @@ def _drives(config: DataConfig, keys, kinds):
     # lax.map, not vmap: each force is computed by the same per-trajectory program whatever the
     # batch, so its bits do not depend on the chunk (vectorised transcendentals and batched
     # reductions round differently for different batch sizes)
-    force = jax.lax.map(lambda a: _force(config, kind_names, *a), (parts[:, 0], kinds))
+    force = jax.lax.map(lambda a: force_of_kind(config, kind_names, *a), (parts[:, 0], kinds))
     batch = keys.shape[0]
     jitter_hold = _steps(config.jitter_sample_time, dt)
     n_jitter = math.ceil(n / jitter_hold)
@@ -122,9 +122,9 @@ def _make_drives(config: DataConfig, keys, kinds):
 
 def _simulate(config: DataConfig, params, drive):
     sim = sim_config(config)
-    records, status = simulate(params, drive, sim, channels.make(config.channel))
+    records, status = simulate(params, drive, sim, DelayLineChannel(LAWS[config.channel]))
     if config.decimate == 1:
-        from ..learned.features import replay
+        from ..sim.received import replay
 
         records["N2_rx"], records["w_rx"] = replay(records["M1"], records["N2"], records["T_f"], records["T_b"],
                                                    b=params.b, nominal=config.delay, dt=config.dt, config=sim)

@@ -145,7 +145,7 @@ class DesignConfig:
     baseline: BaselineConfig = BaselineConfig()
     params: tuple[str, ...] = CONTROLLER_PARAMS
     bounds: tuple[tuple[str, Bound], ...] = ()
-    fir_taps: int = 0          # > 0: also design a K-tap FIR filter on the slave's received wave (design.fir)
+    fir_taps: int = 0          # > 0: also design a K-tap FIR filter on the slave's received wave (sim.fir)
     tracking: str = "penalty"  # "exact": C1's integral gain solved so that x_s = x_m at steady state in free space
 
     @property

@@ -201,9 +201,9 @@ def base_params(config: DesignConfig) -> Params:
 # ----------------------------------------------------------------------------- metrics
 def design_channel(config: DesignConfig, u=None):
     """The channel the design is for (a registry name in the config); with `design.fir_taps`, the
-    modified wave channel with the design's FIR taps (`design.fir`)."""
+    modified wave channel with the design's FIR taps (`sim.fir`)."""
     if config.fir_taps:
-        from .fir import FIRWaveChannel, identity_taps
+        from ..sim.fir import FIRWaveChannel, identity_taps
 
         taps = identity_taps(config.fir_taps) if u is None else Space.from_config(config).taps(u)
         return FIRWaveChannel(taps)

@@ -211,19 +211,20 @@ def make_objective(learner: str, preset: str, data, quiet: bool = True):
     return objective
 
 
-def write_best(study, learner: str, preset: str, path: Path, storage_url: str, recipe: str = "paper") -> dict:
-    """The best trial's parameters, in the `train --params` format, to `path` (.json or .toml): a
-    ``causal`` table for the causal recipe, a table per learner for the paper's."""
+def best_params(learner: str, trial_params: dict, preset: str) -> dict:
+    """A trial's parameters as the paper recipe's `train --params` table: one table per learner."""
+    return {learner: overrides_from_params(learner, trial_params, preset)}
+
+
+def write_best(study, learner: str, preset: str, path: Path, storage_url: str, recipe: str = "paper",
+               params_of=best_params) -> dict:
+    """The best trial's parameters, in the `train --params` format (`params_of(learner,
+    trial params, preset)`: the recipe's), to `path` (.json or .toml)."""
     from ..io.atomic import write_text
     from ..io.jsonfile import dumps
 
     best = study.best_trial
-    if recipe == "causal":
-        from ..learned.tune import overrides_from_params as causal_overrides
-
-        params = {"causal": causal_overrides(learner, best.params)}
-    else:
-        params = {learner: overrides_from_params(learner, best.params, preset)}
+    params = params_of(learner, best.params, preset)
     body = {"learner": learner, "recipe": recipe, "study": study.study_name, "storage": safe_url(storage_url),
             "preset": preset, "value": best.value, "trial": best.number, "trial_params": best.params,
             "params": params}

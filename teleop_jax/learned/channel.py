@@ -1,6 +1,6 @@
 """The network-causal learned channel as a value the simulator takes (`sim.channels` protocol).
 
-Two sides joined by the delay lines (`features.py`): each side reads what has arrived through a
+Two sides joined by the delay lines (`sim/received.py`): each side reads what has arrived through a
 playout buffer at the training data's nominal delay, computes the exact modified-wave output on
 it, and adds its learned residual (`model.Side`), which depends only on what that side knew
 before this step's own port sample. So the channel is **causal** (the causality tests hold for
@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ..sim.channels import ChannelBase, Ports, freeze
-from . import features as feat
+from ..sim import received as feat
 
 
 @struct.dataclass

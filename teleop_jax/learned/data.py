@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..data.windows import band_bounds
-from .features import SIDES, from_received
+from ..sim.received import SIDES, from_received
 
 OUTPUTS = {"master": "N1", "slave": "M2"}
 

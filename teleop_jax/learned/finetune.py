@@ -105,9 +105,9 @@ import numpy as np
 from flax import struct
 
 from ..errors import UserError
-from ..verify.closed_loop import (CONTACT_STIFFNESS,    # 0.19 N/m: the contact verify runs
-                                  FORCE_SEED, OPERATOR,  # verify's operator impedance
-                                  default_conditions, held_out_rollouts)
+from ..conditions import (CONTACT_STIFFNESS,    # 0.19 N/m: the contact verify runs
+                          FORCE_SEED, OPERATOR,  # verify's operator impedance
+                          default_conditions, held_out_rollouts)
 
 LEARNABLE = ("lin_w", "lin_b", "local_w", "blend", "nets", "residual_gain")
 GAIN = "residual_gain"                # its own learning rate (`FinetuneConfig.gain_learning_rate`)
@@ -292,12 +292,12 @@ def sim_config(data_config, n_steps: int, dtype: str = "float32"):
 def forces(data_config, key, n: int, n_steps: int):
     """(n, n_steps) operator forces of the dataset's kinds and amplitude (round robin), from `key`
     (compiled once per shape: a new batch every iteration costs no new trace)."""
-    from ..data.generate import _force
+    from ..data.generate import force_of_kind
 
     cfg = data_config.replace(duration=n_steps * data_config.dt)
     names = cfg.kind_names()
     kinds = jnp.asarray(np.arange(n) % len(names), jnp.int32)
-    return jax.lax.map(lambda a: _force(cfg, names, *a), (jax.random.split(key, n), kinds))
+    return jax.lax.map(lambda a: force_of_kind(cfg, names, *a), (jax.random.split(key, n), kinds))
 
 
 def contact_mask(n: int, share: float) -> np.ndarray:
@@ -318,7 +318,7 @@ def draw_batch(data_config, plant, force, contact, key, config, drives=None, wav
     verify's operator impedance where `operator` (B,) (default: nowhere); and the ideal records
     (constant T0, no noise, modified wave channel); with `wave_reference` also the modified wave
     channel's tracking under the disturbance (`Batch.wave`, one more rollout)."""
-    from .. import channels as registry
+    from ..sim import DelayLineChannel, modified_wave
     from ..sim import check_drive, simulate
 
     drive, ideal_drive = drives or _drives(data_config, key, jnp.asarray(force, jnp.float32))
@@ -329,7 +329,7 @@ def draw_batch(data_config, plant, force, contact, key, config, drives=None, wav
     if operator is not None:
         per_rollout.update({name: where(operator, value, name) for name, value in OPERATOR.items()})
     plant = plant.replace(**per_rollout)
-    wave = registry.make("modified-wave")
+    wave = DelayLineChannel(modified_wave)
     records, status = simulate(plant, ideal_drive, config, wave)
     if (np.asarray(status) >= 0).any():
         raise UserError("the ideal loop (modified wave channel, constant delay, no noise) diverged on a fine-tuning "
@@ -608,9 +608,9 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
             f"{best_iteration})")
 
     held_out = heldout_batch(data_config, plant, cfg, eval_config)
-    from .. import channels as registry
+    from ..sim import DelayLineChannel, modified_wave
 
-    reference = _floats(terms_of(*simulate_records(registry.make("modified-wave"), held_out, eval_config),
+    reference = _floats(terms_of(*simulate_records(DelayLineChannel(modified_wave), held_out, eval_config),
                                  held_out.ideal, weights, held_out.wave))
     say(f"held-out set: {cfg.eval_rollouts} rollouts × {cfg.eval_seconds:g} s; the modified wave channel scores "
         f"{_line(reference)}")

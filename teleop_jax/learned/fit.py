@@ -106,7 +106,7 @@ def _prophet_parts(cfg: CausalConfig, U_std, target, masks, t, rows_cap: int = 0
     """Per member copy: Prophet on (t, u(k)) fitted to its target; ([(model, channels, evaluator)],
     (M, B, N) predictions)."""
     from ..models.learners import _fit_prophet
-    from ..verify.ensemble_jax import _Prophet
+    from ..models.evaluators import ProphetEval
 
     B, N, F = U_std.shape
     flat_u = U_std.reshape(B * N, F)
@@ -115,7 +115,7 @@ def _prophet_parts(cfg: CausalConfig, U_std, target, masks, t, rows_cap: int = 0
     for m in range(masks.shape[0]):
         rows = np.flatnonzero(masks[m].reshape(-1))
         pm, channels = _fit_prophet(cfg.prophet, flat_t[rows], flat_u[rows], target[m].reshape(-1)[rows])
-        evaluator = _Prophet(pm, channels)
+        evaluator = ProphetEval(pm, channels)
         f = jax.jit(jax.vmap(lambda x, tt: evaluator(x, tt).astype(jnp.float32)))
         pred = np.concatenate([np.asarray(f(jnp.asarray(flat_u[i:i + 65536]), jnp.asarray(flat_t[i:i + 65536])))
                                for i in range(0, B * N, 65536)])
@@ -195,7 +195,7 @@ def choose_combination(cols_oof, y_oof, cols_val, y_val, names, cfg: CausalConfi
 
 def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progress=None) -> FittedSide:
     """Fit one side (see the module doc). `progress(message)` per stage."""
-    from ..verify.ensemble_jax import _Forest, _XGBTrees
+    from ..models.evaluators import ForestEval, XGBTrees
 
     say = progress or (lambda message: None)
     timings = {}
@@ -251,7 +251,7 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
         names.append(member)
         members.append(Member(member, net, prophet=prophets[-1][2] if prophets else None,
                               centres=centres[-1] if centres else None,
-                              forest=_Forest(forests[-1]) if forests else None, tab_lags=cfg.tab_lags))
+                              forest=ForestEval(forests[-1]) if forests else None, tab_lags=cfg.tab_lags))
         net_params[member] = res.member(K)
         reports[member] = {"epochs": res.epochs.tolist(), "best_epoch": res.best_epoch.tolist(),
                            "best_validation_mse": res.best_val.tolist(), "seconds": time.perf_counter() - start}
@@ -281,7 +281,7 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
               "residual_gain": jnp.float32(1.0), "nets": jax.tree.map(jnp.asarray, net_params)}
     if kind == "blend":
         params["blend"] = jnp.asarray(blend, jnp.float32)
-    side = Side(name, cfg.window, tuple(members), kind, choice, _XGBTrees(xgb.get_booster(), 1) if kind == "xgboost"
+    side = Side(name, cfg.window, tuple(members), kind, choice, XGBTrees(xgb.get_booster(), 1) if kind == "xgboost"
                 else None, cfg.trust)
     report = {"combination": kind, "choice": names[choice] if kind == "select" else None,
               "blend_weights": dict(zip(names, blend.tolist())) if blend is not None else None,

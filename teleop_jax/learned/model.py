@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import UserError
-from .features import LATENESS
+from ..sim.received import LATENESS
 
 COMBINATIONS = ("select", "blend", "xgboost")
 
@@ -68,9 +68,9 @@ class Member:
 
     name: str
     net: Any                       # a streaming linen module (`networks.py`)
-    prophet: Any = None            # `_Prophet` evaluator of (u_std(k), t) (prophet_lstm)
+    prophet: Any = None            # `ProphetEval` evaluator of (u_std(k), t) (prophet_lstm)
     centres: Any = None            # (C, D) K-Means centres (lstm_kmeans_rf)
-    forest: Any = None             # `_Forest` evaluator (lstm_kmeans_rf)
+    forest: Any = None             # `ForestEval` evaluator (lstm_kmeans_rf)
     tab_lags: int = 1
 
 
@@ -83,7 +83,7 @@ class Side:
     members: tuple                 # Member, in column order after the linear member
     combination: str = "select"
     choice: int = 0                # column of `select`
-    meta: Any = None               # `_XGBTrees` evaluator (xgboost)
+    meta: Any = None               # `XGBTrees` evaluator (xgboost)
     trust: tuple = ()              # (full, none): lateness range of the residual (`trust_weight`); () everywhere
 
     # ------------------------------------------------------------------ state

@@ -1,7 +1,7 @@
 """Streaming Flax (linen) networks of the network-causal channel: one control step at a time.
 
 Every network maps ``(carry, window) -> (carry, y)`` for a batch: `window` is (B, R, F), the last R
-standardised feature rows of its side (newest last, `features.py`), `carry` its own recurrent state
+standardised feature rows of its side (newest last, `sim/received.py`), `carry` its own recurrent state
 (and ring of past conv outputs), `y` (B,) one output (the side's residual). The *same* function
 runs the channel in the loop, step by step, and trains in sequence mode over whole trajectories
 (`train.py`): the streaming function is the trained function.

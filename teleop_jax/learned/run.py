@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import UserError
-from . import features as feat
+from ..sim import received as feat
 from .channel import CausalChannel
 from .config import CausalConfig
 from .data import CausalData, causal_data
@@ -235,7 +235,7 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
     from flax import serialization
 
     from ..models.trees import ForestArrays
-    from ..verify.ensemble_jax import _Forest, _Prophet, _XGBTrees
+    from ..models.evaluators import ForestEval, ProphetEval, XGBTrees
 
     root = Path(path)
     manifest = read_manifest(root)
@@ -271,11 +271,11 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
 
                 with prophet_quiet():
                     pm = model_from_json(data[f"{name}.{m}.prophet.json"].decode())
-                prophet = _Prophet(pm, s[f"{m}.prophet_channels"])
+                prophet = ProphetEval(pm, s[f"{m}.prophet_channels"])
             if f"{name}.{m}.trees.npz" in data:
                 with np.load(io.BytesIO(data[f"{name}.{m}.trees.npz"]), allow_pickle=False) as z:
                     centres = z["centres"]
-                    forest = _Forest(ForestArrays(*(z[f"forest_{k}"] for k in ("left", "right", "feature",
+                    forest = ForestEval(ForestArrays(*(z[f"forest_{k}"] for k in ("left", "right", "feature",
                                                                                   "threshold", "value", "roots"))))
             members.append(Member(m, _net(m, cfg), prophet=prophet, centres=centres, forest=forest,
                                   tab_lags=cfg.tab_lags))
@@ -285,7 +285,7 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
 
             reg = XGBRegressor()
             reg.load_model(bytearray(data[f"{name}.meta.ubj"]))
-            meta = _XGBTrees(reg.get_booster(), 1)
+            meta = XGBTrees(reg.get_booster(), 1)
         sides[name] = Side(name, cfg.window, tuple(members), s["combination"], int(s["choice"]), meta, cfg.trust)
         params[name] = p
     channel = CausalChannel(params, sides["master"], sides["slave"], float(manifest["nominal"]),

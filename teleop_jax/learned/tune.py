@@ -19,7 +19,7 @@ from ..errors import UserError
 from ..models.presets import apply_overrides
 from .config import MEMBERS, CausalConfig
 from .data import causal_data
-from .features import SIDES
+from ..sim.received import SIDES
 from .fit import fit_side
 
 

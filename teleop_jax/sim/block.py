@@ -101,7 +101,7 @@ def _recurrence(config, params, law):
     """(A, H): the loop's step as ``s_j = A s_{j−1} + H r_j`` when the line reads are inputs, from the
     Jacobian of the two residuals (exact: they are affine) with respect to the previous state and the
     two velocities."""
-    from .loop import _equations
+    from .step import _equations
 
     dtype = config.dtype
     zero = jnp.zeros((), dtype)
@@ -207,7 +207,7 @@ def _step_lanes(config, params, channel, carry: _Carry, lanes, k0, inputs, names
     step k0 for as many steps as `inputs` (batch-first force, delays, noise) have columns.
 
     Returns the per-lane records (S, n) of `names`, the final state and the n samples each line got."""
-    from .loop import LoopState, step
+    from .step import LoopState, step
 
     take = lambda a: jnp.take(a, lanes, axis=0, mode="clip")
     force, t_f, t_b, noise = (take(a) for a in inputs)
@@ -260,7 +260,7 @@ def block_rollout(params, drive, config, channel):
 
 
 def _tile_rollout(params, drive, config, channel):
-    from .loop import _equations
+    from .step import _equations
 
     L, r, dtype, dt = config.block, config.decimate, config.dtype, config.dt
     batch = drive.force.shape[0]

@@ -156,6 +156,11 @@ def pure_delay(b, m1, n2, read_forward, read_backward):
     return read_backward(n2), read_forward(m1), m1, n2
 
 
+# The analytic laws by name: what a dataset is generated with, and the registry's built-in channels
+# (`teleop_jax.channels`, which also names the learned and composed ones).
+LAWS = {"modified-wave": modified_wave, "wave": original_wave, "pure-delay": pure_delay}
+
+
 @struct.dataclass
 class Lines:
     """One ring buffer per direction, (L, B): row j % L holds the value sent at step j."""

@@ -56,7 +56,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from .channels import DelayLineChannel, Ports, Wrapper, freeze, modified_wave
-from .loop import hold_steps
+from .step import hold_steps
 
 
 @struct.dataclass

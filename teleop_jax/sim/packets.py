@@ -22,7 +22,7 @@ of what each side holds — and the loop hands every channel that age in place o
   gives the interpolated line's samples.
 
 Before a side's first arrival it holds the lines' rest value 0, "sent at step −1": age k + 1.
-A channel that reads a history of a line (`design.fir.FIRWaveChannel`'s taps) reads samples
+A channel that reads a history of a line (`sim.fir.FIRWaveChannel`'s taps) reads samples
 s − 1, s − 2, … of the sender's line, as if each packet carried the sender's last values.
 
 **Loss models** are values with ``draw(key, n) -> lost (n,) bool``: `Bernoulli` and
@@ -276,7 +276,7 @@ class Trace:
 
     def apply(self, key, drive, dt: float):
         """`drive` on this trace: its delays and packets replaced by the trace's (`key` unused)."""
-        from .loop import Held
+        from .step import Held
 
         del key
         batch, n_steps = drive.force.shape

@@ -160,6 +160,9 @@ def _budget(allowed, out):
     return jnp.maximum(allowed - out - margin, 0.0)
 
 
+PC_SUFFIX = "+pc"   # a channel's name with it: that channel inside the controller (`teleop_jax.channels`)
+
+
 @struct.dataclass
 class PassivityControlled(Wrapper):
     """`inner` inside the two-port passivity observer / controller (see the module doc)."""

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .loop import init_state, step
+from .step import init_state, step
 
 
 class Stepper:

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..learned import features as feat
+from ..sim import received as feat
 from . import report as paper_report
 from .lipschitz import jacobian_spectral_norms
 
@@ -155,3 +155,24 @@ def markdown(r: dict) -> list[str]:
                   f"p99 {lat['p99_us']:.0f} µs over {lat['n_calls']} calls ({lat['note']}; the 1 kHz budget is "
                   "1000 µs, the target 200 µs)."]
     return lines
+
+
+def _trust_line(trust) -> str:
+    if trust is None:           # a verify.json written before the setting
+        return ""
+    if not trust:
+        return "The learned residual is trusted at every lateness."
+    return (f"The learned residual is trusted up to {trust[0]:g} standard deviations of the training lateness above "
+            f"its mean, fading to none at {trust[1]:g}.")
+
+
+def report_markdown(result: dict, figure_names: dict | None = None) -> str:
+    """verify.md of a network-causal run's verification result (`figure_names` as `report.markdown`)."""
+    from .closed_loop import markdown as closed_loop_markdown
+
+    r = result
+    lines = [f"# Verification of run `{r['run']}` (network-causal recipe)", "",
+             f"Dataset `{r['dataset']}`; {'quick' if r['quick'] else 'full'} mode, seed {r['seed']}, "
+             f"{r['seconds']:.1f} s. {_trust_line(r.get('trust'))}", ""]
+    lines += markdown(r) + [""] + closed_loop_markdown(r["closed_loop"], figure_names=figure_names or {}) + [""]
+    return "\n".join(lines)

@@ -13,106 +13,21 @@ with that impedance, and stiff contact with the loop's gains from `teleop-jax de
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from teleop_jax import channels as registry
+# the scenario layer (`teleop_jax.conditions`), also found here beside the closed loop it feeds
+from teleop_jax.conditions import (CONTACT_STIFFNESS, CONTACT_SUFFIX, DRAW_SEED, FORCE_SEED, OPERATOR,  # noqa: F401
+                                   STIFF_CONTACT, default_conditions, error_source_conditions,  # noqa: F401
+                                   held_out_forces, held_out_rollouts)  # noqa: F401
 from teleop_jax.errors import UserError
-from teleop_jax.evaluate import Condition, Setup, evaluate, public, records_of, summarise, tally_of, worst_rollout
-from teleop_jax.sim import PassivityControlled
+from teleop_jax.evaluate import Setup, evaluate, public, records_of, summarise, tally_of, worst_rollout
+from teleop_jax.sim import DelayLineChannel, PassivityControlled, modified_wave
+from teleop_jax.sim.passivity import PC_SUFFIX
 from teleop_jax.sim.observer import PASS_TIME, behind_observer, observed_wave
-from teleop_jax.sim.params import DESIGNED_GAINS
 from teleop_jax.verify import leaderboard
-
-CONTACT_STIFFNESS = 0.19     # N/m: stable with the paper's gains (the slave goes unstable above ~0.2)
-STIFF_CONTACT = dict(env_damping=0.5, env_stiffness=10.0)   # N·s/m, N/m: the stiffest contact of the design
-OPERATOR = dict(operator_damping=2.0, operator_stiffness=10.0)   # N·s/m, N/m: a light grip
-CONTACT_SUFFIX = ", contact"   # ends the names of `error_source_conditions` in contact
-FORCE_SEED, DRAW_SEED = 10_000, 20_000   # verify's held-out forces and draws: offsets from the dataset's seed
-
-
-def held_out_forces(data_config, n: int, seed: int, n_steps: int):
-    """(n, n_steps) operator forces of the dataset's kinds and amplitude, from `seed` (not the
-    dataset's: they were never trained on). Kinds are assigned round robin."""
-    from teleop_jax.data.generate import _force, trajectory_keys
-
-    cfg = data_config.replace(seed=int(seed), duration=n_steps * data_config.dt)
-    keys = trajectory_keys(cfg, np.arange(n))
-    names = cfg.kind_names()
-    kinds = jnp.asarray(np.arange(n) % len(names), jnp.int32)
-    return jax.lax.map(lambda a: _force(cfg, names, *a), (keys, kinds))
-
-
-def held_out_rollouts(data_config, n: int, duration: float, seed: int = 0) -> tuple[Setup, jnp.ndarray]:
-    """Verify's held-out rollouts: the `Setup` (the dataset's step, disturbance timing and noise
-    mode; draws from seed s0 + DRAW_SEED + `seed`) and n operator forces of `duration` seconds
-    (from s0 + FORCE_SEED + `seed`), s0 the dataset's seed. Every tool that compares channels on
-    "verify's rollouts" takes them from here."""
-    s0 = int(data_config.seed) + int(seed)
-    setup = Setup(duration=duration, dt=data_config.dt, jitter_sample_time=data_config.jitter_sample_time,
-                  noise_sample_time=data_config.noise_sample_time, noise_mode=data_config.noise_mode,
-                  seed=s0 + DRAW_SEED)
-    return setup, held_out_forces(data_config, n, s0 + FORCE_SEED, setup.n_steps)
-
-
-def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition], list[Condition]]:
-    """(main, extra) conditions. `main` — the training disturbance — runs at the full size (1 024
-    rollouts × 60 s for a causal run); `extra` at a reduced one: contact with K_e = 0.19 N/m under
-    the training disturbance, the ideal network, twice the delay, ten times the noise, an operator
-    impedance, contact with that operator impedance, and stiff contact (`STIFF_CONTACT`, 50 times
-    stiffer) under the training disturbance with the loop's gains from `design`
-    (`sim.params.DESIGNED_GAINS`), with which the paper's gains diverge. With `quick`, the training
-    disturbance in free space and in contact.
-
-    Why contact twice: with a rigid-free operator F_h = F* whatever the channel, so force tracking
-    in contact is F* − K_e·x_s and gets better only as the slave presses further, even by drifting
-    away from the master (`benchmarks/contact_tradeoff.py`); with the operator's impedance F_h
-    depends on what the master feels, as in free space under that impedance."""
-    t0, jv, npow = data_config.delay, data_config.jitter_variance, data_config.noise_power
-    train = dict(delay=t0, jitter_variance=jv, noise_power=npow)
-    free = Condition(**train, name="training disturbance")
-    contact = Condition(**train, env_stiffness=CONTACT_STIFFNESS, name="training disturbance, contact")
-    if quick:
-        return [free, contact], []
-    extra = [contact, Condition(delay=t0, name="ideal network"),
-             Condition(delay=2 * t0, jitter_variance=jv, noise_power=npow, name="twice the delay"),
-             Condition(delay=t0, jitter_variance=jv, noise_power=10 * npow if npow > 0 else 1.0,
-                       name="ten times the noise"),
-             Condition(**train, **OPERATOR, name="operator impedance"),
-             dataclasses.replace(contact, **OPERATOR, name="contact, operator impedance"),
-             Condition(**train, **STIFF_CONTACT, gains=tuple(DESIGNED_GAINS.items()),
-                       name="stiff contact, designed gains")]
-    return [free], extra
-
-
-def error_source_conditions(data_config, env_stiffness: float = 0.0) -> list[Condition]:
-    """The training disturbance taken apart, to say where a channel's tracking error comes from: the
-    ideal network, jitter alone, noise alone, the whole disturbance, and the whole disturbance with
-    the noise on one port only (M1 at the master, N2 at the slave). Same draws in every condition
-    (`build_drive`), so each difference is that part's effect alone. With `env_stiffness` K_e > 0
-    every condition is in contact with that stiffness (names end in ", contact"): the ideal
-    network's row is then the error a channel has in contact without any disturbance."""
-    if not (math.isfinite(env_stiffness) and env_stiffness >= 0):
-        raise UserError(f"env_stiffness must be a finite K_e >= 0 N/m, got {env_stiffness!r}")
-    t0, jv, npow = data_config.delay, data_config.jitter_variance, data_config.noise_power
-    npow = npow if npow > 0 else 1.0
-    base = dict(delay=t0, env_stiffness=float(env_stiffness))
-    suffix = CONTACT_SUFFIX if env_stiffness else ""
-    named = lambda name, **kw: Condition(**base, **kw, name=name + suffix)
-    return [named("ideal network"),
-            named("jitter only", jitter_variance=jv),
-            named("noise only", noise_power=npow),
-            named("training disturbance", jitter_variance=jv, noise_power=npow),
-            named("training disturbance, noise on M1 only", jitter_variance=jv, noise_power=npow,
-                  noise_ports=(1.0, 0.0)),
-            named("training disturbance, noise on N2 only", jitter_variance=jv, noise_power=npow,
-                  noise_ports=(0.0, 1.0))]
-
 
 CONTACT_SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")   # what `contact_row` reads
 
@@ -161,9 +76,10 @@ def compared_channels(learned, label: str = "learned", observer_sample_time: flo
     part alone (the pass time moves the tracking more than the learned residual does: inside the
     controller at 1 024 × 60 s, observed-wave tracks at 0.298 m with τ = 0.1 s, the registry's,
     and 0.259 m with 0.02 s; `docs/channels.md`)."""
-    pc = registry.PC_SUFFIX
+    pc = PC_SUFFIX
     channels = {label: learned, label + pc: PassivityControlled.around(learned),
-                "modified-wave": registry.make("modified-wave"), "modified-wave" + pc: registry.make("modified-wave" + pc)}
+                "modified-wave": DelayLineChannel(modified_wave),
+                "modified-wave" + pc: PassivityControlled.around(DelayLineChannel(modified_wave))}
     if observer_sample_time is not None:
         observed = behind_observer(learned, pass_time=observer_pass_time, sample_time=observer_sample_time)
         channels |= {OBSERVED: observed, OBSERVED + pc: PassivityControlled.around(observed)}
@@ -248,9 +164,9 @@ def run(channels: dict, conditions, force, params, setup: Setup, *, learned: str
     effect = []
     for i, c in enumerate(conditions):
         for name in channels:
-            if name.endswith(registry.PC_SUFFIX) or (name + registry.PC_SUFFIX) not in channels:
+            if name.endswith(PC_SUFFIX) or (name + PC_SUFFIX) not in channels:
                 continue
-            a, b = by[(name, i)], by[(name + registry.PC_SUFFIX, i)]
+            a, b = by[(name, i)], by[(name + PC_SUFFIX, i)]
             effect.append(dict(condition=c.name or c.describe(), channel=name,
                                share_passive_gain=b["share_passive"] - a["share_passive"],
                                min_energy_gain=b["min_energy_J"] - a["min_energy_J"],

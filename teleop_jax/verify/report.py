@@ -236,29 +236,13 @@ def _f(v, spec=".4g"):
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
 
-def _trust_line(trust) -> str:
-    if trust is None:           # a verify.json written before the setting
-        return ""
-    if not trust:
-        return "The learned residual is trusted at every lateness."
-    return (f"The learned residual is trusted up to {trust[0]:g} standard deviations of the training lateness above "
-            f"its mean, fading to none at {trust[1]:g}.")
-
-
 def markdown(result: dict, figure_names: dict | None = None) -> str:
-    """verify.md of a verification result (as `teleop-jax verify` computes it or verify.json holds
-    it). `figure_names` renames the figures it links (`teleop-jax paper` copies them as fig_*.png)."""
+    """verify.md of a paper-recipe verification result (as `teleop-jax verify` computes it or
+    verify.json holds it; a causal run's is `verify.causal.report_markdown`). `figure_names` renames
+    the figures it links (`teleop-jax paper` copies them as fig_*.png)."""
     r = result
     renamed = figure_names or {}
     fig = lambda name: renamed.get(name, name)  # noqa: E731
-    if r.get("recipe") == "causal":
-        from .causal import markdown as evidence
-
-        lines = [f"# Verification of run `{r['run']}` (network-causal recipe)", "",
-                 f"Dataset `{r['dataset']}`; {'quick' if r['quick'] else 'full'} mode, seed {r['seed']}, "
-                 f"{r['seconds']:.1f} s. {_trust_line(r.get('trust'))}", ""]
-        lines += evidence(r) + [""] + closed_loop_markdown(r["closed_loop"], figure_names=renamed) + [""]
-        return "\n".join(lines)
     lines = [f"# Verification of run `{r['run']}`", "",
              f"Dataset `{r['dataset']}`, {r['n_test']} test windows of {r['window']} steps"
              f"{' (subsample of ' + str(r['n_jacobian']) + ' for the Jacobians)' if r['n_jacobian'] < r['n_test'] else ''}; "
@@ -317,8 +301,8 @@ def markdown(result: dict, figure_names: dict | None = None) -> str:
     return "\n".join(lines)
 
 
-def write(result: dict, out_dir) -> None:
-    """verify.json and verify.md (of either recipe, `markdown`)."""
+def write(result: dict, out_dir, render=markdown) -> None:
+    """verify.json and verify.md (`render(result)`: the recipe's markdown)."""
     from pathlib import Path
 
     from teleop_jax.io.atomic import write_text
@@ -326,4 +310,4 @@ def write(result: dict, out_dir) -> None:
 
     out = Path(out_dir)
     write_json(out / "verify.json", result)
-    write_text(out / "verify.md", markdown(result))
+    write_text(out / "verify.md", render(result))

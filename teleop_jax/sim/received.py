@@ -42,8 +42,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ..sim import delay as delay_line
-from ..sim.channels import Lines, empty_lines, freeze, write_lines
+from . import delay as delay_line
+from .channels import Lines, empty_lines, freeze, write_lines
 
 FEATURES = {
     "master": ("M1(k-1)", "N2 received", "lateness T_b", "T_b - T0", "lateness x dN2 received/dt"),

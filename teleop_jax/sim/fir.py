@@ -21,8 +21,8 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
-from ..sim import delay as delay_line
-from ..sim.channels import ChannelBase, Lines, Ports, empty_lines, write_lines
+from . import delay as delay_line
+from .channels import ChannelBase, Lines, Ports, empty_lines, write_lines
 
 
 def identity_taps(n: int, dtype=jnp.float32):
