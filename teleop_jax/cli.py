@@ -4,7 +4,7 @@ Each command lives in `teleop_jax/commands/<name>.py` and exposes ``add_parser(s
 registers its flags and sets ``func`` (a function of the parsed arguments returning an exit code).
 
 Exit codes: 0 success; 2 a user's mistake (`UserError`: one line on stderr); 130 interrupted
-(Ctrl-C); 1 anything else, which is a bug: its traceback is printed with a line asking for a report.
+(Ctrl-C), 143 terminated (SIGTERM); 1 anything else, which is a bug: its traceback is printed with a line asking for a report.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 import traceback
 
@@ -23,6 +24,25 @@ COMMANDS = ["simulate", "demo", "generate", "data", "design", "sweep", "train", 
 
 BUG_HINT = ("this is a bug in teleop-jax, not a mistake of yours: please report it with the command line and "
             "the traceback above")
+
+
+SEED_LIMIT = 2**32          # every --seed seeds a 32-bit JAX key and numpy generator
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that `finally` blocks and `atexit` clean up (temporary
+    folders, an Optuna trial marked failed) instead of the process dying where it stands."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line, like every other user error (not the usage block)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -48,7 +68,7 @@ def _use_formatter(parser: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    parser = argparse.ArgumentParser(prog="teleop-jax", description=__doc__.splitlines()[0])
+    parser = Parser(prog="teleop-jax", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"teleop-jax {__version__}")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks for errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -68,19 +88,33 @@ def main(argv: list[str] | None = None) -> int:
     command = next((a for a in argv if a in COMMANDS), None)
     prefix = f"teleop-jax {command}" if command else "teleop-jax"
     try:
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    except ValueError:                      # not the main thread: leave SIGTERM as it is
+        previous = None
+    try:
         if "--x64" in argv:  # must happen before any JAX array exists
             import jax
 
             jax.config.update("jax_enable_x64", True)
-        args = build_parser().parse_args(argv)
+        args, extra = build_parser().parse_known_args(argv)
+        if extra:                       # named after the command (argparse would name only teleop-jax)
+            print(f"{prefix}: error: unrecognized arguments: {' '.join(extra)} (see {prefix} --help)",
+                  file=sys.stderr)
+            return 2
         debug = bool(args.debug or os.environ.get("TELEOP_JAX_DEBUG"))
         try:
+            seed = getattr(args, "seed", None)
+            if seed is not None and not 0 <= seed < SEED_LIMIT:
+                raise UserError(f"--seed must be an integer from 0 to {SEED_LIMIT - 1}, got {seed}")
             return int(args.func(args) or 0)
         except UserError as err:
             if debug:
                 raise
             print(f"{prefix}: error: {_first_line(err)}", file=sys.stderr)
             return 2
+    except Terminated:
+        print(f"{prefix}: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print(f"{prefix}: interrupted", file=sys.stderr)
         return 130
@@ -90,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
         traceback.print_exc()
         print(f"{prefix}: {BUG_HINT}", file=sys.stderr)
         return 1
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

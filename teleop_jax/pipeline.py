@@ -27,6 +27,14 @@ from .errors import UserError
 STAGES = ("responses", "data", "tune", "train", "verify", "sweep", "paper")
 
 
+def check_dataset_file(path: Path, hint: str) -> None:
+    """A dataset path that names a file (`hint`: what to do instead, e.g. "pass --data")."""
+    if Path(path).is_dir():
+        raise UserError(f"dataset {path} is a folder, not a dataset file (PATH.h5 of `teleop-jax generate`); {hint}")
+    if not Path(path).is_file():
+        raise UserError(f"dataset {path} not found ({hint})")
+
+
 def _say(quiet: bool = False, prefix: str = "", stream=None):
     """A progress printer (stderr unless `stream`), or nothing when `quiet`."""
     if quiet:
@@ -365,6 +373,12 @@ def train(data, out, *, recipe: str = "causal", preset: str = "small", params=No
     metrics.json, metrics.md). `recipe`: ``causal`` (`teleop_jax.learned`: each side knows only what
     has arrived) or ``paper`` (the paper's stacked regression on both ports' current windows).
     `params`: a parameter file (JSON / TOML, e.g. tune's)."""
+    # named after the flags here, before the dataset is read (deeper down they surface as "no window")
+    for flag, value, low in (("--folds", folds, 2), ("--window", window, 1), ("--stride", stride, 1),
+                             ("--gap", gap, 0)):
+        if value is not None and value < low:
+            raise UserError(f"{flag} must be an integer >= {low}, got {value}"
+                            + (" (contiguous folds: one is held out while the others fit)" if flag == "--folds" else ""))
     if recipe == "causal":
         return _train_causal(data, out, preset=preset, params=params, learners=learners, folds=folds, window=window,
                              stride=stride, seed=seed, overwrite=overwrite, quiet=quiet)
@@ -582,8 +596,7 @@ def _verify_causal(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, o
     channel = channel.with_trust(trust)
     info = manifest["dataset"]
     data = Path(data or info["path"])
-    if not data.is_file():
-        raise UserError(f"dataset {data} not found (pass --data: the run's dataset or one like it)")
+    check_dataset_file(data, "pass --data: the run's dataset or one like it")
     ds, prep = runlib.load_data(data, info["window"], info["stride"])
     cfg = ds.config
     sizes = _sizes(sizes, cfg, quick, causal=True)
@@ -626,8 +639,7 @@ def _verify_paper(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, ob
     say, stages, start = _stage_timer(quiet)
     stack, info, _ridge, _stored = runlib.read_run(run_dir)
     data = Path(data or info["dataset"]["path"])
-    if not data.is_file():
-        raise UserError(f"dataset {data} not found (pass --data: the run's dataset or one like it)")
+    check_dataset_file(data, "pass --data: the run's dataset or one like it")
     ds, prep = runlib.load_data(data, info["dataset"]["window"], info["dataset"]["stride"])
     cfg = ds.config
     if cfg.decimate != 1:
@@ -827,6 +839,7 @@ def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict
     settings = json.dumps(dataclasses.asdict(config), sort_keys=True)
     digest = hashlib.sha256(settings.encode()).hexdigest()[:16]
     groups = [(c, k) for c in config.channels for k in config.env_stiffness]
+    _check_sweep_resume(out, digest, config_path, fresh)
     rows, start = [], time.perf_counter()
     for index, (channel, stiffness) in enumerate(groups, 1):
         path = out / "groups" / f"{channel}__Ke{stiffness:g}.json"
@@ -853,6 +866,23 @@ def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict
     plot_sweep(rows, [out / "sweep.png"], title=_sweep_title(config))
     say(f"[sweep] wrote {out / 'sweep.json'}, {out / 'sweep.md'} and {out / 'sweep.png'}")
     return result
+
+
+def _check_sweep_resume(out: Path, digest: str, config_path, fresh: bool) -> None:
+    """A sweep folder is resumed only by the config that made it: results of another config are
+    never replaced without `fresh` (the README's rule for resumable outputs)."""
+    from .io.jsonfile import read_json
+
+    if fresh:
+        return
+    for path in [out / "sweep.json", *sorted((out / "groups").glob("*.json"))]:
+        try:
+            saved = read_json(path) if path.is_file() else {}
+        except UserError:                           # a half-written file of a killed run: redone anyway
+            continue
+        if isinstance(saved, dict) and saved.get("config_hash") not in (None, digest):
+            raise UserError(f"sweep folder {out} holds results of another config than {config_path}; pass --fresh "
+                            "to replace them, or choose another --out")
 
 
 def _sweep_title(config) -> str:
@@ -935,8 +965,7 @@ def _predictions(run_dir: Path, data_path: Path | None):
         return _predictions_causal(run_dir, data_path)
     stack, info, _, stored = runlib.read_run(run_dir)
     data_path = Path(data_path or info["dataset"]["path"])
-    if not data_path.is_file():
-        raise UserError(f"dataset {data_path} not found; pass --data")
+    check_dataset_file(data_path, "pass --data")
     ds, prep = runlib.load_data(data_path, info["dataset"]["window"], info["dataset"]["stride"])
     if ds.meta.get("content_hash") != info["dataset"]["content_hash"]:
         raise UserError(f"{data_path} is not the dataset {run_dir} was trained on (content hash differs)")
@@ -958,8 +987,7 @@ def _predictions_causal(run_dir: Path, data_path: Path | None):
     channel, manifest = causal.load(run_dir, prune=False)
     info = manifest["dataset"]
     data_path = Path(data_path or info["path"])
-    if not data_path.is_file():
-        raise UserError(f"dataset {data_path} not found; pass --data")
+    check_dataset_file(data_path, "pass --data")
     ds, prep = runlib.load_data(data_path, info["window"], info["stride"])
     if ds.meta.get("content_hash") != info["content_hash"]:
         raise UserError(f"{data_path} is not the dataset {run_dir} was trained on (content hash differs)")
@@ -1012,10 +1040,10 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
     check_output(out / "paper.json", overwrite=overwrite, what="paper output")
     run_dir = Path(run_dir)
     say = _say(quiet, "[paper] ")
+    if sweep_dir is not None and not (Path(sweep_dir) / "sweep.json").is_file():
+        raise UserError(f"--sweep {sweep_dir}: no sweep.json there (not a folder of `teleop-jax sweep`)")
     p = _predictions(run_dir, Path(data) if data else None)
-    sweep = None
-    if sweep_dir is not None and (Path(sweep_dir) / "sweep.json").is_file():
-        sweep = read_json(Path(sweep_dir) / "sweep.json")
+    sweep = None if sweep_dir is None else read_json(Path(sweep_dir) / "sweep.json")
     verify_path = run_dir / "verify.json"
     verify_result = read_json(verify_path) if verify_path.is_file() else {}
     data_path = p["data"]

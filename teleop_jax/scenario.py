@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 
@@ -140,7 +141,12 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
     if not (isinstance(decimate, int) and decimate >= 1):
         raise UserError(f"decimate must be an integer >= 1, got {decimate}")
     params = params_of(preset, overrides)
+    if isinstance(force, str):                  # before the forces are drawn: they alone can fill the memory
+        n_signals = len(record) if record else 14
+        check_memory(batch or 1, int(round((20.0 if duration is None else duration) / dt)), n_signals, decimate,
+                     8 if x64 else 4)
     values = force_array(force, dt=dt, duration=duration, batch=batch, seed=seed, what=force_name)
+    check_force_range(values, x64, force if isinstance(force, str) else force_name)
     n_batch, n_steps = values.shape
     if n_steps % decimate:
         raise UserError(f"decimate {decimate} must divide the number of steps {n_steps} "
@@ -159,6 +165,50 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
         raise UserError(str(err)) from None
     value_of_channel = channels.make(spec, run=run, dt=dt, **({"noise_sample_time": noise[1]} if noise else {}))
     return Scenario(params, config, value_of_channel, values, profile, value, jitter, noise, notes)
+
+
+def check_force_range(values: np.ndarray, x64: bool, what: str) -> None:
+    """Refuses a force whose square (the scale of the loop's energy) would overflow the float type:
+    such a rollout ends in inf, which would otherwise read as an unstable loop."""
+    dtype = np.float64 if x64 else np.float32
+    limit = math.sqrt(float(np.finfo(dtype).max)) / 100
+    peak = float(np.max(np.abs(values))) if values.size else 0.0
+    if peak > limit:
+        raise UserError(f"{what}: the force reaches {peak:.3g} N, too large for {np.dtype(dtype).name} (the loop's "
+                        f"energy, about force², would overflow; at most {limit:.2g} N): use a smaller amplitude"
+                        + ("" if x64 else " or --x64"))
+
+
+def available_memory() -> int:
+    """Bytes a rollout may use: the accelerator's memory, else the host's available memory."""
+    import jax
+
+    device = jax.devices()[0]
+    if device.platform != "cpu":
+        stats = device.memory_stats() or {}
+        if stats.get("bytes_limit"):
+            return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as fh:
+            info = dict(line.split(":", 1) for line in fh)
+        return int(info["MemAvailable"].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def check_memory(batch: int, n_steps: int, n_signals: int, decimate: int, itemsize: int) -> None:
+    """Refuses a rollout whose arrays would not fit: the forces (float64 on the host and a copy on
+    the device), about four drive signals per step (delays, noise), the recorded signals (on the
+    device and their host copy). A rough lower bound: a refused run would fail for sure."""
+    if batch < 1 or n_steps < 1:
+        return                                  # force_array names the bad value
+    per_step = 8 + itemsize * (1 + 4) + 2 * itemsize * n_signals / decimate
+    need = batch * n_steps * per_step
+    have = available_memory()
+    if need > have:
+        raise UserError(f"{batch} trajector{'y' if batch == 1 else 'ies'} of {n_steps} steps need about "
+                        f"{need / 2**30:.1f} GiB of memory, {have / 2**30:.1f} GiB is available: use a smaller "
+                        "batch or duration, record fewer signals or decimate")
 
 
 def _divisor_near(n: int, k: int) -> int:

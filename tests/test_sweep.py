@@ -45,6 +45,14 @@ def test_sweep_writes_consistent_results_and_resumes(tmp_path, capsys):
     assert "modified-wave, K_e=0: done earlier, kept" in printed and "wave+pc, K_e=0: 8 rollouts" in printed
     assert json.loads((out / "sweep.json").read_text())["rows"] == rows
 
+    # Another config into the same folder: refused before any work, the earlier results kept.
+    before = (out / "sweep.json").read_bytes()
+    config.write_text(TINY.replace("n_inputs = 2", "n_inputs = 3"))
+    assert main(["sweep", str(config), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "another config" in err and "--fresh" in err and len(err.strip().splitlines()) == 1
+    assert (out / "sweep.json").read_bytes() == before
+
 
 @pytest.mark.parametrize("line, message", [
     ('channels = ["telepathy"]', "unknown channel"),

@@ -44,8 +44,13 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from ..data.config import parse_overrides
+    from ..errors import UserError
     from ..pipeline import demo
 
+    if args.tune_trials < 1:                     # here, not after the responses and data stages
+        raise UserError(f"--tune-trials must be >= 1, got {args.tune_trials}")
+    if not args.duration > 0:
+        raise UserError(f"--duration must be > 0 s, got {args.duration:g}")
     demo(args.out, stages=[s.strip() for s in args.stages.split(",") if s.strip()], duration=args.duration,
          seed=args.seed, tune_trials=args.tune_trials, learn_preset=args.learn_preset,
          data_overrides=parse_overrides(args.data_set), sweep_config=args.sweep_config, fresh=args.fresh)

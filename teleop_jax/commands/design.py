@@ -34,22 +34,26 @@ def _write_json(path: Path, data) -> None:
 def run(args) -> int:
     import dataclasses
 
+    from ..errors import UserError
+    from ..io.atomic import check_output, write_text
+
+    # before anything is imported or compiled: a design resumes its own folder, so it may exist
+    out = check_output(args.out, overwrite=True, folder=True, what="--out")
+    if args.iterations is not None and args.iterations < 1:
+        raise UserError(f"--iterations must be >= 1, got {args.iterations} (with none there is no design to write)")
+    say = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    say("design: loading JAX and compiling the rollouts (the first lines take a while) ...")
+
     from ..design import DesignProblem, config_to_dict, load_config
     from ..design.baseline import run_baseline
     from ..design.optimise import GradientDesign
     from ..design.report import evaluate_params, responses
-    from ..errors import UserError
-    from ..io.atomic import write_text
     from ..sim import params_to_toml
 
     config = load_config(args.config)
     if args.iterations is not None:
-        if args.iterations < 0:
-            raise UserError("--iterations must be >= 0")
         config = dataclasses.replace(config, optimiser=dataclasses.replace(config.optimiser, iterations=args.iterations))
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    say = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
 
     problem = DesignProblem(config)
     say(f"design: {problem.n_conditions} conditions x {config.problem.duration:g} s, "
@@ -114,6 +118,20 @@ def _fmt(x) -> str:
     return f"{x:.5g}" if isinstance(x, float) else str(x)
 
 
+COLUMNS = [
+    "Columns (`teleop_jax.design.problem` has the formulas): **objective** J, the transparency the design "
+    "lowers: the weighted sum (the config's weights) of the terms position, force, impedance and steady_state "
+    "(dimensionless; NaN if a rollout diverged); **loss** J plus the penalties of violated constraints, what the "
+    "optimiser minimises; **position_nmse** / **force_nmse** the mean over conditions of log(1 + NMSE) of "
+    "x_m − x_s and F_h − F_e; **impedance** the distance of the transmitted impedance from the environment's; "
+    "**steady_state** log(1 + squared relative steady-state position error); **diverged** rollouts that "
+    "diverged. Margins, >= 0 where feasible: **passivity_margin** [J] min_t E(t) plus its tolerance on the worst "
+    "rollout; **decay_rate** [1/s] the slowest decay once the force stops, **decay_margin** [1/s] its excess over "
+    "the required rate; **steady_state_margin** the tolerance less the relative steady-state error; "
+    "**bound_margin** the smallest distance of a designed parameter from its bounds, in its units (0: at a bound).",
+]
+
+
 def _markdown(report: dict) -> str:
     lines = ["# teleop-jax design report", ""]
     rows = [("start", report["start"])]
@@ -124,7 +142,7 @@ def _markdown(report: dict) -> str:
     lines += ["| design | " + " | ".join(keys) + " |", "|" + " --- |" * (len(keys) + 1)]
     for name, s in rows:
         lines.append(f"| {name} | " + " | ".join(_fmt(s[k]) for k in keys) + " |")
-    lines.append("")
+    lines += ["", *COLUMNS, ""]
     if not report["start"]["feasible"]:
         lines.append("Start is infeasible: " + "; ".join(report["start"]["infeasible_reasons"]) + ".")
     g = report["gradient"]

@@ -76,9 +76,13 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+CHECKPOINT = ".finetune-checkpoint.npz"
+
+
 def checkpoint_path(out: Path) -> Path:
-    """Beside the output folder (which is only written at the end)."""
-    return out.with_name(f".{out.name}.finetune-checkpoint.npz")
+    """Inside the output folder-to-be: a killed run leaves `out` holding only this file (resumed by a
+    rerun); the finished run replaces the folder as a whole, so its checkpoint goes with it."""
+    return out / CHECKPOINT
 
 
 def run(args) -> int:
@@ -92,10 +96,13 @@ def run(args) -> int:
     from ..sim import PassivityControlled, params_from_dict
 
     source, out = Path(args.run_dir), Path(args.out)
+    if args.iterations < 1:
+        raise UserError(f"--iterations must be >= 1, got {args.iterations}: with none the \"fine-tuned\" run would "
+                        "be its source unchanged")
     if recipe_of(str(source)) != causal.RECIPE:
         raise UserError(f"{source} is a paper-recipe run (a window of both ports, not network-causal): fine-tuning "
                         "needs a run of `train --recipe causal`")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if out.exists() and (not out.is_dir() or any(p.name != CHECKPOINT for p in out.iterdir())):
         raise UserError(f"{out} exists and is not an empty folder; a run goes to a new or empty folder")
     if out.resolve() == source.resolve():
         raise UserError("--out must differ from RUN")

@@ -117,10 +117,14 @@ def scenario_from_args(args):
         raise UserError(f"--decimate must be >= 1, got {args.decimate}")
     jitter, _ = parse_pair(args.delay_jitter, "delay-jitter", 2.0)
     noise, mode = parse_pair(args.noise, "noise", 0.1, allow_mode=True)
+    if getattr(args, "run", None) and not args.channel.removesuffix("+pc") == "learned":
+        raise UserError(f"--run goes with --channel learned; channel {args.channel} does not read a run")
     force = load_array(args.force, "force") if _is_file_arg(args.force) else args.force
     try:
         delay = float(args.delay)
     except ValueError:
+        if not _is_file_arg(args.delay):
+            raise UserError(f"--delay {args.delay!r} is neither a number of seconds nor a .npy / .csv file") from None
         delay = load_array(args.delay, "delay")
     else:
         if not (math.isfinite(delay) and delay >= 0):
@@ -149,12 +153,14 @@ def summary_line(records: dict) -> str:
 
 
 def run(args) -> int:
-    from ..io.atomic import check_output, save_npz
+    from ..io.atomic import FIGURE_SUFFIXES, check_distinct, check_output, save_npz
     from ..scenario import divergence_message, run_scenario
 
-    for path in (args.out, args.plot):                     # before any work
-        if path:
-            check_output(path, overwrite=args.overwrite, what="--out" if path == args.out else "--plot")
+    check_distinct(("--out", args.out), ("--plot", args.plot))          # before any work
+    if args.out:
+        check_output(args.out, overwrite=args.overwrite, what="--out", suffixes=(".npz",))
+    if args.plot:
+        check_output(args.plot, overwrite=args.overwrite, what="--plot", suffixes=FIGURE_SUFFIXES)
     if args.plot and args.record and "t" not in [s.strip() for s in args.record.split(",")]:
         raise UserError("--plot needs 't' among the recorded signals (--record)")
     scenario = scenario_from_args(args)

@@ -80,8 +80,9 @@ def trust_of(values) -> tuple | None:
         return None
     if values == ["off"]:
         return ()
-    if "off" in values or len(values) != 2:
-        raise UserError(f"--trust takes two numbers FULL NONE or the word off, got {' '.join(map(str, values))}")
+    if "off" in values or len(values) != 2 or not 0 <= values[0] < values[1]:
+        raise UserError(f"--trust takes two numbers 0 <= FULL < NONE (standard deviations of the training lateness) "
+                        f"or the word off, got {' '.join(f'{v:g}' if isinstance(v, float) else v for v in values)}")
     return tuple(values)
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import UserError
 from .optimise import best_record
-from .problem import DesignProblem
+from .problem import DesignProblem, objective_text
 
 
 def run_baseline(problem: DesignProblem, trials: int | None, sampler: str = "cmaes", seed: int = 0,
@@ -69,6 +69,6 @@ def run_baseline(problem: DesignProblem, trials: int | None, sampler: str = "cma
                             passivity_margin=summary["passivity_margin"], decay_margin=summary["decay_margin"],
                             rollouts=rollouts, wall_time=wall, params=summary["params"]))
         of = "" if trials is None else f"/{trials}"
-        progress(f"{sampler} trial {i + 1:4d}{of}  loss {loss:11.5g}  J {summary['objective']:9.5g}  "
+        progress(f"{sampler} trial {i + 1:4d}{of}  loss {loss:11.5g}  J {objective_text(summary['objective'])}  "
                  f"{'feasible' if summary['feasible'] else 'infeasible'}  rollouts {rollouts}  {wall:.1f}s")
     return dict(sampler=sampler, trials=len(history), history=history, best=best, rollouts=rollouts, wall_time=wall)

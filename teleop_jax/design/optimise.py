@@ -35,7 +35,7 @@ import optax
 from ..errors import UserError
 from ..io.jsonfile import write_json
 from .config import DesignConfig, config_to_dict
-from .problem import DesignProblem
+from .problem import DesignProblem, objective_text
 
 CHECKPOINT_VERSION = 2
 HALVINGS = 6      # a line search gives up below 2^-6 of its first step
@@ -147,7 +147,7 @@ class GradientDesign:
         st["history"].append(_history_row(kind, st["iteration"], summary, st["rollouts"], st["wall_time"],
                                           accepted, step_scale))
         self.progress(
-            f"{'iter' if with_grad else '  line'} {st['iteration']:4d}  loss {loss:11.5g}  J {summary['objective']:9.5g}  "
+            f"{'iter' if with_grad else '  line'} {st['iteration']:4d}  loss {loss:11.5g}  J {objective_text(summary['objective'])}  "
             f"{'feasible' if summary['feasible'] else 'infeasible'}  step x{step_scale:.3g}  "
             f"rollouts {st['rollouts']}  {st['wall_time']:.1f}s"
             + ("" if summary["feasible"] else "  [" + "; ".join(summary["infeasible_reasons"]) + "]"))

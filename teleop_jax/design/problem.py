@@ -574,3 +574,8 @@ def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, con
         decay_rate=float(np.min(np.where(healthy, metrics["decay_rate"], np.inf))) if healthy.any() else float("nan"),
         params={name: float(v) for name, v in zip(space.names, values)},
     )
+
+
+def objective_text(objective: float) -> str:
+    """J for a progress line: NaN (a diverged rollout, see `summarise`) said in words."""
+    return f"{objective:9.5g}" if math.isfinite(objective) else "diverged "

@@ -187,16 +187,25 @@ def atomic_dir(target):
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def check_output(path, *, overwrite: bool = False, folder: bool = False, what: str = "output") -> Path:
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def check_output(path, *, overwrite: bool = False, folder: bool = False, what: str = "output",
+                 suffixes: tuple[str, ...] | None = None) -> Path:
     """Checks an output path before any work starts, and returns it as a `Path`.
 
     * a file output (`folder=False`) must not be a folder; a folder output must not be a file;
+    * with `suffixes`, a file output must end in one of them (e.g. `FIGURE_SUFFIXES` for a plot);
     * an existing output is refused unless `overwrite` (the `--overwrite` flag): for a folder,
       "existing" means "not empty";
-    * the first existing folder up the path must be a writable folder (missing folders are created
+    * the first existing folder up the path must be a folder we can create a file in (tried, so
+      that /proc or a read-only mount fails here, not after the work; missing folders are created
       when the output is written).
     """
     path = Path(path)
+    if suffixes and not folder and path.suffix.lower() not in suffixes:
+        raise UserError(f"{what} {path}: expected a file name ending in {' / '.join(suffixes)}, "
+                        f"got {path.suffix or 'no suffix'}")
     if path.exists():
         if folder and not path.is_dir():
             raise UserError(f"{what} {path} exists and is not a folder")
@@ -214,4 +223,23 @@ def check_output(path, *, overwrite: bool = False, folder: bool = False, what: s
         raise UserError(f"{what} {path}: {parent} is a file, not a folder")
     if parent.exists() and not os.access(parent, os.W_OK | os.X_OK):
         raise UserError(f"{what} {path}: folder {parent} is not writable")
+    if parent.is_dir():
+        probe = parent / f".teleop-jax-probe.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+        try:
+            os.close(os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
+            probe.unlink()
+        except OSError as err:
+            raise UserError(f"{what} {path}: cannot create a file in {parent}: {err.strerror or err}") from None
     return path
+
+
+def check_distinct(*outputs: tuple[str, object]) -> None:
+    """Refuses two outputs (flag, path) that name the same file: the second would replace the first."""
+    seen = {}
+    for flag, path in outputs:
+        if path is None:
+            continue
+        key = Path(path).resolve()
+        if key in seen:
+            raise UserError(f"{seen[key]} and {flag} both name {path}; give each output its own file")
+        seen[key] = flag

@@ -42,7 +42,7 @@ def _read_npy(path: Path, label: str) -> np.ndarray:
 
 def _read_csv(path: Path, label: str) -> np.ndarray:
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")      # a spreadsheet's byte-order mark is not a number
     except OSError as err:
         raise os_error("read", label, err) from None
     except UnicodeDecodeError:

@@ -121,6 +121,10 @@ def load_preset(name_or_path: str) -> Params:
         raise UserError(f"cannot read preset file {path}: {err.strerror or err}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise UserError(f"preset file {path} is not valid TOML: {err}") from None
+    tables = [k for k, v in table.items() if isinstance(v, dict)]
+    if "params" not in table and tables:
+        raise UserError(f"preset file {path} has no [params] table (it has [{'], ['.join(tables)}]): put the "
+                        "parameters under [params], or at the top level")
     params = table.get("params", table)
     if not isinstance(params, dict):
         raise UserError(f"preset file {path}: [params] must be a table of name = value")
