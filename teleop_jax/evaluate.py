@@ -22,6 +22,11 @@ The definitions, made here and nowhere else:
   compensated sums (`sim.rounding`), whose rounding stays at a few units whatever the number of
   steps, so a dip below τ is generated energy, not rounding. A diverged rollout is not passive.
   `share_passive` counts over all rollouts.
+* **min E** (`min_energy_J`, `median_min_energy_J`): the minimum over t of E(t), E(0) = 0
+  included, so it is <= 0: 0 when the channel never gave back more energy than it had absorbed,
+  else the most energy it generated (over the rollouts: the worst, the median). The simulator
+  records E after each step; without E(0) the minimum of a passive rollout is its first step's
+  absorbed energy, set by the first noise draw: the same number for every input and channel.
 * **Delays**: a constant delay is used as given (0 s is an algebraic feedthrough); a jittered one
   is the paper's ``T = max(T0 + T_d, dt)``.
 """
@@ -150,10 +155,11 @@ def summarise(tally, status) -> dict:
     min_energy = t.min_energy
     tolerance = passive_tolerance(np.maximum(np.abs(t.max_energy), np.abs(t.min_energy)))
     passive = ok & (min_energy >= -tolerance)
+    from_zero = np.minimum(min_energy, 0.0)                 # E(0) = 0 counts (module doc: "min E")
     return {"n": int(status.size),
             "position_rms_m": pooled(t.position_sq), "position_rms_worst_m": worst(per_rollout_pos),
             "force_rms_N": pooled(t.force_sq), "force_rms_worst_N": worst(per_rollout_force),
-            "min_energy_J": float(np.min(min_energy)), "median_min_energy_J": float(np.median(min_energy)),
+            "min_energy_J": float(np.min(from_zero)), "median_min_energy_J": float(np.median(from_zero)),
             "share_passive": float(np.mean(passive)), "share_diverged": float(np.mean(~ok)),
             "_min_energy": min_energy, "_status": status, "_position_rms": per_rollout_pos}
 

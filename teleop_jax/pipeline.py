@@ -105,8 +105,8 @@ def responses(out, *, duration: float = 20.0, seed: int = 0, quiet: bool = False
         n_err = float(np.sqrt(np.mean((dist_rec["N1"][0] - ideal_rec["N1"][0]) ** 2)))
         m_err = float(np.sqrt(np.mean((dist_rec["M2"][0] - ideal_rec["M2"][0]) ** 2)))
         entry = dict(force=spec, ideal_tracking_rms_m=pos_err(ideal_rec), disturbed_tracking_rms_m=pos_err(dist_rec),
-                     ideal_min_energy_J=float(ideal_rec["E"][0].min()),
-                     disturbed_min_energy_J=float(dist_rec["E"][0].min()),
+                     ideal_min_energy_J=min(0.0, float(ideal_rec["E"][0].min())),     # E(0) = 0 counts
+                     disturbed_min_energy_J=min(0.0, float(dist_rec["E"][0].min())),
                      n1_rms_disturbed_vs_ideal=n_err, m2_rms_disturbed_vs_ideal=m_err, seconds=elapsed)
         summary[label] = entry
         rows.append(f"| {label} | `{spec}` | {entry['ideal_tracking_rms_m']:.4g} | {entry['disturbed_tracking_rms_m']:.4g} "
@@ -121,7 +121,9 @@ def responses(out, *, duration: float = 20.0, seed: int = 0, quiet: bool = False
         "Ideal: constant one-way delay 0.1 s, no noise. Disturbed: delay 0.1 s + N(0, 0.001 s²) held 2 s,",
         "band-limited white noise of power 1 and sample time 0.1 s on M1 and N2, in the loop.", "",
         "Tracking is the RMS of x_m − x_s; min E is the minimum over t of the channel energy",
-        "∫(M1·N1 − M2·N2)dt (≥ 0 means the channel stayed passive over the whole rollout);",
+        "E(t) = ∫₀ᵗ(M1·N1 − M2·N2)dτ, E(0) = 0 included: 0 means the channel stayed passive over the whole",
+        "rollout (it never gave back more energy than it had absorbed), a negative value is the most energy",
+        "it generated;",
         "the last two columns are the RMS deviation of the disturbed N1, M2 from the ideal ones.", "",
         "| input | force | tracking ideal [m] | tracking disturbed [m] | min E ideal [J] | min E disturbed [J] "
         "| N1 dev [N] | M2 dev [N] | plot |",
@@ -244,11 +246,16 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
     name = study or (f"teleop-jax-causal-{learner}" if recipe == "causal" else f"teleop-jax-{learner}")
 
     ds, prep = runlib.load_data(data, window, stride)
+    bar = None
     if recipe == "causal":
         from .learned import config as causal_config
         from .learned import tune as causal_tune
 
-        objective = causal_tune.make_objective(learner, causal_config.preset(preset), ds, prep)
+        def epoch(text):                        # every epoch on the bar: a trial takes minutes
+            if bar is not None:
+                bar.set_postfix_str(text)
+
+        objective = causal_tune.make_objective(learner, causal_config.preset(preset), ds, prep, progress=epoch)
     else:
         scalers = runlib.Scalers.of(prep)
         fit = runlib.split(ds, prep, "fit", scalers)
@@ -262,11 +269,11 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
     missing = trials - before
     _say(quiet)(f"study {name!r} in {tuning.safe_url(url)}: {before} complete trial(s), target {trials}")
     if missing > 0:
-        bar = None
         if not quiet:
             from tqdm import tqdm
 
             bar = tqdm(total=missing, unit="trial", desc="tune: complete trials", file=sys.stderr, dynamic_ncols=True)
+            bar.set_postfix_str("first trial: compiling")
 
         def count(study_, trial):
             # Each trial compiles its own programs, and every XLA:CPU executable keeps about ten
@@ -900,7 +907,8 @@ def sweep_markdown(config, rows) -> str:
              f"{config.n_inputs} operator inputs (`{config.force}`) of {config.duration:g} s per condition, "
              f"noise mode {config.noise_mode}. Position and force tracking are RMS of x_m − x_s and F_h − F_e, "
              "pooled over every step of the healthy rollouts (– when every rollout diverged); min E is the lowest "
-             "channel energy over all rollouts and samples; passive is the share of rollouts whose energy never "
+             "channel energy E(t) over all rollouts and times, E(0) = 0 included (0: no rollout's channel ever gave "
+             "back more energy than it had absorbed; negative: the most energy one generated); passive is the share of rollouts whose energy never "
              "went below −10⁻⁶·max(1 J, max|E|) (float rounding) and that did not diverge "
              "(`teleop_jax/evaluate.py`, the definitions verify uses).", ""]
     if any(r["env_stiffness"] == 0 for r in rows):

@@ -107,7 +107,11 @@ def table3(train_s: dict, inference_s: dict, recipe: str = "paper") -> tuple[str
                      f"{paper[1]:.3f}"])
     ours_total = sum(train_s.get(n, 0.0) for n in ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "meta")) \
         if recipe == "paper" else train_s["total"]           # the whole causal train (linear member, folds, choice)
-    rows.append(["Total training time", _num(ours_total, 5), f"{PAPER_TOTAL_TRAINING_S:.3f}", "", ""])
+    # a causal run times its inference as one streaming channel (its members run inside it): that total
+    stack = inference_s.get("stack")
+    rows.append(["Total" + (" (inference: the whole channel, streaming over the test trajectories)"
+                            if stack is not None else " training time"),
+                 _num(ours_total, 5), f"{PAPER_TOTAL_TRAINING_S:.3f}", "" if stack is None else _num(stack, 4), ""])
     return _md(header, rows), _tex(header, rows, "Training and inference durations")
 
 

@@ -100,6 +100,7 @@ def test_a_causal_study_feeds_a_causal_train(causal_dataset, tmp_path):
     trial = _trials(url, "teleop-jax-causal-cnn_lstm", optuna.trial.TrialState.COMPLETE)[0]
     assert body["recipe"] == "causal" and set(body["params"]) == {"causal"}
     assert body["value"] == pytest.approx(trial.value) and trial.value > 0
+    assert "standardised units" in body["value_meaning"]                 # what the number is
     assert len(trial.intermediate_values) >= 1                        # per-epoch validation MSE reached the pruner
     from teleop_jax.learned.config import preset
     from teleop_jax.models import presets
@@ -108,3 +109,21 @@ def test_a_causal_study_feeds_a_causal_train(causal_dataset, tmp_path):
     assert cfg.cnn_units == body["params"]["causal"]["cnn_units"] and cfg.window == body["params"]["causal"]["window"]
     assert main(["train", "--data", str(causal_dataset), "--out", str(tmp_path / "paper"), "--recipe", "paper",
                  "--params", str(best), "--preset", "tiny", "--quiet"]) == 2   # a causal table is not the paper's
+
+
+def test_a_terminated_trial_is_marked_failed_not_left_running(tmp_path):
+    """SIGTERM raises `cli.Terminated` (a KeyboardInterrupt) in the objective: Optuna marks the trial
+    FAIL before the command unwinds, so it does not stay RUNNING in the study. (A SIGKILLed one is
+    failed by the heartbeat: `--heartbeat`, after 4 intervals.)"""
+    from teleop_jax.cli import Terminated
+    from teleop_jax.ensemble import tuning
+
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    study = tuning.load_or_create(tuning.open_storage(url, 0), "killed", 0)
+
+    def objective(trial):
+        raise Terminated()
+
+    with pytest.raises(Terminated):
+        study.optimize(objective, n_trials=1)
+    assert [t.state for t in _trials(url, "killed")] == [optuna.trial.TrialState.FAIL]

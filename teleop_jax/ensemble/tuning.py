@@ -211,6 +211,15 @@ def make_objective(learner: str, preset: str, data, quiet: bool = True):
     return objective
 
 
+# What a study minimises, written beside its best value (the number alone has no unit).
+VALUE_MEANING = {
+    "causal": "validation RMSE of the member's prediction of each side's residual target, mean of the master's and "
+              "the slave's, in standardised units (1 = the target's standard deviation; lower is better)",
+    "paper": "validation RMSE of the learner's prediction of N1 and M2, mean of the two, in standardised units "
+             "(1 = the target's standard deviation; lower is better)",
+}
+
+
 def write_best(study, learner: str, preset: str, path: Path, storage_url: str, recipe: str = "paper") -> dict:
     """The best trial's parameters, in the `train --params` format, to `path` (.json or .toml): a
     ``causal`` table for the causal recipe, a table per learner for the paper's."""
@@ -225,8 +234,8 @@ def write_best(study, learner: str, preset: str, path: Path, storage_url: str, r
     else:
         params = {learner: overrides_from_params(learner, best.params, preset)}
     body = {"learner": learner, "recipe": recipe, "study": study.study_name, "storage": safe_url(storage_url),
-            "preset": preset, "value": best.value, "trial": best.number, "trial_params": best.params,
-            "params": params}
+            "preset": preset, "value": best.value, "value_meaning": VALUE_MEANING[recipe], "trial": best.number,
+            "trial_params": best.params, "params": params}
     write_text(path, _toml(body) if Path(path).suffix == ".toml" else dumps(body))
     return body
 

@@ -371,6 +371,12 @@ def markdown(result: dict) -> str:
                 v = m[name][units][out]
                 lines.append(f"| {LABELS.get(name, name)} | {out} | {v['rmse']:.5g} | {v['mae']:.5g} | {v['r2']:.5f} |")
         lines.append("")
+    if "local" in m:
+        lines += [f"*{LABELS['local']}* is a diagnostic, not a channel: the local gain is the current-sample "
+                  "coefficient of the linear member's one ridge regression, fitted jointly with the weights on the "
+                  "past window (and an intercept), which carries nearly the same information; alone, without the "
+                  "weights it was balanced against, it over- or under-corrects, so it can score below the analytic "
+                  "part alone. The linear member is the gain with its weights.", ""]
     if "error_breakdown" in test:
         lines += ["## Where the error falls", "",
                   "Per output, the test steps on which " + "; or ".join(f"**{k}**: {v}" for k, v in CONDITIONS.items())
@@ -385,6 +391,11 @@ def markdown(result: dict) -> str:
                                  f"{100 * v['r2']:.3f} % | {100 * v['error_share']:.1f} % | "
                                  f"{100 * v['r2_as_other_steps']:.3f} % |")
         lines.append("")
+        if any(c["noise_kick"]["fraction"] == 0 for c in test["error_breakdown"].values()):
+            lines += [f"**noise_kick covers 0 % of the scored steps**: at stride {ds['stride']} no test window ends in "
+                      f"the first {KICK_STEPS} steps after a noise redraw, so these test scores never see the "
+                      "kicks, the steps hardest to predict, and are optimistic by construction (train with "
+                      "`--stride 1` to score every step).", ""]
     lines += [f"Training: {result['train_s']:.1f} s. Test inference (whole trajectories, streaming): "
               f"{test['inference_s']:.2f} s.", ""]
     return "\n".join(lines)

@@ -44,7 +44,9 @@ def suggest(trial, learner: str) -> dict:
     raise UserError(f"unknown causal member {learner!r}; choose from {', '.join(MEMBERS)}")
 
 
-def make_objective(learner: str, base: CausalConfig, ds, prep):
+def make_objective(learner: str, base: CausalConfig, ds, prep, progress=None):
+    """The Optuna objective of one member; `progress(text)` hears every epoch of every trial (a
+    trial takes minutes: a bar of complete trials alone would stay still that long)."""
     import optuna
 
     data = causal_data(ds, prep, 2)
@@ -56,15 +58,18 @@ def make_objective(learner: str, base: CausalConfig, ds, prep):
         start = time.perf_counter()
         steps = {"n": 0}
 
-        def report(message):                     # "…: epoch E, validation MSE lo..hi" from the trainer
+        def report(message, side):               # "…: epoch E, validation MSE lo..hi" from the trainer
             if ": epoch " in message and learner in message:
+                if progress is not None:
+                    progress(f"trial {trial.number}, {side}: {message[message.index('epoch'):]}")
                 low = float(message.rsplit("MSE ", 1)[1].split("..")[0])
                 trial.report(low, steps["n"])
                 steps["n"] += 1
                 if trial.should_prune():
                     raise optuna.TrialPruned()
 
-        scores = [fit_side(side, data.sides[side], data, cfg, progress=report).report["validation_mse"]
+        scores = [fit_side(side, data.sides[side], data, cfg,
+                           progress=lambda message, side=side: report(message, side)).report["validation_mse"]
                   [f"select:{learner}"] for side in SIDES]
         rmse = np.sqrt(np.asarray(scores, np.float64))
         for side, value in zip(SIDES, rmse):

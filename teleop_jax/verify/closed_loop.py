@@ -306,7 +306,9 @@ def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
                   "passive | diverged |", "|---|---|---|---|"]
         lines += [candidate_row(f"{r['factors']['master']:g} / {r['factors']['slave']:g}", r,
                                 r["factors"] == gains["factors"]) for r in gains["rows"]]
-    lines += ["", "| condition | rollouts × s | channel | passive | min E [J] (worst / median) | diverged | "
+    lines += ["", "*min E*: the lowest channel energy E(t) of a rollout, E(0) = 0 included (so <= 0: 0 when the "
+              "channel never gave back more energy than it had absorbed; `teleop_jax/evaluate.py`).",
+              "", "| condition | rollouts × s | channel | passive | min E [J] (worst / median) | diverged | "
               "position RMS [m] (pooled / worst) | force RMS [N] (pooled / worst) |", "|---|---|---|---|---|---|---|---|"]
     for r in cl["rows"]:
         tag = " (" + notes[r["channel"].removesuffix("+pc")].split(":")[0] + ")" if r["channel"].removesuffix(
