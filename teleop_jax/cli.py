@@ -65,7 +65,10 @@ def _use_formatter(parser: argparse.ArgumentParser) -> None:
                 _use_formatter(child)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with `command`, only that command's flags are registered (the others get their
+    one-line help): a command's flags name what JAX and friends provide (force kinds, parameter
+    names), so registering all of them would import those for `teleop-jax --help` (seconds)."""
     from . import __version__
 
     parser = Parser(prog="teleop-jax", description=__doc__.splitlines()[0])
@@ -73,7 +76,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show full tracebacks for errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
-        importlib.import_module(f"teleop_jax.commands.{name}").add_parser(sub)
+        module = importlib.import_module(f"teleop_jax.commands.{name}")
+        if name == command:
+            module.add_parser(sub)
+        else:
+            sub.add_parser(name, help=module.HELP)
     _use_formatter(parser)
     return parser
 
@@ -96,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             import jax
 
             jax.config.update("jax_enable_x64", True)
-        args, extra = build_parser().parse_known_args(argv)
+        args, extra = build_parser(command).parse_known_args(argv)
         if extra:                       # named after the command (argparse would name only teleop-jax)
             print(f"{prefix}: error: unrecognized arguments: {' '.join(extra)} (see {prefix} --help)",
                   file=sys.stderr)

@@ -120,3 +120,15 @@ def test_an_existing_figure_is_kept_and_an_output_checked_first(tmp_path, capsys
     plot.write_bytes(b"old")
     assert main(["simulate", "--duration", "0.01", "--plot", str(plot)]) == 2
     assert "--overwrite" in _one_line(capsys, "simulate") and plot.read_bytes() == b"old"
+
+
+def test_help_imports_no_jax():
+    """`teleop-jax --help` registers only the commands' one-line help: no JAX, Optuna or Flax."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom teleop_jax.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "print(sorted(m for m in ('jax', 'optuna', 'flax', 'matplotlib') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "simulate" in done.stdout and "roll out the four-channel loop" in done.stdout
+    assert done.stdout.strip().splitlines()[-1] == "[]"

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 
+HELP = "inspect stored datasets"   # the command's line in `teleop-jax --help`
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("data", help="inspect stored datasets", description="Inspect stored datasets.")
+    p = sub.add_parser("data", help=HELP, description="Inspect stored datasets.")
     inner = p.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
     info = inner.add_parser("info", help="validate a dataset (schema and content hash) and print its summary")
     info.add_argument("path", help="dataset file written by `teleop-jax generate`")

@@ -19,10 +19,13 @@ from __future__ import annotations
 from ..pipeline import STAGES
 
 
+HELP = "the main job on the embedded small default: a run folder with report and plots"   # the command's line in `teleop-jax --help`
+
+
 def add_parser(sub) -> None:
     from .generate import field_names_help
 
-    p = sub.add_parser("demo", help="the main job on the embedded small default: a run folder with report and plots",
+    p = sub.add_parser("demo", help=HELP,
                        description=__doc__.splitlines()[0])
     p.add_argument("--out", default="runs/demo", help="run folder")
     p.add_argument("--duration", type=float, default=20.0, help="simulated time per input of the responses stage [s]")

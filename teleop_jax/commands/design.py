@@ -6,9 +6,12 @@ import sys
 from pathlib import Path
 
 
+HELP = "design the four-channel gains by gradient descent through the simulator"   # the command's line in `teleop-jax --help`
+
+
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
-        "design", help="design the four-channel gains by gradient descent through the simulator",
+        "design", help=HELP,
         description="Optimise the controller gains (C1..C6 with their PI parts, b, optionally the local "
                     "controllers) for transparency over a batch of delay / noise / environment conditions, "
                     "subject to passivity, stability and gain bounds. Writes DIR/params.toml (a preset for "

@@ -12,8 +12,11 @@ from pathlib import Path
 from ..errors import UserError
 
 
+HELP = "fine-tune a network-causal run in closed loop (gradients through the loop)"   # the command's line in `teleop-jax --help`
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("finetune", help="fine-tune a network-causal run in closed loop (gradients through the loop)",
+    p = sub.add_parser("finetune", help=HELP,
                        description="Start from the offline fit of a network-causal run and minimise a closed-loop "
                                    "transparency loss (position and force tracking against the ideal, constant-delay "
                                    "response) with a passivity penalty, by gradients through batched rollouts under "

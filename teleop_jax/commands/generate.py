@@ -8,6 +8,9 @@ from pathlib import Path
 from ..errors import UserError
 
 
+HELP = "generate an ideal / disturbed dataset (batched, sharded over local devices)"   # the command's line in `teleop-jax --help`
+
+
 def field_names_help() -> str:
     from ..data.config import FIELD_NAMES
 
@@ -16,7 +19,7 @@ def field_names_help() -> str:
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
-        "generate", help="generate an ideal / disturbed dataset (batched, sharded over local devices)",
+        "generate", help=HELP,
         description="Simulate every operator input in the ideal and the disturbed scenario (one batched "
                     "call per chunk, spread over all local JAX devices) and stream the rollouts into an "
                     "HDF5 dataset. See docs/data.md.")

@@ -16,8 +16,11 @@ from __future__ import annotations
 from ..errors import UserError
 
 
+HELP = "regenerate the paper's tables and figures from our own runs"   # the command's line in `teleop-jax --help`
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("paper", help="regenerate the paper's tables and figures from our own runs",
+    p = sub.add_parser("paper", help=HELP,
                        description=__doc__.splitlines()[0])
     p.add_argument("--out", default="paper/out", help="output folder")
     p.add_argument("--run", default=None, metavar="RUN", help="a trained run folder (default: run the pipeline)")

@@ -7,8 +7,11 @@ import sys
 from ..errors import UserError
 
 
+HELP = "reload a training run and score it on a dataset's test split"   # the command's line in `teleop-jax --help`
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("predict", help="reload a training run and score it on a dataset's test split",
+    p = sub.add_parser("predict", help=HELP,
                        description="Reload the models of a `teleop-jax train` run folder (no code is executed "
                                    "from it), rebuild the test windows with the run's window, stride and scalers, "
                                    "and score the stack, its base learners and the baselines. On the run's own "

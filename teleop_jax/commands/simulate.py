@@ -16,6 +16,9 @@ UNITS = {"x_m": "m", "x_s": "m", "v_m": "m/s", "v_s": "m/s", "E": "J", "F_h": "N
          "T_b": "s", "M1": "N", "M2": "N", "N1": "N", "N2": "N", "t": "s"}
 
 
+HELP = "roll out the four-channel loop (batched) and save / plot it"   # the command's line in `teleop-jax --help`
+
+
 def param_names_help() -> str:
     from ..sim.params import PARAM_NAMES
 
@@ -53,7 +56,7 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
 def add_parser(sub) -> None:
     from ..signals.forces import kinds
 
-    p = sub.add_parser("simulate", help="roll out the four-channel loop (batched) and save / plot it",
+    p = sub.add_parser("simulate", help=HELP,
                        description="Roll out the delayed four-channel loop for a batch of operator forces.")
     add_common_flags(p)
     p.add_argument("--duration", type=float, default=None, help="simulated time [s] (default 20, or the force file's)")

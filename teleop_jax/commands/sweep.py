@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 
+HELP = "sweep delay / jitter / noise / stiffness over the channels, with resume"   # the command's line in `teleop-jax --help`
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("sweep", help="sweep delay / jitter / noise / stiffness over the channels, with resume",
+    p = sub.add_parser("sweep", help=HELP,
                        description=__doc__.splitlines()[0] + " A rerun with the same config keeps the finished "
                                    "(channel, stiffness) groups in OUT/groups.")
     p.add_argument("config", help="a sweep TOML file (see sweeps/small.toml and sweeps/README.md for its keys)")

@@ -5,8 +5,11 @@ from __future__ import annotations
 from ..errors import UserError
 
 
+HELP = "fit the learned channel (network-causal by default) on a dataset"   # the command's line in `teleop-jax --help`
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("train", help="fit the learned channel (network-causal by default) on a dataset",
+    p = sub.add_parser("train", help=HELP,
                        description="Fit the learned channel and write a run folder (models, metrics.json, "
                                    "metrics.md). Recipe 'causal' (default): two sides fed by the delay lines, each "
                                    "an exact modified-wave part plus residual members (linear, Prophet-LSTM, "

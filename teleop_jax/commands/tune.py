@@ -9,11 +9,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..ensemble.tuning import TUNABLE
+
+
+HELP = "Optuna TPE study of one base learner's hyperparameters (resumable, shared)"   # the command's line in `teleop-jax --help`
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("tune", help="Optuna TPE study of one base learner's hyperparameters (resumable, shared)",
+    from ..ensemble.tuning import TUNABLE
+
+    p = sub.add_parser("tune", help=HELP,
                        description="Tune one base learner on validation RMSE with Optuna (TPE sampler, median "
                                    "pruner) in a persistent storage; rerun to continue, run several workers on one "
                                    "study to share it. Writes the best parameters for `train --params`.")

@@ -9,8 +9,11 @@ from ..errors import UserError
 from ..pipeline import QUICK_DURATION_S, QUICK_ROLLOUTS
 
 
+HELP = "Lipschitz / passivity evidence of a training run, and its stack in the loop"   # the command's line in `teleop-jax --help`
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("verify", help="Lipschitz / passivity evidence of a training run, and its stack in the loop",
+    p = sub.add_parser("verify", help=HELP,
                        description="Evidence about a trained channel of either recipe. Both: the paper's Lipschitz "
                                    "estimate (a lower bound) and passivity ratio (sample-wise non-expansiveness), "
                                    "Jacobian spectral norms by power iteration, and the closed loop: the run's "
