@@ -148,6 +148,19 @@ def scenario_from_args(args):
         raise UserError(text) from None
 
 
+def plot_title(args, n_traj: int) -> str:
+    """What was simulated, so that two figures of two runs never share a title."""
+    channel = args.channel + (" inside the passivity controller" if args.passivity_control else "")
+    if args.run:
+        channel += f" (run {Path(args.run).name})"
+    parts = [channel, f"delay {args.delay} s"]
+    parts += [f"{flag} {value}" for flag, value in (("jitter", args.delay_jitter), ("noise", args.noise))
+              if value is not None]
+    parts.append(f"force {args.force}")
+    parts += ([f"preset {args.preset}"] if args.preset != "paper" else []) + list(args.set)
+    return ", ".join(parts) + (f"; trajectory 0 of {n_traj}" if n_traj > 1 else "")
+
+
 def summary_line(records: dict) -> str:
     """`ok: ...` with the final mean of the positions and the channel energy, with units."""
     names = [n for n in ("x_m", "x_s", "E") if n in records]
@@ -179,8 +192,8 @@ def run(args) -> int:
     if args.plot:
         from ..plotting.rollout import plot_rollout
 
-        plot_rollout(records, 0, title=f"{args.channel}, delay {args.delay} s", path=args.plot,
-                     status=int(status[0]), dt=scenario.config.dt)
+        plot_rollout(records, 0, title=plot_title(args, n_traj), path=args.plot, status=int(status[0]),
+                     dt=scenario.config.dt)
         print(f"wrote {args.plot}")
     message = divergence_message(status, scenario.config.dt)
     if message:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import textwrap
 
 import matplotlib
@@ -18,11 +19,12 @@ COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:
 
 
 def plot_rollout_per_channel(worst: dict, path, title: str = "") -> None:
-    """One column per channel (small multiples, shared axes): position error, force error (or, when
-    that is the same for every channel, as in free space, the channel's output N1) and the channel
-    energy of the same rollout (same inputs, same draws). The energy axis is
-    symmetric-log around 0 so that a dip below zero shows next to hundreds of joules; a diverged
-    rollout gets a red line at the step it diverged."""
+    """One column per channel (small multiples): position error, force error (or, when that is the
+    same for every channel, as in free space, the channel's output N1) and the channel energy of
+    the same rollout (same inputs, same draws). Each row shares the y-range of the channels that
+    stayed healthy, so one diverged rollout does not flatten the others; a diverged column keeps
+    its own range (said in its title) and gets a red line at the step it diverged. The energy
+    axis is symmetric-log around 0 so that a dip below zero shows next to hundreds of joules."""
     records = worst["records"]
     labels = list(records)
     # In free space F_e = 0 and F_h = F_h*: the force error is the operator's force, the same for
@@ -31,40 +33,70 @@ def plot_rollout_per_channel(worst: dict, path, title: str = "") -> None:
     same_force = all(np.allclose(f, force_errors[0], rtol=1e-6, atol=1e-9, equal_nan=True) for f in force_errors)
     middle = (("channel output at the master N1 [N]", lambda r: r["N1"]) if same_force and "N1" in records[labels[0]][0]
               else ("force error F_h − F_e [N]", lambda r: r["F_h"] - r["F_e"]))
-    fig, axes = plt.subplots(3, len(labels), figsize=(3.2 * len(labels), 7.5), sharex=True, sharey="row", squeeze=False)
+    rows = (lambda r: r["x_m"] - r["x_s"], middle[1], lambda r: r["E"])
+    width = 3.2 * len(labels)
+    fig, axes = plt.subplots(3, len(labels), figsize=(width, 7.5), sharex=True, squeeze=False)
+    healthy = [j for j, k in enumerate(labels) if records[k][1] < 0]
+    for i, signal in enumerate(rows):
+        for j, label in enumerate(labels):
+            rec, status = records[label]
+            axes[i, j].plot(np.asarray(rec["t"]), np.asarray(signal(rec), np.float64),
+                            color=COLOURS[j % len(COLOURS)], linewidth=0.8)
+        values = np.concatenate([np.asarray(signal(records[labels[j]][0]), np.float64).ravel() for j in healthy]
+                                or [np.zeros(1)])
+        values = values[np.isfinite(values)]
+        if healthy and values.size:
+            low, high = float(values.min()), float(values.max())
+            pad = 0.05 * (high - low) or max(abs(high), 1e-9) * 0.05
+            if i == 2:                      # the symlog energy: 0 in range, margins by factors, not offsets
+                low, high, pad = min(low, 0.0) * 2, max(high, 0.0) * 2 + 1e-3, 0.0
+            for j in healthy:
+                axes[i, j].set_ylim(low - pad, high + pad)
     for j, label in enumerate(labels):
         rec, status = records[label]
         t = np.asarray(rec["t"])
-        colour = COLOURS[j % len(COLOURS)]
-        axes[0, j].plot(t, rec["x_m"] - rec["x_s"], color=colour, linewidth=0.8)
-        axes[1, j].plot(t, middle[1](rec), color=colour, linewidth=0.8)
         energy = np.asarray(rec["E"], np.float64)
-        axes[2, j].plot(t, energy, color=colour, linewidth=0.8)
         axes[2, j].axhline(0.0, color="k", linewidth=0.6)
         below = np.isfinite(energy) & (energy < 0)
         if below.any():
             axes[2, j].plot(t[below], energy[below], ".", color="red", markersize=2, label="E < 0")
             axes[2, j].legend(fontsize=7, loc="lower left")
         axes[2, j].set_yscale("symlog", linthresh=1e-3)
+        _few_symlog_ticks(axes[2, j])
         finite = np.isfinite(energy)
-        note = f"min E {np.min(energy[finite]):.3g} J" if finite.any() else "no finite sample"
+        note = f"min E {min(0.0, np.min(energy[finite])):.3g} J" if finite.any() else "no finite sample"
         if status >= 0:
             for ax in axes[:, j]:
                 ax.axvline(t[min(status, t.size - 1)], color="red", linewidth=1.0)
-            note += f", diverged at t = {t[min(status, t.size - 1)]:.2f} s"
-        axes[0, j].set_title(f"{label}\n{note}", fontsize=8)
+            note += f", diverged at t = {t[min(status, t.size - 1)]:.2f} s (own y scale)"
+        axes[0, j].set_title(textwrap.fill(f"{label}\n{note}", 40, replace_whitespace=False), fontsize=8)
         axes[2, j].set_xlabel("time [s]")
     for ax, ylabel in zip(axes[:, 0], ("position error x_m − x_s [m]", middle[0], "channel energy E [J] (symlog)")):
         ax.set_ylabel(ylabel, fontsize=8)
     for ax in axes.flat:
         ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=7)
     if same_force:
         title = (title + "\n" if title else "") + ("F_h − F_e is the operator's force for every channel here (free "
                                                     "space): the middle row shows each channel's output N1 instead")
-    fig.suptitle(title, fontsize=9)
+    # about 14 characters per inch at 9 pt: wrapped to the figure's width, never off its edges
+    fig.suptitle("\n".join(textwrap.fill(line, int(14 * width)) for line in title.split("\n")), fontsize=9)
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
     plt.close(fig)
+
+
+def _few_symlog_ticks(ax, most: int = 6) -> None:
+    """At most about `most` ticks on a symlog axis: a tick every k decades (matplotlib puts one at
+    every decade, which overlap when the energy spans twenty of them)."""
+    from matplotlib.ticker import NullFormatter, NullLocator, SymmetricalLogLocator
+
+    low, high = ax.get_ylim()
+    decades = sum(math.log10(max(abs(v), 1e-3) / 1e-3) for v in (low, high) if v) + 1
+    step = max(1, math.ceil(decades / most))
+    ax.yaxis.set_major_locator(SymmetricalLogLocator(linthresh=1e-3, base=10.0 ** step))
+    ax.yaxis.set_minor_locator(NullLocator())
+    ax.yaxis.set_minor_formatter(NullFormatter())
 
 
 def plot_tracking(rows: list[dict], path, title: str = "") -> None:

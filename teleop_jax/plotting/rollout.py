@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import textwrap
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -16,7 +18,7 @@ def _panel(ax, t, curves, ylabel):
         ax.plot(t, values, style, label=label, linewidth=1.0)
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=7, ncol=len(curves))
+    ax.legend(loc="best", fontsize=7, ncol=len(curves))
 
 
 def mark_divergence(axes, t_div: float, label: str = "diverged") -> None:
@@ -25,9 +27,10 @@ def mark_divergence(axes, t_div: float, label: str = "diverged") -> None:
         ax.axvline(t_div, color="tab:red", linestyle="--", linewidth=1.0)
     lo, hi = axes[0].get_xlim()
     right = t_div > lo + 0.6 * (hi - lo)                 # label on the side with room
-    axes[0].text(t_div, 0.97, f" {label} at t = {t_div:.4g} s " if not right else f"{label} at t = {t_div:.4g} s ",
-                 transform=axes[0].get_xaxis_transform(), color="tab:red", fontsize=8, va="top",
-                 ha="right" if right else "left")
+    # at the panel's foot: the legend sits at its top right
+    axes[0].text(t_div, 0.04, f" {label} at t = {t_div:.4g} s " if not right else f"{label} at t = {t_div:.4g} s ",
+                 transform=axes[0].get_xaxis_transform(), color="tab:red", fontsize=8, va="bottom",
+                 ha="right" if right else "left", bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=1))
 
 
 def plot_rollout(records: dict, index: int = 0, title: str = "", path=None, compare: dict | None = None,
@@ -50,20 +53,27 @@ def plot_rollout(records: dict, index: int = 0, title: str = "", path=None, comp
                        for name, label in (first, second) if name in compare]
         _panel(ax, t, curves, ylabel)
     ax = axes[4]
+    handles = []
     if "E" in records:
-        ax.plot(t, get(records, "E"), label="channel energy E", color="tab:green", linewidth=1.0)
+        handles += ax.plot(t, get(records, "E"), label="channel energy E", color="tab:green", linewidth=1.0)
+        if compare is not None and "E" in compare:
+            handles += ax.plot(t, get(compare, "E"), "--", label=f"E ({compare_label})", color="tab:olive",
+                               linewidth=1.0)
         ax.axhline(0.0, color="k", linewidth=0.5)
         ax.set_ylabel("channel energy E [J]")
     if "T_f" in records:
         twin = ax.twinx()
-        twin.plot(t, 1e3 * get(records, "T_f"), color="tab:purple", linewidth=0.8, label="T_f")
+        handles += twin.plot(t, 1e3 * get(records, "T_f"), color="tab:purple", linewidth=0.8,
+                             label="forward delay T_f (right axis)")
         twin.set_ylabel("delay T_f [ms]", color="tab:purple")
+    if handles:                                  # one legend for both axes of the panel
+        ax.legend(handles=handles, loc="upper left", fontsize=7, ncol=len(handles))
     ax.set_xlabel("time [s]")
     ax.grid(alpha=0.3)
     if status is not None and status >= 0:
         mark_divergence(axes, status * dt if dt else float(t[min(status, len(t) - 1)]))
         title = (title or f"trajectory {index}") + f" — DIVERGED at step {status}"
-    fig.suptitle(title or f"trajectory {index}")
+    fig.suptitle(textwrap.fill(title or f"trajectory {index}", 100), fontsize=10)
     fig.tight_layout()
     if path is not None:
         save_figure(fig, path, dpi=110)
