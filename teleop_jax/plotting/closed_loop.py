@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import textwrap
 
 import matplotlib
@@ -12,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..io.atomic import save_figure  # noqa: E402
+from .ticks import few_symlog_ticks  # noqa: E402
 
 STYLES = ("-", "--", "-.", ":")
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
@@ -62,7 +62,7 @@ def plot_rollout_per_channel(worst: dict, path, title: str = "") -> None:
             axes[2, j].plot(t[below], energy[below], ".", color="red", markersize=2, label="E < 0")
             axes[2, j].legend(fontsize=7, loc="lower left")
         axes[2, j].set_yscale("symlog", linthresh=1e-3)
-        _few_symlog_ticks(axes[2, j])
+        few_symlog_ticks(axes[2, j], 1e-3)
         finite = np.isfinite(energy)
         note = f"min E {min(0.0, np.min(energy[finite])):.3g} J" if finite.any() else "no finite sample"
         if status >= 0:
@@ -86,23 +86,10 @@ def plot_rollout_per_channel(worst: dict, path, title: str = "") -> None:
     plt.close(fig)
 
 
-def _few_symlog_ticks(ax, most: int = 6) -> None:
-    """At most about `most` ticks on a symlog axis: a tick every k decades (matplotlib puts one at
-    every decade, which overlap when the energy spans twenty of them)."""
-    from matplotlib.ticker import NullFormatter, NullLocator, SymmetricalLogLocator
-
-    low, high = ax.get_ylim()
-    decades = sum(math.log10(max(abs(v), 1e-3) / 1e-3) for v in (low, high) if v) + 1
-    step = max(1, math.ceil(decades / most))
-    ax.yaxis.set_major_locator(SymmetricalLogLocator(linthresh=1e-3, base=10.0 ** step))
-    ax.yaxis.set_minor_locator(NullLocator())
-    ax.yaxis.set_minor_formatter(NullFormatter())
-
-
 def plot_tracking(rows: list[dict], path, title: str = "") -> None:
     """Position and force tracking RMS per condition, one bar group per condition and one bar per
-    channel; diverged rollouts written on the bar (they are not averaged in), and so is the share
-    passive where it is below 100 %."""
+    channel, each with its number at its end, beside it the share of diverged rollouts (they are
+    not averaged in) or the share passive where it is below 100 %."""
     conditions = list(dict.fromkeys(r["condition"] for r in rows))
     channels = list(dict.fromkeys(r["channel"] for r in rows))
     by = {(r["condition"], r["channel"]): r for r in rows}
@@ -110,20 +97,26 @@ def plot_tracking(rows: list[dict], path, title: str = "") -> None:
     height = 0.8 / len(channels)
     for ax, key, xlabel in ((axes[0, 0], "position_rms_m", "position tracking RMS [m]"),
                             (axes[0, 1], "force_rms_N", "force tracking RMS [N]")):
-        # notes at the axis' left edge (x in axes units), which a log axis has too
-        note = dict(va="center", fontsize=6, transform=ax.get_yaxis_transform(),
-                    bbox=dict(facecolor="white", edgecolor="none", pad=0.5))
         for j, channel in enumerate(channels):
             ys = np.arange(len(conditions)) + j * height
             values = [by[(c, channel)][key] if (c, channel) in by else np.nan for c in conditions]
-            ax.barh(ys, values, height=height, color=COLOURS[j % len(COLOURS)], label=channel,
-                    hatch="//" if channel.endswith("+pc") else None, edgecolor="white")
-            for y, c in zip(ys, conditions):
+            bars = ax.barh(ys, values, height=height, color=COLOURS[j % len(COLOURS)], label=channel,
+                           hatch="//" if channel.endswith("+pc") else None, edgecolor="white")
+            # the number at the bar's end, not only a length to compare; diverged rollouts (not
+            # averaged in) and a share passive below 100 % beside it
+            labels, diverged = [], []
+            for v, c in zip(values, conditions):
                 r = by.get((c, channel))
+                text = f"{v:.3g}" if v is not None and np.isfinite(v) else "–"
                 if r and r["share_diverged"] > 0:
-                    ax.text(0.01, y, f"{100 * r['share_diverged']:.0f} % diverged", color="red", **note)
+                    text += f"  ({100 * r['share_diverged']:.0f} % diverged)"
                 elif r and r.get("share_passive", 1.0) < 1.0:
-                    ax.text(0.01, y, f"{100 * r['share_passive']:.0f} % passive", color="black", **note)
+                    text += f"  ({100 * r['share_passive']:.0f} % passive)"
+                labels.append(text)
+                diverged.append(bool(r and r["share_diverged"] > 0))
+            for text, red in zip(ax.bar_label(bars, labels=labels, fontsize=6, padding=2), diverged):
+                if red:
+                    text.set_color("red")
         ax.set_yticks(np.arange(len(conditions)) + 0.4 - height / 2, conditions, fontsize=7)
         ax.invert_yaxis()
         ax.set_xlabel(xlabel)
@@ -133,9 +126,9 @@ def plot_tracking(rows: list[dict], path, title: str = "") -> None:
         values = values[np.isfinite(values) & (values > 0)]
         if values.size and values.max() / values.min() > 20:
             ax.set_xscale("log")
-            ax.set_xlim(values.min() / 3, values.max() * 1.5)
+            ax.set_xlim(values.min() / 3, values.max() * 8)            # room for the labels
         elif values.size:
-            ax.set_xlim(0, values.max() * 1.08)
+            ax.set_xlim(0, values.max() * 1.45)
         ax.grid(alpha=0.3, axis="x")
     axes[0, 1].set_yticklabels([])
     fig.suptitle(textwrap.fill(title, 150), fontsize=9)

@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
 from ..io.atomic import save_figure  # noqa: E402
+from .ticks import few_symlog_ticks  # noqa: E402
 
 MEASURES = (  # key, axis label, scale
     ("position_rms_m", "position tracking RMS\nx_m − x_s [m]", "log"),
@@ -67,7 +68,8 @@ def plot_sweep(rows: list[dict], paths, title: str = ""):
     n_cols = max(1, len(channels))
     fig, axes = plt.subplots(len(MEASURES), n_cols, figsize=(2.9 * n_cols + 1.2, 2.3 * len(MEASURES) + 1.4),
                              sharex=True, sharey="row", squeeze=False)
-    energies = [abs(_num(r["min_energy_J"])) for r in rows if math.isfinite(_num(r["min_energy_J"]))]
+    signed_energies = [_num(r["min_energy_J"]) for r in rows if math.isfinite(_num(r["min_energy_J"]))]
+    energies = [abs(e) for e in signed_energies]
     linthresh = max(1e-3, min([e for e in energies if e > 0], default=1.0))
     any_diverged = False
     for j, channel in enumerate(channels):
@@ -98,6 +100,9 @@ def plot_sweep(rows: list[dict], paths, title: str = ""):
             if scale == "symlog":
                 ax.set_yscale("symlog", linthresh=linthresh)
                 ax.axhline(0.0, color="k", linewidth=0.6)
+                if all(e <= 0 for e in signed_energies):      # min E counts E(0) = 0: no positive half
+                    ax.set_ylim(top=linthresh)
+                few_symlog_ticks(ax, linthresh)
             elif scale == "log":
                 finite = [v for r in rows if (v := _num(r[key])) > 0 and math.isfinite(v)]
                 if finite:
