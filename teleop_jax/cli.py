@@ -91,7 +91,27 @@ def _first_line(err: BaseException) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    """The program (`argv` None: the process's arguments) or one command line in-process (tests)."""
+    code = _run(sys.argv[1:] if argv is None else argv)
+    if argv is None and code in (130, 128 + signal.SIGTERM):
+        _exit_interrupted(code)
+    return code
+
+
+def _exit_interrupted(code: int) -> None:
+    """Ends an interrupted process without the interpreter's teardown: XLA's native threads may
+    still be at work, and finalising the interpreter under them crashed it (exit 139 after Ctrl-C
+    or SIGTERM during `train`, 3 times in 8 measured). The exit handlers run first (cmdstanpy
+    removes Prophet's working folder there)."""
+    import atexit
+
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def _run(argv: list[str]) -> int:
     command = next((a for a in argv if a in COMMANDS), None)
     prefix = f"teleop-jax {command}" if command else "teleop-jax"
     try:
