@@ -3,8 +3,9 @@
 Each command lives in `teleop_jax/commands/<name>.py` and exposes ``add_parser(subparsers)``, which
 registers its flags and sets ``func`` (a function of the parsed arguments returning an exit code).
 
-Exit codes: 0 success; 2 a user's mistake (`UserError`: one line on stderr); 130 interrupted
-(Ctrl-C), 143 terminated (SIGTERM); 1 anything else, which is a bug: its traceback is printed with a line asking for a report.
+Exit codes: 0 success; 2 a user's mistake (`UserError`, or a bad flag: one line on stderr); 130
+interrupted (Ctrl-C), 143 terminated (SIGTERM); 1 anything else, which is a bug: its traceback is
+printed with a line asking for a report.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ COMMANDS = ["simulate", "demo", "generate", "data", "design", "sweep", "train", 
 
 BUG_HINT = ("this is a bug in teleop-jax, not a mistake of yours: please report it with the command line and "
             "the traceback above")
-
 
 SEED_LIMIT = 2**32          # every --seed seeds a 32-bit JAX key and numpy generator
 

@@ -846,10 +846,11 @@ def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict
     settings = json.dumps(dataclasses.asdict(config), sort_keys=True)
     digest = hashlib.sha256(settings.encode()).hexdigest()[:16]
     groups = [(c, k) for c in config.channels for k in config.env_stiffness]
-    _check_sweep_resume(out, digest, config_path, fresh)
+    group_file = lambda channel, stiffness: out / "groups" / f"{channel}__Ke{stiffness:g}.json"  # noqa: E731
+    _check_sweep_resume(out, digest, config_path, fresh, [group_file(c, k) for c, k in groups])
     rows, start = [], time.perf_counter()
     for index, (channel, stiffness) in enumerate(groups, 1):
-        path = out / "groups" / f"{channel}__Ke{stiffness:g}.json"
+        path = group_file(channel, stiffness)
         if path.exists() and not fresh:
             try:
                 saved = read_json(path)
@@ -875,14 +876,17 @@ def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict
     return result
 
 
-def _check_sweep_resume(out: Path, digest: str, config_path, fresh: bool) -> None:
-    """A sweep folder is resumed only by the config that made it: results of another config are
-    never replaced without `fresh` (the README's rule for resumable outputs)."""
+def _check_sweep_resume(out: Path, digest: str, config_path, fresh: bool, group_files: list[Path]) -> None:
+    """A sweep folder is resumed only by the config that made it: results (sweep.json, the files of
+    this config's groups) of another config are never replaced without `fresh` (the README's rule
+    for resumable outputs). With `fresh` the old sweep.json goes at once, so that a fresh run
+    killed half-way resumes with its own config."""
     from .io.jsonfile import read_json
 
     if fresh:
+        (out / "sweep.json").unlink(missing_ok=True)
         return
-    for path in [out / "sweep.json", *sorted((out / "groups").glob("*.json"))]:
+    for path in [out / "sweep.json", *group_files]:
         try:
             saved = read_json(path) if path.is_file() else {}
         except UserError:                           # a half-written file of a killed run: redone anyway
@@ -908,8 +912,8 @@ def sweep_markdown(config, rows) -> str:
              f"noise mode {config.noise_mode}. Position and force tracking are RMS of x_m − x_s and F_h − F_e, "
              "pooled over every step of the healthy rollouts (– when every rollout diverged); min E is the lowest "
              "channel energy E(t) over all rollouts and times, E(0) = 0 included (0: no rollout's channel ever gave "
-             "back more energy than it had absorbed; negative: the most energy one generated); passive is the share of rollouts whose energy never "
-             "went below −10⁻⁶·max(1 J, max|E|) (float rounding) and that did not diverge "
+             "back more energy than it had absorbed; negative: the most energy one generated); passive is the share "
+             "of rollouts whose energy never went below −10⁻⁶·max(1 J, max|E|) (float rounding) and that did not diverge "
              "(`teleop_jax/evaluate.py`, the definitions verify uses).", ""]
     if any(r["env_stiffness"] == 0 for r in rows):
         lines += ["In free space (K_e = 0, and the paper's operator without impedance) F_e = 0 and F_h = F_h*, "

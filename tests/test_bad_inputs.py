@@ -132,3 +132,28 @@ def test_help_imports_no_jax():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "simulate" in done.stdout and "roll out the four-channel loop" in done.stdout
     assert done.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_an_interrupted_program_runs_its_exit_handlers_and_exits_130():
+    """The program (main() with the process's arguments) ends an interrupt without the interpreter's
+    teardown (it crashed under XLA's threads, exit 139), but after the atexit handlers."""
+    import subprocess
+    import sys
+
+    code = """
+import atexit, sys
+from teleop_jax import cli
+from teleop_jax.commands import simulate
+
+def interrupted(args):
+    raise KeyboardInterrupt
+
+original = simulate.add_parser
+simulate.add_parser = lambda sub: (original(sub), sub.choices["simulate"].set_defaults(func=interrupted))
+atexit.register(lambda: print("exit handler ran", flush=True))
+sys.argv = ["teleop-jax", "simulate"]
+sys.exit(cli.main())
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 130 and done.stdout == "exit handler ran\n"
+    assert done.stderr == "teleop-jax simulate: interrupted\n"

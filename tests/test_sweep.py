@@ -52,6 +52,12 @@ def test_sweep_writes_consistent_results_and_resumes(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "another config" in err and "--fresh" in err and len(err.strip().splitlines()) == 1
     assert (out / "sweep.json").read_bytes() == before
+    # --fresh replaces them; a rerun of the new config then resumes it (a group of the old config
+    # that the new one does not run stays aside and stops nothing)
+    config.write_text(TINY.replace('channels = ["modified-wave", "wave+pc"]', 'channels = ["modified-wave"]'))
+    assert main(["sweep", str(config), "--out", str(out), "--fresh"]) == 0
+    assert main(["sweep", str(config), "--out", str(out)]) == 0
+    assert "done earlier, kept" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("line, message", [
