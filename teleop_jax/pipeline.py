@@ -384,8 +384,8 @@ def train(data, out, *, recipe: str = "causal", preset: str = "small", params=No
     for flag, value, low in (("--folds", folds, 2), ("--window", window, 1), ("--stride", stride, 1),
                              ("--gap", gap, 0)):
         if value is not None and value < low:
-            raise UserError(f"{flag} must be an integer >= {low}, got {value}"
-                            + (" (contiguous folds: one is held out while the others fit)" if flag == "--folds" else ""))
+            why = " (contiguous folds: one is held out while the others fit)" if flag == "--folds" else ""
+            raise UserError(f"{flag} must be an integer >= {low}, got {value}{why}")
     if recipe == "causal":
         return _train_causal(data, out, preset=preset, params=params, learners=learners, folds=folds, window=window,
                              stride=stride, seed=seed, overwrite=overwrite, quiet=quiet)
@@ -913,8 +913,8 @@ def sweep_markdown(config, rows) -> str:
              "pooled over every step of the healthy rollouts (– when every rollout diverged); min E is the lowest "
              "channel energy E(t) over all rollouts and times, E(0) = 0 included (0: no rollout's channel ever gave "
              "back more energy than it had absorbed; negative: the most energy one generated); passive is the share "
-             "of rollouts whose energy never went below −10⁻⁶·max(1 J, max|E|) (float rounding) and that did not diverge "
-             "(`teleop_jax/evaluate.py`, the definitions verify uses).", ""]
+             "of rollouts whose energy never went below −10⁻⁶·max(1 J, max|E|) (float rounding) and that did not "
+             "diverge (`teleop_jax/evaluate.py`, the definitions verify uses).", ""]
     if any(r["env_stiffness"] == 0 for r in rows):
         lines += ["In free space (K_e = 0, and the paper's operator without impedance) F_e = 0 and F_h = F_h*, "
                   "so the force RMS there is the RMS of the operator's force itself, the same for every channel: "

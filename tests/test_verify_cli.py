@@ -95,7 +95,7 @@ def test_missing_or_incomplete_run_folder_is_one_line_exit_2(run_dir, tmp_path, 
 
 
 def test_a_bad_or_misplaced_trust_range_is_one_line_exit_2(run_dir, tmp_path, capsys):
-    for args, message in ((["--trust", "4", "3"], "trust must be"), (["--trust", "3"], "two numbers"),
+    for args, message in ((["--trust", "4", "3"], "0 <= FULL < NONE"), (["--trust", "3"], "two numbers"),
                           (["--trust", "3", "4"], "network-causal runs only"),
                           (["--observer-pass-time", "-1"], "pass time is a number"),
                           (["--observer-pass-time", "soon"], "pass time is a number")):

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 
-HELP = "inspect stored datasets"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "inspect stored datasets"
 
 
 def add_parser(sub) -> None:

@@ -19,7 +19,8 @@ from __future__ import annotations
 from ..pipeline import STAGES
 
 
-HELP = "the main job on the embedded small default: a run folder with report and plots"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "the main job on the embedded small default: a run folder with report and plots"
 
 
 def add_parser(sub) -> None:

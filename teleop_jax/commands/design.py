@@ -6,7 +6,8 @@ import sys
 from pathlib import Path
 
 
-HELP = "design the four-channel gains by gradient descent through the simulator"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "design the four-channel gains by gradient descent through the simulator"
 
 
 def add_parser(subparsers) -> None:

@@ -12,7 +12,8 @@ from pathlib import Path
 from ..errors import UserError
 
 
-HELP = "fine-tune a network-causal run in closed loop (gradients through the loop)"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "fine-tune a network-causal run in closed loop (gradients through the loop)"
 
 
 def add_parser(sub) -> None:

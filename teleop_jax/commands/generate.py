@@ -8,7 +8,8 @@ from pathlib import Path
 from ..errors import UserError
 
 
-HELP = "generate an ideal / disturbed dataset (batched, sharded over local devices)"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "generate an ideal / disturbed dataset (batched, sharded over local devices)"
 
 
 def field_names_help() -> str:

@@ -16,7 +16,8 @@ from __future__ import annotations
 from ..errors import UserError
 
 
-HELP = "regenerate the paper's tables and figures from our own runs"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "regenerate the paper's tables and figures from our own runs"
 
 
 def add_parser(sub) -> None:

@@ -7,7 +7,8 @@ import sys
 from ..errors import UserError
 
 
-HELP = "reload a training run and score it on a dataset's test split"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "reload a training run and score it on a dataset's test split"
 
 
 def add_parser(sub) -> None:

@@ -16,7 +16,8 @@ UNITS = {"x_m": "m", "x_s": "m", "v_m": "m/s", "v_s": "m/s", "E": "J", "F_h": "N
          "T_b": "s", "M1": "N", "M2": "N", "N1": "N", "N2": "N", "t": "s"}
 
 
-HELP = "roll out the four-channel loop (batched) and save / plot it"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "roll out the four-channel loop (batched) and save / plot it"
 
 
 def param_names_help() -> str:

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 
-HELP = "sweep delay / jitter / noise / stiffness over the channels, with resume"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "sweep delay / jitter / noise / stiffness over the channels, with resume"
 
 
 def add_parser(sub) -> None:

@@ -5,7 +5,8 @@ from __future__ import annotations
 from ..errors import UserError
 
 
-HELP = "fit the learned channel (network-causal by default) on a dataset"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "fit the learned channel (network-causal by default) on a dataset"
 
 
 def add_parser(sub) -> None:

@@ -11,7 +11,8 @@ from pathlib import Path
 
 
 
-HELP = "Optuna TPE study of one base learner's hyperparameters (resumable, shared)"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "Optuna TPE study of one base learner's hyperparameters (resumable, shared)"
 
 
 def add_parser(sub) -> None:

@@ -9,7 +9,8 @@ from ..errors import UserError
 from ..pipeline import QUICK_DURATION_S, QUICK_ROLLOUTS
 
 
-HELP = "Lipschitz / passivity evidence of a training run, and its stack in the loop"   # the command's line in `teleop-jax --help`
+# the command's line in `teleop-jax --help`
+HELP = "Lipschitz / passivity evidence of a training run, and its stack in the loop"
 
 
 def add_parser(sub) -> None:

@@ -147,7 +147,8 @@ class GradientDesign:
         st["history"].append(_history_row(kind, st["iteration"], summary, st["rollouts"], st["wall_time"],
                                           accepted, step_scale))
         self.progress(
-            f"{'iter' if with_grad else '  line'} {st['iteration']:4d}  loss {loss:11.5g}  J {objective_text(summary['objective'])}  "
+            f"{'iter' if with_grad else '  line'} {st['iteration']:4d}  loss {loss:11.5g}  "
+            f"J {objective_text(summary['objective'])}  "
             f"{'feasible' if summary['feasible'] else 'infeasible'}  step x{step_scale:.3g}  "
             f"rollouts {st['rollouts']}  {st['wall_time']:.1f}s"
             + ("" if summary["feasible"] else "  [" + "; ".join(summary["infeasible_reasons"]) + "]"))

@@ -783,7 +783,8 @@ def markdown(report: dict) -> str:
               f"## Closed loop on the same held-out rollouts ({cmp_['rollouts']} × {cmp_['duration_s']:g} s per "
               f"condition; verify's forces, seed {cmp_['force_seed']}, and draws, seed {cmp_['draw_seed']})", "",
               "Tracking RMS pooled over every healthy step (position x_m − x_s, force F_h − F_e; *passive*: min E, "
-              "the lowest E(t) with E(0) = 0 included, never below float rounding; `teleop_jax/evaluate.py`). *vs ideal*: the loss's terms on these rollouts. "
+              "the lowest E(t) with E(0) = 0 included, never below float rounding; `teleop_jax/evaluate.py`). "
+              "*vs ideal*: the loss's terms on these rollouts. "
               "`+pc`: inside the two-port passivity controller.", "",
               "| condition | channel | passive | min E [J] | diverged | position RMS [m] | force RMS [N] | "
               "vs ideal: position | vs ideal: force |", "|---|---|---|---|---|---|---|---|---|"]
