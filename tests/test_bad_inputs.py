@@ -157,3 +157,9 @@ sys.exit(cli.main())
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 130 and done.stdout == "exit handler ran\n"
     assert done.stderr == "teleop-jax simulate: interrupted\n"
+
+
+def test_design_says_it_is_compiling_before_the_silent_part(tmp_path, capsys):
+    assert main(["design", "--out", str(tmp_path / "d"), "--config", str(tmp_path / "none.toml")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[0].startswith("design: loading JAX and compiling") and lines[-1].startswith("teleop-jax design: error:")

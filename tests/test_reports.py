@@ -123,3 +123,9 @@ def test_finetune_figure_is_a_grid_with_whole_iterations(tmp_path):
     plot_history(history, 2, tmp_path / "f.png")
     width, height = Image.open(tmp_path / "f.png").size
     assert width / height < 2                                     # not a 2200 x 484 strip
+
+
+def test_design_progress_says_diverged_not_nan():
+    from teleop_jax.design.problem import objective_text
+
+    assert objective_text(float("nan")).strip() == "diverged" and objective_text(0.52151).strip() == "0.52151"
