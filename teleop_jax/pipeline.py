@@ -7,6 +7,7 @@ Stages: `responses`, `generate_data`, `tune`, `train`, `verify`, `sweep`, `paper
 
 from __future__ import annotations
 
+from .io.inputs import check_dataset_file
 from .stages import STAGES
 from .stages.data import generate_data
 from .stages.demo import DEMO_DATA, QUICK_DATA, QUICK_SWEEP, SMALL_SWEEP, demo, paper_pipeline
@@ -18,6 +19,6 @@ from .stages.tune import tune
 from .stages.verify import verify
 from .recipes.suite import QUICK_DURATION_S, QUICK_ROLLOUTS, passive_shares_line
 
-__all__ = ["STAGES", "generate_data", "demo", "paper_pipeline", "paper", "responses", "sweep", "train", "tune",
+__all__ = ["check_dataset_file", "STAGES", "generate_data", "demo", "paper_pipeline", "paper", "responses", "sweep", "train", "tune",
            "verify", "passive_shares_line", "QUICK_DURATION_S", "QUICK_ROLLOUTS", "DEMO_DATA", "QUICK_DATA",
            "QUICK_SWEEP", "SMALL_SWEEP"]

@@ -19,10 +19,14 @@ from __future__ import annotations
 from ..pipeline import STAGES
 
 
+# the command's line in `teleop-jax --help`
+HELP = "the main job on the embedded small default: a run folder with report and plots"
+
+
 def add_parser(sub) -> None:
     from .generate import field_names_help
 
-    p = sub.add_parser("demo", help="the main job on the embedded small default: a run folder with report and plots",
+    p = sub.add_parser("demo", help=HELP,
                        description=__doc__.splitlines()[0])
     p.add_argument("--out", default="runs/demo", help="run folder")
     p.add_argument("--duration", type=float, default=20.0, help="simulated time per input of the responses stage [s]")
@@ -44,8 +48,13 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from ..data.config import parse_overrides
+    from ..errors import UserError
     from ..pipeline import demo
 
+    if args.tune_trials < 1:                     # here, not after the responses and data stages
+        raise UserError(f"--tune-trials must be >= 1, got {args.tune_trials}")
+    if not args.duration > 0:
+        raise UserError(f"--duration must be > 0 s, got {args.duration:g}")
     demo(args.out, stages=[s.strip() for s in args.stages.split(",") if s.strip()], duration=args.duration,
          seed=args.seed, tune_trials=args.tune_trials, learn_preset=args.learn_preset,
          data_overrides=parse_overrides(args.data_set), sweep_config=args.sweep_config, fresh=args.fresh)

@@ -17,6 +17,10 @@ UNITS = {"x_m": "m", "x_s": "m", "v_m": "m/s", "v_s": "m/s", "E": "J", "F_h": "N
 DEFAULT_DELAY = "0.1"
 
 
+# the command's line in `teleop-jax --help`
+HELP = "roll out the four-channel loop (batched) and save / plot it"
+
+
 def param_names_help() -> str:
     from ..sim.params import PARAM_NAMES
 
@@ -64,7 +68,7 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
 def add_parser(sub) -> None:
     from ..signals.forces import kinds
 
-    p = sub.add_parser("simulate", help="roll out the four-channel loop (batched) and save / plot it",
+    p = sub.add_parser("simulate", help=HELP,
                        description="Roll out the delayed four-channel loop for a batch of operator forces.")
     add_common_flags(p)
     p.add_argument("--duration", type=float, default=None, help="simulated time [s] (default 20, or the force file's)")
@@ -164,12 +168,16 @@ def scenario_from_args(args):
         raise UserError(f"--decimate must be >= 1, got {args.decimate}")
     jitter, _ = parse_pair(args.delay_jitter, "delay-jitter", 2.0)
     noise, mode = parse_pair(args.noise, "noise", 0.1, allow_mode=True)
+    if getattr(args, "run", None) and args.channel.removesuffix("+pc") not in ("learned", "deployed"):
+        raise UserError(f"--run goes with --channel learned or deployed; channel {args.channel} does not read a run")
     network = network_from_args(args)
     force = load_array(args.force, "force") if _is_file_arg(args.force) else args.force
     delay_text = DEFAULT_DELAY if args.delay is None else args.delay
     try:
         delay = float(delay_text)
     except ValueError:
+        if not _is_file_arg(delay_text):
+            raise UserError(f"--delay {delay_text!r} is neither a number of seconds nor a .npy / .csv file") from None
         delay = load_array(delay_text, "delay")
     else:
         if not (math.isfinite(delay) and delay >= 0):
@@ -191,6 +199,22 @@ def scenario_from_args(args):
         raise UserError(text) from None
 
 
+def plot_title(args, n_traj: int, network: str | None = None) -> str:
+    """What was simulated, so that two figures of two runs never share a title."""
+    channel = args.channel + (" inside the passivity controller" if args.passivity_control else "")
+    if args.run:
+        channel += f" (run {Path(args.run).name})"
+    if getattr(args, "network", None):
+        parts = [channel, network]                  # a trace: its delays are the trace's
+    else:
+        parts = [channel, f"delay {args.delay or DEFAULT_DELAY} s"] + ([network] if network else [])
+    parts += [f"{flag} {value}" for flag, value in (("jitter", args.delay_jitter), ("noise", args.noise))
+              if value is not None]
+    parts.append(f"force {args.force}")
+    parts += ([f"preset {args.preset}"] if args.preset != "paper" else []) + list(args.set)
+    return ", ".join(parts) + (f"; trajectory 0 of {n_traj}" if n_traj > 1 else "")
+
+
 def summary_line(records: dict) -> str:
     """`ok: ...` with the final mean of the positions and the channel energy, with units."""
     names = [n for n in ("x_m", "x_s", "E") if n in records]
@@ -199,12 +223,14 @@ def summary_line(records: dict) -> str:
 
 
 def run(args) -> int:
-    from ..io.atomic import check_output, save_npz
+    from ..io.atomic import FIGURE_SUFFIXES, check_distinct, check_output, save_npz
     from ..scenario import divergence_message, run_scenario
 
-    for path in (args.out, args.plot):                     # before any work
-        if path:
-            check_output(path, overwrite=args.overwrite, what="--out" if path == args.out else "--plot")
+    check_distinct(("--out", args.out), ("--plot", args.plot))          # before any work
+    if args.out:
+        check_output(args.out, overwrite=args.overwrite, what="--out", suffixes=(".npz",))
+    if args.plot:
+        check_output(args.plot, overwrite=args.overwrite, what="--plot", suffixes=FIGURE_SUFFIXES)
     if args.plot and args.record and "t" not in [s.strip() for s in args.record.split(",")]:
         raise UserError("--plot needs 't' among the recorded signals (--record)")
     scenario = scenario_from_args(args)
@@ -221,10 +247,8 @@ def run(args) -> int:
         from ..plotting.rollout import plot_rollout
 
         network = scenario.network.describe(scenario.config.dt) if scenario.network is not None else None
-        title = f"{args.channel}, " + (network if getattr(args, "network", None) else
-                                       f"delay {args.delay or DEFAULT_DELAY} s" + (f", {network}" if network else ""))
-        plot_rollout(records, 0, title=title, path=args.plot,
-                     status=int(status[0]), dt=scenario.config.dt)
+        plot_rollout(records, 0, title=plot_title(args, n_traj, network), path=args.plot, status=int(status[0]),
+                     dt=scenario.config.dt)
         print(f"wrote {args.plot}")
     message = divergence_message(status, scenario.config.dt)
     if message:

@@ -9,8 +9,12 @@ from ..errors import UserError
 from ..pipeline import QUICK_DURATION_S, QUICK_ROLLOUTS
 
 
+# the command's line in `teleop-jax --help`
+HELP = "Lipschitz / passivity evidence of a training run, and its stack in the loop"
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("verify", help="Lipschitz / passivity evidence of a training run, and its stack in the loop",
+    p = sub.add_parser("verify", help=HELP,
                        description="Evidence about a trained channel of either recipe. Both: the paper's Lipschitz "
                                    "estimate (a lower bound) and passivity ratio (sample-wise non-expansiveness), "
                                    "Jacobian spectral norms by power iteration, and the closed loop: the run's "
@@ -80,8 +84,9 @@ def trust_of(values) -> tuple | None:
         return None
     if values == ["off"]:
         return ()
-    if "off" in values or len(values) != 2:
-        raise UserError(f"--trust takes two numbers FULL NONE or the word off, got {' '.join(map(str, values))}")
+    if "off" in values or len(values) != 2 or not 0 <= values[0] < values[1]:
+        raise UserError(f"--trust takes two numbers 0 <= FULL < NONE (standard deviations of the training lateness) "
+                        f"or the word off, got {' '.join(f'{v:g}' if isinstance(v, float) else v for v in values)}")
     return tuple(values)
 
 

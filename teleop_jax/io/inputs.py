@@ -42,7 +42,7 @@ def _read_npy(path: Path, label: str) -> np.ndarray:
 
 def _read_csv(path: Path, label: str) -> np.ndarray:
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")      # a spreadsheet's byte-order mark is not a number
     except OSError as err:
         raise os_error("read", label, err) from None
     except UnicodeDecodeError:
@@ -99,3 +99,11 @@ def load_array(path, what: str) -> np.ndarray:
         bad = np.argwhere(~np.isfinite(values))[0].tolist()
         raise UserError(f"{label} contains NaN or inf (first at index {bad})")
     return values
+
+
+def check_dataset_file(path, hint: str) -> None:
+    """A dataset path that names a file (`hint`: what to do instead, e.g. "pass --data")."""
+    if Path(path).is_dir():
+        raise UserError(f"dataset {path} is a folder, not a dataset file (PATH.h5 of `teleop-jax generate`); {hint}")
+    if not Path(path).is_file():
+        raise UserError(f"dataset {path} not found ({hint})")

@@ -25,7 +25,7 @@ class Recipe:
     verify: Callable           # (run_dir, *, data, out, quick, sizes, seed, observer, quiet, trust,
                                #  select_gains) -> result dict
     predictions: Callable      # (run_dir, data_path) -> test targets, stack, members, wave (N), ...
-    objective: Callable        # (learner, preset, ds, prep) -> Optuna objective
+    objective: Callable        # (learner, preset, ds, prep, progress=None) -> Optuna objective
     best_params: Callable      # (learner, trial params, preset) -> the `train --params` tables
     times: Callable            # (stored metrics) -> (training times by learner and total, inference times)
     summary: Callable          # (train's result) -> one line: the test R² of the run and its baselines

@@ -8,6 +8,7 @@ from pathlib import Path
 
 
 from ..errors import UserError
+from ..io.inputs import check_dataset_file
 from ..progress import printer, stage_timer
 from . import suite
 
@@ -81,8 +82,7 @@ def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer,
     channel = channel.with_trust(trust)
     info = manifest["dataset"]
     data = Path(data or info["path"])
-    if not data.is_file():
-        raise UserError(f"dataset {data} not found (pass --data: the run's dataset or one like it)")
+    check_dataset_file(data, "pass --data: the run's dataset or one like it")
     ds, prep = runlib.load_data(data, info["window"], info["stride"])
     cfg = ds.config
     sizes = suite.sizes_of(sizes, cfg, quick, causal=True)
@@ -127,8 +127,7 @@ def predictions(run_dir: Path, data_path: Path | None):
     channel, manifest = causal.load(run_dir, prune=False)
     info = manifest["dataset"]
     data_path = Path(data_path or info["path"])
-    if not data_path.is_file():
-        raise UserError(f"dataset {data_path} not found; pass --data")
+    check_dataset_file(data_path, "pass --data")
     ds, prep = runlib.load_data(data_path, info["window"], info["stride"])
     if ds.meta.get("content_hash") != info["content_hash"]:
         raise UserError(f"{data_path} is not the dataset {run_dir} was trained on (content hash differs)")
@@ -142,11 +141,11 @@ def predictions(run_dir: Path, data_path: Path | None):
                 recipe="causal")
 
 
-def objective(learner: str, preset: str, ds, prep):
+def objective(learner: str, preset: str, ds, prep, progress=None):
     from ..learned import config as causal_config
     from ..learned import tune as causal_tune
 
-    return causal_tune.make_objective(learner, causal_config.preset(preset), ds, prep)
+    return causal_tune.make_objective(learner, causal_config.preset(preset), ds, prep, progress=progress)
 
 
 def best_params(learner: str, trial_params: dict, preset: str) -> dict:

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..dtypes import wide_float
 from ..errors import UserError
+from ..io.inputs import check_dataset_file
 from ..sim import WindowChannel
 from ..progress import Progress, printer, stage_timer
 from . import suite
@@ -153,8 +154,7 @@ def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer,
     say, stages, start = stage_timer(quiet)
     stack, info, _ridge, _stored = runlib.read_run(run_dir)
     data = Path(data or info["dataset"]["path"])
-    if not data.is_file():
-        raise UserError(f"dataset {data} not found (pass --data: the run's dataset or one like it)")
+    check_dataset_file(data, "pass --data: the run's dataset or one like it")
     ds, prep = runlib.load_data(data, info["dataset"]["window"], info["dataset"]["stride"])
     cfg = ds.config
     if cfg.decimate != 1:
@@ -229,8 +229,7 @@ def predictions(run_dir: Path, data_path: Path | None):
     from ..ensemble.stacking import predict_stack
     stack, info, _, stored = runlib.read_run(run_dir)
     data_path = Path(data_path or info["dataset"]["path"])
-    if not data_path.is_file():
-        raise UserError(f"dataset {data_path} not found; pass --data")
+    check_dataset_file(data_path, "pass --data")
     ds, prep = runlib.load_data(data_path, info["dataset"]["window"], info["dataset"]["stride"])
     if ds.meta.get("content_hash") != info["dataset"]["content_hash"]:
         raise UserError(f"{data_path} is not the dataset {run_dir} was trained on (content hash differs)")
@@ -294,7 +293,7 @@ def paper_window_channel(ensemble, scalers, t0_nominal: float, dt: float, t_offs
     return WindowChannel(params=(), init_state=jnp.int32(0), apply=apply, window=w)
 
 
-def objective(learner: str, preset: str, ds, prep):
+def objective(learner: str, preset: str, ds, prep, progress=None):
     from ..ensemble import run as runlib
     from ..ensemble import tuning
 

@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 
+from ..errors import UserError
 from ..progress import printer
 
 from .. import recipes
@@ -49,11 +50,11 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
     check_output(out / "paper.json", overwrite=overwrite, what="paper output")
     run_dir = Path(run_dir)
     say = printer(quiet, "[paper] ")
+    if sweep_dir is not None and not (Path(sweep_dir) / "sweep.json").is_file():
+        raise UserError(f"--sweep {sweep_dir}: no sweep.json there (not a folder of `teleop-jax sweep`)")
     recipe = recipes.of_run(run_dir)
     p = recipe.predictions(run_dir, Path(data) if data else None)
-    sweep = None
-    if sweep_dir is not None and (Path(sweep_dir) / "sweep.json").is_file():
-        sweep = read_json(Path(sweep_dir) / "sweep.json")
+    sweep = None if sweep_dir is None else read_json(Path(sweep_dir) / "sweep.json")
     verify_path = run_dir / "verify.json"
     verify_result = read_json(verify_path) if verify_path.is_file() else {}
     data_path = p["data"]

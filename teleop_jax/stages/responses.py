@@ -72,8 +72,8 @@ def responses(out, *, duration: float = 20.0, seed: int = 0, quiet: bool = False
         n_err = float(np.sqrt(np.mean((dist_rec["N1"][0] - ideal_rec["N1"][0]) ** 2)))
         m_err = float(np.sqrt(np.mean((dist_rec["M2"][0] - ideal_rec["M2"][0]) ** 2)))
         entry = dict(force=spec, ideal_tracking_rms_m=pos_err(ideal_rec), disturbed_tracking_rms_m=pos_err(dist_rec),
-                     ideal_min_energy_J=float(ideal_rec["E"][0].min()),
-                     disturbed_min_energy_J=float(dist_rec["E"][0].min()),
+                     ideal_min_energy_J=min(0.0, float(ideal_rec["E"][0].min())),     # E(0) = 0 counts
+                     disturbed_min_energy_J=min(0.0, float(dist_rec["E"][0].min())),
                      n1_rms_disturbed_vs_ideal=n_err, m2_rms_disturbed_vs_ideal=m_err, seconds=elapsed)
         summary[label] = entry
         rows.append(f"| {label} | `{spec}` | {entry['ideal_tracking_rms_m']:.4g} | {entry['disturbed_tracking_rms_m']:.4g} "
@@ -88,7 +88,9 @@ def responses(out, *, duration: float = 20.0, seed: int = 0, quiet: bool = False
         "Ideal: constant one-way delay 0.1 s, no noise. Disturbed: delay 0.1 s + N(0, 0.001 s²) held 2 s,",
         "band-limited white noise of power 1 and sample time 0.1 s on M1 and N2, in the loop.", "",
         "Tracking is the RMS of x_m − x_s; min E is the minimum over t of the channel energy",
-        "∫(M1·N1 − M2·N2)dt (≥ 0 means the channel stayed passive over the whole rollout);",
+        "E(t) = ∫₀ᵗ(M1·N1 − M2·N2)dτ, E(0) = 0 included: 0 means the channel stayed passive over the whole",
+        "rollout (it never gave back more energy than it had absorbed), a negative value is the most energy",
+        "it generated;",
         "the last two columns are the RMS deviation of the disturbed N1, M2 from the ideal ones.", "",
         "| input | force | tracking ideal [m] | tracking disturbed [m] | min E ideal [J] | min E disturbed [J] "
         "| N1 dev [N] | M2 dev [N] | plot |",

@@ -42,7 +42,13 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
     name = study or f"{the_recipe.study_prefix}{learner}"
 
     ds, prep = runlib.load_data(data, window, stride)
-    objective = the_recipe.objective(learner, preset, ds, prep)
+    bar = None
+
+    def epoch(text):                        # every epoch on the bar: a trial takes minutes
+        if bar is not None:
+            bar.set_postfix_str(text)
+
+    objective = the_recipe.objective(learner, preset, ds, prep, progress=epoch)
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     handle = tuning.open_storage(url, heartbeat)
@@ -51,11 +57,11 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
     missing = trials - before
     printer(quiet)(f"study {name!r} in {tuning.safe_url(url)}: {before} complete trial(s), target {trials}")
     if missing > 0:
-        bar = None
         if not quiet:
             from tqdm import tqdm
 
             bar = tqdm(total=missing, unit="trial", desc="tune: complete trials", file=sys.stderr, dynamic_ncols=True)
+            bar.set_postfix_str("first trial: compiling")
 
         def count(study_, trial):
             # Each trial compiles its own programs, and every XLA:CPU executable keeps about ten
