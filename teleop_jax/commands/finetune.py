@@ -94,6 +94,7 @@ def run(args) -> int:
 
     from ..ensemble import run as runlib
     from ..learned import finetune as ft
+    from ..learned import finetune_report as ft_report
     from ..learned import run as causal
     from ..learned.data import causal_data
     from ..learned.load import causal_channel, recipe_of
@@ -170,7 +171,7 @@ def run(args) -> int:
         if not args.no_controller:
             channels[name + registry.PC_SUFFIX] = registry.make(name + registry.PC_SUFFIX,
                                                                 noise_sample_time=dcfg.noise_sample_time)
-    comparison = ft.compare(channels, dcfg, plant, args.report_rollouts, args.report_duration, progress=say)
+    comparison = ft_report.compare(channels, dcfg, plant, args.report_rollouts, args.report_duration, progress=say)
 
     say("offline test metrics of the fine-tuned channel")
     cdata = causal_data(ds, prep, manifest["config"]["n_folds"])
@@ -215,6 +216,7 @@ def _files(source, cfg, params, result, report, old_metrics, rescored, record) -
 
     from ..io.jsonfile import dumps, to_jsonable
     from ..learned import finetune as ft
+    from ..learned import finetune_report as ft_report
     from ..learned import run as causal
     from ..plotting.finetune import plot_history
 
@@ -235,7 +237,7 @@ def _files(source, cfg, params, result, report, old_metrics, rescored, record) -
     files[causal.METRICS_JSON] = dumps(to_jsonable(metrics)).encode()
     files[causal.METRICS_MD] = "\n".join(md).encode()
     files["finetune.json"] = dumps(to_jsonable(report)).encode()
-    files["finetune.md"] = ft.markdown(report).encode()
+    files["finetune.md"] = ft_report.markdown(report).encode()
     files["finetune.png"] = png.getvalue()
     return files
 

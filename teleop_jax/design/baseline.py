@@ -16,7 +16,8 @@ import numpy as np
 
 from ..errors import UserError
 from .optimise import best_record
-from .problem import DesignProblem, objective_text
+from .problem import DesignProblem
+from .summary import objective_text
 
 
 def run_baseline(problem: DesignProblem, trials: int | None, sampler: str = "cmaes", seed: int = 0,

@@ -35,7 +35,8 @@ import optax
 from ..errors import UserError
 from ..io.jsonfile import write_json
 from .config import DesignConfig, config_to_dict
-from .problem import DesignProblem, objective_text
+from .problem import DesignProblem
+from .summary import objective_text
 
 CHECKPOINT_VERSION = 2
 HALVINGS = 6      # a line search gives up below 2^-6 of its first step

@@ -40,10 +40,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ..signals import forces as force_lib
 from .. import channels
+from ..signals import forces as force_lib
 from ..sim import Drive, Held, Params, SimConfig, load_preset, rollout
 from .config import BaselineConfig, DesignConfig, OptimiserConfig
+from .summary import objective_text, summarise  # noqa: F401
+from .statics import impedance_mismatch, steady_state_positions, transmitted_impedance  # noqa: F401
 
 RECORD = ("x_m", "x_s", "v_m", "v_s", "F_h", "F_e", "E")
 _TINY = 1e-12
@@ -324,47 +326,6 @@ def loss_terms(metrics: dict, conditions: Conditions, config: DesignConfig):
 
 
 # ----------------------------------------------------------------------------- impedance (Lawrence)
-def transmitted_impedance(params: Params, env_damping, env_stiffness, delay, omega):
-    """Z_t(jω) = F_h / V_h seen by the operator, from the loop equations at constant delay T.
-
-    With V_h = 1, D = e^{−jωT}, G = C2·Z_e + C4:
-      (1 + C6 − b·C3)·F_h − D·G·V_e = Z_m + C_m + b·C1
-      −D·C3·F_h + (Z_s + C_s + (1 + C5)·Z_e + (1 − D²)·G/b)·V_e = D·C1
-    """
-    p = params
-    s = 1j * omega
-    pi = lambda prop, integ: prop + integ / s
-    z_e = pi(env_damping, env_stiffness)
-    z_m = p.master_mass * s + p.master_damping
-    z_s = p.slave_mass * s + p.slave_damping
-    c_m, c_s = pi(p.cm_p, p.cm_i), pi(p.cs_p, p.cs_i)
-    c1, c4 = pi(p.c1_p, p.c1_i), pi(p.c4_p, p.c4_i)
-    d = jnp.exp(-s * delay)
-    g = p.c2 * z_e + c4
-    a11 = 1.0 + p.c6 - p.b * p.c3
-    a12 = -d * g
-    a21 = -d * p.c3
-    a22 = z_s + c_s + (1.0 + p.c5) * z_e + (1.0 - d * d) * g / p.b
-    r1 = z_m + c_m + p.b * c1
-    r2 = d * c1
-    z_t = (r1 * a22 - a12 * r2) / (a11 * a22 - a12 * a21)
-    return z_t, z_e, z_m
-
-
-def impedance_mismatch(params: Params, config: DesignConfig):
-    o, p = config.objective, config.problem
-    freqs = jnp.geomspace(o.frequency_min, o.frequency_max, o.n_frequencies)
-    omega = 2 * jnp.pi * freqs
-    values = []
-    for be, ke in p.environments:
-        for delay in p.delays:
-            z_t, z_e, z_m = transmitted_impedance(params, be, ke, delay, omega)
-            rel = jnp.abs(z_t - z_e) / (jnp.abs(z_t) + jnp.abs(z_e) + jnp.abs(z_m))
-            values.append(jnp.mean(rel**2))
-    return jnp.mean(jnp.stack(values))
-
-
-# ----------------------------------------------------------------------------- the problem
 def _chunk_loss(u, conditions: Conditions, base: Params, config: DesignConfig, n_conditions: int):
     """Sum over a chunk of conditions of the per-condition loss terms, / the number of all conditions."""
     params = design_params(base, u, config)
@@ -373,30 +334,6 @@ def _chunk_loss(u, conditions: Conditions, base: Params, config: DesignConfig, n
     transparency, penalty = loss_terms(metrics, conditions, config)
     total = jnp.sum(transparency + penalty) / n_conditions
     return total, dict(metrics, transparency=transparency, penalty=penalty)
-
-
-def steady_state_positions(params: Params, law, env_damping, env_stiffness):
-    """(x_m, x_s) at steady state under a unit constant operator force: the loop equations with every
-    velocity zero and constant delays (each line read returns the value sent), solved exactly (they
-    are affine in the two positions)."""
-    p = params.replace(env_damping=env_damping, env_stiffness=env_stiffness)
-
-    def residuals(x):
-        x_m, x_s = x[0], x[1]
-        f_h = 1.0 - p.operator_stiffness * x_m
-        f_e = p.env_stiffness * x_s
-        m1 = p.c3 * f_h + p.c1_i * x_m
-        n2 = p.c2 * f_e + p.c4_i * x_s
-        n1, m2, _, _ = law(p.b, m1, n2, lambda current: current, lambda current: current)
-        return jnp.stack([-(1.0 + p.c6) * f_h + p.cm_i * x_m + n1, -m2 + (1.0 + p.c5) * f_e + p.cs_i * x_s])
-
-    zero = jnp.zeros((2,), jnp.result_type(p.b, jnp.float32))
-    (a, b), (c, d) = jax.jacfwd(residuals)(zero)
-    r = -residuals(zero)
-    # Cramer's rule, not jnp.linalg.solve: a batched LAPACK call under vmap can deadlock XLA:CPU's
-    # intra-op pool (see models/networks._orthogonal)
-    det = a * d - b * c
-    return jnp.stack([d * r[0] - b * r[1], a * r[1] - c * r[0]]) / det
 
 
 def design_params(base: Params, u, config: DesignConfig) -> Params:
@@ -523,59 +460,3 @@ class DesignProblem:
     def start(self) -> np.ndarray:
         """Unit coordinates of the preset's values (may lie outside the box)."""
         return self.space.to_unit(self.space.values_of(self.base))
-
-
-def summarise(metrics: dict, impedance: float, loss: float, space: Space, u, config: DesignConfig,
-              steady_mismatch=None, steady_penalty: float = 0.0) -> dict:
-    """Scalars for the history and report. `objective` is J (transparency only), NaN if any rollout diverged."""
-    u = np.asarray(u, np.float64)
-    values = np.asarray(space.to_values(jnp.asarray(u, jnp.float32)), np.float64)
-    diverged = metrics["diverged"]
-    n = diverged.size
-    healthy = ~diverged
-    contact_groups = np.array([(be > 0) or (ke > 0) for be, ke in config.problem.environments])
-    contact = np.broadcast_to(contact_groups[:, None], diverged.shape)
-    pos = float(np.mean(metrics["position"][healthy])) if healthy.any() else float("nan")
-    frc = float(np.mean(metrics["force"][healthy & contact])) if (healthy & contact).any() else 0.0
-    transparency = float(np.sum(metrics["transparency"]) / n)
-    in_box = bool(np.all((u >= -1e-9) & (u <= 1 + 1e-9)))
-    pass_margin = float(np.min(np.where(healthy, metrics["passivity_margin"], np.inf))) if healthy.any() else float("nan")
-    decay = np.where(healthy & np.isfinite(metrics["decay_margin"]), metrics["decay_margin"], np.inf)
-    decay_margin = float(np.min(decay)) if np.isfinite(decay).any() else float("inf")
-    bound_margin = float(min(space.bound_margins(values).values()))
-    n_div = int(diverged.sum())
-    # `impedance` arrives as all the parameter-only objective terms: split off the steady-state one.
-    mismatch = np.zeros(len(config.problem.environments)) if steady_mismatch is None else np.asarray(steady_mismatch)
-    free = np.asarray(_free(config))
-    steady = float(config.objective.steady_state * np.sum(np.where(free, np.log1p(mismatch**2), 0.0)) / max(free.sum(), 1))
-    impedance = impedance - steady
-    steady_margin = float(config.constraints.steady_state_tolerance - np.max(mismatch[free])) if free.any() else float("inf")
-    feasible = bool(n_div == 0 and pass_margin >= 0 and decay_margin >= 0 and in_box and steady_margin >= 0)
-    reasons = []
-    if n_div:
-        reasons.append(f"{n_div}/{n} rollouts diverged")
-    if n_div < n and not pass_margin >= 0:
-        reasons.append(f"passivity violated (min E + tol = {pass_margin:.3g} J)")
-    if decay_margin < 0:
-        reasons.append(f"decay rate below the minimum by {-decay_margin:.3g} 1/s")
-    if not in_box:
-        reasons.append("parameters outside their bounds")
-    if steady_margin < 0:
-        reasons.append(f"steady-state position mismatch {np.max(mismatch[free]):.3g} (free space) above the tolerance "
-                       f"{config.constraints.steady_state_tolerance:g}")
-    return dict(
-        loss=loss,
-        objective=(transparency + impedance + steady) if n_div == 0 else float("nan"),
-        transparency=transparency, impedance=impedance, steady_state=steady, position_nmse=pos, force_nmse=frc,
-        steady_state_mismatch=[float(m) for m in mismatch], steady_state_margin=steady_margin,
-        penalty=float(np.sum(metrics["penalty"]) / n) + steady_penalty,
-        feasible=feasible, infeasible_reasons=reasons, diverged=n_div, rollouts=n,
-        passivity_margin=pass_margin, decay_margin=decay_margin, bound_margin=bound_margin,
-        decay_rate=float(np.min(np.where(healthy, metrics["decay_rate"], np.inf))) if healthy.any() else float("nan"),
-        params={name: float(v) for name, v in zip(space.names, values)},
-    )
-
-
-def objective_text(objective: float) -> str:
-    """J for a progress line: NaN (a diverged rollout, see `summarise`) said in words."""
-    return f"{objective:9.5g}" if math.isfinite(objective) else "diverged "

@@ -1,0 +1,136 @@
+"""Fine-tuning's batches (`learned.finetune`): operator forces, the training disturbance's draws,
+the plant per rollout (contact, the operator's impedance), the ideal response and the modified wave
+channel's tracking under the same draws."""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ..conditions import CONTACT_STIFFNESS, OPERATOR
+from ..errors import UserError
+
+SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")
+TRAIN_SEED, EVAL_FORCE_SEED, EVAL_DRAW_SEED = 40_000, 60_000, 70_000
+
+
+@struct.dataclass
+class Batch:
+    """Rollouts under the disturbance and their ideal response (no gradient flows into it)."""
+
+    plant: Any            # sim.Params, env_stiffness (B,): free space or contact per rollout
+    drive: Any            # sim.Drive under the disturbance
+    ideal: dict           # x_m, x_s, F_h, F_e, E (B, N) of the ideal loop
+    wave: dict | None = None   # the modified wave channel under the same disturbance, per rollout (B,):
+                               # Σ(x_m − x_s)² as "position" and Σ(F_h − F_e)² as "force" (target "wave")
+
+
+def sim_config(data_config, n_steps: int, dtype: str = "float32"):
+    from ..sim import SimConfig
+
+    max_delay = data_config.delay + 6.5 * math.sqrt(data_config.jitter_variance) + 2 * data_config.dt
+    # JAX's own transpose of the loop, not the line adjoint: at fine-tuning's few rollouts the lines
+    # are small and the network's state is not, and one step of the paper-preset run took 0.51 s
+    # against the line adjoint's 0.58 s (batch 8 × 3 s, the same gradient)
+    return SimConfig(n_steps=n_steps, dt=data_config.dt, max_delay=max_delay, noise_mode=data_config.noise_mode,
+                     record=SIGNALS, dtype=dtype, line_adjoint=False)
+
+
+@functools.partial(jax.jit, static_argnames=("data_config", "n", "n_steps"))
+def forces(data_config, key, n: int, n_steps: int):
+    """(n, n_steps) operator forces of the dataset's kinds and amplitude (round robin), from `key`
+    (compiled once per shape: a new batch every iteration costs no new trace)."""
+    from ..data.generate import force_of_kind
+
+    cfg = data_config.replace(duration=n_steps * data_config.dt)
+    names = cfg.kind_names()
+    kinds = jnp.asarray(np.arange(n) % len(names), jnp.int32)
+    return jax.lax.map(lambda a: force_of_kind(cfg, names, *a), (jax.random.split(key, n), kinds))
+
+
+def contact_mask(n: int, share: float) -> np.ndarray:
+    """The last round(n · share) rollouts in contact."""
+    return np.arange(n) >= n - int(round(n * share))
+
+
+def operator_mask(n: int, share: float) -> np.ndarray:
+    """The first round(n · share) rollouts with the operator impedance."""
+    return np.arange(n) < int(round(n * share))
+
+
+def draw_batch(data_config, plant, force, contact, key, config, drives=None, wave_reference=False,
+               operator=None) -> Batch:
+    """The batch of operator forces `force` (B, N) under the training disturbance drawn from `key`
+    (the draws of `evaluate.build_drive` for the same key, to float rounding), or given as
+    `drives` = (disturbed, ideal); the plant `plant` with K_e = 0.19 N/m where `contact` and
+    verify's operator impedance where `operator` (B,) (default: nowhere); and the ideal records
+    (constant T0, no noise, modified wave channel); with `wave_reference` also the modified wave
+    channel's tracking under the disturbance (`Batch.wave`, one more rollout)."""
+    from ..sim import DelayLineChannel, modified_wave
+    from ..sim import check_drive, simulate
+
+    drive, ideal_drive = drives or _drives(data_config, key, jnp.asarray(force, jnp.float32))
+    check_drive(drive, config)
+    where = lambda mask, value, name: jnp.where(jnp.asarray(mask), jnp.asarray(value, config.dtype),
+                                                jnp.asarray(getattr(plant, name), config.dtype))
+    per_rollout = {"env_stiffness": where(contact, CONTACT_STIFFNESS, "env_stiffness")}
+    if operator is not None:
+        per_rollout.update({name: where(operator, value, name) for name, value in OPERATOR.items()})
+    plant = plant.replace(**per_rollout)
+    wave = DelayLineChannel(modified_wave)
+    records, status = simulate(plant, ideal_drive, config, wave)
+    if (np.asarray(status) >= 0).any():
+        raise UserError("the ideal loop (modified wave channel, constant delay, no noise) diverged on a fine-tuning "
+                        "batch; the plant is unstable in contact with these gains")
+    batch = Batch(plant, drive, {k: records[k] for k in SIGNALS})
+    if not wave_reference:
+        return batch
+    disturbed, _ = simulate(plant, drive, config, wave)
+    ok = jnp.isfinite(disturbed["E"])
+    return batch.replace(wave={"position": _gap(disturbed, "x_m", "x_s", ok),
+                               "force": _gap(disturbed, "F_h", "F_e", ok)})
+
+
+@functools.partial(jax.jit, static_argnames=("data_config",))
+def _drives(data_config, key, force):
+    """(disturbed, ideal) drives of `force` from `key`: `evaluate.build_drive`'s draws, float32."""
+    from ..signals import make_drive
+
+    c = data_config
+    f32 = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree)
+    drive = make_drive(key, force, c.dt, delay=c.delay, jitter_variance=c.jitter_variance,
+                       jitter_sample_time=c.jitter_sample_time, noise_power=c.noise_power,
+                       noise_sample_time=c.noise_sample_time, independent_directions=c.independent_directions,
+                       full_tables=True)
+    ideal = make_drive(key, force, c.dt, delay=c.delay, jitter_sample_time=c.jitter_sample_time,
+                       noise_sample_time=c.noise_sample_time, full_tables=True)
+    return f32(drive), f32(ideal)
+
+
+def training_batch(data_config, plant, cfg, iteration: int, config) -> Batch:
+    """Batch `iteration`: new forces and new disturbance draws every iteration."""
+    key = jax.random.fold_in(jax.random.PRNGKey(int(data_config.seed) + TRAIN_SEED + int(cfg.seed)), iteration)
+    k_force, k_draw = jax.random.split(key)
+    force = forces(data_config, k_force, cfg.batch, config.n_steps)
+    return draw_batch(data_config, plant, force, contact_mask(cfg.batch, cfg.contact_share), k_draw, config,
+                      wave_reference=cfg.wave_reference, operator=operator_mask(cfg.batch, cfg.operator_share))
+
+
+def heldout_batch(data_config, plant, cfg, config) -> Batch:
+    """The fixed selection set (its own seeds, independent of `cfg.seed`)."""
+    s0 = int(data_config.seed)
+    force = forces(data_config, jax.random.PRNGKey(s0 + EVAL_FORCE_SEED), cfg.eval_rollouts, config.n_steps)
+    return draw_batch(data_config, plant, force, contact_mask(cfg.eval_rollouts, cfg.contact_share),
+                      jax.random.PRNGKey(s0 + EVAL_DRAW_SEED), config, wave_reference=cfg.wave_reference,
+                      operator=operator_mask(cfg.eval_rollouts, cfg.operator_share))
+
+
+def _gap(records, a, b, ok):
+    """Each rollout's Σ(a − b)² over its healthy steps `ok` (B,): the loop's own tracking error."""
+    return jnp.sum(jnp.where(ok, records[a] - records[b], 0.0) ** 2, axis=-1)
