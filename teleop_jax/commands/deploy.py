@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+HELP = "make a network-causal run's deployment (train does it by default)"
+
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("deploy", help="make a network-causal run's deployment (train does it by default)",
+    p = sub.add_parser("deploy", help=HELP,
                        description="Fine-tune the run in closed loop inside the two-port passivity controller "
                                    "behind the held-noise observer, then choose on held-out closed-loop rollouts how "
                                    "much of each side's residual to keep, the analytic part (the modified wave law "
