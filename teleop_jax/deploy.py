@@ -351,6 +351,7 @@ def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet:
     import jax
 
     from .ensemble import run as runlib
+    from .io.inputs import check_dataset_file
     from .io.jsonfile import dumps, to_jsonable
     from .learned import finetune as ft
     from .learned import run as causal
@@ -375,8 +376,7 @@ def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet:
     channel, manifest = causal.load(run_dir)
     info = manifest["dataset"]
     data = Path(data or info["path"])
-    if not data.is_file():
-        raise UserError(f"dataset {data} not found: deploying draws the run's training disturbance from it (pass --data)")
+    check_dataset_file(data, "deploying draws the run's training disturbance from it: pass --data")
     ds, prep = runlib.load_data(data, info["window"], info["stride"])
     if ds.meta["content_hash"] != info["content_hash"]:
         raise UserError(f"{data} is not the dataset {run_dir} was trained on (content hash differs)")
@@ -412,10 +412,11 @@ def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet:
     if chosen["base"] == "fine-tuned":
         for side in ("master", "slave"):
             files.update(causal.params_files(DEPLOYED_PREFIX + side, base.params[side]))
+    stale = [n for n in manifest["files"] if n.startswith(DEPLOYED_PREFIX) and n not in files]   # an earlier deploy's
     report = dict(record, rows=chosen["rows"])
     files["deploy.json"] = dumps(to_jsonable(report)).encode()
     files["deploy.md"] = markdown(report).encode()
-    causal.save_derived(run_dir, run_dir, files, {"deployment": record})
+    causal.save_derived(run_dir, run_dir, files, {"deployment": record}, drop=stale)
     say(f"deployed: {describe(record)}")
     return record
 

@@ -32,7 +32,7 @@ def _one_line(capsys, command: str) -> str:
     (["train", "--data", "{tmp}/d.h5", "--out", "{tmp}/run", "--window", "0"], "--window must be an integer >= 1"),
     (["train", "--data", "{tmp}/d.h5", "--out", "{tmp}/run", "--stride", "-1"], "--stride must be an integer >= 1"),
     (["train", "--data", "{tmp}/d.h5", "--out", "{tmp}/run", "--folds", "1"], "--folds must be an integer >= 2"),
-    (["verify", "{tmp}", "--trust", "5", "2"], "or the word off"),
+    (["verify", "{tmp}", "--set", "trust=[5, 2]"], "or the word off"),
     (["design", "--out", "{tmp}/file.md"], "exists and is not a folder"),
     (["design", "--out", "{tmp}/d", "--iterations", "0"], "--iterations must be >= 1"),
     (["demo", "--out", "{tmp}/demo", "--tune-trials", "0"], "--tune-trials must be >= 1"),

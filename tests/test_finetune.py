@@ -232,8 +232,10 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
 
     out = tmp_path / "tuned"
     # behind the observer: the deployment verify --observer runs (the bare loop is the unit tests')
-    flags = ["--batch", "2", "--horizon", "0.2", "--eval-rollouts", "2", "--eval-horizon", "0.3",
-             "--observer-pass-time", "0.02", "--learning-rate", "0.003"]
+    config = tmp_path / "tiny.toml"          # a named config, as configs/finetune-*.toml are
+    config.write_text("[finetune]\nbatch = 2\nhorizon = 0.2\neval_rollouts = 2\neval_horizon = 0.3\n"
+                      "observer_pass_time = 0.02\n")
+    flags = ["--config", str(config), "--set", "learning_rate=0.003"]
     manifest = causal.read_manifest(causal_run)
     data_config = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config
     cfg = ft.FinetuneConfig(iterations=1, batch=2, horizon=0.2, eval_rollouts=2, eval_horizon=0.3,
@@ -245,14 +247,14 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     assert checkpoint_path(out).is_file() and len(first["history"]) == 2
 
     # another configuration is refused, in one line
-    other = [*flags[:-1], "0.01", "--quiet"]
+    other = [*flags[:-1], "learning_rate=0.01", "--quiet"]
     assert main(["finetune", str(causal_run), "--out", str(out), "--iterations", "2", *other]) == 2
     err = capsys.readouterr().err
     assert "another source run or configuration" in err and "learning_rate" in err
     assert len(err.strip().splitlines()) == 1
 
     assert main(["finetune", str(causal_run), "--out", str(out), "--iterations", "2", *flags,
-                 "--report-rollouts", "1", "--report-duration", "0.2", "--no-controller"]) == 0
+                 "--set", "report_rollouts=1", "--set", "report_duration=0.2", "--set", "no_controller=true"]) == 0
     captured = capsys.readouterr()
     assert "resumed from" in captured.err and "after iteration 1" in captured.err
     assert "iteration 2/2" in captured.err and "iteration 1/2" not in captured.err
@@ -269,7 +271,8 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     report = json.loads((out / "finetune.json").read_text())
     labels = {r["channel"] for r in report["comparison"]["rows"]}
     assert labels == {"offline", "fine-tuned", "modified-wave", "observed-wave"}
-    assert record["config"]["observer_pass_time"] == 0.02 and "--observer-pass-time 0.02" in record["command"]
+    assert record["config"]["observer_pass_time"] == 0.02 and "observer_pass_time=0.02" in record["command"]
+    assert "learning_rate = 0.003" in (out / "finetune.toml").read_text()      # the resolved settings, in the run
     assert "Behind the held-noise observer, pass time 0.02 s" in (out / "finetune.md").read_text()
     kept = record["history"][record["best_iteration"]]["residual_gain"]       # moved from 1 unless iteration 0 kept
     assert set(kept) == {"master", "slave"} and (record["best_iteration"] == 0 or kept["master"] != 1.0)

@@ -346,4 +346,4 @@ def test_verify_deploys_the_residual_gains_it_chose(causal_run, causal_dataset, 
     g = chosen["factors"]
     assert f"× {g['master']:g} (master), × {g['slave']:g} (slave)" in loop["notes"]["learned"]
     assert "(chosen)" in "\n".join(closed_loop.markdown(loop)).split("select_residual_gains")[1]
-    assert main(["verify", str(causal_run), "--quick", "--out", str(tmp_path / "r"), "--select-gains"]) == 2
+    assert main(["verify", str(causal_run), "--quick", "--out", str(tmp_path / "r"), "--set", "select_gains=true"]) == 2

@@ -39,8 +39,9 @@ def _numbers(obj, path=""):
 
 def test_verify_quick_writes_the_report_with_finite_numbers(run_dir, tmp_path, capsys):
     out = tmp_path / "report"
-    assert main(["verify", str(run_dir), "--quick", "--rollouts", "2", "--duration", "0.3", "--out", str(out),
-                 "--observer-pass-time", "0.02", "--quiet"]) == 0
+    assert main(["verify", str(run_dir), "--quick", "--set", "rollouts=2", "--set", "duration=0.3", "--out", str(out),
+                 "--set", "observer_pass_time=0.02", "--quiet"]) == 0
+    assert "observer_pass_time = 0.02" in (out / "verify.toml").read_text()         # how it was made
     assert capsys.readouterr().err == ""
     result = json.loads((out / "verify.json").read_text())
     for name in ("verify.md", "verify_worst_rollout_0.png", "verify_tracking.png", "verify_jacobians.png"):
@@ -95,10 +96,13 @@ def test_missing_or_incomplete_run_folder_is_one_line_exit_2(run_dir, tmp_path, 
 
 
 def test_a_bad_or_misplaced_trust_range_is_one_line_exit_2(run_dir, tmp_path, capsys):
-    for args, message in ((["--trust", "4", "3"], "0 <= FULL < NONE"), (["--trust", "3"], "two numbers"),
-                          (["--trust", "3", "4"], "network-causal runs only"),
-                          (["--observer-pass-time", "-1"], "pass time is a number"),
-                          (["--observer-pass-time", "soon"], "pass time is a number")):
+    for args, message in ((["--set", "trust=[4, 3]"], "0 <= FULL < NONE"), (["--set", "trust=3"], "two numbers"),
+                          (["--set", "trust=[3, 4]"], "network-causal runs only"),
+                          (["--set", "observer_pass_time=-1"], "pass time is a number"),
+                          (["--set", "observer_pass_time=soon"], "pass time is a number"),
+                          (["--set", "nope=1"], "unknown verify setting(s) ['nope']"),
+                          (["--set", "rollouts=many"], "rollouts is a number"),
+                          (["--set", "observer=1"], "observer is true or false")):
         assert main(["verify", str(run_dir), "--quick", "--out", str(tmp_path / "r"), *args]) == 2
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1, err

@@ -10,10 +10,36 @@ import time
 from pathlib import Path
 
 from ..errors import UserError
+from . import settings
 
 
 # the command's line in `teleop-jax --help`
 HELP = "fine-tune a network-causal run in closed loop (gradients through the loop)"
+
+
+# What `--config FILE` ([finetune], e.g. configs/finetune-*.toml) and `--set KEY=VALUE` set:
+# {key: (default, what it is)}; `learned.finetune.FinetuneConfig` has the same defaults.
+SETTINGS = {
+    "batch": (8, "closed-loop rollouts per step"),
+    "horizon": (3.0, "seconds per rollout"),
+    "learning_rate": (3e-4, "Adam learning rate (1e-3 was unstable on the paper dataset, docs/learn.md)"),
+    "gain_learning_rate": (5e-2, "Adam learning rate of each side's residual gain (1 as fitted, 0 the exact wave law)"),
+    "eval_rollouts": (16, "rollouts of the fixed held-out selection set"),
+    "eval_horizon": (0.0, "seconds per rollout of the selection set (0: the training horizon)"),
+    "target": ("ideal", "what the tracking terms measure: ideal (each signal against the ideal response), "
+                        "transparency (the loop's own tracking, relative to the ideal master's signal), wave (that "
+                        "tracking relative to the modified wave channel's on the same rollout)"),
+    "contact_share": (0.5, "share of every batch and of the selection set in contact (K_e = 0.19 N/m)"),
+    "operator_share": (0.0, "share with verify's operator impedance (F_h then depends on the channel)"),
+    "force_weight": (1.0, "weight of the loss's force term (the position term has weight 1)"),
+    "freeze_linear": (False, "keep the linear member and the local gain as fitted"),
+    "freeze_gain": (False, "keep the residual gains at 1 (as fitted)"),
+    "report_rollouts": (32, "held-out rollouts per condition of the final comparison"),
+    "report_duration": (10.0, "their length in seconds"),
+    "observer_pass_time": (None, "fine-tune behind the held-noise observer at this pass time in s (unset: bare)"),
+    "inside_controller": (False, "fine-tune inside the two-port passivity controller, as it is deployed"),
+    "no_controller": (False, "leave the channels inside the passivity controller out of the comparison"),
+}
 
 
 def add_parser(sub) -> None:
@@ -31,49 +57,8 @@ def add_parser(sub) -> None:
     p.add_argument("--out", required=True, metavar="NEW_RUN", help="run folder to write (new or empty)")
     p.add_argument("--iterations", type=int, default=40,
                    help="optimiser steps in all (default 40; a resumed run tops up to this)")
-    p.add_argument("--batch", type=int, default=8, help="closed-loop rollouts per step (default 8)")
-    p.add_argument("--horizon", type=float, default=3.0, metavar="S", help="seconds per rollout (default 3)")
-    p.add_argument("--learning-rate", type=float, default=3e-4, metavar="LR",
-                   help="Adam learning rate (default 3e-4; 1e-3 was unstable on the paper dataset, docs/learn.md)")
-    p.add_argument("--gain-learning-rate", type=float, default=5e-2, metavar="LR",
-                   help="Adam learning rate of each side's residual gain (the scalar on its whole learned residual, "
-                        "1 as fitted, 0 the exact wave law; default 5e-2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training batches (forces and disturbance draws)")
-    p.add_argument("--eval-rollouts", type=int, default=16,
-                   help="rollouts of the fixed held-out selection set (default 16)")
-    p.add_argument("--eval-horizon", type=float, default=0.0, metavar="S",
-                   help="seconds per rollout of the selection set (default 0: the training horizon). A residual "
-                        "that drifts slowly shows on tens of seconds, not on a few")
-    p.add_argument("--target", default="ideal", metavar="ideal|transparency|wave",
-                   help="what the loss's tracking terms measure: 'ideal', each signal's error against the ideal "
-                        "(constant-delay, noise-free) response (default); 'transparency', the loop's own "
-                        "tracking x_m − x_s and F_h − F_e, as verify reports it, relative to the ideal master's "
-                        "signal; 'wave', that tracking relative to the modified wave channel's on the same rollout")
-    p.add_argument("--contact-share", type=float, default=0.5, metavar="F",
-                   help="share of every batch and of the selection set in contact (K_e = 0.19 N/m; default 0.5)")
-    p.add_argument("--operator-share", type=float, default=0.0, metavar="F",
-                   help="share of every batch and of the selection set with verify's operator impedance "
-                        "(B_h = 2 N·s/m, K_h = 10 N/m: F_h then depends on the channel, so the force term has a "
-                        "gradient in free space; the first rollouts, they may overlap the contact ones; default 0)")
-    p.add_argument("--force-weight", type=float, default=1.0, metavar="W",
-                   help="weight of the loss's force term (the position term has weight 1; default 1)")
-    p.add_argument("--freeze-linear", action="store_true",
-                   help="keep the linear member and the local gain as fitted (networks, blend weights and the "
-                        "residual gains move)")
-    p.add_argument("--freeze-gain", action="store_true", help="keep the residual gains at 1 (as fitted)")
-    p.add_argument("--report-rollouts", type=int, default=32,
-                   help="held-out rollouts per condition of the final comparison (default 32)")
-    p.add_argument("--report-duration", type=float, default=10.0, metavar="S",
-                   help="their length in seconds (default 10)")
-    p.add_argument("--observer-pass-time", type=float, default=None, metavar="S",
-                   help="fine-tune behind the held-noise observer at this pass time (the deployment of verify "
-                        "--observer-pass-time S); the comparison then runs both channels behind it, beside "
-                        "observed-wave")
-    p.add_argument("--inside-controller", action="store_true",
-                   help="fine-tune the channel inside the two-port passivity controller, as verify's +pc rows "
-                        "deploy it (the gradient then sees what the controller corrects; slower per step)")
-    p.add_argument("--no-controller", action="store_true",
-                   help="leave the channels inside the passivity controller (+pc) out of the comparison (faster)")
+    settings.add_arguments(p, "finetune", SETTINGS)
     p.add_argument("--data", default=None, metavar="PATH.h5", help="the run's dataset (default: the path it recorded)")
     p.add_argument("--fresh", action="store_true", help="ignore (and replace) a checkpoint of an earlier attempt")
     p.add_argument("--quiet", action="store_true", help="no progress lines and no summary")
@@ -100,6 +85,7 @@ def run(args) -> int:
     from ..learned.load import causal_channel, recipe_of
     from ..sim import PassivityControlled, params_from_dict
 
+    resolved = settings.resolve(args, "finetune", SETTINGS)
     source, out = Path(args.run_dir), Path(args.out)
     if args.iterations < 1:
         raise UserError(f"--iterations must be >= 1, got {args.iterations}: with none the \"fine-tuned\" run would "
@@ -177,7 +163,7 @@ def run(args) -> int:
     cdata = causal_data(ds, prep, manifest["config"]["n_folds"])
     rescored = causal.score(tuned, cdata, prep.target_scaler)
     old_metrics = json.loads((source / causal.METRICS_JSON).read_text())
-    command = _command(args)
+    command = _command(args, resolved)
     disturbance = (f"T0 {dcfg.delay:g} s, jitter variance {dcfg.jitter_variance:g} s² held "
                    f"{dcfg.jitter_sample_time:g} s, noise power {dcfg.noise_power:g} held "
                    f"{dcfg.noise_sample_time:g} s, {dcfg.noise_mode}")
@@ -194,6 +180,7 @@ def run(args) -> int:
     full, _ = causal.load(source, prune=False)
     written = {side: getattr(full, side).unpruned(full.params[side], tuned.params[side]) for side in full.params}
     files = _files(source, cfg, written, result, report, old_metrics, rescored, record)
+    files["finetune.toml"] = settings.to_toml("finetune", resolved).encode()       # how this run was made
     causal.save_derived(source, out, files, {"finetune": record})
     if ckpt.exists():
         ckpt.unlink()
@@ -242,18 +229,13 @@ def _files(source, cfg, params, result, report, old_metrics, rescored, record) -
     return files
 
 
-def _command(args) -> str:
+def _command(args, resolved: dict) -> str:
     """The command line that reproduces this run (every setting spelled out)."""
     words = ["teleop-jax", "finetune", str(args.run_dir), "--out", str(args.out), "--iterations", str(args.iterations),
-             "--batch", str(args.batch), "--horizon", f"{args.horizon:g}", "--learning-rate", f"{args.learning_rate:g}",
-             "--gain-learning-rate", f"{args.gain_learning_rate:g}", "--seed", str(args.seed), "--eval-rollouts",
-             str(args.eval_rollouts), "--eval-horizon", f"{args.eval_horizon:g}", "--report-rollouts",
-             str(args.report_rollouts), "--report-duration", f"{args.report_duration:g}", "--target", args.target,
-             "--force-weight", f"{args.force_weight:g}", "--contact-share", f"{args.contact_share:g}",
-             "--operator-share", f"{args.operator_share:g}"]
-    words += (["--freeze-linear"] * bool(args.freeze_linear) + ["--freeze-gain"] * bool(args.freeze_gain)
-              + ["--no-controller"] * bool(args.no_controller) + ["--inside-controller"] * bool(args.inside_controller))
-    words += ["--observer-pass-time", f"{args.observer_pass_time:g}"] if args.observer_pass_time is not None else []
+             "--seed", str(args.seed)]
+    for key, value in resolved.items():
+        if value is not None:
+            words += ["--set", f"{key}={settings.toml_value(value)}"]
     words += ["--data", str(args.data)] if args.data else []
     return " ".join(shlex.quote(w) for w in words)
 

@@ -7,10 +7,33 @@ from pathlib import Path
 
 from ..errors import UserError
 from ..pipeline import QUICK_DURATION_S, QUICK_ROLLOUTS
+from . import settings
 
 
 # the command's line in `teleop-jax --help`
 HELP = "Lipschitz / passivity evidence of a training run, and its stack in the loop"
+
+
+# What `--config FILE` ([verify]) and `--set KEY=VALUE` set: {key: (default, what it is)}.
+SETTINGS = {
+    "rollouts": (None, f"closed-loop rollouts under the training disturbance (with --quick also in contact); "
+                       f"unset: {QUICK_ROLLOUTS} with --quick, 1024 for a causal run, 16 for a paper-recipe run"),
+    "duration": (None, f"their length in s; unset: {QUICK_DURATION_S:g} with --quick, 60 for a causal run, the "
+                       "dataset's trajectory length for a paper-recipe run"),
+    "extra_rollouts": (None, "rollouts per other condition (contact, ideal network, twice the delay, ten times the "
+                             "noise, operator impedance, contact with it, stiff contact on the designed gains); "
+                             "unset: 128 for a causal run (not run with --quick)"),
+    "extra_duration": (None, "their length in s; unset: 20"),
+    "trust": (None, "a causal run's residual trusted up to FULL standard deviations of the training lateness above "
+                    "its mean, fading to none at NONE: [FULL, NONE], or \"off\" (everywhere); unset: the run's own"),
+    "observer": (False, "also run the channel behind the held-noise observer, and observed-wave, each with and "
+                        "without the controller (docs/channels.md)"),
+    "observer_pass_time": (None, "the run's channel's pass time behind the observer in s (implies observer), or "
+                                 "\"auto\": of 0, 0.01, 0.02, 0.05 and 0.1 s the one whose worst rollout tracks "
+                                 "best inside the controller, on up to 64 rollouts of seed SEED + 1"),
+    "select_gains": (False, "a network-causal run behind the observer: first choose how much of each side's residual "
+                            "to deploy (factors 0, 0.5, 1) on the pass time's selection rollouts"),
+}
 
 
 def add_parser(sub) -> None:
@@ -32,31 +55,8 @@ def add_parser(sub) -> None:
                    help=f"subsample and shorten everything: {QUICK_ROLLOUTS} rollouts of {QUICK_DURATION_S:g} s per "
                         "condition, 2 conditions (free space and contact), fewer Jacobian windows (about a minute on 2 "
                         "cores, most of it compiling)")
-    p.add_argument("--rollouts", type=int, default=None,
-                   help="closed-loop rollouts under the training disturbance (with --quick: also in contact); "
-                        f"default {QUICK_ROLLOUTS} with --quick, 1024 for a causal run, 16 for a paper-recipe run")
-    p.add_argument("--duration", type=float, default=None,
-                   help=f"their length in s (default {QUICK_DURATION_S:g} with --quick, 60 for a causal run, the "
-                        "dataset's trajectory length for a paper-recipe run)")
-    p.add_argument("--extra-rollouts", type=int, default=None,
-                   help="rollouts per other condition (contact, ideal network, twice the delay, ten times the "
-                        "noise, operator impedance, contact with it, stiff contact on the designed gains); "
-                        "default 128 for a causal run (not run with --quick)")
-    p.add_argument("--extra-duration", type=float, default=None, help="their length in s (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling and of the held-out inputs")
-    add_trust_argument(p)
-    p.add_argument("--observer", action="store_true",
-                   help="also run the channel behind the held-noise observer, and the observed-wave channel, each "
-                        "with and without the controller (docs/channels.md)")
-    p.add_argument("--observer-pass-time", default=None, metavar="S|auto",
-                   help="the run's channel's pass time behind the observer in s (implies --observer; default 0.1, "
-                        "observed-wave's), or `auto`: of 0, 0.01, 0.02, 0.05 and 0.1 s the one whose worst "
-                        "rollout tracks best for this channel inside the controller, on up to 64 rollouts of seed "
-                        "SEED + 1, not those of the report")
-    p.add_argument("--select-gains", action="store_true",
-                   help="a network-causal run behind the observer: first choose how much of each side's learned "
-                        "residual to deploy (factors 0, 0.5, 1 on its gain; 0 is the exact wave law) by the worst "
-                        "rollout on the pass time's selection rollouts, then run every closed loop with it")
+    settings.add_arguments(p, "verify", SETTINGS)
     p.add_argument("--overwrite", action="store_true", help="replace an existing verify.json / verify.md in --out")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run)
@@ -82,26 +82,33 @@ def trust_of(values) -> tuple | None:
     """--trust's values as `CausalChannel.with_trust` takes them (None: the run's own)."""
     if values is None:
         return None
+    if not isinstance(values, (list, tuple)):
+        values = [values]
     if values == ["off"]:
         return ()
-    if "off" in values or len(values) != 2 or not 0 <= values[0] < values[1]:
-        raise UserError(f"--trust takes two numbers 0 <= FULL < NONE (standard deviations of the training lateness) "
-                        f"or the word off, got {' '.join(f'{v:g}' if isinstance(v, float) else v for v in values)}")
-    return tuple(values)
+    numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    if not numbers or len(values) != 2 or not 0 <= values[0] < values[1]:
+        raise UserError(f"trust takes two numbers 0 <= FULL < NONE (standard deviations of the training lateness) "
+                        f"or the word off, got {' '.join(f'{v:g}' if isinstance(v, float) else str(v) for v in values)}")
+    return tuple(float(v) for v in values)
 
 
 def run(args) -> int:
+    from ..io.atomic import write_text
     from ..pipeline import passive_shares_line, verify
 
+    resolved = settings.resolve(args, "verify", SETTINGS)
+    trust = args.trust
     result = verify(args.run_dir, data=args.data, out=args.out, quick=args.quick, rollouts=args.rollouts,
                     duration=args.duration, extra_rollouts=args.extra_rollouts, extra_duration=args.extra_duration,
-                    seed=args.seed, trust=trust_of(args.trust),
+                    seed=args.seed, trust=trust_of(["off"] if trust == "off" else trust),
                     observer=args.observer or args.observer_pass_time is not None,
                     observer_pass_time=args.observer_pass_time, select_gains=args.select_gains,
                     overwrite=args.overwrite,
                     quiet=args.quiet)
+    out = Path(args.out) if args.out else Path(args.run_dir)
+    write_text(out / "verify.toml", settings.to_toml("verify", resolved))     # how this report was made
     if not args.quiet:
-        out = Path(args.out) if args.out else Path(args.run_dir)
         print(f"wrote {out / 'verify.json'} and verify.md in {result['seconds']:.1f} s")
         if result.get("recipe") != "causal":
             L, ratio = result["paper_metrics"]["lipschitz_estimate"], result["paper_metrics"]["passivity_ratio"]

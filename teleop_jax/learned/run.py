@@ -193,17 +193,17 @@ def save(out, fitted_sides: dict, info: dict, result: dict) -> Path:
     return out
 
 
-def save_derived(source, out, files: dict, manifest_updates: dict) -> Path:
+def save_derived(source, out, files: dict, manifest_updates: dict, drop=()) -> Path:
     """A run folder `out` derived from the causal run `source` (e.g. with fine-tuned parameters,
     `params_files`): the files the source's manifest lists, with `files` (name → bytes) replacing
     or joining them, every SHA-256 in the manifest recomputed and `manifest_updates` merged into
-    it. Built under a hidden name and renamed at the end, as `save`."""
+    it, and the files named in `drop` left out. Built under a hidden name and renamed at the end, as `save`."""
     from ..io.atomic import atomic_dir, write_bytes
     from ..io.jsonfile import dumps, to_jsonable
 
     source, out = Path(source), Path(out)
     manifest = read_manifest(source)
-    data = {name: (source / name).read_bytes() for name in manifest["files"]}
+    data = {name: (source / name).read_bytes() for name in manifest["files"] if name not in drop}
     data.update(files)
     manifest = dict(manifest, **manifest_updates, files={n: _sha(d) for n, d in data.items()})
     with atomic_dir(out) as partial:
