@@ -16,8 +16,9 @@ from ..errors import UserError
 
 
 def add_arguments(p, name: str, settings: dict) -> None:
-    """--config and --set for the settings {key: (default, help)} of table ``[name]``."""
-    keys = "; ".join(f"{k} ({'unset' if d is None else repr(d)}): {h}" for k, (d, h) in settings.items())
+    """--config and --set for the settings {key: (default, help[, type])} of table ``[name]`` (the
+    type, for a setting unset by default: int or float; else the default's)."""
+    keys = "; ".join(f"{k} ({'unset' if s[0] is None else repr(s[0])}): {s[1]}" for k, s in settings.items())
     p.add_argument("--config", default=None, metavar="FILE.toml",
                    help=f"settings from the table [{name}] of a TOML file (configs/ holds named ones)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="settings",
@@ -36,7 +37,8 @@ def resolve(args, name: str, settings: dict) -> dict:
     attributes of `args`; returns them all, resolved."""
     from ..io.toml import read_toml
 
-    values = {k: d for k, (d, _) in settings.items()}
+    values = {k: s[0] for k, s in settings.items()}
+    kinds = {k: s[2] if len(s) > 2 else type(s[0]) for k, s in settings.items()}
     chosen = {}
     if getattr(args, "config", None):
         table = read_toml(args.config, f"--config of {name}")
@@ -53,15 +55,15 @@ def resolve(args, name: str, settings: dict) -> dict:
     if unknown:
         raise UserError(f"unknown {name} setting(s) {unknown}; known: {', '.join(values)}")
     for key, value in chosen.items():
-        default = values[key]
-        if isinstance(default, bool) and not isinstance(value, bool):
+        kind = kinds[key]
+        if kind is bool and not isinstance(value, bool):
             raise UserError(f"{name} setting {key} is true or false, got {value!r}")
-        if isinstance(default, (int, float)) and not isinstance(default, bool):
+        if kind in (int, float):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise UserError(f"{name} setting {key} is a number, got {value!r}")
-            if isinstance(default, int) and not float(value).is_integer():
+            if kind is int and not float(value).is_integer():
                 raise UserError(f"{name} setting {key} is a whole number, got {value!r}")
-            value = type(default)(value)
+            value = kind(value)
         values[key] = value
     for key, value in values.items():
         setattr(args, key, value)

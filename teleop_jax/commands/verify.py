@@ -17,13 +17,13 @@ HELP = "Lipschitz / passivity evidence of a training run, and its stack in the l
 # What `--config FILE` ([verify]) and `--set KEY=VALUE` set: {key: (default, what it is)}.
 SETTINGS = {
     "rollouts": (None, f"closed-loop rollouts under the training disturbance (with --quick also in contact); "
-                       f"unset: {QUICK_ROLLOUTS} with --quick, 1024 for a causal run, 16 for a paper-recipe run"),
+                       f"unset: {QUICK_ROLLOUTS} with --quick, 1024 for a causal run, 16 for a paper-recipe run", int),
     "duration": (None, f"their length in s; unset: {QUICK_DURATION_S:g} with --quick, 60 for a causal run, the "
-                       "dataset's trajectory length for a paper-recipe run"),
+                       "dataset's trajectory length for a paper-recipe run", float),
     "extra_rollouts": (None, "rollouts per other condition (contact, ideal network, twice the delay, ten times the "
                              "noise, operator impedance, contact with it, stiff contact on the designed gains); "
-                             "unset: 128 for a causal run (not run with --quick)"),
-    "extra_duration": (None, "their length in s; unset: 20"),
+                             "unset: 128 for a causal run (not run with --quick)", int),
+    "extra_duration": (None, "their length in s; unset: 20", float),
     "trust": (None, "a causal run's residual trusted up to FULL standard deviations of the training lateness above "
                     "its mean, fading to none at NONE: [FULL, NONE], or \"off\" (everywhere); unset: the run's own"),
     "observer": (False, "also run the channel behind the held-noise observer, and observed-wave, each with and "
@@ -63,6 +63,7 @@ def add_parser(sub) -> None:
 
 
 def add_trust_argument(p) -> None:
+    """The `--trust` flag of the benchmark scripts that evaluate a run with another range (verify: `--set trust=...`)."""
     p.add_argument("--trust", nargs="+", default=None, metavar="Z", type=_trust_word,
                    help="a causal run's residual trusted up to FULL standard deviations of the training lateness "
                         "above its mean, fading to none at NONE (`--trust 3 4`, the default of new runs), or "

@@ -31,10 +31,10 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
 
     for n in (rollouts, extra_rollouts):
         if n is not None and n < 1:
-            raise UserError("--rollouts / --extra-rollouts must be >= 1")
+            raise UserError("rollouts / extra_rollouts must be >= 1")
     for d in (duration, extra_duration):
         if d is not None and not d > 0:
-            raise UserError("--duration / --extra-duration must be > 0")
+            raise UserError("duration / extra_duration must be > 0 s")
     if trust is not None:
         from ..learned.model import check_trust
 
@@ -44,10 +44,10 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     kw = dict(data=data, out=out_dir, quick=quick, sizes=(rollouts, duration, extra_rollouts, extra_duration),
               seed=seed, observer=suite.observer_setting(observer, observer_pass_time), quiet=quiet)
     if select_gains and kw["observer"] is False:
-        raise UserError("--select-gains chooses the residual gains behind the observer: add --observer or "
-                        "--observer-pass-time")
+        raise UserError("select_gains chooses the residual gains behind the observer: set observer = true or "
+                        "observer_pass_time")
     recipe = recipes.of_run(run_dir)
     if not recipe.residual and (trust is not None or select_gains):
-        raise UserError("--trust and --select-gains apply to network-causal runs only (a paper-recipe run has no "
+        raise UserError("trust and select_gains apply to network-causal runs only (a paper-recipe run has no "
                         "residual on a law)")
     return recipe.verify(run_dir, trust=trust, select_gains=select_gains, **kw)
