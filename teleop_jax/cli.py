@@ -16,6 +16,7 @@ import os
 import signal
 import sys
 import traceback
+import warnings
 
 from .errors import UserError
 
@@ -114,6 +115,7 @@ def _exit_interrupted(code: int) -> None:
 def _run(argv: list[str]) -> int:
     command = next((a for a in argv if a in COMMANDS), None)
     prefix = f"teleop-jax {command}" if command else "teleop-jax"
+    show_warning = warnings.showwarning
     try:
         previous = signal.signal(signal.SIGTERM, _raise_terminated)
     except ValueError:                      # not the main thread: leave SIGTERM as it is
@@ -129,6 +131,9 @@ def _run(argv: list[str]) -> int:
                   file=sys.stderr)
             return 2
         debug = bool(args.debug or os.environ.get("TELEOP_JAX_DEBUG"))
+        if not debug:                   # a warning is one line too: what happened, not where in the code
+            warnings.showwarning = lambda message, category, *_a, **_k: print(
+                f"{prefix}: warning: {message}", file=sys.stderr)
         try:
             seed = getattr(args, "seed", None)
             if seed is not None and not 0 <= seed < SEED_LIMIT:
@@ -152,6 +157,7 @@ def _run(argv: list[str]) -> int:
         print(f"{prefix}: {BUG_HINT}", file=sys.stderr)
         return 1
     finally:
+        warnings.showwarning = show_warning
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
 
