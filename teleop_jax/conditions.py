@@ -17,8 +17,12 @@ import numpy as np
 from .data.generate import force_of_kind, trajectory_keys
 from .errors import UserError
 from .evaluate import Condition, Setup
+from .sim.packets import GilbertElliott, PacketNetwork
 from .sim.params import DESIGNED_GAINS
 
+# A packet network (`sim.packets`, the spec's "Packets"): a packet every 10 ms each way, 10 % of them
+# lost in bursts of 10 on average, the receiver holding the newest that arrived.
+PACKET_LOSS = PacketNetwork(period=10, loss=GilbertElliott(rate=0.1, burst=10.0))
 CONTACT_STIFFNESS = 0.19     # N/m: stable with the paper's gains (the slave goes unstable above ~0.2)
 STIFF_CONTACT = dict(env_damping=0.5, env_stiffness=10.0)   # N·s/m, N/m: the stiffest contact of the design
 OPERATOR = dict(operator_damping=2.0, operator_stiffness=10.0)   # N·s/m, N/m: a light grip
@@ -55,8 +59,9 @@ def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition
     the training disturbance, the ideal network, twice the delay, ten times the noise, an operator
     impedance, contact with that operator impedance, and stiff contact (`STIFF_CONTACT`, 50 times
     stiffer) under the training disturbance with the loop's gains from `design`
-    (`sim.params.DESIGNED_GAINS`), with which the paper's gains diverge. With `quick`, the training
-    disturbance in free space and in contact.
+    (`sim.params.DESIGNED_GAINS`), with which the paper's gains diverge, and the training
+    disturbance on a lossy packet network (`PACKET_LOSS`). With `quick`, the training disturbance in
+    free space and in contact.
 
     Why contact twice: with a rigid-free operator F_h = F* whatever the channel, so force tracking
     in contact is F* − K_e·x_s and gets better only as the slave presses further, even by drifting
@@ -75,7 +80,8 @@ def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition
              Condition(**train, **OPERATOR, name="operator impedance"),
              dataclasses.replace(contact, **OPERATOR, name="contact, operator impedance"),
              Condition(**train, **STIFF_CONTACT, gains=tuple(DESIGNED_GAINS.items()),
-                       name="stiff contact, designed gains")]
+                       name="stiff contact, designed gains"),
+             Condition(**train, network=PACKET_LOSS, name="packet loss, 10 % in bursts, 10 ms packets")]
     return [free], extra
 
 

@@ -18,6 +18,12 @@ def _condition(table: dict):
     presets = {"designed": DESIGNED_GAINS}
     if "gains_preset" in table:
         table["gains"] = tuple(presets[table.pop("gains_preset")].items())
+    if "network" in table:
+        from teleop_jax.sim.packets import Bernoulli, GilbertElliott, PacketNetwork
+
+        n = dict(table.pop("network"))
+        models = {"bernoulli": lambda: Bernoulli(n["rate"]), "gilbert-elliott": lambda: GilbertElliott(n["rate"], n["burst"])}
+        table["network"] = PacketNetwork(period=n["period"], loss=models[n["loss"]]())
     fields = {f.name for f in dataclasses.fields(Condition)}
     assert set(table) <= fields, sorted(set(table) - fields)
     return Condition(**table)
