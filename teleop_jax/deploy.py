@@ -17,8 +17,10 @@ learned residual per side. `deploy` turns a run into the channel that goes into 
    deployment *is* its analytic part.
 3. **Guard** the loops it was trained for: the dataset's gains, and an environment and operator
    no stiffer or more damped than the training and the fine-tuning saw (`Envelope`). On any
-   other loop the deployment runs its analytic part, with a warning that says so
-   (`Deployed.for_loop`, which `sim.simulate` and `evaluate` call).
+   other loop the deployment runs the law it replaces, the modified wave channel, inside the
+   controller (the observer's settings and the playout buffers are as much the training loop's as
+   the residual), with a warning that says so (`Deployed.for_loop`, which `sim.simulate` and
+   `evaluate` call).
 
 The record goes into the run's manifest (``deployment``), the fine-tuned parameters into
 ``deployed.{side}.params.npz`` / ``.nets.msgpack`` (the run's fitted files stay as they were, so
@@ -47,7 +49,7 @@ ANALYTIC = "analytic"
 
 
 class FallbackWarning(UserWarning):
-    """A deployed channel ran its analytic part on a loop it was not trained for."""
+    """A deployed channel ran the modified wave law on a loop it was not trained for."""
 
 
 # --------------------------------------------------------------------------- settings
@@ -187,7 +189,8 @@ class Envelope:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Deployed:
-    """A deployment: the channel for the loops of `envelope`, and its analytic part for any other.
+    """A deployment: the channel for the loops of `envelope`, and the modified wave law (inside the
+    controller) for any other.
     Not itself a channel: `for_loop(params)` says which channel runs on the loop of `params`."""
 
     trained: Any
@@ -206,8 +209,8 @@ class Deployed:
         reason = self.fallback_reason(params)
         if reason is None:
             return self.trained
-        warnings.warn(f"the deployed channel was not trained for this loop ({reason}): it runs its analytic part "
-                      "(the modified wave law through its playout buffers)", FallbackWarning, stacklevel=3)
+        warnings.warn(f"the deployed channel was not trained for this loop ({reason}): it runs the modified wave "
+                      "law inside the passivity controller", FallbackWarning, stacklevel=3)
         return self.fallback
 
 
@@ -225,12 +228,16 @@ def in_the_loop(channel, pass_time: float | None, noise_sample_time: float):
 def deployment(channel, record: dict) -> Deployed:
     """The `Deployed` of a causal channel by a deployment record: its residuals scaled by the
     record's factors (master, slave), placed as the record says."""
-    from .learned.channel import zero_residual_channel
+    from .sim import DelayLineChannel, PassivityControlled, modified_wave
 
     f, where = record["factors"], (record["pass_time"], float(record["noise_sample_time"]))
     scaled = channel.scaled_residuals(f["master"], f["slave"])
-    return Deployed(in_the_loop(scaled, *where), in_the_loop(zero_residual_channel(channel.nominal), *where),
-                    Envelope.from_dict(record["envelope"]), record)
+    # Off its loop the observer's settings and the playout buffers are as untested as the residual:
+    # there it is the law it replaces, inside the controller. On the designed gains in stiff contact
+    # (128 x 20 s, paper data) the analytic part behind the observer tracked at 1.78x the modified
+    # wave channel's position error and without it at 1.02x; the law itself at 1.00x.
+    fallback = PassivityControlled.around(DelayLineChannel(modified_wave))
+    return Deployed(in_the_loop(scaled, *where), fallback, Envelope.from_dict(record["envelope"]), record)
 
 
 # --------------------------------------------------------------------------- the selection
@@ -455,7 +462,7 @@ def markdown(report: dict) -> str:
         f"{k} N1 {100 * v['N1']:.2f} %, M2 {100 * v['M2']:.2f} %" for k, v in off.items()), "",
         "Trained for: gains " + ", ".join(f"{k} = {v:.4g}" for k, v in report["envelope"]["gains"].items())
         + "; plant up to " + ", ".join(f"{k} {v:g}" for k, v in report["envelope"]["plant_max"].items())
-        + ". On any other loop the deployment runs its analytic part.", ""]
+        + ". On any other loop the deployment runs the modified wave law inside the controller.", ""]
     return "\n".join(lines)
 
 

@@ -87,7 +87,7 @@ def markdown(table: list[dict], reference: str = REFERENCE) -> list[str]:
              "| condition | channel | position ratio [95 %] | force ratio [95 %] | passive | diverged | position RMS [m] |",
              "|---|---|---|---|---|---|---|"]
     for e in table:
-        note = " (analytic part: not trained for this loop)" if e.get("fallback") else ""
+        note = " (the modified wave law: not trained for this loop)" if e.get("fallback") else ""
         lines.append(f"| {e['condition']} | {e['channel']}{note} | {_interval(e['position'])} | "
                      f"{_interval(e['force'])} | {100 * e['share_passive']:.1f} % | {100 * e['share_diverged']:.1f} % | "
                      f"{e['position_rms_m']:.4g} |")
