@@ -278,7 +278,7 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     assert set(kept) == {"master", "slave"} and (record["best_iteration"] == 0 or kept["master"] != 1.0)
     assert f"master {kept['master']:.3f}" in (out / "finetune.md").read_text()
     np.testing.assert_allclose(float(channel.params["master"]["residual_gain"]), kept["master"], rtol=1e-6)  # saved
-    assert "--eval-horizon 0.3" in record["command"]
+    assert "--set eval_horizon=0.3" in record["command"]
     stored = json.loads((out / "metrics.json").read_text())
     assert stored["finetune"]["best_iteration"] == record["best_iteration"]
     kept = record["best_iteration"]

@@ -327,7 +327,7 @@ def test_verify_deploys_the_residual_gains_it_chose(causal_run, causal_dataset, 
 
     def closed_loop_run(channels, conditions, force, params, setup, progress=None):
         ran.update(channels)
-        return {"rows": [], "pc_effect": [], "worst": [], "seconds": 0.0}
+        return {"rows": [], "pc_effect": [], "worst": [], "leaderboard": [], "seconds": 0.0}
 
     monkeypatch.setattr(closed_loop, "run", closed_loop_run)
     monkeypatch.setattr(plots, "plot_tracking", lambda *a, **k: None)

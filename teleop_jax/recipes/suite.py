@@ -133,9 +133,10 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
                   title="closed-loop tracking on held-out inputs (" + "; ".join(
                       f"{k}: {v['rollouts']} rollouts × {v['duration_s']:g} s" for k, v in loop["sizes"].items()) + ")")
     loop["plots"].append("verify_tracking.png")
-    plot_leaderboard(loop["leaderboard"], out / "verify_leaderboard.png",
-                     title="every channel against the modified wave channel on the same held-out rollouts")
-    loop["plots"].insert(0, "verify_leaderboard.png")
+    if loop["leaderboard"]:
+        plot_leaderboard(loop["leaderboard"], out / "verify_leaderboard.png",
+                         title="every channel against the modified wave channel on the same held-out rollouts")
+        loop["plots"].insert(0, "verify_leaderboard.png")
     if params.env_stiffness == 0 and params.env_damping == 0:
         loop["free_space_note"] = ("In free space F_e = 0, so the force RMS there is the RMS of the operator force "
                                    "F_h (equal for every channel without operator impedance); the contact and "
