@@ -108,8 +108,9 @@ def causal_run(causal_dataset, tmp_path_factory):
 # the next module as they free up, so starting with the long ones evens out their finishing times;
 # xdist's own order (most tests first) put most of these last, where one worker ran on alone.
 # `scripts/test.sh` keeps this order (`--no-loadscope-reorder`).
-SLOWEST_FIRST = ("test_demo", "test_sim_adjoint", "test_learned_channel", "test_verify_cli", "test_tune",
-                 "test_finetune", "test_design", "test_sim_block", "test_sim_api", "test_channels")
+SLOWEST_FIRST = ("test_demo", "test_deploy", "test_sim_adjoint", "test_learned_channel", "test_verify_cli", "test_tune",
+                 "test_finetune", "test_design", "test_packets", "test_bad_inputs", "test_sim_block", "test_sim_api",
+                 "test_channels")
 
 
 def pytest_collection_modifyitems(items):

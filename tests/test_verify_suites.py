@@ -69,10 +69,11 @@ def test_paper_toml_is_the_paper_commands_settings():
 
 def test_paper_toml_pipeline_is_what_paper_pipeline_runs(tmp_path, monkeypatch):
     from teleop_jax import pipeline
+    from teleop_jax.stages import demo as demo_stage
 
     settings = tomllib.loads((ROOT / "paper" / "paper.toml").read_text())["pipeline"]
     calls = []
-    monkeypatch.setattr(pipeline, "demo", lambda root, **kw: calls.append(kw))
+    monkeypatch.setattr(demo_stage, "demo", lambda root, **kw: calls.append(kw))
     for quick in (False, True):
         pipeline.paper_pipeline(tmp_path / str(quick), quick=quick, seed=0, quiet=True)
     full, quick = calls
