@@ -6,11 +6,11 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-
 from ..errors import UserError
 from ..io.inputs import check_dataset_file
 from ..progress import printer, stage_timer
 from . import suite
+
 
 def fit(data, out, *, preset, params, learners, folds, window, stride, seed, overwrite, quiet) -> dict:
     """Fit the network-causal channel and write its run folder."""
@@ -66,7 +66,7 @@ def train(data, out, *, preset, params, learners, folds, gap, window, stride, se
 
 
 def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer, quiet: bool,
-                   trust, select_gains: bool = False) -> dict:
+           trust, select_gains: bool = False) -> dict:
     import jax
 
     from ..ensemble import run as runlib

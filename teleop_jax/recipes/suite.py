@@ -7,8 +7,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-
 from ..errors import UserError
+
 
 def observer_setting(observer: bool, pass_time) -> bool | float | str:
     """False (no observer), the learned channel's pass time behind it in s, or "auto"."""

@@ -6,8 +6,8 @@ import sys
 import time
 from pathlib import Path
 
-
 from ..errors import UserError
+
 
 def generate_data(config, out, *, overwrite: bool = False, plot_dir=None, report=None, progress: bool = True,
                   devices: int | None = None, compression: str = "gzip") -> dict:

@@ -7,7 +7,6 @@ import sys
 import time
 from pathlib import Path
 
-
 from ..errors import UserError
 from ..progress import printer
 

@@ -6,8 +6,8 @@ import math
 import time
 from pathlib import Path
 
-
 from ..errors import UserError
+
 
 def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict:
     """The sweep of a config file into `out`: one file per finished (channel, stiffness) group (a
