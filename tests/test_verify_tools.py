@@ -150,7 +150,10 @@ def test_the_tracking_figure_marks_diverged_and_not_passive_rollouts(tmp_path, m
             dict(row, condition="a", channel="learned+pc", share_passive=0.89, position_rms_m=50.0),
             dict(row, condition="b", channel="learned+pc", share_diverged=0.05)]
     figures.plot_tracking(rows, tmp_path / "tracking.png", title="a title " * 40)
-    assert sorted(texts) == sorted(["89 % passive"] * 2 + ["5 % diverged"] * 2)
+    # each bar carries its number, and the notes where rollouts diverged or were not passive
+    notes = sorted(t.split("  ", 1)[1] for t in texts if "  " in t)
+    assert notes == sorted(["(89 % passive)"] * 2 + ["(5 % diverged)"] * 2)
+    assert sorted(t.split("  ")[0] for t in texts if t) == sorted(["0.5", "50", "0.5", "40", "40", "40"])
 
 
 def test_the_slave_travel_the_force_target_needs_reaches_it_exactly():
