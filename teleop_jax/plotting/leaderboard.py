@@ -27,12 +27,12 @@ def plot_leaderboard(table: list[dict], path, reference: str = "modified-wave", 
     # F_h = F* whatever the channel) needs no panel of its own
     forces = np.array([e["force"]["ratio"] for e in table], np.float64)
     panels = [("position", "position tracking RMS")]
-    if not np.allclose(forces[np.isfinite(forces)], 1.0, rtol=0, atol=5e-4):
+    if not np.allclose(forces[np.isfinite(forces)], 1.0, rtol=0, atol=5e-3):
         panels.append(("force", "force tracking RMS"))
     elif not title:
-        title = "force tracking RMS is the same for every channel here (within 0.05 %)"
+        title = "force tracking RMS is the same for every channel here (within 0.5 %)"
     else:
-        title += "; force tracking RMS is the same for every channel here (within 0.05 %)"
+        title += "; force tracking RMS is the same for every channel here (within 0.5 %)"
     width = max(8.0, 1.55 * len(conditions) + 2.5)
     fig, axes = plt.subplots(len(panels), 1, figsize=(width, len(panels) * (0.55 * len(channels) + 1.2) + 0.8),
                              squeeze=False)
