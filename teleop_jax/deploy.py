@@ -42,8 +42,6 @@ import numpy as np
 
 from .errors import UserError
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "deploy.toml"
-PLANT_FIELDS = ("env_damping", "env_stiffness", "operator_damping", "operator_stiffness")
 SELECTION_SEED = 2      # offset of the selection's held-out rollouts (verify reports on 0, its own choices on 1)
 ANALYTIC = "analytic"
 
@@ -60,6 +58,10 @@ class Selection:
     rollouts: int = 32
     duration: float = 20.0                # s
     conditions: tuple = ("training disturbance", "training disturbance, contact", "operator impedance")
+
+    def replace(self, table: dict) -> "Selection":
+        """These settings with the keys of a TOML table or a record (its lists as tuples)."""
+        return dataclasses.replace(self, **{k: tuple(v) if isinstance(v, list) else v for k, v in table.items()})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,8 +108,7 @@ def read_settings(path=None) -> DeploySettings:
     if pass_time is not None and pass_time in ("none", "off"):
         pass_time = None
     try:
-        selection = dataclasses.replace(base.selection, **{k: tuple(v) if isinstance(v, list) else v
-                                                           for k, v in table.get("selection", {}).items()})
+        selection = base.selection.replace(table.get("selection", {}))
     except TypeError as err:
         raise UserError(f"{path}: [selection]: {err}") from None
     settings = DeploySettings(pass_time=None if pass_time is None else float(pass_time),
@@ -118,8 +119,8 @@ def read_settings(path=None) -> DeploySettings:
 
 def settings_from_dict(d: dict) -> DeploySettings:
     """The settings of `DeploySettings.as_dict` (a run's deployment record) back."""
-    selection = Selection(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["selection"].items()})
-    return DeploySettings(pass_time=d["pass_time"], finetune=dict(d["finetune"]), selection=selection)
+    return DeploySettings(pass_time=d["pass_time"], finetune=dict(d["finetune"]),
+                          selection=Selection().replace(d["selection"]))
 
 
 def check_settings(s: DeploySettings) -> None:
@@ -145,22 +146,23 @@ class Envelope:
     and its largest trained value."""
 
     gains: tuple                  # (name, value) of every loop parameter that is not the plant
-    plant_max: tuple              # (name, largest trained value) of `PLANT_FIELDS`
+    plant_max: tuple              # (name, largest trained value) of `evaluate.PLANT`
 
     @classmethod
     def of(cls, params, finetune=None) -> "Envelope":
         """The dataset's loop `params` (`sim.Params`), widened by what fine-tuning's batches held."""
-        from .sim import PARAM_NAMES
         from .conditions import CONTACT_STIFFNESS, OPERATOR
+        from .evaluate import PLANT
+        from .sim import PARAM_NAMES
 
-        plant = {k: float(getattr(params, k)) for k in PLANT_FIELDS}
+        plant = {k: float(getattr(params, k)) for k in PLANT}
         if finetune is not None and finetune.iterations > 0:
             if finetune.contact_share > 0:
                 plant["env_stiffness"] = max(plant["env_stiffness"], CONTACT_STIFFNESS)
             if finetune.operator_share > 0:
                 for k, v in OPERATOR.items():
                     plant[k] = max(plant[k], float(v))
-        gains = tuple((k, float(getattr(params, k))) for k in PARAM_NAMES if k not in PLANT_FIELDS)
+        gains = tuple((k, float(getattr(params, k))) for k in PARAM_NAMES if k not in PLANT)
         return cls(gains, tuple(plant.items()))
 
     def reason(self, params) -> str | None:
@@ -214,30 +216,21 @@ class Deployed:
         return self.fallback
 
 
-def in_the_loop(channel, pass_time: float | None, noise_sample_time: float):
-    """`channel` as deployed: behind the held-noise observer (unless `pass_time` is None), inside
-    the two-port passivity controller."""
-    from .sim import PassivityControlled
-    from .sim.observer import behind_observer
-
-    if pass_time is not None:
-        channel = behind_observer(channel, pass_time=float(pass_time), sample_time=noise_sample_time)
-    return PassivityControlled.around(channel)
-
-
 def deployment(channel, record: dict) -> Deployed:
     """The `Deployed` of a causal channel by a deployment record: its residuals scaled by the
     record's factors (master, slave), placed as the record says."""
     from .sim import DelayLineChannel, PassivityControlled, modified_wave
+    from .sim.observer import in_the_loop
 
-    f, where = record["factors"], (record["pass_time"], float(record["noise_sample_time"]))
+    f = record["factors"]
     scaled = channel.scaled_residuals(f["master"], f["slave"])
     # Off its loop the observer's settings and the playout buffers are as untested as the residual:
     # there it is the law it replaces, inside the controller. On the designed gains in stiff contact
     # (128 x 20 s, paper data) the analytic part behind the observer tracked at 1.78x the modified
     # wave channel's position error and without it at 1.02x; the law itself at 1.00x.
     fallback = PassivityControlled.around(DelayLineChannel(modified_wave))
-    return Deployed(in_the_loop(scaled, *where), fallback, Envelope.from_dict(record["envelope"]), record)
+    trained = in_the_loop(scaled, pass_time=record["pass_time"], sample_time=float(record["noise_sample_time"]))
+    return Deployed(trained, fallback, Envelope.from_dict(record["envelope"]), record)
 
 
 # --------------------------------------------------------------------------- the selection
@@ -269,12 +262,6 @@ def validation_parts(bases: dict, cdata) -> dict:
     return out
 
 
-def _r2(pred, target) -> list[float]:
-    pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
-    ss = np.sum((target - target.mean(axis=0)) ** 2, axis=0)
-    return (1.0 - np.sum((pred - target) ** 2, axis=0) / ss).tolist()
-
-
 def select(bases: dict, data_config, params, settings: DeploySettings, *, offline: dict | None = None,
            progress=None) -> dict:
     """Choose the deployment among the analytic part and, for every causal channel of `bases`
@@ -285,7 +272,9 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
     per-condition figures and ratios to the analytic part."""
     from .evaluate import evaluate
     from .learned.channel import zero_residual_channel
+    from .models.metrics import per_output
     from .conditions import OPERATOR, held_out_rollouts
+    from .sim.observer import in_the_loop
     from .verify.leaderboard import paired_ratio
 
     sel = settings.selection
@@ -299,18 +288,24 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
             if (fm, fs) != (0.0, 0.0):
                 candidates[(label, fm, fs)] = base.scaled_residuals(fm, fs)
     name = lambda key: f"{key[0]} × ({key[1]:g}, {key[2]:g})"      # noqa: E731
-    channels = {name(k): in_the_loop(c, settings.pass_time, data_config.noise_sample_time)
+    channels = {name(k): in_the_loop(c, pass_time=settings.pass_time, sample_time=data_config.noise_sample_time)
                 for k, c in candidates.items()}
     rows = evaluate(channels, conditions, force, params, setup, progress=progress)
     n = len(conditions)
     by = {label: rows[i * n:(i + 1) * n] for i, label in enumerate(channels)}
     ref = by[name((ANALYTIC, 0.0, 0.0))]
     operator = lambda c: all(c[k] == v for k, v in OPERATOR.items())      # noqa: E731
+    def r2(pred, target) -> list[float]:
+        """(N1, M2) R² of `models.metrics`; NaN (so never admissible) where a prediction is not finite."""
+        if not np.isfinite(pred).all():
+            return [math.nan, math.nan]
+        return [v["r2"] for v in per_output(target, pred).values()]
+
+    floors = {label: r2(analytic, target) for label, (analytic, _, target) in (offline or {}).items()}
     table = []
     for key in candidates:
-        mine = by[name(key)]
         ratios, ok = [], True
-        for c, r, a in zip(conditions, mine, ref):
+        for c, r, a in zip(conditions, by[name(key)], ref):
             # paired on the same rollouts; "no worse" allows the ratio's own standard error, since
             # verify then reports on other rollouts
             pos, force_ = (paired_ratio(r, a, k) for k in ("_position_sq", "_force_sq"))
@@ -325,11 +320,11 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
         row = {"base": key[0], "factors": {"master": key[1], "slave": key[2]},
                "score": float(np.mean([x["position_ratio"] for x in ratios])), "conditions": ratios}
         if offline:
-            analytic, residual, target = offline[key[0] if key[0] != ANALYTIC else next(iter(offline))]
-            floor = _r2(analytic, target)
-            mine = _r2(analytic + residual * np.array([key[1], key[2]]), target)
-            row["validation_r2"] = dict(zip(("N1", "M2"), mine))
-            ok &= all(m >= f for m, f in zip(mine, floor))
+            label = key[0] if key[0] != ANALYTIC else next(iter(offline))
+            analytic, residual, target = offline[label]
+            scores = r2(analytic + residual * np.array([key[1], key[2]]), target)
+            row["validation_r2"] = dict(zip(("N1", "M2"), scores))
+            ok &= all(m >= f for m, f in zip(scores, floors[label]))
         table.append(dict(row, admissible=bool(ok)))
     best = min((r for r in table if r["admissible"]), key=lambda r: r["score"])
     return {"base": best["base"], "factors": best["factors"], "rows": table, "conditions": list(sel.conditions),
@@ -469,10 +464,6 @@ def markdown(report: dict) -> str:
 def deployed_base(run, dt: float | None = None):
     """(the causal channel whose residuals the deployment of run folder `run` scales, its record):
     the run's fit, or its fine-tuned parameters (`deploy`)."""
-    import jax
-    import jax.numpy as jnp
-    from flax import serialization
-
     from .learned import run as causal
     from .learned.load import causal_channel
 
@@ -484,14 +475,9 @@ def deployed_base(run, dt: float | None = None):
     if record["base"] == LINEAR:
         channel = linear_only(channel)
     if record["base"] == "fine-tuned":
-        params = {}
-        for side in ("master", "slave"):
-            stem = Path(run) / f"{DEPLOYED_PREFIX}{side}"
-            with np.load(f"{stem}.params.npz", allow_pickle=False) as z:
-                p = {k: jnp.asarray(z[k]) for k in z.files}
-            p["nets"] = jax.tree.map(jnp.asarray, serialization.msgpack_restore(Path(f"{stem}.nets.msgpack").read_bytes()))
-            params[side] = p
-        channel = channel.replace(params=params)
+        files = {n: (Path(run) / n).read_bytes() for n in manifest["files"] if n.startswith(DEPLOYED_PREFIX)}
+        channel = channel.replace(params={side: causal.read_params_files(DEPLOYED_PREFIX + side, files)
+                                          for side in ("master", "slave")})
     return channel, record
 
 

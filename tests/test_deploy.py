@@ -72,7 +72,9 @@ def test_a_member_built_to_overfit_leaves_the_deployment_equal_to_the_analytic_l
     record = {"factors": chosen["factors"], "pass_time": 0.1, "noise_sample_time": 0.1,
               "envelope": deploy.Envelope.of(paper_params()).as_dict()}
     deployed = deploy.deployment(channel, record)
-    analytic = deploy.in_the_loop(zero_residual_channel(channel.nominal), 0.1, 0.1)
+    from teleop_jax.sim.observer import in_the_loop
+
+    analytic = in_the_loop(zero_residual_channel(channel.nominal), pass_time=0.1, sample_time=0.1)
     setup = Setup(duration=0.3, seed=3)
     cond = [Condition(delay=0.1, jitter_variance=0.001, noise_power=1.0)]
     force = 50.0 * jax.random.normal(jax.random.PRNGKey(0), (2, setup.n_steps))

@@ -191,13 +191,10 @@ def deployed(channel, data_config, cfg: FinetuneConfig):
     `cfg.inside_controller` that inside the two-port passivity controller
     (`PassivityControlled.around`, the `+pc` channel verify reports), so that what is tuned is
     what is deployed rather than what the controller then corrects."""
-    from ..sim import PassivityControlled
-    from ..sim.observer import behind_observer
+    from ..sim.observer import in_the_loop
 
-    if cfg.observer_pass_time is not None:
-        channel = behind_observer(channel, pass_time=float(cfg.observer_pass_time),
-                                  sample_time=data_config.noise_sample_time)
-    return PassivityControlled.around(channel) if cfg.inside_controller else channel
+    return in_the_loop(channel, pass_time=cfg.observer_pass_time, sample_time=data_config.noise_sample_time,
+                       controller=cfg.inside_controller)
 
 
 def with_params(channel, params):

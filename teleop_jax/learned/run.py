@@ -148,6 +148,16 @@ def params_files(name: str, p: dict) -> dict:
             f"{name}.nets.msgpack": serialization.msgpack_serialize(jax.tree.map(np.asarray, p["nets"]))}
 
 
+def read_params_files(name: str, files: dict) -> dict:
+    """One side's array parameters back from the files of `params_files` (name → bytes)."""
+    from flax import serialization
+
+    with np.load(io.BytesIO(files[f"{name}.params.npz"]), allow_pickle=False) as z:
+        p = {k: jnp.asarray(z[k]) for k in z.files}
+    p["nets"] = jax.tree.map(jnp.asarray, serialization.msgpack_restore(files[f"{name}.nets.msgpack"]))
+    return p
+
+
 def _side_files(fitted) -> tuple[dict, dict]:
     """(files name → bytes, structure) of one fitted side."""
     side: Side = fitted.side
@@ -232,7 +242,6 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
     """(channel, manifest) of a causal run folder; every file's SHA-256 checked first. With
     `prune` (the default, for the loop) members the combinations ignore are left out; without it
     every member stays (to score each one)."""
-    from flax import serialization
 
     from ..models.trees import ForestArrays
     from ..models.evaluators import ForestEval, ProphetEval, XGBTrees
@@ -257,10 +266,8 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
     params = {}
     for name in feat.SIDES:
         s = manifest["sides"][name]
-        with np.load(io.BytesIO(data[f"{name}.params.npz"]), allow_pickle=False) as z:
-            p = {k: jnp.asarray(z[k]) for k in z.files}
+        p = read_params_files(name, data)
         p.setdefault("residual_gain", jnp.float32(1.0))   # runs written before it existed: the same channel
-        p["nets"] = jax.tree.map(jnp.asarray, serialization.msgpack_restore(data[f"{name}.nets.msgpack"]))
         members = []
         for m in s["members"]:
             prophet = centres = forest = None

@@ -142,6 +142,16 @@ def behind_observer(channel, pass_time=PASS_TIME, charge=50.0, floor=10.0, sampl
     return HeldNoiseObserver(channel, pass_time=pass_time, charge=charge, floor=floor, sample_time=float(sample_time))
 
 
+def in_the_loop(channel, *, pass_time: float | None, sample_time: float, controller: bool = True):
+    """`channel` placed as it is deployed: behind the observer at `pass_time` on the noise clock
+    `sample_time` (None: not behind it), inside the two-port passivity controller (`controller`)."""
+    from .passivity import PassivityControlled
+
+    if pass_time is not None:
+        channel = behind_observer(channel, pass_time=float(pass_time), sample_time=sample_time)
+    return PassivityControlled.around(channel) if controller else channel
+
+
 def observed_wave(**settings) -> HeldNoiseObserver:
     """The registry's ``observed-wave``: the modified wave law behind the observer."""
     return behind_observer(DelayLineChannel(modified_wave), **settings)
