@@ -41,12 +41,15 @@ import numpy as np  # noqa: E402
 
 from common import add_run_arguments, data_config, learned_channel, write_results  # noqa: E402
 from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax.deploy import deployed_of_run  # noqa: E402
 from teleop_jax.evaluate import Condition, build_drive, evaluate, public  # noqa: E402
+from teleop_jax.learned.run import read_manifest  # noqa: E402
 from teleop_jax.plotting.packets import plot_packet_loss  # noqa: E402
 from teleop_jax.sim import SIGNALS, PassivityControlled, SimConfig, paper_params, params_from_dict, simulate  # noqa: E402
 from teleop_jax.sim.loop import AGE_SIGNALS  # noqa: E402
 from teleop_jax.sim.packets import Bernoulli, GilbertElliott, PacketNetwork  # noqa: E402
 from teleop_jax.verify.closed_loop import held_out_rollouts  # noqa: E402
+from teleop_jax.verify.leaderboard import paired_ratio  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
 PERIODS_MS = (1, 10)
@@ -54,6 +57,7 @@ LOSSES = (("bernoulli", Bernoulli(0.0)), ("bernoulli", Bernoulli(0.1)), ("bernou
           ("gilbert-elliott", GilbertElliott(0.1, 10.0)))
 CAPACITY = 2.0      # s: the lines hold the oldest sample a side may hold (a draw beyond it is refused)
 LOSS_SEED = 30_000
+REFERENCE = "modified-wave" + registry.PC_SUFFIX   # what the paired ratios are relative to
 ROUNDS = 7          # timed rounds of the cost measurement  # the loss draws' key, the same for every channel (common random numbers)
 
 
@@ -69,6 +73,9 @@ def channels_of(runs, dt: float) -> dict:
         channel, label = learned_channel(spec, dt)
         out[label] = (channel, label, False)
         out[label + registry.PC_SUFFIX] = (PassivityControlled.around(channel), label, True)
+        if read_manifest(spec.partition("@")[0]).get("deployment"):
+            # The deployment runs inside the controller already: it has no bare twin.
+            out[label + ", deployed"] = (deployed_of_run(spec.partition("@")[0], dt), label + ", deployed", True)
     return out
 
 
@@ -95,8 +102,12 @@ def tracking(args, cfg, params) -> list[dict]:
         packets = build_drive(force, [c], setup).packets
         oldest[c.name] = max(float(np.max(packets.age_forward)), float(np.max(packets.age_backward))) * setup.dt
     out = []
-    for row in rows:
-        row = public(row)
+    by = {(r["channel"], r["name"]): r for r in rows}
+    for raw in rows:
+        row = public(raw)
+        if raw["channel"] != REFERENCE:          # paired over the same rollouts and loss draws
+            ref = by[(REFERENCE, raw["name"])]
+            row["position_ratio_to_reference"] = paired_ratio(raw, ref, "_position_sq")
         _, base, controlled = channels[row["channel"]]
         network = next(c.network for c in conditions if c.name == row["name"])
         loss = None if network is None else network.loss
@@ -109,8 +120,10 @@ def tracking(args, cfg, params) -> list[dict]:
         out.append(row)
     for row in out:                                               # what the controller costs in tracking
         if row["controlled"]:
-            bare = next(r for r in out if r["base"] == row["base"] and not r["controlled"]
-                        and r["network"] == row["network"])
+            bare = next((r for r in out if r["base"] == row["base"] and not r["controlled"]
+                         and r["network"] == row["network"]), None)
+            if bare is None:
+                continue
             for key, name in (("position_rms_m", "position_cost_ratio"), ("force_rms_N", "force_cost_ratio")):
                 ok = math.isfinite(bare[key]) and math.isfinite(row[key]) and bare[key] > 0
                 row[name] = row[key] / bare[key] if ok else None
@@ -171,15 +184,17 @@ def cost(batch: int, n_steps: int) -> dict:
 
 
 def print_table(rows):
-    print("| channel | network | position RMS [m] | force RMS [N] | passive | diverged | controller's cost "
-          "(position, force) |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | --- |")
+    print(f"| channel | network | position RMS [m] | position / {REFERENCE}'s [95 % paired] | force RMS [N] | passive | "
+          "diverged | controller's cost (position, force) |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | --- |")
     for r in rows:
         cost_ = ""
         if r["controlled"]:
             fmt = lambda x: f"×{x:.3g}" if x is not None else "—"
             cost_ = f"{fmt(r.get('position_cost_ratio'))}, {fmt(r.get('force_cost_ratio'))}"
-        print(f"| {r['channel']} | {r['network']} | {r['position_rms_m']:.4g} | {r['force_rms_N']:.4g} | "
+        q = r.get("position_ratio_to_reference")
+        ratio = f"{q['ratio']:.3f} [{q['low']:.3f}, {q['high']:.3f}]" if q else "1"
+        print(f"| {r['channel']} | {r['network']} | {r['position_rms_m']:.4g} | {ratio} | {r['force_rms_N']:.4g} | "
               f"{100 * r['share_passive']:.0f} % | {100 * r['share_diverged']:.0f} % | {cost_} |")
 
 
@@ -235,9 +250,10 @@ def setup_text(setup, cfg) -> str:
 def report(results: dict, png) -> None:
     """The figure and the table of a results dict."""
     rows, n, duration = results["rows"], results["rollouts"], results["duration_s"]
-    plot_packet_loss([r for r in rows if r["period_ms"] is not None], png, free_space=True,
+    plot_packet_loss([r for r in rows if r["period_ms"] is not None], png, free_space=True, reference=REFERENCE,
                      title=f"{n} held-out rollouts × {duration:g} s under the training disturbance (delay 0.1 s + "
-                           "held jitter, in-loop noise), free space; dashed: inside the passivity controller")
+                           "held jitter, in-loop noise), free space\ndashed: inside the passivity controller; band: "
+                           "paired 95 % interval")
     print(f"wrote {png}")
     print(f"\n{n} {results.get('condition', '')}")
     print_table(rows)
