@@ -204,10 +204,24 @@ def _tracking_drift(d):
 
 
 def _packet_loss(d):
-    rows = d.get("rows", [])
-    return [(" ".join(str(r.get(k, "")) for k in ("name", "channel") if r.get(k, "")) or str(i),
-             ", ".join(f"{k} {num(v) if isinstance(v, (int, float)) else v}" for k, v in r.items()
-                       if k not in ("name", "channel"))) for i, r in enumerate(rows)]
+    """Per network, each channel's position RMS, its paired ratio to the reference (the modified wave
+    channel inside the controller) and the share passive; then the loss models' realised statistics
+    and the packet line's cost."""
+    out = []
+    for r in d.get("rows", []):
+        q = r.get("position_ratio_to_reference")
+        ratio = f" (×{num(q['ratio'])} [{num(q['low'])}, {num(q['high'])}] of modified-wave+pc)" if q else ""
+        out.append((f"{r['network']}: {label(r['channel'])}",
+                    f"position RMS {num(r['position_rms_m'])} m{ratio}; passive {100 * r['share_passive']:.0f} %, "
+                    f"diverged {100 * r['share_diverged']:.0f} %"))
+    for s in d.get("loss_statistics", []):
+        out.append((f"realised loss, {s['model']} {num(s['rate'])}, mean burst {num(s['mean_burst'])}",
+                    f"rate {num(s['realised_rate'], 4)}, mean burst {num(s['realised_mean_burst'], 4)} over "
+                    f"{s['packets']} packets"))
+    for k, v in d.get("cost", {}).get("ratio_to_interpolated", {}).items():
+        out.append((f"step time, {k}", f"×{num(v)} of the interpolated line's at batch {d['cost']['batch']}, "
+                                       "every signal recorded"))
+    return out
 
 
 BENCHMARKS = (
