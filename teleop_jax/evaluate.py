@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .signals import make_drive
+from .signals import held_drive, trajectory_draw_keys
 from .sim import PARAM_NAMES, Drive, Params, SimConfig, Tally, simulate, simulate_tally
 
 PLANT = ("env_damping", "env_stiffness", "operator_damping", "operator_stiffness")
@@ -78,6 +78,11 @@ class Condition:
             raise ValueError(f"gains must be finite values of loop parameters other than {PLANT}, got {bad}")
         object.__setattr__(self, "gains", gains)
 
+    def ideal(self) -> "Condition":
+        """This condition's ideal network: its nominal delay, no jitter, no noise, no packets, its plant."""
+        return dataclasses.replace(self, jitter_variance=0.0, noise_power=0.0, network=None,
+                                   name=f"{self.name}, ideal network" if self.name else "ideal network")
+
     def plant(self) -> dict:
         """What this condition replaces in the loop's parameters: the environment, the operator and
         any `gains`."""
@@ -110,7 +115,8 @@ class Setup:
     noise_sample_time: float = 0.1
     noise_mode: str = "in_loop"
     seed: int = 0                     # of the delay and noise draws
-    dtype: str = "float32"
+    dtype: str = "float32"            # of the drive and the simulation
+    independent_directions: bool = False   # one jitter profile per direction (else both share one)
 
     @property
     def n_steps(self) -> int:
@@ -129,17 +135,34 @@ class Setup:
 LOSS_DRAWS = 13     # the packet loss draws' key: `fold_in` of the drive's
 
 
-def build_drive(force, conditions: Sequence[Condition], setup: Setup) -> Drive:
-    """The one drive builder: conditions × inputs on the batch axis (condition-major), every
-    condition with the same draws (`make_drive` with one key), scaled by its own variance and power,
-    on its packet network if it has one (loss draws from one key too). The conditions must all have
-    a network or all none (`evaluate` groups them so)."""
-    key = jax.random.PRNGKey(setup.seed)
+def build_drive(force, conditions: Sequence[Condition], setup: Setup, *, key=None, keys=None,
+                delay_profile=None) -> Drive:
+    """The one drive builder: operator forces (B, N) under each condition, conditions × inputs on
+    the batch axis (condition-major), every condition with the same draws (common random numbers),
+    scaled by its own variance and power, on its packet network if it has one. Generation, design,
+    fine-tuning, `verify`, sweeps and `teleop-jax simulate` all build their drives here.
+
+    It lives here, not in `teleop_jax.conditions`, because `Condition` and `Setup` (the
+    description of a disturbance) are defined here and this floor is below every caller: the
+    datasets (`data.generate`) included, which `conditions` itself imports.
+
+    The draws come from `key` (default ``PRNGKey(setup.seed)``; `signals.trajectory_draw_keys`),
+    or from per-trajectory keys `keys` (B, 3) (forward delay, backward delay, noise), with which a
+    trajectory's draws depend on its own key only, not on its batch (a dataset's). The packet loss
+    draws are from ``fold_in(key, LOSS_DRAWS)``. The conditions must all have a network or all none
+    (`evaluate` groups them so). A `delay_profile` (B, N) of per-step delays (a user's file) takes
+    the place of every condition's nominal delay, its jitter held on top. The tables are
+    `setup.dtype`."""
+    key = jax.random.PRNGKey(setup.seed) if key is None else key
+    force = jnp.asarray(force)
+    keys = trajectory_draw_keys(key, force.shape[0]) if keys is None else keys
 
     def drive_of(c: Condition) -> Drive:
-        drive = make_drive(key, force, setup.dt, delay=c.delay, jitter_variance=c.jitter_variance,
+        delay = c.delay if delay_profile is None else jnp.asarray(delay_profile)
+        drive = held_drive(keys, force, setup.dt, delay=delay, jitter_variance=c.jitter_variance,
                            jitter_sample_time=setup.jitter_sample_time, noise_power=c.noise_power,
-                           noise_sample_time=setup.noise_sample_time, full_tables=True)
+                           noise_sample_time=setup.noise_sample_time,
+                           independent_directions=setup.independent_directions, full_tables=True)
         if c.noise_ports != (1.0, 1.0):
             drive = drive.replace(noise=drive.noise.replace(values=drive.noise.values
                                                             * jnp.asarray(c.noise_ports)[None, None]))
@@ -151,8 +174,15 @@ def build_drive(force, conditions: Sequence[Condition], setup: Setup) -> Drive:
         raise ValueError("build_drive: give conditions that all have a packet network, or none")
 
     drives = [drive_of(c) for c in conditions]
-    f32 = lambda a: jnp.asarray(a, jnp.float32)        # one dtype (no weak types) for every condition
-    return jax.tree.map(lambda *a: f32(jnp.concatenate(a)), *drives)
+    cast = lambda a: jnp.asarray(a, setup.dtype)       # one dtype (no weak types) for every condition
+    return jax.tree.map(lambda *a: cast(jnp.concatenate(a)), *drives)
+
+
+def ideal_and_disturbed(force, condition: Condition, setup: Setup, *, key=None, keys=None) -> tuple[Drive, Drive]:
+    """`build_drive` of `condition` and of its ideal network (`Condition.ideal`: the same force,
+    nominal delay, no noise, tables of the same shapes): what a dataset and fine-tuning learn from."""
+    ideal = build_drive(force, [condition.ideal()], setup, key=key, keys=keys)
+    return ideal, build_drive(force, [condition], setup, key=key, keys=keys)
 
 
 def passive_tolerance(max_abs_energy):

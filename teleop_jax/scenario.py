@@ -14,7 +14,9 @@ import os
 
 import numpy as np
 
+from . import evaluate
 from .errors import UserError
+from .evaluate import Condition, Setup
 
 MAX_DT = 0.1        # s: a larger step cannot represent the loop at all (error)
 WARN_DT = 0.01      # s: the channel's feedback pole is a few ms; a larger step is inaccurate (warning)
@@ -227,40 +229,16 @@ def _divisor_near(n: int, k: int) -> int:
 
 
 def build_drive(scenario: Scenario, seed: int):
-    """The Drive of a scenario: constant or file delay, plus optional jitter and noise draws, on its
-    packet network if it has one (loss draws of their own from `seed`)."""
-    import jax
-
-    drive = _line_drive(scenario, seed)
-    if scenario.network is None:
-        return drive
-    return scenario.network.apply(jax.random.fold_in(jax.random.PRNGKey(seed + 1), 13), drive, scenario.config.dt)
-
-
-def _line_drive(scenario: Scenario, seed: int):
-    import jax
-    import jax.numpy as jnp
-
-    from .signals import make_drive
-    from .sim import Held
-
-    key = jax.random.PRNGKey(seed + 1)
+    """The Drive of a scenario (`evaluate.build_drive`, draws from ``seed + 1``): its constant or
+    per-step delay with the jitter held on top, its noise, on its packet network if it has one."""
     jitter_variance, jitter_time = scenario.jitter or (0.0, 2.0)
     noise_power, noise_time = scenario.noise or (0.0, 0.1)
-    if scenario.delay is None:
-        return make_drive(key, scenario.force, scenario.config.dt, delay=scenario.delay_value,
-                          jitter_variance=jitter_variance, jitter_sample_time=jitter_time,
-                          noise_power=noise_power, noise_sample_time=noise_time)
-    drive = make_drive(key, scenario.force, scenario.config.dt, delay=0.0, noise_power=noise_power,
-                       noise_sample_time=noise_time)
-    delay = jnp.asarray(scenario.delay)
-    if jitter_variance > 0:  # jitter on top of the user's profile, held like the paper's
-        hold = max(1, int(round(jitter_time / scenario.config.dt)))
-        draws = jax.random.normal(jax.random.fold_in(key, 7), (delay.shape[0], math.ceil(delay.shape[1] / hold)))
-        steps = jnp.arange(delay.shape[1]) // hold
-        delay = jnp.maximum(delay + math.sqrt(jitter_variance) * draws[:, steps], scenario.config.dt)
-    line = Held(delay, hold_steps=1)
-    return drive.replace(delay_forward=line, delay_backward=line)
+    config = scenario.config
+    setup = Setup(duration=config.n_steps * config.dt, dt=config.dt, jitter_sample_time=jitter_time,
+                  noise_sample_time=noise_time, noise_mode=config.noise_mode, seed=seed + 1, dtype=config.dtype)
+    condition = Condition(delay=0.0 if scenario.delay is not None else scenario.delay_value,
+                          jitter_variance=jitter_variance, noise_power=noise_power, network=scenario.network)
+    return evaluate.build_drive(scenario.force, [condition], setup, delay_profile=scenario.delay)
 
 
 def run_scenario(scenario: Scenario, seed: int):

@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..evaluate import Condition, Setup, ideal_and_disturbed
 from ..signals import forces as force_lib
-from ..signals import profiles
-from ..sim import DelayLineChannel, Drive, Held, SimConfig, params_from_dict, simulate
+from ..sim import DelayLineChannel, SimConfig, params_from_dict, simulate
 from ..sim.channels import LAWS
 from .config import DataConfig
 
@@ -75,43 +75,25 @@ def force_of_kind(config: DataConfig, kind_names, key, kind):
     return options[kind]
 
 
-def _steps(seconds: float, dt: float) -> int:
-    return max(1, int(round(seconds / dt)))
+def disturbance(config: DataConfig) -> tuple[Condition, Setup]:
+    """The dataset's disturbance as a condition and its timing, for `evaluate.build_drive`."""
+    condition = Condition(delay=config.delay, jitter_variance=config.jitter_variance,
+                          noise_power=config.noise_power, name="training disturbance")
+    setup = Setup(duration=config.duration, dt=config.dt, jitter_sample_time=config.jitter_sample_time,
+                  noise_sample_time=config.noise_sample_time, noise_mode=config.noise_mode,
+                  independent_directions=config.independent_directions)
+    return condition, setup
 
 
 def _drives(config: DataConfig, keys, kinds):
     """(ideal, disturbed) Drives for a batch of trajectory keys; both share one force per trajectory."""
-    n, dt = config.n_steps, config.dt
     kind_names = config.kind_names()
     parts = jax.vmap(lambda k: jax.random.split(k, 4))(keys)          # force, T_f, T_b, noise
     # lax.map, not vmap: each force is computed by the same per-trajectory program whatever the
     # batch, so its bits do not depend on the chunk (vectorised transcendentals and batched
     # reductions round differently for different batch sizes)
     force = jax.lax.map(lambda a: force_of_kind(config, kind_names, *a), (parts[:, 0], kinds))
-    batch = keys.shape[0]
-    jitter_hold = _steps(config.jitter_sample_time, dt)
-    n_jitter = math.ceil(n / jitter_hold)
-    if config.jitter_variance > 0:
-        draw = lambda k: profiles.jitter_delay(k, config.delay, config.jitter_variance,
-                                               config.jitter_sample_time, dt, n).values
-        forward = jax.vmap(draw)(parts[:, 1])
-        backward = jax.vmap(draw)(parts[:, 2]) if config.independent_directions else forward
-    else:
-        forward = backward = jnp.full((batch, n_jitter), config.delay)
-    nominal = jnp.full((batch, n_jitter), config.delay)
-    noise_hold = _steps(config.noise_sample_time, dt)
-    n_noise = math.ceil(n / noise_hold)
-    if config.noise_power > 0:
-        noise = jax.vmap(lambda k: profiles.band_limited_noise(
-            k, config.noise_power, config.noise_sample_time, dt, n).values)(parts[:, 3])
-    else:
-        noise = jnp.zeros((batch, n_noise, 2))
-    f32 = lambda x: jnp.asarray(x, jnp.float32)
-    ideal = Drive(f32(force), Held(f32(nominal), jitter_hold), Held(f32(nominal), jitter_hold),
-                  Held(f32(jnp.zeros_like(noise)), noise_hold))
-    disturbed = Drive(f32(force), Held(f32(forward), jitter_hold), Held(f32(backward), jitter_hold),
-                      Held(f32(noise), noise_hold))
-    return ideal, disturbed
+    return ideal_and_disturbed(force, *disturbance(config), keys=parts[:, 1:])
 
 
 def _make_drives(config: DataConfig, keys, kinds):

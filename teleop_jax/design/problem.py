@@ -41,6 +41,7 @@ import numpy as np
 from flax import struct
 
 from .. import channels
+from ..evaluate import Condition, Setup, build_drive
 from ..signals import forces as force_lib
 from ..sim import Drive, Held, Params, SimConfig, load_preset, rollout
 from .config import BaselineConfig, DesignConfig, OptimiserConfig
@@ -152,40 +153,39 @@ def _force(kind: str, key, t, amplitude: float, active: float):
 
 
 def build_conditions(config: DesignConfig) -> tuple[Conditions, list[dict]]:
-    """The conditions and a description of each (for the report), deterministic in problem.seed."""
+    """The conditions and a description of each (for the report), deterministic in problem.seed:
+    condition i's force and draws from its own key ``fold_in(PRNGKey(seed), i)``, its drive from
+    `evaluate.build_drive` (both directions share one delay profile)."""
     p = config.problem
     n = p.n_steps
     t = jnp.arange(n) * p.dt
     active = (1.0 - p.quiet_fraction) * p.duration
     cells = [(d, j, w) for d in p.delays for j in p.jitter_variances for w in p.noise_powers]
-    delay_hold = max(1, int(round(p.jitter_sample_time / p.dt)))
-    noise_hold = max(1, int(round(p.noise_sample_time / p.dt)))
-    hd, hn = math.ceil(n / delay_hold), math.ceil(n / noise_hold)
+    setup = Setup(duration=p.duration, dt=p.dt, jitter_sample_time=p.jitter_sample_time,
+                  noise_sample_time=p.noise_sample_time, noise_mode=p.noise_mode)
     root = jax.random.PRNGKey(p.seed)
     G, K = len(p.environments), p.conditions_per_environment
-    forces_, dfw, dbw, noises, quiet, info = [], [], [], [], [], []
+    drives, quiet, info = [], [], []
     for g, (be, ke) in enumerate(p.environments):
         for k in range(K):
             delay, jitter, power = cells[k % len(cells)]
             kind = p.forces[(k // len(cells)) % len(p.forces)]
-            key = jax.random.fold_in(root, g * K + k)
-            kf, kd, kb, kn = jax.random.split(key, 4)
-            forces_.append(_force(kind, kf, t, p.force_amplitude, active))
-            sd = math.sqrt(jitter)
-            dfw.append(jnp.maximum(delay + sd * jax.random.normal(kd, (hd,)), p.dt))
-            # Both directions share one delay profile (as in the simulator's make_drive default).
-            dbw.append(dfw[-1])
-            noises.append(math.sqrt(power / p.noise_sample_time) * jax.random.normal(kn, (hn, 2)))
+            kf, *draw_keys = jax.random.split(jax.random.fold_in(root, g * K + k), 4)
+            force = _force(kind, kf, t, p.force_amplitude, active)
+            condition = Condition(delay=delay, jitter_variance=jitter, noise_power=power)
+            drives.append(build_drive(force[None], [condition], setup, keys=jnp.stack(draw_keys)[None]))
             quiet.append(power == 0.0)
             info.append(dict(group=g, env_damping=be, env_stiffness=ke, delay=delay, jitter_variance=jitter,
                              noise_power=power, force=kind))
-    shape = lambda xs, *rest: jnp.stack(xs).reshape(G, K, *rest).astype(jnp.float32)
+    shape = lambda xs: jnp.concatenate(xs).reshape(G, K, *xs[0].shape[1:]).astype(jnp.float32)
     conditions = Conditions(
-        force=shape(forces_, n), delay_forward=shape(dfw, hd), delay_backward=shape(dbw, hd),
-        noise=shape(noises, hn, 2),
+        force=shape([d.force for d in drives]), delay_forward=shape([d.delay_forward.values for d in drives]),
+        delay_backward=shape([d.delay_backward.values for d in drives]),
+        noise=shape([d.noise.values for d in drives]),
         env_damping=jnp.asarray([e[0] for e in p.environments], jnp.float32),
         env_stiffness=jnp.asarray([e[1] for e in p.environments], jnp.float32),
-        noise_free=jnp.asarray(quiet).reshape(G, K), delay_hold=delay_hold, noise_hold=noise_hold)
+        noise_free=jnp.asarray(quiet).reshape(G, K), delay_hold=drives[0].delay_forward.hold_steps,
+        noise_hold=drives[0].noise.hold_steps)
     return conditions, info
 
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import channels
+from ..evaluate import Condition, Setup, build_drive
 from ..signals import forces as force_lib
-from ..signals import make_drive
 from ..sim import Params, SimConfig, simulate
 from .problem import DesignProblem
 
@@ -38,14 +37,15 @@ def responses(problem: DesignProblem, designs: dict[str, Params], duration: floa
               "sine": force_lib.sine(t, p.force_amplitude, 0.5)}
     config = SimConfig(n_steps=n, dt=p.dt, max_delay=p.max_delay,
                        record=("t", "x_m", "x_s", "F_h", "F_e"), dtype=p.dtype)
-    delay = p.delays[0]
+    ideal = [Condition(delay=p.delays[0])]        # the first nominal delay, no jitter, no noise
+    setup = Setup(duration=n * p.dt, dt=p.dt, dtype=p.dtype)
     channel = channels.make(p.channel)
     out = {}
     for env_name, (be, ke) in envs.items():
         for input_name, force in inputs.items():
             scenario = f"{input_name}, {env_name}"
             out[scenario] = {}
-            drive = make_drive(jax.random.PRNGKey(0), force[None], p.dt, delay=delay)
+            drive = build_drive(force[None], ideal, setup)
             for name, params in designs.items():
                 rec, status = simulate(params.replace(env_damping=be, env_stiffness=ke), drive, config, channel)
                 out[scenario][name] = {k: np.asarray(v if k == "t" else v[0]) for k, v in rec.items()}

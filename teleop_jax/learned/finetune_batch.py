@@ -14,7 +14,10 @@ import numpy as np
 from flax import struct
 
 from ..conditions import CONTACT_STIFFNESS, OPERATOR
+from ..data.generate import force_of_kind
 from ..errors import UserError
+from ..evaluate import Condition, Setup, ideal_and_disturbed
+from ..sim import DelayLineChannel, SimConfig, check_drive, modified_wave, simulate
 
 SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")
 TRAIN_SEED, EVAL_FORCE_SEED, EVAL_DRAW_SEED = 40_000, 60_000, 70_000
@@ -32,8 +35,6 @@ class Batch:
 
 
 def sim_config(data_config, n_steps: int, dtype: str = "float32"):
-    from ..sim import SimConfig
-
     max_delay = data_config.delay + 6.5 * math.sqrt(data_config.jitter_variance) + 2 * data_config.dt
     # JAX's own transpose of the loop, not the line adjoint: at fine-tuning's few rollouts the lines
     # are small and the network's state is not, and one step of the paper-preset run took 0.51 s
@@ -46,8 +47,6 @@ def sim_config(data_config, n_steps: int, dtype: str = "float32"):
 def forces(data_config, key, n: int, n_steps: int):
     """(n, n_steps) operator forces of the dataset's kinds and amplitude (round robin), from `key`
     (compiled once per shape: a new batch every iteration costs no new trace)."""
-    from ..data.generate import force_of_kind
-
     cfg = data_config.replace(duration=n_steps * data_config.dt)
     names = cfg.kind_names()
     kinds = jnp.asarray(np.arange(n) % len(names), jnp.int32)
@@ -67,15 +66,12 @@ def operator_mask(n: int, share: float) -> np.ndarray:
 def draw_batch(data_config, plant, force, contact, key, config, drives=None, wave_reference=False,
                operator=None) -> Batch:
     """The batch of operator forces `force` (B, N) under the training disturbance drawn from `key`
-    (the draws of `evaluate.build_drive` for the same key, to float rounding), or given as
+    (`evaluate.build_drive`'s drives for the same key), or given as
     `drives` = (disturbed, ideal); the plant `plant` with K_e = 0.19 N/m where `contact` and
     verify's operator impedance where `operator` (B,) (default: nowhere); and the ideal records
     (constant T0, no noise, modified wave channel); with `wave_reference` also the modified wave
     channel's tracking under the disturbance (`Batch.wave`, one more rollout)."""
-    from ..sim import DelayLineChannel, modified_wave
-    from ..sim import check_drive, simulate
-
-    drive, ideal_drive = drives or _drives(data_config, key, jnp.asarray(force, jnp.float32))
+    drive, ideal_drive = drives or training_drives(data_config, key, jnp.asarray(force, jnp.float32))
     check_drive(drive, config)
     where = lambda mask, value, name: jnp.where(jnp.asarray(mask), jnp.asarray(value, config.dtype),
                                                 jnp.asarray(getattr(plant, name), config.dtype))
@@ -97,20 +93,22 @@ def draw_batch(data_config, plant, force, contact, key, config, drives=None, wav
                                "force": _gap(disturbed, "F_h", "F_e", ok)})
 
 
-@functools.partial(jax.jit, static_argnames=("data_config",))
-def _drives(data_config, key, force):
-    """(disturbed, ideal) drives of `force` from `key`: `evaluate.build_drive`'s draws, float32."""
-    from ..signals import make_drive
-
+def training_condition(data_config) -> tuple[Condition, Setup]:
+    """The dataset's disturbance as a condition and its timing (`evaluate.build_drive`'s terms)."""
     c = data_config
-    f32 = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree)
-    drive = make_drive(key, force, c.dt, delay=c.delay, jitter_variance=c.jitter_variance,
-                       jitter_sample_time=c.jitter_sample_time, noise_power=c.noise_power,
-                       noise_sample_time=c.noise_sample_time, independent_directions=c.independent_directions,
-                       full_tables=True)
-    ideal = make_drive(key, force, c.dt, delay=c.delay, jitter_sample_time=c.jitter_sample_time,
-                       noise_sample_time=c.noise_sample_time, full_tables=True)
-    return f32(drive), f32(ideal)
+    condition = Condition(delay=c.delay, jitter_variance=c.jitter_variance, noise_power=c.noise_power,
+                          name="training disturbance")
+    setup = Setup(duration=c.duration, dt=c.dt, jitter_sample_time=c.jitter_sample_time,
+                  noise_sample_time=c.noise_sample_time, noise_mode=c.noise_mode,
+                  independent_directions=c.independent_directions)
+    return condition, setup
+
+
+@functools.partial(jax.jit, static_argnames=("data_config",))
+def training_drives(data_config, key, force):
+    """(disturbed, ideal) drives of `force` from `key`: `evaluate.ideal_and_disturbed`."""
+    ideal, disturbed = ideal_and_disturbed(force, *training_condition(data_config), key=key)
+    return disturbed, ideal
 
 
 def training_batch(data_config, plant, cfg, iteration: int, config) -> Batch:
