@@ -63,14 +63,12 @@ def add_run_arguments(parser) -> None:
 def deployed_runs(specs, data_config, pass_time: float, suffix: str = "") -> dict:
     """{label + suffix: channel} of each run spec as `verify --observer` deploys it: behind the
     held-noise observer at `pass_time` s, on the dataset's noise clock, inside the passivity controller."""
-    from teleop_jax.sim import PassivityControlled
-    from teleop_jax.sim.observer import behind_observer
+    from teleop_jax.sim.observer import in_the_loop
 
     out = {}
     for spec in specs:
         learned, label = learned_channel(spec, data_config.dt)
-        observed = behind_observer(learned, pass_time=pass_time, sample_time=data_config.noise_sample_time)
-        out[label + suffix] = PassivityControlled.around(observed)
+        out[label + suffix] = in_the_loop(learned, pass_time=pass_time, sample_time=data_config.noise_sample_time)
     return out
 
 

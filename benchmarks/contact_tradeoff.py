@@ -37,8 +37,8 @@ from common import add_run_arguments, data_config, deployed_runs, write_results 
 from teleop_jax import channels as registry  # noqa: E402
 from teleop_jax.evaluate import build_drive  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_contact_tradeoff  # noqa: E402
-from teleop_jax.sim import PassivityControlled, params_from_dict, simulate  # noqa: E402
-from teleop_jax.sim.observer import observed_wave  # noqa: E402
+from teleop_jax.sim import DelayLineChannel, modified_wave, params_from_dict, simulate  # noqa: E402
+from teleop_jax.sim.observer import in_the_loop  # noqa: E402
 from teleop_jax.verify.closed_loop import (CONTACT_SIGNALS, contact_row, default_conditions,  # noqa: E402
                                           held_out_rollouts, slave_travel_needed)
 
@@ -67,8 +67,8 @@ def main():
     if args.condition not in usable:
         parser.error(f"--condition must be one of {usable}, got {args.condition!r}")
     condition = next(c for c in extra if c.name == args.condition)
-    observed = observed_wave(pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
-    channels = {WAVE: registry.make(WAVE), "observed-wave+pc": PassivityControlled.around(observed)}
+    observed = in_the_loop(DelayLineChannel(modified_wave), pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
+    channels = {WAVE: registry.make(WAVE), "observed-wave+pc": observed}
     channels |= deployed_runs(args.run, cfg, args.pass_time)
     setup, force = held_out_rollouts(cfg, args.rollouts, args.duration, args.seed)
     drive = build_drive(force, [condition], setup)

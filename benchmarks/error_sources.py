@@ -42,7 +42,7 @@ from teleop_jax.commands.verify import add_trust_argument, trust_of  # noqa: E40
 from teleop_jax.evaluate import build_drive, evaluate, public, records_of  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_tracking  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
-from teleop_jax.sim.observer import behind_observer  # noqa: E402
+from teleop_jax.sim.observer import in_the_loop  # noqa: E402
 from teleop_jax.verify.closed_loop import (CONTACT_SUFFIX, OBSERVED, error_source_conditions,  # noqa: E402
                                           held_out_rollouts)
 
@@ -91,8 +91,8 @@ def main():
         learned = learned.with_trust(trust)
         channels = {"learned": learned, "learned" + registry.PC_SUFFIX: PassivityControlled(learned), **channels}
         if args.pass_time is not None:
-            observed = behind_observer(learned, pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
-            channels = {OBSERVED + registry.PC_SUFFIX: PassivityControlled.around(observed), **channels}
+            observed = in_the_loop(learned, pass_time=args.pass_time, sample_time=cfg.noise_sample_time)
+            channels = {OBSERVED + registry.PC_SUFFIX: observed, **channels}
     elif args.pass_time is not None:
         parser.error("--pass-time needs --run")
     conditions = error_source_conditions(cfg, args.env_stiffness)

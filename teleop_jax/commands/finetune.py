@@ -83,7 +83,7 @@ def run(args) -> int:
     from ..learned import run as causal
     from ..learned.data import causal_data
     from ..learned.load import causal_channel, recipe_of
-    from ..sim import PassivityControlled, params_from_dict
+    from ..sim import params_from_dict
 
     resolved = settings.resolve(args, "finetune", SETTINGS)
     source, out = Path(args.run_dir), Path(args.out)
@@ -144,14 +144,13 @@ def run(args) -> int:
 
     # both as they run in the loop (behind the observer where it was fine-tuned there), each ± controller
     # (the +pc rows are the deployment `--inside-controller` tunes)
-    bare = dataclasses.replace(cfg, inside_controller=False)
-    mine = {"offline": ft.deployed(channel, dcfg, bare), "fine-tuned": ft.deployed(tuned, dcfg, bare)}
+    bare, controlled = (dataclasses.replace(cfg, inside_controller=inside) for inside in (False, True))
     references = ["modified-wave"] + ["observed-wave"] * (cfg.observer_pass_time is not None)
     channels = {}
-    for label, value in mine.items():
-        channels[label] = value
+    for label, value in {"offline": channel, "fine-tuned": tuned}.items():
+        channels[label] = ft.deployed(value, dcfg, bare)
         if not args.no_controller:
-            channels[label + registry.PC_SUFFIX] = PassivityControlled.around(value)
+            channels[label + registry.PC_SUFFIX] = ft.deployed(value, dcfg, controlled)
     for name in references:
         channels[name] = registry.make(name, noise_sample_time=dcfg.noise_sample_time)
         if not args.no_controller:

@@ -32,15 +32,16 @@ def deployed_rivals(deployed, noise_sample_time: float, observer_on: bool, obser
     deployment's pass time, inside the controller (and bare, unless the verify's observer rows
     already hold it at that pass time)."""
     from ..sim.passivity import PC_SUFFIX
-    from ..sim import PassivityControlled
-    from ..sim.observer import observed_wave
+    from ..sim import DelayLineChannel, modified_wave
+    from ..sim.observer import in_the_loop
 
     record = deployed.record
     out = {"deployed": deployed}
     if record["pass_time"] is not None and not (observer_on and observer_pass_time == record["pass_time"]):
-        wave = observed_wave(pass_time=record["pass_time"], sample_time=noise_sample_time)
         label = f"observed-wave@{record['pass_time']:g}s"
-        out |= {label: wave, label + PC_SUFFIX: PassivityControlled.around(wave)}
+        out |= {label + suffix: in_the_loop(DelayLineChannel(modified_wave), pass_time=record["pass_time"],
+                                            sample_time=noise_sample_time, controller=controller)
+                for suffix, controller in (("", False), (PC_SUFFIX, True))}
     return out
 
 

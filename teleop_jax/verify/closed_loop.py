@@ -24,9 +24,9 @@ from teleop_jax.conditions import (CONTACT_STIFFNESS, CONTACT_SUFFIX, DRAW_SEED,
                                    held_out_forces, held_out_rollouts)  # noqa: F401
 from teleop_jax.errors import UserError
 from teleop_jax.evaluate import Setup, evaluate, public, records_of, summarise, tally_of, worst_rollout
-from teleop_jax.sim import DelayLineChannel, PassivityControlled, modified_wave
+from teleop_jax.sim import DelayLineChannel, modified_wave
 from teleop_jax.sim.passivity import PC_SUFFIX
-from teleop_jax.sim.observer import PASS_TIME, behind_observer, observed_wave
+from teleop_jax.sim.observer import PASS_TIME, in_the_loop
 from teleop_jax.verify import leaderboard
 
 CONTACT_SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")   # what `contact_row` reads
@@ -76,15 +76,16 @@ def compared_channels(learned, label: str = "learned", observer_sample_time: flo
     part alone (the pass time moves the tracking more than the learned residual does: inside the
     controller at 1 024 × 60 s, observed-wave tracks at 0.298 m with τ = 0.1 s, the registry's,
     and 0.259 m with 0.02 s; `docs/channels.md`)."""
-    pc = PC_SUFFIX
-    channels = {label: learned, label + pc: PassivityControlled.around(learned),
-                "modified-wave": DelayLineChannel(modified_wave),
-                "modified-wave" + pc: PassivityControlled.around(DelayLineChannel(modified_wave))}
+    def both(name, channel, pass_time=None) -> dict:
+        """`channel` placed by `sim.observer.in_the_loop`, without and with the controller."""
+        return {name + suffix: in_the_loop(channel, pass_time=pass_time, sample_time=observer_sample_time,
+                                           controller=controller)
+                for suffix, controller in (("", False), (PC_SUFFIX, True))}
+
+    wave = DelayLineChannel(modified_wave)
+    channels = both(label, learned) | both("modified-wave", wave)
     if observer_sample_time is not None:
-        observed = behind_observer(learned, pass_time=observer_pass_time, sample_time=observer_sample_time)
-        channels |= {OBSERVED: observed, OBSERVED + pc: PassivityControlled.around(observed)}
-        wave = observed_wave(pass_time=observer_pass_time, sample_time=observer_sample_time)
-        channels |= {"observed-wave": wave, "observed-wave" + pc: PassivityControlled.around(wave)}
+        channels |= both(OBSERVED, learned, observer_pass_time) | both("observed-wave", wave, observer_pass_time)
     return channels
 
 
@@ -105,7 +106,7 @@ def select_pass_time(channel, data_config, params, *, taus=PASS_TIMES, rollouts:
     taus = sorted({float(t) for t in taus})
     if not taus or any(not t >= 0 for t in taus):
         raise UserError(f"pass times must be >= 0 s, got {taus}")
-    candidates = {t: behind_observer(channel, pass_time=t, sample_time=data_config.noise_sample_time) for t in taus}
+    candidates = {t: in_the_loop(channel, pass_time=t, sample_time=data_config.noise_sample_time) for t in taus}
     best, rows = _by_worst_rollout(candidates, "pass_time", data_config, params, rollouts, duration, seed, progress)
     return {"pass_time": best, "seed": int(seed), "rollouts": rollouts, "duration_s": duration, "rows": rows}
 
@@ -126,12 +127,17 @@ def select_residual_gains(channel, data_config, params, *, pass_time: float, fac
     master's residual helps; over a minute it lets x_m wander from x_s in a few rollouts
     (`benchmarks/tracking_drift.py`), which the pooled figure at 1 024 × 60 s is then made of.
     Returns ``{"factors": {"master", "slave"}, "pass_time", "seed", "rollouts", "duration_s",
-    "rows"}`` with one row per pair."""
+    "rows"}`` with one row per pair.
+
+    Not `deploy.select`, which decides what `train` deploys: that one keeps a residual only where
+    it is no worse than the analytic part on paired rollouts of several conditions (and offline),
+    then takes the lowest mean ratio; this one is verify's experiment on a run's own channel, at
+    verify's pass time, judged by its worst rollout under the training disturbance alone."""
     factors = sorted({float(f) for f in factors})
     if not factors or any(not 0 <= f < np.inf for f in factors):
         raise UserError(f"residual gain factors must be finite and >= 0, got {factors}")
-    candidates = {(fm, fs): behind_observer(channel.scaled_residuals(fm, fs), pass_time=pass_time,
-                                            sample_time=data_config.noise_sample_time)
+    candidates = {(fm, fs): in_the_loop(channel.scaled_residuals(fm, fs), pass_time=pass_time,
+                                        sample_time=data_config.noise_sample_time)
                   for fm in factors for fs in factors}
     best, rows = _by_worst_rollout(candidates, "factors", data_config, params, rollouts, duration, seed, progress)
     for row in rows:
@@ -142,11 +148,12 @@ def select_residual_gains(channel, data_config, params, *, pass_time: float, fac
 
 def _by_worst_rollout(candidates: dict, key: str, data_config, params, rollouts, duration, seed, progress):
     """(the key of the best, one row per candidate with its key under `key`): each candidate
-    channel inside the controller under the training disturbance on the held-out rollouts of
-    `seed`; best = fewest diverged, then the lowest worst-rollout RMS, then the lowest pooled."""
+    channel (placed by `in_the_loop`: inside the controller) under the training disturbance on the
+    held-out rollouts of `seed`; best = fewest diverged, then the lowest worst-rollout RMS, then the
+    lowest pooled."""
     setup, force = held_out_rollouts(data_config, rollouts, duration, seed)
     conditions = default_conditions(data_config, quick=True)[0][:1]          # the training disturbance
-    channels = {f"{key}={k}": PassivityControlled.around(c) for k, c in candidates.items()}
+    channels = {f"{key}={k}": c for k, c in candidates.items()}
     rows = [dict(public(r), **{key: k}) for k, r in zip(candidates, evaluate(channels, conditions, force, params,
                                                                               setup, progress=progress))]
     finite = lambda x: x if np.isfinite(x) else np.inf
