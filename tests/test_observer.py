@@ -10,7 +10,8 @@ from teleop_jax import channels
 from teleop_jax.errors import UserError
 from teleop_jax.signals import make_drive
 from teleop_jax.sim import DelayLineChannel, PassivityControlled, SimConfig, modified_wave, paper_params, simulate
-from teleop_jax.sim.observer import HeldNoiseObserver
+from teleop_jax.sim.observer import HeldNoiseObserver, behind_observer, observed_wave
+from teleop_jax.verify.closed_loop import OBSERVED, compared_channels
 
 from test_channels import assert_network_causal
 
@@ -141,3 +142,19 @@ def test_the_pass_time_is_chosen_on_other_rollouts_by_position_tracking():
     assert f"| {chosen['pass_time']:g} (chosen) |" in md and "seed 1" in md
     with pytest.raises(UserError, match="pass times must be"):
         select_pass_time(inner, cfg, paper_params(), taus=(-1.0,))
+
+
+def test_verify_places_its_channels_as_the_deployment_does():
+    """`compared_channels` through `in_the_loop`: the compositions verify used to assemble by hand."""
+    inner = DelayLineChannel(modified_wave)
+    placed = compared_channels(inner, observer_sample_time=0.05, observer_pass_time=0.02)
+    observed = behind_observer(inner, pass_time=0.02, sample_time=0.05)
+    wave = observed_wave(pass_time=0.02, sample_time=0.05)
+    by_hand = {"learned": inner, "learned+pc": PassivityControlled.around(inner), "modified-wave": inner,
+               "modified-wave+pc": PassivityControlled.around(inner), OBSERVED: observed,
+               OBSERVED + "+pc": PassivityControlled.around(observed), "observed-wave": wave,
+               "observed-wave+pc": PassivityControlled.around(wave)}
+    assert list(placed) == list(by_hand)
+    for name, channel in by_hand.items():
+        assert jax.tree.structure(placed[name]) == jax.tree.structure(channel), name
+        assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(placed[name]), jax.tree.leaves(channel)))

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..conditions import CONTACT_STIFFNESS, FORCE_SEED, OPERATOR, default_conditions, held_out_rollouts
+from ..evaluate import build_drive, public, summarise, tally_of
 from .finetune import TARGET_TEXT, LossWeights, draw_batch, sim_config, simulate_records, terms_of
 
 
@@ -24,8 +25,6 @@ def compare(channels: dict, data_config, plant, rollouts: int, duration: float, 
     channel's loss terms against the ideal response on those very rollouts, and the ideal response
     itself (the modified wave channel on the ideal network) for reference. One simulation per
     channel (the three conditions in one batch, recorded)."""
-    from ..evaluate import Condition, build_drive, public, summarise, tally_of
-
     say = progress or (lambda message: None)
     c = data_config
     setup, force = held_out_rollouts(c, rollouts, duration)
@@ -33,8 +32,7 @@ def compare(channels: dict, data_config, plant, rollouts: int, duration: float, 
     free, contact = default_conditions(c, quick=True)[0]              # the training disturbance
     conditions = [free, contact, dataclasses.replace(free, **OPERATOR, name="training disturbance, operator impedance")]
     names = tuple(x.name for x in conditions)
-    ideal = [Condition(delay=c.delay)] * len(conditions)
-    drives = (build_drive(force, conditions, setup), build_drive(force, ideal, setup))
+    drives = (build_drive(force, conditions, setup), build_drive(force, [x.ideal() for x in conditions], setup))
     part_of = np.repeat(np.arange(len(conditions)), rollouts)          # condition-major, as build_drive
     batch = draw_batch(c, plant.replace(**free.plant()), jnp.tile(force, (len(conditions), 1)), part_of == 1, None,
                        config, drives, operator=part_of == 2)         # verify's plants, per condition
