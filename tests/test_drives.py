@@ -44,7 +44,7 @@ def test_fine_tuning_draws_build_drives_with_its_key():
     force = finetune_batch.forces(data, jax.random.PRNGKey(5), 3, 400)
     key = jax.random.PRNGKey(9)
     disturbed, ideal = finetune_batch.training_drives(data, key, force)
-    condition, setup = finetune_batch.training_condition(data)
+    condition, setup = generate.disturbance(data)
     for a, b in zip((ideal, disturbed), ideal_and_disturbed(force, condition, setup, key=key)):
         jax.tree.map(same, a, b)
     # ... which are `make_drive`'s for that key (what fine-tuning used to call)

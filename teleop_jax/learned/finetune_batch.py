@@ -14,9 +14,9 @@ import numpy as np
 from flax import struct
 
 from ..conditions import CONTACT_STIFFNESS, OPERATOR
-from ..data.generate import force_of_kind
+from ..data.generate import disturbance, force_of_kind
 from ..errors import UserError
-from ..evaluate import Condition, Setup, ideal_and_disturbed
+from ..evaluate import ideal_and_disturbed
 from ..sim import DelayLineChannel, SimConfig, check_drive, modified_wave, simulate
 
 SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")
@@ -93,21 +93,11 @@ def draw_batch(data_config, plant, force, contact, key, config, drives=None, wav
                                "force": _gap(disturbed, "F_h", "F_e", ok)})
 
 
-def training_condition(data_config) -> tuple[Condition, Setup]:
-    """The dataset's disturbance as a condition and its timing (`evaluate.build_drive`'s terms)."""
-    c = data_config
-    condition = Condition(delay=c.delay, jitter_variance=c.jitter_variance, noise_power=c.noise_power,
-                          name="training disturbance")
-    setup = Setup(duration=c.duration, dt=c.dt, jitter_sample_time=c.jitter_sample_time,
-                  noise_sample_time=c.noise_sample_time, noise_mode=c.noise_mode,
-                  independent_directions=c.independent_directions)
-    return condition, setup
-
-
 @functools.partial(jax.jit, static_argnames=("data_config",))
 def training_drives(data_config, key, force):
-    """(disturbed, ideal) drives of `force` from `key`: `evaluate.ideal_and_disturbed`."""
-    ideal, disturbed = ideal_and_disturbed(force, *training_condition(data_config), key=key)
+    """(disturbed, ideal) drives of `force` from `key`: `evaluate.ideal_and_disturbed` of the
+    dataset's disturbance (`data.generate.disturbance`)."""
+    ideal, disturbed = ideal_and_disturbed(force, *disturbance(data_config), key=key)
     return disturbed, ideal
 
 
