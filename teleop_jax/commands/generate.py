@@ -32,6 +32,9 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=None, help="random seed (overrides the config)")
     p.add_argument("--noise-power", default=None, metavar="P[,P...]",
                    help="noise power; several values sweep it (then --out must contain {noise_power})")
+    from .simulate import add_network_flags
+
+    add_network_flags(p, " in the disturbed scenario")
     p.add_argument("--out", required=True, metavar="PATH.h5", help="dataset file to write")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.add_argument("--compression", default="gzip", choices=["gzip", "lzf", "none"], help="HDF5 compression")
@@ -52,7 +55,9 @@ def add_parser(sub) -> None:
 def build_configs(args) -> list:
     from ..data.config import config_from_dict, load_config, parse_overrides, preset
 
-    overrides = parse_overrides(args.set)
+    from .simulate import network_settings
+
+    overrides = {**parse_overrides(args.set), **network_settings(args)}
     if args.seed is not None:
         overrides["seed"] = args.seed
     if args.config is not None:

@@ -27,6 +27,29 @@ def param_names_help() -> str:
     return ", ".join(PARAM_NAMES)
 
 
+def add_network_flags(p: argparse.ArgumentParser, what: str = "") -> None:
+    """--packet-period K and --loss P[,BURST]: the packet network's flags, one spelling for every
+    command that takes them (`network_settings` reads them)."""
+    p.add_argument("--packet-period", type=int, default=None, metavar="K",
+                   help=f"send a packet every K steps in each direction{what} (a packet network: each side holds the "
+                        "newest packet that has arrived; records age_f, age_b)")
+    p.add_argument("--loss", default=None, metavar="P[,BURST]",
+                   help="packet loss rate P in [0, 1) per direction (Bernoulli), or with BURST, Gilbert-Elliott losses "
+                        "in bursts of BURST packets on average (implies --packet-period 1 unless given)")
+
+
+def network_settings(args) -> dict:
+    """The flags of `add_network_flags` as the settings ``packet_period``, ``loss``, ``burst`` of a
+    config (`data.config.network_of`), {} when neither is given. One-line errors."""
+    if args.packet_period is None and args.loss is None:
+        return {}
+    period = 1 if args.packet_period is None else args.packet_period
+    if period < 1:
+        raise UserError(f"--packet-period must be a whole number of steps >= 1, got {period}")
+    rate, burst = parse_loss_values(args.loss) if args.loss is not None else (0.0, 0.0)
+    return {"packet_period": period, "loss": rate, "burst": burst}
+
+
 def add_common_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="paper",
                    help="parameter preset: 'paper', 'designed' (the gains of `teleop-jax design` for stiff "
@@ -50,12 +73,7 @@ def add_common_flags(p: argparse.ArgumentParser) -> None:
                    help="Gaussian delay jitter: variance [s^2] drawn every SAMPLE_TIME s (default 2), e.g. 0.001,2")
     p.add_argument("--noise", default=None, metavar="POWER[,SAMPLE_TIME[,MODE]]",
                    help="band-limited white noise on M1 and N2, e.g. 1,0.1,in_loop (mode in_loop or measurement)")
-    p.add_argument("--packet-period", type=int, default=None, metavar="K",
-                   help="send a packet every K steps in each direction (a packet network: each side holds the newest "
-                        "packet that has arrived; records age_f, age_b)")
-    p.add_argument("--loss", default=None, metavar="P[,BURST]",
-                   help="packet loss rate P in [0, 1) per direction (Bernoulli), or with BURST, Gilbert-Elliott losses "
-                        "in bursts of BURST packets on average (implies --packet-period 1 unless given)")
+    add_network_flags(p)
     p.add_argument("--network", default=None, metavar="TRACE.csv",
                    help="a measured network trace, one row per packet of one direction (used for both): send time "
                         "[s], delay [s], lost (0/1); replaces --delay, --delay-jitter, --packet-period and --loss")
@@ -119,10 +137,8 @@ def _is_file_arg(text: str) -> bool:
     return Path(text).suffix.lower() in (".npy", ".csv", ".txt", ".npz") or Path(text).is_file()
 
 
-def parse_loss(text: str):
-    """The loss model of ``--loss P[,BURST]``: Bernoulli at P, or Gilbert-Elliott with mean burst BURST."""
-    from ..sim.packets import Bernoulli, GilbertElliott
-
+def parse_loss_values(text: str) -> tuple[float, float]:
+    """``--loss P[,BURST]`` as (rate, mean burst; 0 for Bernoulli), checked as `parse_loss` checks it."""
     parts = [s.strip() for s in text.split(",")]
     try:
         values = [float(v) for v in parts]
@@ -130,16 +146,31 @@ def parse_loss(text: str):
         raise UserError(f"--loss: not a number in {text!r}; expected P[,BURST]") from None
     if len(values) not in (1, 2):
         raise UserError(f"--loss: expected P[,BURST], got {text!r}")
+    rate, burst = values[0], (values[1] if len(values) == 2 else 0.0)
+    _loss_model(rate, burst, len(values) == 2)
+    return rate, burst
+
+
+def _loss_model(rate: float, burst: float, bursts: bool):
+    from ..sim.packets import Bernoulli, GilbertElliott
+
     try:
-        return Bernoulli(values[0]) if len(values) == 1 else GilbertElliott(values[0], values[1])
+        return GilbertElliott(rate, burst) if bursts else Bernoulli(rate)
     except UserError as err:
         raise UserError(f"--loss: {err}") from None
 
 
+def parse_loss(text: str):
+    """The loss model of ``--loss P[,BURST]``: Bernoulli at P, or Gilbert-Elliott with mean burst BURST."""
+    rate, burst = parse_loss_values(text)
+    return _loss_model(rate, burst, "," in text)
+
+
 def network_from_args(args):
     """The packet network of the flags (`sim.packets`), or None for the interpolated lines."""
+    from ..data.config import network_of
     from ..io.inputs import load_array
-    from ..sim.packets import Bernoulli, PacketNetwork, Trace
+    from ..sim.packets import Trace
 
     if getattr(args, "network", None):
         clash = [flag for flag, value in (("--delay", args.delay), ("--delay-jitter", args.delay_jitter),
@@ -147,12 +178,8 @@ def network_from_args(args):
         if clash:
             raise UserError(f"--network gives the delays, send times and losses: drop {', '.join(clash)}")
         return Trace.from_rows(load_array(args.network, "network trace"), what=f"network trace file {args.network}")
-    if args.packet_period is None and args.loss is None:
-        return None
-    period = 1 if args.packet_period is None else args.packet_period
-    if period < 1:
-        raise UserError(f"--packet-period must be a whole number of steps >= 1, got {period}")
-    return PacketNetwork(period, parse_loss(args.loss) if args.loss is not None else Bernoulli(0.0))
+    settings = network_settings(args)
+    return network_of(**settings) if settings else None
 
 
 def scenario_from_args(args):

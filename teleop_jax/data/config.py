@@ -28,6 +28,9 @@ RECORD_MODES = {
 # by the channel's own playout logic on the recorded port signals (`sim.received.replay`):
 # N2 at the master, the master's wave output w at the slave. Stored when every step is recorded.
 RECEIVED = ("N2_rx", "w_rx")
+# On a packet network: the age [s] of what the slave (age_f) and the master (age_b) hold at every
+# step (`sim.loop.AGE_SIGNALS`; on the ideal scenario's interpolated line, its delay).
+AGES = ("age_f", "age_b")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +49,14 @@ class DataConfig:
     jitter_variance: float = 0.001   # s^2, disturbed scenario: T = max(T0 + T_d, dt), T_d ~ N(0, var)
     jitter_sample_time: float = 2.0  # s, T_d is redrawn every this many seconds and held
     independent_directions: bool = False  # one jitter profile per direction (else shared)
+    # packet network of the disturbed scenario (`sim.packets`, the spec's "Packets"): 0 keeps the
+    # interpolated delay lines; K >= 1 sends a packet every K steps each way, each side holding the
+    # newest that has arrived. `loss`: the share of packets lost per direction; `burst`: their mean
+    # burst length in packets (Gilbert-Elliott when > 0, Bernoulli when 0). The ideal scenario stays
+    # the interpolated nominal line.
+    packet_period: int = 0
+    loss: float = 0.0
+    burst: float = 0.0
     # noise on M1 and N2 (disturbed scenario only)
     noise_power: float = 1.0         # Simulink band-limited white noise power P: sigma = sqrt(P / Ts)
     noise_sample_time: float = 0.1   # s
@@ -91,11 +102,12 @@ class DataConfig:
     @property
     def signals(self) -> tuple[str, ...]:
         """Every stored per-scenario signal: the simulator's, plus `RECEIVED` at decimate 1."""
-        return RECORD_MODES[self.record] + (RECEIVED if self.decimate == 1 else ())
+        return self.simulated_signals + (RECEIVED if self.decimate == 1 else ())
 
     @property
     def simulated_signals(self) -> tuple[str, ...]:
-        return RECORD_MODES[self.record]
+        """The simulator's recorded signals: `RECORD_MODES`, and on a packet network `AGES`."""
+        return RECORD_MODES[self.record] + (AGES if self.packet_period else ())
 
     @property
     def noise_sigma(self) -> float:
@@ -104,8 +116,16 @@ class DataConfig:
     def kind_names(self) -> tuple[str, ...]:
         return tuple(name for name, _ in self.kinds)
 
+    @property
+    def network(self):
+        """The disturbed scenario's packet network (`sim.packets.PacketNetwork`), None without one."""
+        return network_of(self.packet_period, self.loss, self.burst)
+
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
+        if not self.packet_period:           # no network: the dict (and content hash) of older datasets
+            for name in NETWORK_FIELDS:
+                del out[name]
         out["kinds"] = [[name, weight] for name, weight in self.kinds]  # ordered: kind indices refer to it
         out["params"] = {name: value for name, value in self.params}
         return out
@@ -118,12 +138,35 @@ class DataConfig:
         return config_from_dict({**self.to_dict(), **changes})
 
 
+NETWORK_FIELDS = ("packet_period", "loss", "burst")
 FIELD_NAMES = tuple(f.name for f in dataclasses.fields(DataConfig))
 _FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(DataConfig)}
 
 
 def _fail(message: str):
     raise UserError(f"invalid dataset config: {message}")
+
+
+def network_of(packet_period: int, loss: float, burst: float, what: str = "packet_period"):
+    """The packet network of the settings ``packet_period``, ``loss``, ``burst`` (one spelling for
+    every config that takes a network: dataset, sweep, verify, finetune), None for period 0 (the
+    interpolated lines). Bad values are one-line `UserError`s."""
+    from ..sim.packets import Bernoulli, GilbertElliott, PacketNetwork
+
+    if isinstance(packet_period, bool) or not isinstance(packet_period, int) or packet_period < 0:
+        raise UserError(f"{what} must be a whole number of steps >= 0 (0: no packet network), got {packet_period!r}")
+    for name, value in (("loss", loss), ("burst", burst)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise UserError(f"{name} must be a finite number, got {value!r}")
+    if packet_period == 0:
+        if loss or burst:
+            raise UserError(f"loss {loss:g} and burst {burst:g} need a packet network: set {what} >= 1 "
+                            "(1: a packet every step)")
+        return None
+    if burst and burst < 1.0:
+        raise UserError(f"burst must be 0 (Bernoulli losses) or a mean burst length >= 1 packet, got {burst:g}")
+    model = GilbertElliott(float(loss), float(burst)) if burst else Bernoulli(float(loss))
+    return PacketNetwork(int(packet_period), model)
 
 
 def validate(c: DataConfig) -> None:
@@ -177,6 +220,10 @@ def validate(c: DataConfig) -> None:
         _fail("at least one force kind needs a positive weight")
     if len(set(c.kind_names())) != len(c.kinds):
         _fail("force kinds are listed twice")
+    try:
+        network_of(c.packet_period, c.loss, c.burst)
+    except UserError as err:
+        _fail(str(err))
     from ..sim.params import params_from_dict
     try:
         params_from_dict(dict(c.params))

@@ -124,19 +124,43 @@ def summarize(path, verify: bool = True) -> dict:
         out["input_names"], out["target_names"] = prepared.input_names, prepared.target_names
     if "N2_rx" in c.signals:
         out["received"] = _received(path, c)
+    if c.network is not None:
+        out["network"] = _network(path, c)
     return out
+
+
+def _network(path, c) -> dict:
+    """The disturbed scenario's packet network: as set, and as realised (the loss draws of every
+    trajectory, per direction: the share of packets lost and the mean burst length in packets), and
+    the mean and largest age of what each side held."""
+    from ..sim.packets import loss_statistics
+    from .generate import loss_draws
+
+    lost = loss_draws(c)
+    realised = {}
+    for name, flags in zip(("forward", "backward"), lost):
+        rate, burst = loss_statistics(flags)
+        realised[name] = {"packets": int(flags.size), "loss_rate": rate, "mean_burst": burst}
+    ds = load_dataset(path, verify=False, signals=("disturbed/age_f", "disturbed/age_b"))
+    ages = {d: ds.arrays[f"disturbed/age_{d}"] for d in ("f", "b")}
+    return {"packet_period": c.packet_period, "loss": c.loss, "burst": c.burst,
+            "model": c.network.describe(c.dt), "realised": realised,
+            "mean_age_ms": {f"age_{d}": float(1e3 * a.mean()) for d, a in ages.items()},
+            "max_age_ms": {f"age_{d}": float(1e3 * a.max()) for d, a in ages.items()}}
 
 
 def _received(path, c) -> dict:
     """What each side of the causal channel received, in the disturbed scenario: the arrays, and how
     often (and how late) the sample a constant-delay channel would use had not yet arrived."""
-    ds = load_dataset(path, verify=False, signals=("disturbed/T_f", "disturbed/T_b"))
-    late = {d: np.maximum(ds.arrays[f"disturbed/T_{d}"] - c.delay, 0.0) for d in ("f", "b")}
+    # what the lines were read at: the delays, or on a packet network the ages held
+    read = ("age_f", "age_b") if c.network is not None else ("T_f", "T_b")
+    ds = load_dataset(path, verify=False, signals=tuple(f"disturbed/{n}" for n in read))
+    late = {d: np.maximum(ds.arrays[f"disturbed/{n}"] - c.delay, 0.0) for d, n in zip(("f", "b"), read)}
     return {"arrays": {"N2_rx": "N2 as the master receives it, read at max(T_b, T0)",
                        "w_rx": "the master's wave output b·M1 + N2_rx as the slave receives it, read at max(T_f, T0)"},
-            "late_share": {f"T_{d}": float(np.mean(v > 0)) for d, v in late.items()},
-            "mean_lateness_ms": {f"T_{d}": float(1e3 * v[v > 0].mean()) if (v > 0).any() else 0.0
-                                 for d, v in late.items()}}
+            "late_share": {f"{n}": float(np.mean(late[d] > 0)) for d, n in zip(late, read)},
+            "mean_lateness_ms": {f"{n}": float(1e3 * late[d][late[d] > 0].mean()) if (late[d] > 0).any() else 0.0
+                                 for d, n in zip(late, read)}}
 
 
 def _fmt_windows(counts) -> str:
@@ -178,6 +202,14 @@ def format_summary(s: dict) -> str:
         lines.append("  late       " + ", ".join(f"{d} later than T0 at {100 * r['late_share'][d]:.1f} % of steps "
                                                  f"(by {r['mean_lateness_ms'][d]:.1f} ms on average)"
                                                  for d in r["late_share"]))
+    if "network" in s:
+        n = s["network"]
+        lines.append(f"network      {n['model']} (disturbed scenario; the ideal one on the interpolated line)")
+        lines.append("  realised   " + "; ".join(
+            f"{d} {100 * r['loss_rate']:.2f} % of {r['packets']} packets lost, mean burst {r['mean_burst']:.2f}"
+            for d, r in n["realised"].items()))
+        lines.append("  age held   " + ", ".join(f"{k} mean {n['mean_age_ms'][k]:.1f} ms, max {n['max_age_ms'][k]:.0f} ms"
+                                                 for k in n["mean_age_ms"]))
     return "\n".join(lines)
 
 

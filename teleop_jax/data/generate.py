@@ -25,6 +25,7 @@ import numpy as np
 from ..signals import forces as force_lib
 from ..signals import profiles
 from ..sim import DelayLineChannel, Drive, Held, SimConfig, params_from_dict, simulate
+from ..sim import packets as packets_lib
 from ..sim.channels import LAWS
 from .config import DataConfig
 
@@ -117,7 +118,45 @@ def _drives(config: DataConfig, keys, kinds):
 def _make_drives(config: DataConfig, keys, kinds):
     """Ideal and disturbed drives stacked into one batch (ideal rows first)."""
     ideal, disturbed = _drives(config, keys, kinds)
+    if config.network is not None:
+        ideal, disturbed = on_network(config, keys, ideal, disturbed)
     return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ideal, disturbed)
+
+
+LOSS_DRAWS = 13     # a trajectory's packet-loss draws: `fold_in` of its key (its other draws unchanged)
+
+
+def on_network(config: DataConfig, keys, ideal: Drive, disturbed: Drive):
+    """(ideal, disturbed) with the disturbed drive on the config's packet network, each trajectory's
+    losses drawn from its own key (so they do not depend on its chunk), and the ideal one on its
+    interpolated nominal line, given as ages ``T/dt`` (fractional steps: the loop reads the line at
+    ``age·dt``, the interpolated read) so that both halves of the batch have packets. A side
+    holding a sample older than the delay line keeps (``max_delay``) reads the oldest it keeps: the
+    ages are capped there, so the recorded ``age_f``, ``age_b`` are the ones the loop applied."""
+    network, n, dt = config.network, config.n_steps, config.dt
+    one = lambda key, drive: network.packets(jax.random.fold_in(key, LOSS_DRAWS),
+                                             jax.tree.map(lambda a: a[None], drive), dt)
+    packets = jax.vmap(one)(keys, disturbed)
+    cap = float(math.floor(config.max_delay / dt + 1e-9))
+    f32 = lambda age: jnp.minimum(age[:, 0].astype(jnp.float32), cap)
+    interpolated = lambda held: jnp.asarray(packets_lib.per_step(held, n) / dt, jnp.float32)
+    return (ideal.replace(packets=packets_lib.Packets(interpolated(ideal.delay_forward), interpolated(ideal.delay_backward))),
+            disturbed.replace(packets=packets_lib.Packets(f32(packets.age_forward), f32(packets.age_backward))))
+
+
+def loss_draws(config: DataConfig, indices=None) -> np.ndarray:
+    """(2, B, P) bool: the loss draws of the disturbed scenario's forward and backward packets of
+    trajectories `indices` (default all), exactly those `on_network` drew (`data info` reports
+    their realised rate and burst length). A config without a packet network has none: (2, B, 0)."""
+    indices = np.arange(config.n_trajectories) if indices is None else np.asarray(indices)
+    network = config.network
+    if network is None:
+        return np.zeros((2, indices.size, 0), bool)
+    n_packets = len(range(0, config.n_steps, network.period))
+    with jax.enable_x64(False):
+        keys = trajectory_keys(config, indices)
+        lost = jax.vmap(lambda key: network.lost(jax.random.fold_in(key, LOSS_DRAWS), 1, n_packets)[:, 0])(keys)
+    return np.asarray(lost).swapaxes(0, 1)
 
 
 def _simulate(config: DataConfig, params, drive):
@@ -126,7 +165,9 @@ def _simulate(config: DataConfig, params, drive):
     if config.decimate == 1:
         from ..sim.received import replay
 
-        records["N2_rx"], records["w_rx"] = replay(records["M1"], records["N2"], records["T_f"], records["T_b"],
+        # what each side's lines were read at: the delays, or on a packet network the ages held
+        t_f, t_b = (records["age_f"], records["age_b"]) if "age_f" in records else (records["T_f"], records["T_b"])
+        records["N2_rx"], records["w_rx"] = replay(records["M1"], records["N2"], t_f, t_b,
                                                    b=params.b, nominal=config.delay, dt=config.dt, config=sim)
     return records, status
 

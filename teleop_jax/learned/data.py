@@ -52,6 +52,17 @@ class CausalData:
         return self.usable.shape
 
 
+def read_delays(ds):
+    """(B, N) each: what each side's lines were read at in the disturbed scenario, the delays the
+    features see. On interpolated lines the network delays T_f, T_b; on a packet network the ages
+    of the newest packet each side holds (``age_f``, ``age_b``, from the time stamps), which is all
+    a side knows there and what the channel is handed in the loop (`sim.channels.Ports`)."""
+    a = ds.arrays
+    if ds.config.network is not None:
+        return a["disturbed/age_f"], a["disturbed/age_b"]
+    return a["disturbed/T_f"], a["disturbed/T_b"]
+
+
 def causal_data(ds, prep, n_folds: int | None = None) -> CausalData:
     """The causal recipe's view of a stored dataset `ds` with its preprocessing `prep` (the
     dataset's own number of folds unless `n_folds`)."""
@@ -63,8 +74,9 @@ def causal_data(ds, prep, n_folds: int | None = None) -> CausalData:
                         "signals N2_rx, w_rx (datasets of teleop-jax >= 0.2); regenerate it")
     a = ds.arrays
     b = float(params_from_dict(dict(c.params)).b)
+    t_f, t_b = read_delays(ds)
     feats = from_received(a["disturbed/M1"], a["disturbed/N2"], a["disturbed/N2_rx"], a["disturbed/w_rx"],
-                          a["disturbed/T_f"], a["disturbed/T_b"], b=b, nominal=float(c.delay), dt=float(c.dt))
+                          t_f, t_b, b=b, nominal=float(c.delay), dt=float(c.dt))
     local = {"master": a["disturbed/M1"], "slave": a["disturbed/N2"]}
     sides = {side: SideData(np.asarray(feats[f"u_{side}"]), np.asarray(local[side], np.float32),
                             np.asarray(feats[f"a_{side}"]),

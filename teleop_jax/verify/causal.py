@@ -29,18 +29,21 @@ from .lipschitz import jacobian_spectral_norms
 
 def equivalence(channel, force, params, setup, condition) -> dict:
     """Closed loop vs the offline sequence functions on the recorded signals (a few rollouts)."""
-    from ..evaluate import build_drive
-    from ..sim import RECEIVED_SIGNALS, SIGNALS, simulate
+    from ..evaluate import build_drive, sim_config_of
+    from ..sim import AGE_SIGNALS, RECEIVED_SIGNALS, SIGNALS, simulate
 
-    config = setup.sim_config([condition], record=SIGNALS + RECEIVED_SIGNALS)
-    r, status = simulate(params.replace(**condition.plant()), build_drive(force, [condition], setup), config, channel)
+    drive = build_drive(force, [condition], setup)
+    config = sim_config_of(setup, [condition], drive, record=SIGNALS + RECEIVED_SIGNALS + AGE_SIGNALS)
+    r, status = simulate(params.replace(**condition.plant()), drive, config, channel)
     rec = {k: np.asarray(v) for k, v in r.items()}
     ok = np.asarray(status) < 0
     b = float(params.b)
-    n2_rx, w_rx = feat.replay(rec["M1"], rec["N2"], rec["T_f"], rec["T_b"], b=b, nominal=channel.nominal,
+    # the lines as each side read them: at the delays, or on a packet network at the ages held
+    # (on an interpolated line age_f, age_b are T_f, T_b)
+    n2_rx, w_rx = feat.replay(rec["M1"], rec["N2"], rec["age_f"], rec["age_b"], b=b, nominal=channel.nominal,
                               dt=setup.dt, config=config)
-    f = feat.from_received(rec["M1"], rec["N2"], n2_rx, w_rx, rec["T_f"], rec["T_b"], b=b, nominal=channel.nominal,
-                           dt=setup.dt)
+    f = feat.from_received(rec["M1"], rec["N2"], n2_rx, w_rx, rec["age_f"], rec["age_b"], b=b,
+                           nominal=channel.nominal, dt=setup.dt)
     t0 = jnp.full((rec["M1"].shape[0],), channel.t_offset)
     r_m, r_s = channel.residuals(f["u_master"], rec["M1"], f["u_slave"], rec["N2"], t0, setup.dt)
     out = {}
