@@ -1,4 +1,4 @@
-"""Delay / jitter / noise / stiffness sweeps of the channels, side by side.
+"""Delay / jitter / noise / stiffness / packet-network sweeps of the channels, side by side.
 
 Any registered channel (`teleop_jax.channels`), with ``+pc`` for the passivity controller; with
 ``run = "RUN"`` in the config the learned channel of a trained run (`learned`, `learned+pc`).
@@ -32,6 +32,12 @@ class SweepConfig:
     jitter_variances: tuple[float, ...] = (0.0, 0.001)
     noise_powers: tuple[float, ...] = (0.0, 1.0)
     env_stiffness: tuple[float, ...] = (0.0,)
+    # packet-network axes, the dataset config's keys (`data.config.network_of`) as lists: the send
+    # period in steps (0: the interpolated lines), the loss rate, the mean burst length in packets
+    # (0: Bernoulli). A period of 0 takes only loss 0 and burst 0 (the grid skips the rest there).
+    packet_period: tuple[int, ...] = (0,)
+    loss: tuple[float, ...] = (0.0,)
+    burst: tuple[float, ...] = (0.0,)
     n_inputs: int = 8
     force: str = "random-mixture:amplitude=100"
     duration: float = 20.0
@@ -52,6 +58,16 @@ class SweepConfig:
             values = getattr(self, field)
             if not values or any(not math.isfinite(v) or v < low for v in values):
                 raise UserError(f"sweep: {field} must be a non-empty list of finite values >= {low}, got {list(values)}")
+        for field in NETWORK_AXES:
+            if not getattr(self, field):
+                raise UserError(f"sweep: {field} must be a non-empty list, got []")
+        try:
+            networks = self.networks()
+        except UserError as err:
+            raise UserError(f"sweep: {err}") from None
+        if not networks:
+            raise UserError("sweep: packet_period 0 (the interpolated lines) takes loss 0 and burst 0 only; "
+                            "give a packet_period >= 1 for the losses")
         if self.n_inputs < 1 or not (self.duration > 0) or not (self.dt > 0):
             raise UserError("sweep: n_inputs >= 1, duration > 0 and dt > 0 are required")
         parse_force_spec(self.force)  # fails early on a bad spec
@@ -60,9 +76,36 @@ class SweepConfig:
     def n_steps(self) -> int:
         return int(round(self.duration / self.dt))
 
+    def networks(self) -> list[tuple[tuple, object]]:
+        """((packet_period, loss, burst), network or None) of every point of the network axes; at
+        period 0 only (0, 0, 0), the interpolated lines."""
+        from .data.config import network_of
+
+        points = []
+        for period, loss, burst in itertools.product(self.packet_period, self.loss, self.burst):
+            if period == 0 and (loss or burst):
+                continue
+            points.append(((period, loss, burst), network_of(period, loss, burst)))
+        return points
+
     def conditions(self, stiffness: float = 0.0) -> list[Condition]:
-        return [Condition(delay=d, jitter_variance=j, noise_power=p, env_stiffness=stiffness)
-                for d, j, p in itertools.product(self.delays, self.jitter_variances, self.noise_powers)]
+        return [Condition(delay=d, jitter_variance=j, noise_power=p, env_stiffness=stiffness, network=net)
+                for d, j, p, (_, net) in itertools.product(self.delays, self.jitter_variances, self.noise_powers,
+                                                           self.networks())]
+
+    def grid(self) -> list[dict]:
+        """The network axes' values of every condition of `conditions`, in the same order."""
+        return [dict(zip(NETWORK_AXES, point)) for _, _, _, (point, _) in
+                itertools.product(self.delays, self.jitter_variances, self.noise_powers, self.networks())]
+
+    def settings(self) -> dict:
+        """The config as a dict for its hash and sweep.json; without the network axes when they are at
+        their defaults (so a sweep folder made before them resumes)."""
+        out = dataclasses.asdict(self)
+        if all(getattr(self, f) == (v,) for f, v in zip(NETWORK_AXES, (0, 0.0, 0.0))):
+            for field in NETWORK_AXES:
+                del out[field]
+        return out
 
     def setup(self) -> Setup:
         return Setup(duration=self.duration, dt=self.dt, jitter_sample_time=self.jitter_sample_time,
@@ -82,7 +125,7 @@ def load_sweep_config(path) -> SweepConfig:
     unknown = sorted(set(table) - known)
     if unknown:
         raise UserError(f"sweep config {path}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+    values = {k: tuple(v) if isinstance(v, list) else (v,) if k in NETWORK_AXES else v for k, v in table.items()}
     return SweepConfig(**values)
 
 
@@ -93,10 +136,12 @@ def run_group(config: SweepConfig, channel: str, stiffness: float, progress=None
     rows = evaluate({channel: value}, config.conditions(stiffness), config.forces(), load_preset(config.preset),
                     config.setup(), progress=progress)
     keep = ("delay", "jitter_variance", "noise_power", "env_stiffness")
-    return [dict(channel=channel, **{k: r[k] for k in keep}, **{k: v for k, v in public(r).items()
-                                                                if k not in keep + ("channel",) and k in SUMMARY})
-            for r in rows]
+    with_network = len(config.networks()) > 1 or config.networks()[0][1] is not None
+    return [dict(channel=channel, **{k: r[k] for k in keep}, **(point if with_network else {}),
+                 **{k: v for k, v in public(r).items() if k not in keep + ("channel",) and k in SUMMARY})
+            for r, point in zip(rows, config.grid())]
 
 
+NETWORK_AXES = ("packet_period", "loss", "burst")
 SUMMARY = ("n", "position_rms_m", "position_rms_worst_m", "force_rms_N", "force_rms_worst_N", "min_energy_J",
            "median_min_energy_J", "share_passive", "share_diverged")

@@ -64,6 +64,9 @@ def test_sweep_writes_consistent_results_and_resumes(tmp_path, capsys):
     ('channels = ["telepathy"]', "unknown channel"),
     ("noise_powers = [-1.0]", "noise_powers must be"),
     ("colour = 3", "unknown key"),
+    ("loss = [0.1]", "packet_period 0 (the interpolated lines) takes loss 0 and burst 0 only"),
+    ("packet_period = [10]\nloss = [1.5]", "sweep: loss rate must be in [0, 1), got 1.5"),
+    ("packet_period = [-2]", "sweep: packet_period must be a whole number of steps >= 0"),
 ])
 def test_bad_sweep_config_is_rejected_before_work(tmp_path, capsys, line, message):
     config = tmp_path / "bad.toml"
@@ -71,3 +74,27 @@ def test_bad_sweep_config_is_rejected_before_work(tmp_path, capsys, line, messag
     assert main(["sweep", str(config), "--out", str(tmp_path / "out")]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_sweep_over_packet_networks_has_a_row_per_network(tmp_path):
+    """The network axes: period 0 gives the interpolated lines once (its losses skipped), every
+    period >= 1 every loss rate × burst length; each row says its network, the table and the figure
+    too. A lossless packet line of period 1 at a whole-step delay scores as the interpolated line."""
+    config = tmp_path / "net.toml"
+    config.write_text(TINY.replace('channels = ["modified-wave", "wave+pc"]', 'channels = ["modified-wave"]')
+                      .replace("noise_powers = [0.0, 1.0]", "noise_powers = [0.0]")
+                      .replace("jitter_variances = [0.001]", "jitter_variances = [0.0]")
+                      .replace("delays = [0.0, 0.1]", "delays = [0.1]")
+                      + "packet_period = [0, 1, 10]\nloss = [0.0, 0.3]\nburst = [0.0, 5.0]\n")
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(config), "--out", str(out)]) == 0
+    rows = json.loads((out / "sweep.json").read_text())["rows"]
+    grid = [(r["packet_period"], r["loss"], r["burst"]) for r in rows]
+    assert grid == [(0, 0.0, 0.0)] + [(p, loss, burst) for p in (1, 10) for loss in (0.0, 0.3) for burst in (0.0, 5.0)]
+    lines, lossless = rows[0], rows[1]
+    assert lossless["position_rms_m"] == pytest.approx(lines["position_rms_m"], rel=1e-5)
+    lossy = [r for r in rows if r["loss"] > 0]
+    assert all(r["position_rms_m"] != pytest.approx(lines["position_rms_m"], rel=1e-4) for r in lossy)
+    table = (out / "sweep.md").read_text()
+    assert "| lines |" in table and "| 10/0.3/5 |" in table
+    assert (out / "sweep.png").stat().st_size > 10_000

@@ -1,7 +1,7 @@
 """The sweep figure: small multiples, one column per channel, one row per measure.
 
 It reads only the summary rows' keys ``channel, env_stiffness, delay, jitter_variance,
-noise_power, position_rms_m, force_rms_N, min_energy_J, share_passive, share_diverged`` (the rows of
+noise_power`` (and, where given, the packet network's ``packet_period, loss, burst``), ``position_rms_m, force_rms_N, min_energy_J, share_passive, share_diverged`` (the rows of
 `sweep.json`; a non-finite number may be None), so any evaluation that writes such rows can use it.
 Within a panel the nominal delay is on the x axis and each combination of the other conditions
 (stiffness, jitter variance, noise power, whichever vary) is one line: colour and marker for the
@@ -29,7 +29,9 @@ MEASURES = (  # key, axis label, scale
     ("min_energy_J", "lowest channel energy\nmin E [J]", "symlog"),
     ("share_passive", "passive rollouts [%]", "linear"),
 )
-_DIMS = (("env_stiffness", "K_e", "N/m"), ("jitter_variance", "jitter var", "s²"), ("noise_power", "noise power", ""))
+_DIMS = (("env_stiffness", "K_e", "N/m"), ("jitter_variance", "jitter var", "s²"), ("noise_power", "noise power", ""),
+         ("packet_period", "packets every", "steps"), ("loss", "loss", ""), ("burst", "burst", "packets"))
+_NETWORK = ("packet_period", "loss", "burst")     # absent from rows of sweeps without a packet network
 _COLOURS = plt.get_cmap("tab10").colors
 _STYLES = ("-", "--", ":", "-.")
 _MARKERS = ("o", "s", "^", "D", "v", "P")
@@ -51,6 +53,7 @@ def _label(dim_values: dict) -> str:
 def plot_sweep(rows: list[dict], paths, title: str = ""):
     """The figure of sweep `rows`, saved to every path in `paths` (PNG, PDF, ...); returns it."""
     channels = list(dict.fromkeys(r["channel"] for r in rows))
+    rows = [{**{key: 0 for key in _NETWORK}, **r} for r in rows]     # rows without a network: the lines
     varying = [key for key, _, _ in _DIMS if len({r[key] for r in rows}) > 1]
     combos = list(dict.fromkeys(tuple(r[k] for k in varying) for r in rows))
     values = {k: sorted({r[k] for r in rows}) for k in varying}

@@ -13,7 +13,6 @@ def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict
     """The sweep of a config file into `out`: one file per finished (channel, stiffness) group (a
     rerun with the same config keeps them; `fresh` redoes all), then sweep.json, sweep.md and
     sweep.png."""
-    import dataclasses
     import hashlib
     import json
 
@@ -25,7 +24,7 @@ def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict
     config = load_sweep_config(config_path)
     out = check_output(out, overwrite=True, folder=True, what="sweep folder")
     say = (lambda m: None) if quiet else (lambda m: print(m, flush=True))
-    settings = json.dumps(dataclasses.asdict(config), sort_keys=True)
+    settings = json.dumps(config.settings(), sort_keys=True)
     digest = hashlib.sha256(settings.encode()).hexdigest()[:16]
     groups = [(c, k) for c in config.channels for k in config.env_stiffness]
     group_file = lambda channel, stiffness: out / "groups" / f"{channel}__Ke{stiffness:g}.json"  # noqa: E731
@@ -49,7 +48,7 @@ def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict
         n_traj = len(config.conditions()) * config.n_inputs
         say(f"[sweep {index}/{len(groups)}] {channel}, K_e={stiffness:g}: {n_traj} rollouts of "
             f"{config.duration:g} s in {time.perf_counter() - tick:.1f} s")
-    result = {"config": dataclasses.asdict(config), "config_hash": digest, "rows": rows,
+    result = {"config": config.settings(), "config_hash": digest, "rows": rows,
               "wall_s": time.perf_counter() - start}
     write_json(out / "sweep.json", result, indent=1)
     write_text(out / "sweep.md", sweep_markdown(config, rows))
@@ -103,10 +102,21 @@ def sweep_markdown(config, rows) -> str:
                   "it says nothing about the channel. "
                   + ("Only the rows with K_e > 0 (contact) compare force tracking." if contact else
                      "This sweep has no contact rows (K_e > 0), so its force column compares nothing."), ""]
-    lines += ["| channel | K_e [N/m] | delay [s] | jitter var [s²] | noise power | position RMS [m] | force RMS [N] "
-              "| min E [J] | passive | diverged |", "|---|---|---|---|---|---|---|---|---|---|"]
+    packets = any("packet_period" in r for r in rows)
+    if packets:
+        lines += ["Network: `lines` is the interpolated delay line; `P/p/B` a packet every P steps, a share p of "
+                  "the packets lost per direction, in bursts of B packets on average (Gilbert–Elliott; B 0: "
+                  "Bernoulli), each side holding the newest packet that has arrived.", ""]
+    lines += ["| channel | K_e [N/m] | delay [s] | jitter var [s²] | noise power | " + ("network | " if packets else "")
+              + "position RMS [m] | force RMS [N] | min E [J] | passive | diverged |",
+              "|---|---|---|---|---|" + ("---|" if packets else "") + "---|---|---|---|---|"]
     for r in rows:
+        network = ""
+        if packets:
+            network = (f"{r['packet_period']}/{r['loss']:g}/{r['burst']:g} | " if r.get("packet_period")
+                       else "lines | ")
         lines.append(f"| {r['channel']} | {r['env_stiffness']:g} | {r['delay']:g} | {r['jitter_variance']:g} "
-                     f"| {r['noise_power']:g} | {_cell(r['position_rms_m'], '.4g')} | {_cell(r['force_rms_N'], '.4g')} "
+                     f"| {r['noise_power']:g} | {network}{_cell(r['position_rms_m'], '.4g')} "
+                     f"| {_cell(r['force_rms_N'], '.4g')} "
                      f"| {_cell(r['min_energy_J'], '.3g')} | {r['share_passive']:.0%} | {r['share_diverged']:.0%} |")
     return "\n".join(lines) + "\n"
