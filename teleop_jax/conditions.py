@@ -53,22 +53,25 @@ def held_out_rollouts(data_config, n: int, duration: float, seed: int = 0) -> tu
     return setup, held_out_forces(data_config, n, s0 + FORCE_SEED, setup.n_steps)
 
 
-def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition], list[Condition]]:
+def default_conditions(data_config, quick: bool = False, networks=None) -> tuple[list[Condition], list[Condition]]:
     """(main, extra) conditions. `main` — the training disturbance — runs at the full size (1 024
     rollouts × 60 s for a causal run); `extra` at a reduced one: contact with K_e = 0.19 N/m under
     the training disturbance, the ideal network, twice the delay, ten times the noise, an operator
     impedance, contact with that operator impedance, and stiff contact (`STIFF_CONTACT`, 50 times
     stiffer) under the training disturbance with the loop's gains from `design`
     (`sim.params.DESIGNED_GAINS`), with which the paper's gains diverge, and the training
-    disturbance on a lossy packet network (`PACKET_LOSS`). With `quick`, the training disturbance in
-    free space and in contact.
+    disturbance on a lossy packet network (`PACKET_LOSS`; with `networks`, one condition on each of
+    those instead). With `quick`, the training disturbance in free space and in contact. A dataset
+    made on a packet network (`data.config.DataConfig.network`) has that network in its training
+    disturbance (every condition built on it), so a run trained under loss is verified under it.
 
     Why contact twice: with a rigid-free operator F_h = F* whatever the channel, so force tracking
     in contact is F* − K_e·x_s and gets better only as the slave presses further, even by drifting
     away from the master (`benchmarks/contact_tradeoff.py`); with the operator's impedance F_h
     depends on what the master feels, as in free space under that impedance."""
     t0, jv, npow = data_config.delay, data_config.jitter_variance, data_config.noise_power
-    train = dict(delay=t0, jitter_variance=jv, noise_power=npow)
+    own = getattr(data_config, "network", None)
+    train = dict(delay=t0, jitter_variance=jv, noise_power=npow, **({} if own is None else {"network": own}))
     free = Condition(**train, name="training disturbance")
     contact = Condition(**train, env_stiffness=CONTACT_STIFFNESS, name="training disturbance, contact")
     if quick:
@@ -81,8 +84,16 @@ def default_conditions(data_config, quick: bool = False) -> tuple[list[Condition
              dataclasses.replace(contact, **OPERATOR, name="contact, operator impedance"),
              Condition(**train, **STIFF_CONTACT, gains=tuple(DESIGNED_GAINS.items()),
                        name="stiff contact, designed gains"),
-             Condition(**train, network=PACKET_LOSS, name="packet loss, 10 % in bursts, 10 ms packets")]
+             *loss_conditions(train, data_config.dt, networks)]
     return [free], extra
+
+
+def loss_conditions(train: dict, dt: float, networks=None) -> list[Condition]:
+    """The training disturbance `train` on each packet network of `networks` (default `PACKET_LOSS`)."""
+    networks = (PACKET_LOSS,) if networks is None else tuple(networks)
+    named = lambda n: ("packet loss, 10 % in bursts, 10 ms packets" if n == PACKET_LOSS
+                       else f"packet loss: {n.describe(dt)}")
+    return [Condition(**dict(train, network=n), name=named(n)) for n in networks]
 
 
 def error_source_conditions(data_config, env_stiffness: float = 0.0) -> list[Condition]:

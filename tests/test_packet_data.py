@@ -225,3 +225,36 @@ def test_the_learned_channel_is_network_causal_on_a_lossy_packet_line(packet_run
     for name in ("N1", "x_m"):
         first = _first_difference(base[name], kicked[name])
         assert first is not None and first >= backward, (name, first, backward)
+
+
+# --------------------------------------------------------------------------- verify's loss levels
+
+def test_verify_takes_the_loss_levels_and_a_packet_dataset_its_network():
+    from teleop_jax.commands.verify import networks_of
+    from teleop_jax.conditions import PACKET_LOSS, default_conditions
+
+    small = preset("small")
+    _, extra = default_conditions(small)
+    lossy = [c for c in extra if c.network is not None]
+    assert [c.network for c in lossy] == [PACKET_LOSS] == networks_of(10, [0.1], 10.0, "verify")   # the defaults
+    assert lossy[0].name == "packet loss, 10 % in bursts, 10 ms packets"
+    levels = networks_of(1, [0.0, 0.3], 0.0, "verify")
+    _, extra = default_conditions(small, networks=levels)
+    assert [c.network for c in extra if c.network is not None] == [PacketNetwork(1, Bernoulli(0.0)),
+                                                                    PacketNetwork(1, Bernoulli(0.3))]
+    assert [c for c in extra if c.network is not None][1].name == "packet loss: packets every 1 ms, 30% loss"
+    # a run trained under loss is verified under its training network
+    (free,), extra = default_conditions(small.replace(packet_period=10, loss=0.1, burst=10.0), networks=[])
+    assert free.network == PACKET_LOSS and free.name == "training disturbance"
+    assert {c.name: c.network for c in extra}["ideal network"] is None
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("loss=[1.5]", "verify settings packet_period, loss, burst: loss rate must be in [0, 1), got 1.5"),
+    ("packet_period=0", "verify settings packet_period, loss, burst: loss 0.1 and burst 10 need a packet network"),
+    ("loss=[\"x\"]", "verify setting loss is a list of loss rates"),
+])
+def test_bad_verify_loss_settings_are_one_line_errors(tmp_path, capsys, setting, message):
+    assert main(["verify", str(tmp_path / "no-run"), "--set", setting]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err

@@ -31,6 +31,10 @@ SETTINGS = {
     "observer_pass_time": (None, "the run's channel's pass time behind the observer in s (implies observer), or "
                                  "\"auto\": of 0, 0.01, 0.02, 0.05 and 0.1 s the one whose worst rollout tracks "
                                  "best inside the controller, on up to 64 rollouts of seed SEED + 1"),
+    "packet_period": (10, "the packet-loss conditions' packets: one every this many steps each way (the dataset "
+                          "config's key)", int),
+    "loss": ([0.1], "their loss rates, one closed-loop condition (at the extra size) per rate, [] for none"),
+    "burst": (10.0, "their mean burst length in packets (Gilbert-Elliott; 0: Bernoulli losses)", float),
     "select_gains": (False, "a network-causal run behind the observer: first choose how much of each side's residual "
                             "to deploy (factors 0, 0.5, 1) on the pass time's selection rollouts"),
 }
@@ -94,6 +98,20 @@ def trust_of(values) -> tuple | None:
     return tuple(float(v) for v in values)
 
 
+def networks_of(packet_period, loss, burst, name: str) -> list:
+    """The packet networks of the settings ``packet_period``, ``loss`` (a list of rates, or one) and
+    ``burst`` (`data.config.network_of`, the dataset config's keys): one per loss rate."""
+    from ..data.config import network_of
+
+    rates = loss if isinstance(loss, (list, tuple)) else [loss]
+    if any(isinstance(r, bool) or not isinstance(r, (int, float)) for r in rates):
+        raise UserError(f"{name} setting loss is a list of loss rates, got {loss!r}")
+    try:
+        return [network_of(packet_period, float(r), float(burst)) for r in rates]
+    except UserError as err:
+        raise UserError(f"{name} settings packet_period, loss, burst: {err}") from None
+
+
 def run(args) -> int:
     from ..io.atomic import write_text
     from ..pipeline import passive_shares_line, verify
@@ -105,6 +123,7 @@ def run(args) -> int:
                     seed=args.seed, trust=trust_of(["off"] if trust == "off" else trust),
                     observer=args.observer or args.observer_pass_time is not None,
                     observer_pass_time=args.observer_pass_time, select_gains=args.select_gains,
+                    networks=networks_of(args.packet_period, args.loss, args.burst, "verify"),
                     overwrite=args.overwrite,
                     quiet=args.quiet)
     out = Path(args.out) if args.out else Path(args.run_dir)

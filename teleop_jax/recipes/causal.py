@@ -66,7 +66,7 @@ def train(data, out, *, preset, params, learners, folds, gap, window, stride, se
 
 
 def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer, quiet: bool,
-           trust, select_gains: bool = False) -> dict:
+           trust, select_gains: bool = False, networks=None) -> dict:
     import jax
 
     from ..ensemble import run as runlib
@@ -110,7 +110,7 @@ def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer,
 
         deployed = deployed_of_run(str(run_dir), cfg.dt)
     result["closed_loop"] = suite.run_closed_loop(cfg, channel, sizes, quick, seed, say, out, observer, select_gains,
-                                         deployed)
+                                         deployed, networks=networks)
     say("report")
     result["stage_s"], result["seconds"] = stages, time.perf_counter() - start
     result["plots"] = list(result["closed_loop"]["plots"])

@@ -142,7 +142,7 @@ def train(data, out, *, preset, params, learners, folds, gap, window, stride, se
 
 
 def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer, quiet: bool, trust=None,
-           select_gains: bool = False) -> dict:
+           select_gains: bool = False, networks=None) -> dict:
     import jax
 
     from ..ensemble import run as runlib
@@ -204,7 +204,7 @@ def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer,
     lat = report.latency(ens, test.X[0], test.t[0], n_calls=100 if quick else 500)
 
     loop = suite.run_closed_loop(cfg, channel(str(run_dir), cfg.dt), suite.sizes_of(sizes, cfg, quick, False), quick, seed,
-                        say, out, observer)
+                        say, out, observer, networks=networks)
     plots = list(loop["plots"])
     plot_jacobians(jac, out / "verify_jacobians.png",
                    title=f"Jacobian spectral norms of the stack's networks, run {run_dir}")

@@ -45,7 +45,7 @@ def deployed_rivals(deployed, noise_sample_time: float, observer_on: bool, obser
 
 
 def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Path, observer=False,
-                 select_gains: bool = False, deployed=None) -> dict:
+                 select_gains: bool = False, deployed=None, networks=None) -> dict:
     """The run's channel beside the modified wave channel, each with and without the controller,
     under the default conditions on held-out inputs: the main conditions at ``sizes["main"]``
     (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted.
@@ -53,7 +53,7 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
     on the main size's rollouts of seed `seed` + 1, at most 64), also the run's channel behind the
     held-noise observer, and `observed-wave`; with `select_gains` then also the factors on the
     run's residual gains (`select_residual_gains`, the same rollouts), which every row of the run's
-    channel uses."""
+    channel uses. `networks`: the packet networks of the packet-loss conditions (None: the default)."""
     from ..sim.passivity import PC_SUFFIX
     from ..learned.load import NOT_CAUSAL
     from ..plotting.closed_loop import plot_rollout_per_channel, plot_tracking
@@ -62,7 +62,7 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
     from ..sim.observer import PASS_TIME
     from ..verify import closed_loop
 
-    groups = dict(zip(("main", "extra"), closed_loop.default_conditions(cfg, quick)))
+    groups = dict(zip(("main", "extra"), closed_loop.default_conditions(cfg, quick, networks)))
     params = params_from_dict(dict(cfg.params))
     selection = gain_selection = None
     # both choices are made on the main size's rollouts (at most 64) of another seed than the report's

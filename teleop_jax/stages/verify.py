@@ -13,7 +13,8 @@ from .. import recipes
 def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int | None = None,
            duration: float | None = None, extra_rollouts: int | None = None, extra_duration: float | None = None,
            seed: int = 0, trust: tuple | None = None, observer: bool = False,
-           observer_pass_time: float | str | None = None, select_gains: bool = False, overwrite: bool = False,
+           observer_pass_time: float | str | None = None, select_gains: bool = False, networks=None,
+           overwrite: bool = False,
            quiet: bool = False) -> dict:
     """Evidence about a trained channel, and the channel in the closed loop beside the modified wave
     channel (with `observer`, also behind the held-noise observer, beside `observed-wave`); writes
@@ -25,7 +26,8 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     replaces a causal run's own lateness range of its residual (`CausalChannel.with_trust`; None
     keeps it). `select_gains` (a causal run behind the observer) first chooses how much of each
     side's residual to deploy (`closed_loop.select_residual_gains`, on those same rollouts) and
-    runs the closed loop with it."""
+    runs the closed loop with it. `networks`: the packet networks of the packet-loss conditions, one
+    condition each (None: `conditions.PACKET_LOSS`)."""
     from ..io.atomic import check_output
 
     for n in (rollouts, extra_rollouts):
@@ -41,7 +43,8 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     out_dir = Path(out) if out else Path(run_dir)
     check_output(out_dir / "verify.json", overwrite=overwrite, what="verification")
     kw = dict(data=data, out=out_dir, quick=quick, sizes=(rollouts, duration, extra_rollouts, extra_duration),
-              seed=seed, observer=suite.observer_setting(observer, observer_pass_time), quiet=quiet)
+              seed=seed, observer=suite.observer_setting(observer, observer_pass_time), quiet=quiet,
+              networks=networks)
     if select_gains and kw["observer"] is False:
         raise UserError("select_gains chooses the residual gains behind the observer: set observer = true or "
                         "observer_pass_time")
