@@ -258,3 +258,48 @@ def test_bad_verify_loss_settings_are_one_line_errors(tmp_path, capsys, setting,
     assert main(["verify", str(tmp_path / "no-run"), "--set", setting]) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
+
+
+# --------------------------------------------------------------------------- fine-tuning under loss
+
+def test_finetune_settings_take_the_network_and_leave_older_checkpoints_alone():
+    from teleop_jax.learned import finetune as ft
+
+    plain = ft.FinetuneConfig()
+    assert "packet_period" not in plain.as_dict() and plain.data_config(preset("small")) == preset("small")
+    lossy = ft.FinetuneConfig(packet_period=10, loss=0.1, burst=10.0)
+    assert lossy.as_dict()["loss"] == 0.1
+    assert lossy.data_config(preset("small")).network == PacketNetwork(10, GilbertElliott(0.1, 10.0))
+    assert ft.FinetuneConfig(packet_period=0).data_config(preset("small").replace(packet_period=4)).network is None
+    for bad, message in ((dict(loss=0.1), "loss and burst need packet_period"),
+                         (dict(packet_period=10, loss=2.0), "loss rate must be in [0, 1)")):
+        with pytest.raises(UserError, match=message.replace("[", r"\[").replace(")", r"\)")):
+            ft.FinetuneConfig(**bad)
+
+
+def test_finetuning_runs_on_a_lossy_packet_network(packet_run):
+    """The training and held-out batches carry the network's ages (losses drawn: some ages beyond
+    any delay), and a fine-tuning iteration on them is finite."""
+    from teleop_jax.data.dataset import load_dataset
+    from teleop_jax.learned import finetune as ft
+    from teleop_jax.learned import run as causal
+    from teleop_jax.recipes import channel_of_run
+    from teleop_jax.sim import params_from_dict
+
+    manifest = causal.read_manifest(packet_run)
+    dataset = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config
+    cfg = ft.FinetuneConfig(iterations=1, batch=2, horizon=0.4, eval_rollouts=2, packet_period=5, loss=0.3, burst=4.0)
+    data_config = cfg.data_config(dataset)
+    config = ft.with_lines_for(ft.sim_config(data_config, 400), data_config)
+    plant = params_from_dict(dict(data_config.params))
+    batch = ft.on_network(ft.training_batch(data_config, plant, cfg, 0, config), data_config,
+                          jax.random.PRNGKey(0), config)
+    from teleop_jax.sim.packets import per_step
+
+    age = np.asarray(batch.drive.packets.age_forward)
+    delay = np.asarray(per_step(batch.drive.delay_forward, 400)) / DT
+    held = np.arange(400) >= delay.max() + 5                   # after the first arrival
+    # beyond the delay plus a period only where packets were lost (a lossless line of period 5 stays within)
+    assert age.shape == (2, 400) and (age - delay)[:, held].max() > 5 + 1
+    result = ft.run(channel_of_run(str(packet_run)), dataset, plant, cfg)
+    assert len(result["history"]) == 2 and np.isfinite(result["history"][1]["held_out"]["loss"])

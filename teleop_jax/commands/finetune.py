@@ -38,6 +38,10 @@ SETTINGS = {
     "report_duration": (10.0, "their length in seconds"),
     "observer_pass_time": (None, "fine-tune behind the held-noise observer at this pass time in s (unset: bare)"),
     "inside_controller": (False, "fine-tune inside the two-port passivity controller, as it is deployed"),
+    "packet_period": (None, "fine-tune on a packet network: a packet every this many steps each way (0: the "
+                            "interpolated lines; unset: the dataset's own network, if it has one)", int),
+    "loss": (0.0, "with packet_period: the share of packets lost per direction", float),
+    "burst": (0.0, "with packet_period: their mean burst length in packets (Gilbert-Elliott; 0: Bernoulli)", float),
     "no_controller": (False, "leave the channels inside the passivity controller out of the comparison"),
 }
 
@@ -116,7 +120,8 @@ def run(args) -> int:
                             seed=args.seed, eval_rollouts=args.eval_rollouts, eval_horizon=args.eval_horizon,
                             learn=learn, observer_pass_time=args.observer_pass_time, target=args.target,
                             force_weight=args.force_weight, contact_share=args.contact_share,
-                            operator_share=args.operator_share, inside_controller=args.inside_controller)
+                            operator_share=args.operator_share, inside_controller=args.inside_controller,
+                            packet_period=args.packet_period, loss=args.loss, burst=args.burst)
     fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
     ckpt = checkpoint_path(out)
     if ckpt.exists() and not args.fresh:
@@ -129,7 +134,7 @@ def run(args) -> int:
     ds, prep = runlib.load_data(data, info["window"], info["stride"])
     if ds.meta["content_hash"] != info["content_hash"]:
         raise UserError(f"{data} is not the dataset {source} was trained on (content hash differs)")
-    dcfg = ds.config
+    dcfg = cfg.data_config(ds.config)          # the dataset's disturbance, on the settings' packet network if given
     plant = params_from_dict(dict(dcfg.params))
     trainable = ft.trainable_summary(channel, cfg.learn)
     say("learnable: " + "; ".join(f"{side} ({s['combination']}): {s['learnable']} parameters, gradients reach "
@@ -166,7 +171,8 @@ def run(args) -> int:
     command = _command(args, resolved)
     disturbance = (f"T0 {dcfg.delay:g} s, jitter variance {dcfg.jitter_variance:g} s² held "
                    f"{dcfg.jitter_sample_time:g} s, noise power {dcfg.noise_power:g} held "
-                   f"{dcfg.noise_sample_time:g} s, {dcfg.noise_mode}")
+                   f"{dcfg.noise_sample_time:g} s, {dcfg.noise_mode}"
+                   + (f", {dcfg.network.describe(dcfg.dt)}" if dcfg.network is not None else ""))
     record = {"source": str(source), "source_manifest_sha256": causal._sha((source / "manifest.json").read_bytes()),
               "config": cfg.as_dict(), "trainable": trainable, "history": result["history"],
               "best_iteration": result["best_iteration"], "held_out_before": result["before"],

@@ -137,11 +137,10 @@ def on_network(config: DataConfig, keys, ideal: Drive, disturbed: Drive):
     one = lambda key, drive: network.packets(jax.random.fold_in(key, LOSS_DRAWS),
                                              jax.tree.map(lambda a: a[None], drive), dt)
     packets = jax.vmap(one)(keys, disturbed)
-    cap = float(math.floor(config.max_delay / dt + 1e-9))
-    f32 = lambda age: jnp.minimum(age[:, 0].astype(jnp.float32), cap)
+    packets = packets_lib.capped(jax.tree.map(lambda age: age[:, 0], packets), config.max_delay, dt)
     interpolated = lambda held: jnp.asarray(packets_lib.per_step(held, n) / dt, jnp.float32)
     return (ideal.replace(packets=packets_lib.Packets(interpolated(ideal.delay_forward), interpolated(ideal.delay_backward))),
-            disturbed.replace(packets=packets_lib.Packets(f32(packets.age_forward), f32(packets.age_backward))))
+            disturbed.replace(packets=packets))
 
 
 def loss_draws(config: DataConfig, indices=None) -> np.ndarray:

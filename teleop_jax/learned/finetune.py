@@ -59,7 +59,7 @@ import numpy as np
 
 from ..errors import UserError
 # the batches and the checkpoint live beside this module; their names are this module's too (ft.draw_batch, ...)
-from .finetune_batch import (SIGNALS, Batch, _gap, contact_mask, draw_batch, forces,  # noqa: F401
+from .finetune_batch import (EVAL_DRAW_SEED, SIGNALS, TRAIN_SEED, Batch, _gap, contact_mask, draw_batch, forces,  # noqa: F401
                              heldout_batch, operator_mask, sim_config, training_batch)  # noqa: F401
 from .finetune_checkpoint import _checkpoint, check_checkpoint, fingerprint, read_checkpoint  # noqa: F401
 
@@ -90,6 +90,11 @@ class FinetuneConfig:
     eval_horizon: float = 0.0         # s; 0: the training horizon
     observer_pass_time: float | None = None   # s: in the loop behind the held-noise observer; None: bare
     inside_controller: bool = False   # the loop runs the channel inside the two-port passivity controller
+    # the packet network of the training disturbance (`data.config.network_of`, the dataset config's
+    # keys): None keeps the dataset's own (none for a dataset without one), 0 the interpolated lines
+    packet_period: int | None = None
+    loss: float = 0.0
+    burst: float = 0.0
 
     def __post_init__(self):
         for name in ("iterations", "batch", "eval_rollouts"):
@@ -109,6 +114,12 @@ class FinetuneConfig:
             raise UserError(f"unknown loss target {self.target!r}; choose from {', '.join(TARGETS)}")
         if self.observer_pass_time is not None and not self.observer_pass_time >= 0:
             raise UserError(f"the observer's pass time must be >= 0 s, got {self.observer_pass_time}")
+        if self.packet_period is None and (self.loss or self.burst):
+            raise UserError("loss and burst need packet_period (>= 1; 0: the interpolated lines)")
+        if self.packet_period is not None:
+            from ..data.config import network_of
+
+            network_of(self.packet_period, self.loss, self.burst)
         unknown = [k for k in self.learn if k not in LEARNABLE]
         if unknown:
             raise UserError(f"cannot learn {unknown}: learnable leaves are {', '.join(LEARNABLE)} (the "
@@ -133,7 +144,51 @@ class FinetuneConfig:
         return self.eval_horizon or self.horizon
 
     def as_dict(self) -> dict:
-        return dict(dataclasses.asdict(self), learn=list(self.learn))
+        """The settings; without the network's when they are unset (a checkpoint made before them resumes)."""
+        out = dict(dataclasses.asdict(self), learn=list(self.learn))
+        if self.packet_period is None:
+            for name in NETWORK_SETTINGS:
+                del out[name]
+        return out
+
+    def data_config(self, data_config):
+        """The dataset config `data_config` with this run's packet network (unset: its own)."""
+        if self.packet_period is None:
+            return data_config
+        return data_config.replace(packet_period=self.packet_period, loss=self.loss, burst=self.burst)
+
+
+NETWORK_SETTINGS = ("packet_period", "loss", "burst")
+
+
+def on_network(batch, data_config, key, config):
+    """`batch` with its disturbed drive on `data_config`'s packet network (losses drawn from `key`,
+    ages capped at the lines of `config`: `packets.capped`), and its modified-wave reference (target
+    "wave") on that drive too; unchanged without a network. The ideal records stay those of the
+    interpolated nominal line, as in the datasets."""
+    from ..evaluate import LOSS_DRAWS
+    from ..sim import DelayLineChannel, modified_wave, simulate
+    from ..sim.packets import capped
+
+    network = data_config.network
+    if network is None:
+        return batch
+    drive = network.apply(jax.random.fold_in(key, LOSS_DRAWS), batch.drive, data_config.dt)
+    drive = drive.replace(packets=capped(drive.packets, config.max_delay, data_config.dt))
+    batch = batch.replace(drive=drive)
+    if batch.wave is None:
+        return batch
+    disturbed, _ = simulate(batch.plant, drive, config, DelayLineChannel(modified_wave))
+    ok = jnp.isfinite(disturbed["E"])
+    return batch.replace(wave={"position": _gap(disturbed, "x_m", "x_s", ok), "force": _gap(disturbed, "F_h", "F_e", ok)})
+
+
+def with_lines_for(config, data_config):
+    """`config` with lines long enough for the ages of `data_config`'s packet network: its
+    ``max_delay`` (the dataset's line capacity), beyond which `on_network` caps them."""
+    if data_config.network is None:
+        return config
+    return dataclasses.replace(config, max_delay=max(config.max_delay, float(data_config.max_delay)))
 
 
 # --------------------------------------------------------------------------- parameters
@@ -365,9 +420,10 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
     `checkpoint` (a path) it resumes from and writes a checkpoint (see the module doc)."""
     say = progress or (lambda message: None)
     start = time.perf_counter()
+    data_config = cfg.data_config(data_config)
     steps = int(round(cfg.horizon / data_config.dt))
-    config = sim_config(data_config, steps)
-    eval_config = sim_config(data_config, int(round(cfg.eval_seconds / data_config.dt)))
+    config = with_lines_for(sim_config(data_config, steps), data_config)
+    eval_config = with_lines_for(sim_config(data_config, int(round(cfg.eval_seconds / data_config.dt))), data_config)
     weights = cfg.weights
     tx = optimiser(cfg.optimiser, channel.params)
     in_loop = deployed(channel, data_config, cfg)
@@ -387,7 +443,8 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
         say(f"resumed from {path} after iteration {done} (best held-out {best['loss']:.4g} at iteration "
             f"{best_iteration})")
 
-    held_out = heldout_batch(data_config, plant, cfg, eval_config)
+    held_out = on_network(heldout_batch(data_config, plant, cfg, eval_config), data_config,
+                          jax.random.PRNGKey(int(data_config.seed) + EVAL_DRAW_SEED), eval_config)
     from ..sim import DelayLineChannel, modified_wave
 
     reference = _floats(terms_of(*simulate_records(DelayLineChannel(modified_wave), held_out, eval_config),
@@ -404,7 +461,9 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
         _checkpoint(path, params, opt_state, best_params, 0, history, best, 0, fingerprint_, cfg)
     for i in range(done, cfg.iterations):
         t0 = time.perf_counter()
-        batch = training_batch(data_config, plant, cfg, i, config)
+        batch = on_network(training_batch(data_config, plant, cfg, i, config), data_config,
+                           jax.random.fold_in(jax.random.PRNGKey(int(data_config.seed) + TRAIN_SEED + int(cfg.seed)), i),
+                           config)
         params, opt_state, terms, finite, _ = step(params, opt_state, batch)
         evaluated = _floats(score(params, held_out))
         terms = _floats(terms)

@@ -35,6 +35,9 @@ def compare(channels: dict, data_config, plant, rollouts: int, duration: float, 
     names = tuple(x.name for x in conditions)
     ideal = [Condition(delay=c.delay)] * len(conditions)
     drives = (build_drive(force, conditions, setup), build_drive(force, ideal, setup))
+    if drives[0].packets is not None:                                 # a packet network: lines for its oldest age
+        oldest = float(max(jnp.max(drives[0].packets.age_forward), jnp.max(drives[0].packets.age_backward))) * c.dt
+        config = dataclasses.replace(config, max_delay=max(config.max_delay, oldest + 2 * c.dt))
     part_of = np.repeat(np.arange(len(conditions)), rollouts)          # condition-major, as build_drive
     batch = draw_batch(c, plant.replace(**free.plant()), jnp.tile(force, (len(conditions), 1)), part_of == 1, None,
                        config, drives, operator=part_of == 2)         # verify's plants, per condition

@@ -204,6 +204,16 @@ class PacketNetwork:
         return drive.replace(packets=self.packets(key, drive, dt))
 
 
+def capped(packets: Packets, max_delay: float, dt: float) -> Packets:
+    """`packets` with every age capped at the oldest sample a delay line of `max_delay` keeps
+    (``⌊max_delay/dt⌋`` steps), float32: a side holding an older sample reads that one, and the
+    recorded age is the one applied. For programs compiled with a fixed line capacity (`generate`,
+    `finetune`), where a rare long burst of losses must not stop the run."""
+    cap = float(math.floor(max_delay / dt + 1e-9))
+    clip = lambda age: jnp.minimum(jnp.asarray(age, jnp.float32), cap)
+    return Packets(clip(packets.age_forward), clip(packets.age_backward))
+
+
 TRACE_COLUMNS = "send time [s], delay [s], lost (0/1)"
 
 
