@@ -34,7 +34,8 @@ class SweepConfig:
     env_stiffness: tuple[float, ...] = (0.0,)
     # packet-network axes, the dataset config's keys (`data.config.network_of`) as lists: the send
     # period in steps (0: the interpolated lines), the loss rate, the mean burst length in packets
-    # (0: Bernoulli). A period of 0 takes only loss 0 and burst 0 (the grid skips the rest there).
+    # (0: Bernoulli). A period of 0 takes only loss 0 and burst 0, a loss of 0 only burst 0 (the grid
+    # skips the other points there).
     packet_period: tuple[int, ...] = (0,)
     loss: tuple[float, ...] = (0.0,)
     burst: tuple[float, ...] = (0.0,)
@@ -78,12 +79,13 @@ class SweepConfig:
 
     def networks(self) -> list[tuple[tuple, object]]:
         """((packet_period, loss, burst), network or None) of every point of the network axes; at
-        period 0 only (0, 0, 0), the interpolated lines."""
+        period 0 only (0, 0, 0), the interpolated lines; at loss 0 only burst 0 (bursts of nothing
+        lost are the same network)."""
         from .data.config import network_of
 
         points = []
         for period, loss, burst in itertools.product(self.packet_period, self.loss, self.burst):
-            if period == 0 and (loss or burst):
+            if (period == 0 and (loss or burst)) or (loss == 0 and burst):      # no loss: no bursts either
                 continue
             points.append(((period, loss, burst), network_of(period, loss, burst)))
         return points

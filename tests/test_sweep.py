@@ -78,7 +78,7 @@ def test_bad_sweep_config_is_rejected_before_work(tmp_path, capsys, line, messag
 
 def test_a_sweep_over_packet_networks_has_a_row_per_network(tmp_path):
     """The network axes: period 0 gives the interpolated lines once (its losses skipped), every
-    period >= 1 every loss rate × burst length; each row says its network, the table and the figure
+    period >= 1 every loss rate × burst length (loss 0 once, without bursts); each row says its network, the table and the figure
     too. A lossless packet line of period 1 at a whole-step delay scores as the interpolated line."""
     config = tmp_path / "net.toml"
     config.write_text(TINY.replace('channels = ["modified-wave", "wave+pc"]', 'channels = ["modified-wave"]')
@@ -90,7 +90,8 @@ def test_a_sweep_over_packet_networks_has_a_row_per_network(tmp_path):
     assert main(["sweep", str(config), "--out", str(out)]) == 0
     rows = json.loads((out / "sweep.json").read_text())["rows"]
     grid = [(r["packet_period"], r["loss"], r["burst"]) for r in rows]
-    assert grid == [(0, 0.0, 0.0)] + [(p, loss, burst) for p in (1, 10) for loss in (0.0, 0.3) for burst in (0.0, 5.0)]
+    assert grid == [(0, 0.0, 0.0)] + [(p, loss, burst) for p in (1, 10) for loss, burst in ((0.0, 0.0), (0.3, 0.0),
+                                                                                           (0.3, 5.0))]
     lines, lossless = rows[0], rows[1]
     assert lossless["position_rms_m"] == pytest.approx(lines["position_rms_m"], rel=1e-5)
     lossy = [r for r in rows if r["loss"] > 0]
