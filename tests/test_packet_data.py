@@ -183,6 +183,19 @@ def test_the_streaming_channel_computes_the_offline_features_on_a_packet_line(pa
     np.testing.assert_allclose(np.asarray(f["a_master"] + r_m), rec["N1"], rtol=1e-4, atol=1e-4 * np.abs(rec["N1"]).max())
     np.testing.assert_allclose(np.asarray(f["a_slave"] + r_s), rec["M2"], rtol=1e-4, atol=1e-4 * np.abs(rec["M2"]).max())
     assert np.abs(np.asarray(r_m)).max() > 1e-3                   # the learned part acts
+    # the feature rows themselves, through the linear member alone (continuous in them: a member with
+    # trees or clusters can turn a rounding difference into a jump, see the report of verify)
+    import dataclasses
+
+    linear = channel.replace(**{side: dataclasses.replace(getattr(channel, side), combination="select", choice=1)
+                                for side in feat.SIDES})
+    r, _ = simulate(paper_params(), drive, config, linear)
+    rec = {k: np.asarray(v) for k, v in r.items()}
+    f = feat.from_received(rec["M1"], rec["N2"], rec["rx_m"], rec["rx_s"], rec["age_f"], rec["age_b"], b=b,
+                           nominal=channel.nominal, dt=DT)
+    r_m, r_s = linear.residuals(f["u_master"], rec["M1"], f["u_slave"], rec["N2"], t0, DT)
+    np.testing.assert_allclose(np.asarray(f["a_master"] + r_m), rec["N1"], rtol=1e-5, atol=1e-5 * np.abs(rec["N1"]).max())
+    np.testing.assert_allclose(np.asarray(f["a_slave"] + r_s), rec["M2"], rtol=1e-5, atol=1e-5 * np.abs(rec["M2"]).max())
 
 
 def _first_difference(a, b):
