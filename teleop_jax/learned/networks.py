@@ -12,8 +12,8 @@ runs the channel in the loop, step by step, and trains in sequence mode over who
   last `pool` conv outputs (a sliding max-pool: the paper's pool of stride `pool` would make the
   LSTM run at a fraction of the control rate) → LSTM(units) → dropout → Dense(dense, ReLU) → Dense(1).
 
-The LSTM cell is Keras-style (gates i, f, g, o; Glorot input kernel, orthogonal recurrent kernel,
-forget-gate bias 1), as `models/networks.py`.
+The LSTM cell is the paper recipe's (`models/networks.LSTMCell`: one definition of the gate maths
+and the initialisers for both recipes).
 """
 
 from __future__ import annotations
@@ -22,27 +22,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ..models.networks import _ACT, _forget_bias_one, _orthogonal_blocks
-
-
-class LSTMCell(nn.Module):
-    """One step of the LSTM: (h, c), x (B, F) → (h, c)."""
-
-    units: int
-    activation: str = "tanh"
-
-    @nn.compact
-    def __call__(self, carry, x):
-        u = self.units
-        act = _ACT[self.activation]
-        w_in = self.param("kernel", nn.initializers.glorot_uniform(), (x.shape[-1], 4 * u), jnp.float32)
-        w_rec = self.param("recurrent_kernel", _orthogonal_blocks, (u, 4 * u), jnp.float32)
-        bias = self.param("bias", _forget_bias_one, (4 * u,), jnp.float32)
-        h, c = carry
-        z = x @ w_in + h @ w_rec + bias[None]
-        i, f, g, o = jnp.split(z, 4, axis=-1)
-        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * act(g)
-        return jax.nn.sigmoid(o) * act(c), c
+from ..models.networks import LSTMCell
 
 
 class LSTMNet(nn.Module):

@@ -10,20 +10,53 @@ from __future__ import annotations
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .config import CNNLSTMConfig, LSTMConfig
 
-_ACT = {"tanh": jnp.tanh, "relu": jax.nn.relu, "sigmoid": jax.nn.sigmoid, "gelu": jax.nn.gelu,
+ACTIVATIONS = {"tanh": jnp.tanh, "relu": jax.nn.relu, "sigmoid": jax.nn.sigmoid, "gelu": jax.nn.gelu,
         "linear": lambda x: x}
+
+
+def lstm_weights(module: nn.Module, n_in: int, units: int):
+    """The LSTM's parameters in `module`'s own scope (so saved trees keep their paths): Glorot-uniform
+    input kernel, orthogonal recurrent kernel, forget-gate bias 1 (Keras's initialisers)."""
+    w_in = module.param("kernel", nn.initializers.glorot_uniform(), (n_in, 4 * units), jnp.float32)
+    w_rec = module.param("recurrent_kernel", _orthogonal_blocks, (units, 4 * units), jnp.float32)
+    bias = module.param("bias", _forget_bias_one, (4 * units,), jnp.float32)
+    return w_in, w_rec, bias
+
+
+def lstm_gates(z, c, activation: str = "tanh"):
+    """The one definition of the LSTM's gate maths (Keras-style): pre-activations z (…, 4u) of the
+    gates i, f, g, o and the cell state c (…, u) → (h, c). Sigmoid gates, `activation` on the cell
+    input and output."""
+    act = ACTIVATIONS[activation]
+    i, f, g, o = jnp.split(z, 4, axis=-1)
+    c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * act(g)
+    return jax.nn.sigmoid(o) * act(c), c
+
+
+class LSTMCell(nn.Module):
+    """One step of the LSTM: (h, c), x (B, F) → (h, c). The streaming networks' cell
+    (`learned/networks.py`)."""
+
+    units: int
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, carry, x):
+        w_in, w_rec, bias = lstm_weights(self, x.shape[-1], self.units)
+        h, c = carry
+        return lstm_gates(x @ w_in + h @ w_rec + bias[None], c, self.activation)
 
 
 class LSTM(nn.Module):
     """An LSTM layer over (batch, time, features) → hidden state at the last step (batch, units).
 
-    Keras-style: gates i, f, g, o; sigmoid gates, `activation` on the cell input and output;
-    Glorot-uniform input kernel, orthogonal recurrent kernel, forget-gate bias 1. The input
-    projection of all time steps is one matmul; only the recurrence runs in a `lax.scan` (this
-    compiles about twice as fast as `nn.RNN(nn.OptimizedLSTMCell)` and runs faster on CPU).
+    The cell of `LSTMCell` (`lstm_weights`, `lstm_gates`), but the input projection of all time
+    steps is one matmul; only the recurrence runs in a `lax.scan` (this compiles about twice as
+    fast as `nn.RNN(nn.OptimizedLSTMCell)` and runs faster on CPU).
     """
 
     units: int
@@ -32,19 +65,12 @@ class LSTM(nn.Module):
     @nn.compact
     def __call__(self, x):
         u = self.units
-        act = _ACT[self.activation]
-        w_in = self.param("kernel", nn.initializers.glorot_uniform(), (x.shape[-1], 4 * u), jnp.float32)
-        w_rec = self.param("recurrent_kernel", _orthogonal_blocks, (u, 4 * u), jnp.float32)
-        bias = self.param("bias", _forget_bias_one, (4 * u,), jnp.float32)
+        w_in, w_rec, bias = lstm_weights(self, x.shape[-1], u)
         z_in = jnp.einsum("btf,fg->tbg", x, w_in) + bias[None, None]   # (time, batch, 4u)
 
         def cell(carry, z_t):
             h, c = carry
-            z = z_t + h @ w_rec
-            i, f, g, o = jnp.split(z, 4, axis=-1)
-            c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * act(g)
-            h = jax.nn.sigmoid(o) * act(c)
-            return (h, c), None
+            return lstm_gates(z_t + h @ w_rec, c, self.activation), None
 
         zeros = jnp.zeros((x.shape[0], u), z_in.dtype)
         (h, _), _ = jax.lax.scan(cell, (zeros, zeros), z_in)
@@ -136,8 +162,6 @@ def dense_layers(params) -> list[str]:
 
 def n_outputs(params) -> int:
     """Output width of a network's parameters: the bias of its last Dense layer."""
-    import numpy as np
-
     return int(np.shape(params[dense_layers(params)[-1]]["bias"])[-1])
 
 
