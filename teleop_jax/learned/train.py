@@ -27,8 +27,8 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
+from ..models.train import TrainResult, batch_slots, early_stopping, guarded_step, member_keys, optimiser
 from ..sim.channels import freeze
 
 
@@ -83,7 +83,7 @@ def chunk_starts(n_steps: int, chunk: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=None)
 def _programs(net, cfg: SequenceConfig, window: int, n_batches: int):
-    tx = optax.adam(cfg.learning_rate)
+    tx = optimiser(cfg.learning_rate)
     T = cfg.burn_in + cfg.chunk
     offsets = jnp.arange(T) - cfg.burn_in                      # step of each position relative to the chunk start
 
@@ -115,10 +115,7 @@ def _programs(net, cfg: SequenceConfig, window: int, n_batches: int):
     def epoch(params, opt, key, U_pad, traj_of, start_of, Y, W):
         """One member's epoch: every chunk once, in this member's random order."""
         n = traj_of.shape[0]
-        order = jax.random.permutation(key, n)
-        order = jnp.concatenate([order, order[:n_batches * cfg.batch_size - n]]) if n_batches * cfg.batch_size > n \
-            else order
-        live = (jnp.arange(n_batches * cfg.batch_size) < n).astype(jnp.float32)
+        order, live = batch_slots(jax.random.permutation(key, n), n, n_batches, cfg.batch_size)
 
         def step(carry, i):
             p, o = carry
@@ -131,12 +128,7 @@ def _programs(net, cfg: SequenceConfig, window: int, n_batches: int):
             safe = jnp.clip(main, 0, Y.shape[1] - 1)
             y = Y[traj[:, None], safe]
             w = jnp.where(inside, W[traj[:, None], safe], 0.0) * alive[:, None]
-            grads = jax.grad(loss_fn)(p, windows, steps, y, w, jax.random.fold_in(key, i))
-            updates, o_new = tx.update(grads, o, p)
-            p_new = optax.apply_updates(p, updates)
-            take = jnp.sum(w) > 0
-            pick = lambda a, b: jax.tree.map(lambda x, y_: jnp.where(take, x, y_), a, b)
-            return (pick(p_new, p), pick(o_new, o)), None
+            return guarded_step(tx, loss_fn, p, o, w, windows, steps, y, w, jax.random.fold_in(key, i)), None
 
         (params, opt), _ = jax.lax.scan(step, (params, opt), jnp.arange(n_batches))
         return params, opt
@@ -165,20 +157,11 @@ def _epoch_keys(keys, epoch):
     return jax.vmap(lambda k: jax.random.fold_in(k, epoch))(keys)
 
 
-@dataclasses.dataclass
-class SequenceResult:
-    params: dict                 # stacked, member axis first
-    best_val: np.ndarray         # (M,)
-    best_epoch: np.ndarray       # (M,)
-    epochs: np.ndarray           # (M,) epochs run
-    history: np.ndarray          # (M, max_epochs) validation MSE, NaN after stopping
-
-    def member(self, m: int):
-        return jax.tree.map(lambda a: np.asarray(a[m]), self.params)
+SequenceResult = TrainResult     # one result type for both recipes' members (`models/train.py`)
 
 
 def train_members(net, cfg: SequenceConfig, U, Y, W, val_rows, W_val, rest, window: int, *,
-                  keys=None, progress=None) -> SequenceResult:
+                  keys=None, progress=None) -> TrainResult:
     """Train M members of `net` (see the module doc).
 
     U (B, N, F) standardised features; Y, W (M, B, N) targets and training weights per member;
@@ -197,7 +180,7 @@ def train_members(net, cfg: SequenceConfig, U, Y, W, val_rows, W_val, rest, wind
     n_batches = max(1, -(-int(useful.sum()) // cfg.batch_size))
     init, epoch, val_mse, _ = _programs(net, cfg, window, n_batches)
     if keys is None:
-        keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(cfg.seed), m) for m in range(M)])
+        keys = member_keys(cfg.seed, M)
     init_keys = jax.vmap(lambda k: jax.random.fold_in(k, 10_001))(keys)
     params, opt = init(init_keys, jnp.zeros((1, window, U.shape[2]), jnp.float32))
     U_pad = pad_rest(U, rest, window - 1 + cfg.burn_in)
@@ -218,17 +201,15 @@ def train_members(net, cfg: SequenceConfig, U, Y, W, val_rows, W_val, rest, wind
         vl = np.asarray(val_mse(params, U_val, Y_val, W_val, rest), np.float64)
         history[active, e] = vl[active]
         epochs[active] += 1
-        improved = active & (vl < best_val - cfg.min_delta)
+        improved, best_val, best_epoch, wait = early_stopping(np, active, vl, best_val, best_epoch, wait, e,
+                                                              cfg.min_delta)
         best = _keep(jnp.asarray(improved), params, best)
-        best_val = np.where(improved, vl, best_val)
-        best_epoch = np.where(improved, e, best_epoch)
-        wait = np.where(improved, 0, wait + active)
         if progress is not None:
             progress(e, vl)
         active &= wait < cfg.patience
         if not active.any():
             break
-    return SequenceResult(jax.tree.map(np.asarray, best), best_val, best_epoch, epochs, history)
+    return TrainResult(jax.tree.map(np.asarray, best), best_val, best_epoch, epochs, history)
 
 
 def predict_members(net, cfg: SequenceConfig, params, U, rest, window: int, chunk_rows: int = 64) -> np.ndarray:

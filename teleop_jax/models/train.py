@@ -87,10 +87,51 @@ def _select(flag, new, old):
     return jax.tree.map(lambda a, b: jnp.where(flag, a, b), new, old)
 
 
+# The pieces both recipes' member trainers share (this one and `learned/train.py`, the streaming
+# networks' sequence-mode trainer): the optimiser, equal-shape minibatches, the guarded step, the
+# early-stopping rule, the member keys and the result.
+
+def optimiser(learning_rate: float):
+    """Adam, as Keras's default optimiser."""
+    return optax.adam(learning_rate)
+
+
+def batch_slots(order, n_valid, n_batches: int, batch: int):
+    """Equal-shape minibatches over a member's rows in `order` (its own rows first): `n_batches *
+    batch` positions, `order` padded with row 0, and each position's weight (1 for the first
+    `n_valid`, 0 for the rest), so a short last batch is a smaller batch and members of different
+    sizes share one program."""
+    total = n_batches * batch
+    n = order.shape[0]
+    if total > n:
+        order = jnp.concatenate([order, jnp.zeros((total - n,), order.dtype)])
+    return order, (jnp.arange(total, dtype=jnp.int32) < n_valid).astype(F32)
+
+
+def guarded_step(tx, loss_fn, params, opt, weight, *args):
+    """One optimiser step on ``loss_fn(params, *args)``, taken only if the batch's `weight` is not
+    all zero: a batch of padding is no step (parameters and optimiser state kept)."""
+    grads = jax.grad(loss_fn)(params, *args)
+    updates, opt_new = tx.update(grads, opt, params)
+    params_new = optax.apply_updates(params, updates)
+    take = jnp.sum(weight) > 0
+    return _select(take, params_new, params), _select(take, opt_new, opt)
+
+
+def early_stopping(xp, active, value, best_val, best_epoch, wait, epoch, min_delta: float):
+    """One epoch of the early-stopping rule, per member: an active member improves when its
+    validation `value` beats its best by more than `min_delta`; `wait` counts its epochs without
+    improvement. `xp` is `jnp` inside a compiled program, `np` in a host loop. Returns (improved,
+    best_val, best_epoch, wait); a member stops once `wait` reaches the patience."""
+    improved = active & (value < best_val - min_delta)
+    return (improved, xp.where(improved, value, best_val), xp.where(improved, epoch, best_epoch),
+            xp.where(active, xp.where(improved, 0, wait + 1), wait))
+
+
 @functools.lru_cache(maxsize=None)
 def _program(net_config, tc: TrainConfig, n_out: int, n_batches: int):
     net = networks.build(net_config, n_out)
-    tx = optax.adam(tc.learning_rate)
+    tx = optimiser(tc.learning_rate)
     bs, eb = tc.batch_size, tc.eval_batch
 
     def loss_fn(params, xb, yb, wb, key):
@@ -111,7 +152,6 @@ def _program(net_config, tc: TrainConfig, n_out: int, n_batches: int):
 
     def member(key, x, y, mask, xv, yv, vw):
         n = x.shape[0]
-        total = n_batches * bs
         k_init, k_run = jax.random.split(key)
         params = net.init({"params": k_init}, x[:1], train=False)["params"]
         opt = tx.init(params)
@@ -128,32 +168,24 @@ def _program(net_config, tc: TrainConfig, n_out: int, n_batches: int):
             active = active_of(s)
             key, k_perm, k_drop = jax.random.split(s["key"], 3)
             u = jax.random.uniform(k_perm, (n,), F32)
-            order = jnp.argsort(jnp.where(mask, u, 2.0)).astype(jnp.int32)
-            if total > n:
-                order = jnp.concatenate([order, jnp.zeros((total - n,), jnp.int32)])
-            valid = (jnp.arange(total, dtype=jnp.int32) < n_train).astype(F32)
+            order, valid = batch_slots(jnp.argsort(jnp.where(mask, u, 2.0)).astype(jnp.int32), n_train,
+                                       n_batches, bs)
 
             def step(carry, b):
                 p, o = carry
                 idx = jax.lax.dynamic_slice_in_dim(order, b * bs, bs)
                 wb = jax.lax.dynamic_slice_in_dim(valid, b * bs, bs)
-                grads = jax.grad(loss_fn)(p, x[idx], y[idx], wb, jax.random.fold_in(k_drop, b))
-                updates, o_new = tx.update(grads, o, p)
-                p_new = optax.apply_updates(p, updates)
-                take = jnp.sum(wb) > 0
-                return (_select(take, p_new, p), _select(take, o_new, o)), None
+                return guarded_step(tx, loss_fn, p, o, wb, x[idx], y[idx], wb, jax.random.fold_in(k_drop, b)), None
 
             (p, o), _ = jax.lax.scan(step, (s["params"], s["opt"]), jnp.arange(n_batches, dtype=jnp.int32))
             vl = val_mse(p, xv, yv, vw)
             jax.debug.callback(_tick, s["epoch"], active, vl)
-            improved = active & (vl < s["best_val"] - tc.min_delta)
+            improved, best_val, best_epoch, wait = early_stopping(
+                jnp, active, vl, s["best_val"], s["best_epoch"], s["wait"], s["epoch"], tc.min_delta)
             slot = jnp.minimum(s["epoch"], tc.max_epochs - 1)
             return dict(
                 params=_select(active, p, s["params"]), opt=_select(active, o, s["opt"]),
-                best=_select(improved, p, s["best"]),
-                best_val=jnp.where(improved, vl, s["best_val"]),
-                best_epoch=jnp.where(improved, s["epoch"], s["best_epoch"]),
-                wait=jnp.where(active, jnp.where(improved, 0, s["wait"] + 1), s["wait"]),
+                best=_select(improved, p, s["best"]), best_val=best_val, best_epoch=best_epoch, wait=wait,
                 epoch=jnp.where(active, s["epoch"] + 1, s["epoch"]),
                 key=key,
                 history=s["history"].at[slot].set(jnp.where(active, vl, s["history"][slot])),
