@@ -1,11 +1,14 @@
-"""The top-level reference files as data: `verify/default.toml` is verify's default conditions and
-`paper/paper.toml` the paper command's settings. Nothing reads them at run time yet, so these tests
-keep them from drifting from the code they describe."""
+"""The settings files as data. `teleop_jax/verify/default.toml` is what `verify` reads its defaults
+from (the command's settings, the closed-loop sizes); its conditions are a reference the code
+builds itself (`default_conditions`). `paper/paper.toml` is the paper command's settings, a
+reference. These tests keep the references from drifting from the code they describe."""
 
 import argparse
 import dataclasses
 import tomllib
 from pathlib import Path
+
+from teleop_jax.verify.defaults import defaults
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,7 +36,7 @@ def test_verify_default_toml_is_default_conditions_field_for_field():
     from teleop_jax.data.config import preset
     from teleop_jax.verify.closed_loop import default_conditions
 
-    suite = tomllib.loads((ROOT / "verify" / "default.toml").read_text())
+    suite = defaults()
     main, extra = default_conditions(preset(suite["data_config"]))
     for key, conditions in (("main", main), ("extra", extra)):
         written = [_condition(t).as_dict() for t in suite[key]]
@@ -44,10 +47,39 @@ def test_verify_default_toml_sizes_are_verifys():
     from teleop_jax.data.config import preset
     from teleop_jax.recipes.suite import sizes_of
 
-    sizes = tomllib.loads((ROOT / "verify" / "default.toml").read_text())["sizes"]
-    got = sizes_of((None, None, None, None), preset("paper"), quick=False, causal=True)
-    assert got == {"main": (sizes["main_rollouts"], sizes["main_duration_s"]),
-                   "extra": (sizes["extra_rollouts"], sizes["extra_duration_s"])}
+    sizes = defaults()["sizes"]
+    cfg = preset("paper")
+    unset = (None, None, None, None)
+    assert sizes_of(unset, cfg, quick=False, causal=True) == {
+        "main": (sizes["main_rollouts"], sizes["main_duration_s"]),
+        "extra": (sizes["extra_rollouts"], sizes["extra_duration_s"])}
+    assert sizes_of(unset, cfg, quick=False, causal=False)["main"] == (sizes["paper_rollouts"], cfg.duration)
+    assert sizes_of(unset, cfg, quick=True, causal=True)["extra"] == (sizes["quick_rollouts"], sizes["quick_duration_s"])
+    assert sizes_of((7, 2.0, 3, 1.0), cfg, quick=False, causal=True) == {"main": (7, 2.0), "extra": (3, 1.0)}
+
+
+def test_verify_command_defaults_are_default_toml():
+    """The command's settings default to the file's table [verify] (missing keys unset), and
+    `--set` goes on top of it."""
+    from teleop_jax.cli import build_parser
+    from teleop_jax.commands import settings as settings_lib
+    from teleop_jax.commands.verify import SETTINGS
+
+    table = defaults()["verify"]
+    assert set(table) <= set(SETTINGS)
+    assert {k: s[0] for k, s in SETTINGS.items()} == {k: table.get(k) for k in SETTINGS}
+    args = build_parser("verify").parse_args(["verify", "RUN", "--set", "observer=true"])
+    resolved = settings_lib.resolve(args, "verify", SETTINGS)
+    assert resolved["observer"] is True and resolved["select_gains"] is table["select_gains"]
+
+
+def test_verify_default_toml_is_package_data():
+    """Found from an installed package too: shipped inside `teleop_jax/verify`, listed in pyproject's package data."""
+    from teleop_jax import verify
+
+    assert (Path(verify.__file__).parent / "default.toml").is_file()
+    package_data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    assert "default.toml" in package_data["teleop_jax.verify"]
 
 
 def test_paper_toml_is_the_paper_commands_settings():

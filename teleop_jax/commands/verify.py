@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..errors import UserError
 from ..pipeline import QUICK_DURATION_S, QUICK_ROLLOUTS
+from ..verify import defaults as verify_defaults
 from . import settings
 
 
@@ -14,26 +15,41 @@ from . import settings
 HELP = "Lipschitz / passivity evidence of a training run, and its stack in the loop"
 
 
-# What `--config FILE` ([verify]) and `--set KEY=VALUE` set: {key: (default, what it is)}.
-SETTINGS = {
-    "rollouts": (None, f"closed-loop rollouts under the training disturbance (with --quick also in contact); "
-                       f"unset: {QUICK_ROLLOUTS} with --quick, 1024 for a causal run, 16 for a paper-recipe run", int),
-    "duration": (None, f"their length in s; unset: {QUICK_DURATION_S:g} with --quick, 60 for a causal run, the "
-                       "dataset's trajectory length for a paper-recipe run", float),
-    "extra_rollouts": (None, "rollouts per other condition (contact, ideal network, twice the delay, ten times the "
-                             "noise, operator impedance, contact with it, stiff contact on the designed gains); "
-                             "unset: 128 for a causal run (not run with --quick)", int),
-    "extra_duration": (None, "their length in s; unset: 20", float),
-    "trust": (None, "a causal run's residual trusted up to FULL standard deviations of the training lateness above "
-                    "its mean, fading to none at NONE: [FULL, NONE], or \"off\" (everywhere); unset: the run's own"),
-    "observer": (False, "also run the channel behind the held-noise observer, and observed-wave, each with and "
-                        "without the controller (docs/channels.md)"),
-    "observer_pass_time": (None, "the run's channel's pass time behind the observer in s (implies observer), or "
-                                 "\"auto\": of 0, 0.01, 0.02, 0.05 and 0.1 s the one whose worst rollout tracks "
-                                 "best inside the controller, on up to 64 rollouts of seed SEED + 1"),
-    "select_gains": (False, "a network-causal run behind the observer: first choose how much of each side's residual "
-                            "to deploy (factors 0, 0.5, 1) on the pass time's selection rollouts"),
+# What `--config FILE` ([verify]) and `--set KEY=VALUE` set: {key: (what it is[, type])}. The
+# defaults are the table [verify] of teleop_jax/verify/default.toml (a key missing there is unset).
+_S = verify_defaults.sizes()
+_HELP = {
+    "rollouts": (f"closed-loop rollouts under the training disturbance (with --quick also in contact); "
+                 f"unset: {QUICK_ROLLOUTS} with --quick, {_S['main_rollouts']} for a causal run, "
+                 f"{_S['paper_rollouts']} for a paper-recipe run", int),
+    "duration": (f"their length in s; unset: {QUICK_DURATION_S:g} with --quick, {_S['main_duration_s']:g} for a "
+                 "causal run, the dataset's trajectory length for a paper-recipe run", float),
+    "extra_rollouts": ("rollouts per other condition (contact, ideal network, twice the delay, ten times the "
+                       "noise, operator impedance, contact with it, stiff contact on the designed gains); "
+                       f"unset: {_S['extra_rollouts']} for a causal run (not run with --quick)", int),
+    "extra_duration": (f"their length in s; unset: {_S['extra_duration_s']:g}", float),
+    "trust": ("a causal run's residual trusted up to FULL standard deviations of the training lateness above "
+              "its mean, fading to none at NONE: [FULL, NONE], or \"off\" (everywhere); unset: the run's own",),
+    "observer": ("also run the channel behind the held-noise observer, and observed-wave, each with and "
+                 "without the controller (docs/channels.md)",),
+    "observer_pass_time": ("the run's channel's pass time behind the observer in s (implies observer), or "
+                           "\"auto\": of 0, 0.01, 0.02, 0.05 and 0.1 s the one whose worst rollout tracks "
+                           "best inside the controller, on up to 64 rollouts of seed SEED + 1",),
+    "select_gains": ("a network-causal run behind the observer: first choose how much of each side's residual "
+                     "to deploy (factors 0, 0.5, 1) on the pass time's selection rollouts",),
 }
+
+
+def _settings() -> dict:
+    """{key: (default, what it is[, type])} for `settings`: the defaults from default.toml."""
+    defaults = verify_defaults.settings()
+    unknown = sorted(set(defaults) - set(_HELP))
+    if unknown:
+        raise RuntimeError(f"teleop_jax/verify/default.toml [verify]: unknown setting(s) {unknown}")
+    return {key: (defaults.get(key),) + about for key, about in _HELP.items()}
+
+
+SETTINGS = _settings()
 
 
 def add_parser(sub) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import tomllib
+from importlib import resources
 from pathlib import Path
 
 from ..errors import UserError, os_error
@@ -21,3 +22,9 @@ def read_toml(path, what: str = "config file") -> dict:
         raise UserError(f"{what} {path} is not valid TOML: {err}") from None
     except UnicodeDecodeError:
         raise UserError(f"{what} {path} is not a text file") from None
+
+
+def read_package_toml(package: str, name: str) -> dict:
+    """The parsed file `name` shipped inside `package` (package data: found from an installed
+    package as from the source tree)."""
+    return tomllib.loads(resources.files(package).joinpath(name).read_text(encoding="utf-8"))

@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 from ..errors import UserError
+from ..verify.defaults import sizes as default_sizes
 
 
 def observer_setting(observer: bool, pass_time) -> bool | float | str:
@@ -144,8 +145,9 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
     return loop
 
 
-QUICK_ROLLOUTS = 4            # verify --quick: closed-loop rollouts per condition
-QUICK_DURATION_S = 1.0        # verify --quick: closed-loop rollout length (at most the dataset's)
+SIZES = default_sizes()                     # teleop_jax/verify/default.toml, [sizes]
+QUICK_ROLLOUTS = SIZES["quick_rollouts"]    # verify --quick: closed-loop rollouts per condition
+QUICK_DURATION_S = SIZES["quick_duration_s"]   # verify --quick: closed-loop rollout length (at most the dataset's)
 
 
 def passive_shares_line(result: dict) -> str:
@@ -156,16 +158,17 @@ def passive_shares_line(result: dict) -> str:
 
 
 def sizes_of(sizes, cfg, quick: bool, causal: bool) -> dict:
-    """(rollouts, seconds) of the main and the extra closed-loop conditions."""
+    """(rollouts, seconds) of the main and the extra closed-loop conditions: the settings, and for
+    those unset the sizes of verify/default.toml."""
     rollouts, duration, extra_rollouts, extra_duration = sizes
     if quick:
         main = (rollouts or QUICK_ROLLOUTS, duration or min(QUICK_DURATION_S, cfg.duration))
         extra = main
     elif causal:
-        main = (rollouts or 1024, duration or 60.0)
-        extra = (extra_rollouts or 128, extra_duration or 20.0)
+        main = (rollouts or SIZES["main_rollouts"], duration or SIZES["main_duration_s"])
+        extra = (extra_rollouts or SIZES["extra_rollouts"], extra_duration or SIZES["extra_duration_s"])
     else:       # the paper recipe's window channel is slow in the loop (docs/verify.md)
-        main = (rollouts or 16, duration or cfg.duration)
+        main = (rollouts or SIZES["paper_rollouts"], duration or cfg.duration)
         extra = (extra_rollouts or main[0], extra_duration or main[1])
     return {"main": main, "extra": extra}
 
