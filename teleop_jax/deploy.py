@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from .errors import UserError
+from .io.files import read_bytes
 
 SELECTION_SEED = 2      # offset of the selection's held-out rollouts (verify reports on 0, its own choices on 1)
 ANALYTIC = "analytic"
@@ -475,7 +476,7 @@ def deployed_base(run, dt: float | None = None):
     if record["base"] == LINEAR:
         channel = linear_only(channel)
     if record["base"] == "fine-tuned":
-        files = {n: (Path(run) / n).read_bytes() for n in manifest["files"] if n.startswith(DEPLOYED_PREFIX)}
+        files = {n: read_bytes(Path(run) / n) for n in manifest["files"] if n.startswith(DEPLOYED_PREFIX)}
         channel = channel.replace(params={side: causal.read_params_files(DEPLOYED_PREFIX + side, files)
                                           for side in ("master", "slave")})
     return channel, record

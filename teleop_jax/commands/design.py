@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from ..io.files import make_dirs
+
 
 # the command's line in `teleop-jax --help`
 HELP = "design the four-channel gains by gradient descent through the simulator"
@@ -57,7 +59,7 @@ def run(args) -> int:
     config = load_config(args.config)
     if args.iterations is not None:
         config = dataclasses.replace(config, optimiser=dataclasses.replace(config.optimiser, iterations=args.iterations))
-    out.mkdir(parents=True, exist_ok=True)
+    make_dirs(out)
 
     problem = DesignProblem(config)
     say(f"design: {problem.n_conditions} conditions x {config.problem.duration:g} s, "

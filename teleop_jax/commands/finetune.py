@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import shlex
 import sys
 import time
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.files import read_bytes, remove
+from ..io.jsonfile import read_json
 from . import settings
 
 
@@ -117,7 +118,7 @@ def run(args) -> int:
                             learn=learn, observer_pass_time=args.observer_pass_time, target=args.target,
                             force_weight=args.force_weight, contact_share=args.contact_share,
                             operator_share=args.operator_share, inside_controller=args.inside_controller)
-    fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
+    fingerprint = ft.fingerprint(read_bytes(source / "manifest.json"), cfg)
     ckpt = checkpoint_path(out)
     if ckpt.exists() and not args.fresh:
         ft.check_checkpoint(ckpt, fingerprint, cfg)          # before the slow part: refused at once
@@ -162,12 +163,12 @@ def run(args) -> int:
     say("offline test metrics of the fine-tuned channel")
     cdata = causal_data(ds, prep, manifest["config"]["n_folds"])
     rescored = causal.score(tuned, cdata, prep.target_scaler)
-    old_metrics = json.loads((source / causal.METRICS_JSON).read_text())
+    old_metrics = read_json(source / causal.METRICS_JSON)
     command = _command(args, resolved)
     disturbance = (f"T0 {dcfg.delay:g} s, jitter variance {dcfg.jitter_variance:g} s² held "
                    f"{dcfg.jitter_sample_time:g} s, noise power {dcfg.noise_power:g} held "
                    f"{dcfg.noise_sample_time:g} s, {dcfg.noise_mode}")
-    record = {"source": str(source), "source_manifest_sha256": causal._sha((source / "manifest.json").read_bytes()),
+    record = {"source": str(source), "source_manifest_sha256": causal._sha(read_bytes(source / "manifest.json")),
               "config": cfg.as_dict(), "trainable": trainable, "history": result["history"],
               "best_iteration": result["best_iteration"], "held_out_before": result["before"],
               "held_out_after": result["after"], "seconds": result["seconds"], "command": command}
@@ -182,8 +183,7 @@ def run(args) -> int:
     files = _files(source, cfg, written, result, report, old_metrics, rescored, record)
     files["finetune.toml"] = settings.to_toml("finetune", resolved).encode()       # how this run was made
     causal.save_derived(source, out, files, {"finetune": record})
-    if ckpt.exists():
-        ckpt.unlink()
+    remove(ckpt)
     if not args.quiet:
         b, a = result["before"], result["after"]
         row = lambda label, name: next(r for r in comparison["rows"] if r["channel"] == label and r["name"] == name)

@@ -33,6 +33,7 @@ import numpy as np
 import optax
 
 from ..errors import UserError
+from ..io.files import read_text
 from ..io.jsonfile import write_json
 from .config import DesignConfig, config_to_dict
 from .problem import DesignProblem
@@ -115,7 +116,7 @@ class GradientDesign:
         """Load the checkpoint if there is one for this configuration; True when resuming."""
         if self.checkpoint and self.checkpoint.exists() and not fresh:
             try:
-                state = json.loads(self.checkpoint.read_text())
+                state = json.loads(read_text(self.checkpoint, "checkpoint"))
             except json.JSONDecodeError as err:
                 raise UserError(f"checkpoint {self.checkpoint} is unreadable ({err}); rerun with --fresh") from None
             if state.get("version") != CHECKPOINT_VERSION or state.get("config_hash") != config_hash(self.config):

@@ -27,6 +27,7 @@ import numpy as np
 
 from teleop_jax.data.windows import Scaler
 from teleop_jax.errors import UserError
+from teleop_jax.io.files import read_bytes
 from teleop_jax.models import metrics as metrics_lib
 
 RUN_FORMAT = "teleop-jax.train-run"
@@ -205,7 +206,7 @@ def read_run(path):
         if not (root / name).is_file():
             raise UserError(f"{root}: file {name} is missing")
     stack = load_stack(root)                     # checks format, version and every model file's SHA-256
-    data = (root / BASELINES).read_bytes()
+    data = read_bytes(root / BASELINES)
     if sha256(data) != run["baselines_sha256"]:
         raise UserError(f"{root}: file {BASELINES} does not match its SHA-256 in the manifest")
     with np.load(io.BytesIO(data), allow_pickle=False) as z:

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.files import file_lock
 
 TUNABLE = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
 
@@ -88,29 +89,8 @@ def _creation_lock(url: str):
     if not path or path == ":memory:":
         yield
         return
-    import fcntl
-
-    lock = Path(path).with_name(Path(path).name + ".lock")
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    while True:
-        fh = open(lock, "a")
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            same = os.fstat(fh.fileno()).st_ino == os.stat(lock).st_ino
-        except FileNotFoundError:
-            same = False
-        if same:
-            break
-        fh.close()                                   # held a removed file: take the current one
-    try:
+    with file_lock(Path(path).with_name(Path(path).name + ".lock")):
         yield
-    finally:
-        try:
-            lock.unlink()
-        except FileNotFoundError:
-            pass
-        fcntl.flock(fh, fcntl.LOCK_UN)
-        fh.close()
 
 
 def open_storage(url: str, heartbeat: int = 30):

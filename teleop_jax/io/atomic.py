@@ -107,7 +107,11 @@ def copy_file(source, target) -> None:
 
 
 def save_figure(fig, target, **savefig_kwargs) -> None:
-    """A matplotlib figure to `target` (format from its suffix: .png, .pdf, .svg), atomically."""
+    """A matplotlib figure to `target` (format from its suffix: .png, .pdf, .svg), atomically; or,
+    `target` a binary file object (a run folder written whole from memory), into it as PNG."""
+    if hasattr(target, "write"):
+        fig.savefig(target, format="png", **savefig_kwargs)
+        return
     fmt = Path(target).suffix.lstrip(".").lower() or "png"
     with atomic_path(target) as tmp:
         fig.savefig(tmp, format=fmt, **savefig_kwargs)

@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import UserError
+from ..io.atomic import save_npz
+from ..io.files import read_npz
 
 CHECKPOINT_FORMAT = "teleop-jax.finetune-checkpoint"
 
@@ -25,8 +27,6 @@ def fingerprint(source_manifest: bytes, cfg) -> str:
 
 
 def _save_checkpoint(path, state: dict, meta: dict) -> None:
-    from ..io.atomic import save_npz
-
     arrays = {}
     for group in ("params", "opt_state", "best_params"):
         for i, leaf in enumerate(jax.tree.leaves(state[group])):
@@ -38,9 +38,9 @@ def _save_checkpoint(path, state: dict, meta: dict) -> None:
 def read_checkpoint(path) -> tuple[dict, Any]:
     """(meta, a function of the templates {group: pytree} → the stored pytrees)."""
     try:
-        z = np.load(path, allow_pickle=False)
+        z = read_npz(path, "checkpoint")
         meta = json.loads(str(z["meta"]))
-    except (OSError, ValueError, KeyError) as err:
+    except (UserError, ValueError, KeyError) as err:
         raise UserError(f"checkpoint {path} cannot be read ({err}); pass --fresh to start over") from None
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise UserError(f"{path} is not a fine-tuning checkpoint; pass --fresh to start over")

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import UserError
+from ..io.files import read_bytes
 from ..sim import received as feat
 from .channel import CausalChannel
 from .config import CausalConfig
@@ -213,7 +214,7 @@ def save_derived(source, out, files: dict, manifest_updates: dict, drop=()) -> P
 
     source, out = Path(source), Path(out)
     manifest = read_manifest(source)
-    data = {name: (source / name).read_bytes() for name in manifest["files"] if name not in drop}
+    data = {name: read_bytes(source / name) for name in manifest["files"] if name not in drop}
     data.update(files)
     manifest = dict(manifest, **manifest_updates, files={n: _sha(d) for n, d in data.items()})
     with atomic_dir(out) as partial:
@@ -258,7 +259,7 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
         f = root / name
         if not f.is_file():
             raise UserError(f"{root}: file {name} is missing")
-        data[name] = f.read_bytes()
+        data[name] = read_bytes(f)
         if _sha(data[name]) != digest:
             raise UserError(f"{root}: file {name} does not match its SHA-256 in the manifest")
     cfg = config_from_dict(manifest["config"])

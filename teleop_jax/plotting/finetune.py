@@ -9,6 +9,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from ..io.atomic import save_figure  # noqa: E402
+
 STYLES = {"loss": ("k", "-", 2.0, "loss (weighted sum)"), "position": ("tab:blue", "--", 1.2, "position term"),
           "force": ("tab:orange", "-.", 1.2, "force term"), "passivity": ("tab:red", ":", 1.5, "passivity term")}
 
@@ -83,5 +85,5 @@ def plot_history(history: list[dict], best_iteration: int, path, title: str = ""
     if title or note:
         fig.suptitle("\n".join(x for x in (title, note) if x), fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110, format="png")     # `path` may be a file object: finetune writes its run folder whole
+    save_figure(fig, path, dpi=110)     # `path` may be a file object: finetune writes its run folder whole
     plt.close(fig)

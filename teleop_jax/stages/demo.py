@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.files import remove
 from ..progress import printer
 
 from . import STAGES
@@ -175,8 +176,8 @@ def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_tria
                           progress=False)
         elif stage == "tune":
             db = out / "tune" / "optuna.db"
-            if fresh and db.exists():
-                db.unlink()
+            if fresh:
+                remove(db)
             tune(data, best, learner="cnn_lstm", recipe="causal", preset=learn_preset, trials=tune_trials,
                  storage=f"sqlite:///{db}", seed=seed, overwrite=True, quiet=quiet)
         elif stage == "train":

@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.files import read_text
 from ..progress import printer
 
 from .. import recipes
@@ -117,7 +118,7 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
              "non-expansiveness, not passivity (the closed-loop energy in verify.md is).", ""]
     for title, key in (("Table 2: performance comparison", "table2"), ("Table 3: training durations", "table3"),
                        ("Stability and passivity of the meta-model", "stability")):
-        lines += [f"## {title}", "", (out / f"{key}.md").read_text(), f"LaTeX: [{key}.tex]({key}.tex)", ""]
+        lines += [f"## {title}", "", read_text(out / f"{key}.md"), f"LaTeX: [{key}.tex]({key}.tex)", ""]
     if not stability:
         lines += ["(No verify.json in the run: run `teleop-jax verify RUN` for the stability numbers.)", ""]
     lines += ["## Figures", ""]

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.files import remove
 
 
 def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict:
@@ -66,7 +67,7 @@ def _check_sweep_resume(out: Path, digest: str, config_path, fresh: bool, group_
     from ..io.jsonfile import read_json
 
     if fresh:
-        (out / "sweep.json").unlink(missing_ok=True)
+        remove(out / "sweep.json")
         return
     for path in [out / "sweep.json", *group_files]:
         try:

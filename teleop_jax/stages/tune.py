@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.files import make_dirs
 from ..progress import printer
 
 from .. import recipes
@@ -37,7 +38,7 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
     url = storage or f"sqlite:///{out.parent / 'optuna.db'}"
     if url.startswith("sqlite:///"):
         check_output(Path(url[len("sqlite:///"):]), overwrite=True, what="study storage")
-        Path(url[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+        make_dirs(Path(url[len("sqlite:///"):]).parent)
     name = study or f"{the_recipe.study_prefix}{learner}"
 
     ds, prep = runlib.load_data(data, window, stride)
