@@ -8,7 +8,7 @@ import dataclasses
 import tomllib
 from pathlib import Path
 
-from teleop_jax.verify.defaults import defaults
+from teleop_jax.recipes.suite import DEFAULTS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,7 +36,7 @@ def test_verify_default_toml_is_default_conditions_field_for_field():
     from teleop_jax.data.config import preset
     from teleop_jax.verify.closed_loop import default_conditions
 
-    suite = defaults()
+    suite = DEFAULTS
     main, extra = default_conditions(preset(suite["data_config"]))
     for key, conditions in (("main", main), ("extra", extra)):
         written = [_condition(t).as_dict() for t in suite[key]]
@@ -47,7 +47,7 @@ def test_verify_default_toml_sizes_are_verifys():
     from teleop_jax.data.config import preset
     from teleop_jax.recipes.suite import sizes_of
 
-    sizes = defaults()["sizes"]
+    sizes = DEFAULTS["sizes"]
     cfg = preset("paper")
     unset = (None, None, None, None)
     assert sizes_of(unset, cfg, quick=False, causal=True) == {
@@ -65,7 +65,7 @@ def test_verify_command_defaults_are_default_toml():
     from teleop_jax.commands import settings as settings_lib
     from teleop_jax.commands.verify import SETTINGS
 
-    table = defaults()["verify"]
+    table = DEFAULTS["verify"]
     assert set(table) <= set(SETTINGS)
     assert {k: s[0] for k, s in SETTINGS.items()} == {k: table.get(k) for k in SETTINGS}
     args = build_parser("verify").parse_args(["verify", "RUN", "--set", "observer=true"])

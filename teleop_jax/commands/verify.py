@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..errors import UserError
 from ..pipeline import QUICK_DURATION_S, QUICK_ROLLOUTS
-from ..verify import defaults as verify_defaults
+from ..recipes.suite import DEFAULTS, SIZES
 from . import settings
 
 
@@ -17,17 +17,16 @@ HELP = "Lipschitz / passivity evidence of a training run, and its stack in the l
 
 # What `--config FILE` ([verify]) and `--set KEY=VALUE` set: {key: (what it is[, type])}. The
 # defaults are the table [verify] of teleop_jax/verify/default.toml (a key missing there is unset).
-_S = verify_defaults.sizes()
 _HELP = {
     "rollouts": (f"closed-loop rollouts under the training disturbance (with --quick also in contact); "
-                 f"unset: {QUICK_ROLLOUTS} with --quick, {_S['main_rollouts']} for a causal run, "
-                 f"{_S['paper_rollouts']} for a paper-recipe run", int),
-    "duration": (f"their length in s; unset: {QUICK_DURATION_S:g} with --quick, {_S['main_duration_s']:g} for a "
+                 f"unset: {QUICK_ROLLOUTS} with --quick, {SIZES['main_rollouts']} for a causal run, "
+                 f"{SIZES['paper_rollouts']} for a paper-recipe run", int),
+    "duration": (f"their length in s; unset: {QUICK_DURATION_S:g} with --quick, {SIZES['main_duration_s']:g} for a "
                  "causal run, the dataset's trajectory length for a paper-recipe run", float),
     "extra_rollouts": ("rollouts per other condition (contact, ideal network, twice the delay, ten times the "
                        "noise, operator impedance, contact with it, stiff contact on the designed gains); "
-                       f"unset: {_S['extra_rollouts']} for a causal run (not run with --quick)", int),
-    "extra_duration": (f"their length in s; unset: {_S['extra_duration_s']:g}", float),
+                       f"unset: {SIZES['extra_rollouts']} for a causal run (not run with --quick)", int),
+    "extra_duration": (f"their length in s; unset: {SIZES['extra_duration_s']:g}", float),
     "trust": ("a causal run's residual trusted up to FULL standard deviations of the training lateness above "
               "its mean, fading to none at NONE: [FULL, NONE], or \"off\" (everywhere); unset: the run's own",),
     "observer": ("also run the channel behind the held-noise observer, and observed-wave, each with and "
@@ -42,7 +41,7 @@ _HELP = {
 
 def _settings() -> dict:
     """{key: (default, what it is[, type])} for `settings`: the defaults from default.toml."""
-    defaults = verify_defaults.settings()
+    defaults = DEFAULTS["verify"]
     unknown = sorted(set(defaults) - set(_HELP))
     if unknown:
         raise RuntimeError(f"teleop_jax/verify/default.toml [verify]: unknown setting(s) {unknown}")

@@ -24,7 +24,7 @@ def read_toml(path, what: str = "config file") -> dict:
         raise UserError(f"{what} {path} is not a text file") from None
 
 
-def read_package_toml(package: str, name: str) -> dict:
-    """The parsed file `name` shipped inside `package` (package data: found from an installed
-    package as from the source tree)."""
-    return tomllib.loads(resources.files(package).joinpath(name).read_text(encoding="utf-8"))
+def read_package_toml(package: str, *parts: str) -> dict:
+    """The parsed file at `parts` inside `package` (package data: found from an installed package
+    as from the source tree). Only `package` is imported to find it, not the folders on the way."""
+    return tomllib.loads(resources.files(package).joinpath(*parts).read_text(encoding="utf-8"))

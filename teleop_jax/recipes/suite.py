@@ -8,7 +8,7 @@ import math
 from pathlib import Path
 
 from ..errors import UserError
-from ..verify.defaults import sizes as default_sizes
+from ..io.toml import read_package_toml
 
 
 def observer_setting(observer: bool, pass_time) -> bool | float | str:
@@ -145,7 +145,10 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
     return loop
 
 
-SIZES = default_sizes()                     # teleop_jax/verify/default.toml, [sizes]
+# verify's defaults, teleop_jax/verify/default.toml (package data; found from the package root, so
+# that reading it imports nothing of `teleop_jax.verify`, hence no JAX, for `teleop-jax --help`)
+DEFAULTS = read_package_toml("teleop_jax", "verify", "default.toml")
+SIZES = {k: float(v) if k.endswith("_s") else int(v) for k, v in DEFAULTS["sizes"].items()}   # of unset settings
 QUICK_ROLLOUTS = SIZES["quick_rollouts"]    # verify --quick: closed-loop rollouts per condition
 QUICK_DURATION_S = SIZES["quick_duration_s"]   # verify --quick: closed-loop rollout length (at most the dataset's)
 
