@@ -11,6 +11,7 @@ printed with a line asking for a report.
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import os
 import signal
@@ -18,6 +19,7 @@ import sys
 import traceback
 import warnings
 
+from . import __version__
 from .errors import UserError
 
 # Command modules, imported lazily so that `teleop-jax --help` stays fast.
@@ -70,8 +72,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; with `command`, only that command's flags are registered (the others get their
     one-line help): a command's flags name what JAX and friends provide (force kinds, parameter
     names), so registering all of them would import those for `teleop-jax --help` (seconds)."""
-    from . import __version__
-
     parser = Parser(prog="teleop-jax", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"teleop-jax {__version__}")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks for errors")
@@ -104,8 +104,6 @@ def _exit_interrupted(code: int) -> None:
     still be at work, and finalising the interpreter under them crashed it (exit 139 after Ctrl-C
     or SIGTERM during `train`, 3 times in 8 measured). The exit handlers run first (cmdstanpy
     removes Prophet's working folder there)."""
-    import atexit
-
     atexit._run_exitfuncs()
     sys.stdout.flush()
     sys.stderr.flush()

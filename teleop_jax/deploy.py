@@ -38,10 +38,28 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
+from .conditions import CONTACT_STIFFNESS, OPERATOR, default_conditions, held_out_rollouts
+from .ensemble import run as runlib
 from .errors import UserError
+from .evaluate import PLANT, evaluate
 from .io.files import read_bytes
+from .io.inputs import check_dataset_file
+from .io.jsonfile import dumps, to_jsonable
+from .io.toml import read_toml
+from .learned import finetune as ft
+from .learned import run as causal
+from .learned.channel import zero_residual_channel
+from .learned.data import causal_data
+from .learned.finetune import FinetuneConfig
+from .learned.load import causal_channel
+from .learned.run import test_predictions
+from .models.metrics import per_output
+from .sim import DelayLineChannel, PARAM_NAMES, PassivityControlled, modified_wave, params_from_dict
+from .sim.observer import in_the_loop
+from .verify.leaderboard import paired_ratio
 
 SELECTION_SEED = 2      # offset of the selection's held-out rollouts (verify reports on 0, its own choices on 1)
 ANALYTIC = "analytic"
@@ -77,8 +95,6 @@ class DeploySettings:
 
     def finetune_config(self):
         """The `learned.finetune.FinetuneConfig` of these settings (in the loop where it is deployed)."""
-        from .learned.finetune import FinetuneConfig
-
         try:
             return FinetuneConfig(**self.finetune, observer_pass_time=self.pass_time, inside_controller=True)
         except TypeError as err:
@@ -94,7 +110,6 @@ def read_settings(path=None) -> DeploySettings:
     `path` the defaults. Unknown keys are an error naming them."""
     if path is None:
         return DeploySettings()
-    from .io.toml import read_toml
 
     table = read_toml(path, "deploy config")
     unknown = sorted(set(table) - {"deploy", "finetune", "selection"})
@@ -152,10 +167,6 @@ class Envelope:
     @classmethod
     def of(cls, params, finetune=None) -> "Envelope":
         """The dataset's loop `params` (`sim.Params`), widened by what fine-tuning's batches held."""
-        from .conditions import CONTACT_STIFFNESS, OPERATOR
-        from .evaluate import PLANT
-        from .sim import PARAM_NAMES
-
         plant = {k: float(getattr(params, k)) for k in PLANT}
         if finetune is not None and finetune.iterations > 0:
             if finetune.contact_share > 0:
@@ -220,9 +231,6 @@ class Deployed:
 def deployment(channel, record: dict) -> Deployed:
     """The `Deployed` of a causal channel by a deployment record: its residuals scaled by the
     record's factors (master, slave), placed as the record says."""
-    from .sim import DelayLineChannel, PassivityControlled, modified_wave
-    from .sim.observer import in_the_loop
-
     f = record["factors"]
     scaled = channel.scaled_residuals(f["master"], f["slave"])
     # Off its loop the observer's settings and the playout buffers are as untested as the residual:
@@ -237,8 +245,6 @@ def deployment(channel, record: dict) -> Deployed:
 # --------------------------------------------------------------------------- the selection
 
 def _conditions(data_config, names):
-    from .conditions import default_conditions
-
     main, extra = default_conditions(data_config)
     known = {c.name: c for c in main + extra}
     missing = [n for n in names if n not in known]
@@ -252,8 +258,6 @@ def validation_parts(bases: dict, cdata) -> dict:
     at every usable step of the dataset's validation slice (never the test part), the streaming
     functions scanned over its trajectories. A residual factor f gives analytic + f·residual
     (the residual is linear in its gain), so every candidate's offline score is free."""
-    from .learned.run import test_predictions
-
     steps = np.argwhere(cdata.bands["validation"] & cdata.usable)
     view = dataclasses.replace(cdata, test_steps=steps)
     out = {}
@@ -271,13 +275,6 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
     part on the validation slice, output by output. Returns ``{"base", "factors", "rows",
     "conditions", "rollouts", "duration_s", "seed"}``; `rows` has one entry per candidate with its
     per-condition figures and ratios to the analytic part."""
-    from .evaluate import evaluate
-    from .learned.channel import zero_residual_channel
-    from .models.metrics import per_output
-    from .conditions import OPERATOR, held_out_rollouts
-    from .sim.observer import in_the_loop
-    from .verify.leaderboard import paired_ratio
-
     sel = settings.selection
     conditions = _conditions(data_config, sel.conditions)
     setup, force = held_out_rollouts(data_config, sel.rollouts, sel.duration, seed=SELECTION_SEED)
@@ -351,16 +348,6 @@ def linear_only(channel):
 def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet: bool = False) -> dict:
     """Fine-tune, select and record the deployment of the network-causal run `run_dir` in place
     (module doc). Returns the record written into the manifest."""
-    import jax
-
-    from .ensemble import run as runlib
-    from .io.inputs import check_dataset_file
-    from .io.jsonfile import dumps, to_jsonable
-    from .learned import finetune as ft
-    from .learned import run as causal
-    from .learned.data import causal_data
-    from .sim import params_from_dict
-
     settings = settings or DeploySettings()
     check_settings(settings)
     run_dir = Path(run_dir)
@@ -465,9 +452,6 @@ def markdown(report: dict) -> str:
 def deployed_base(run, dt: float | None = None):
     """(the causal channel whose residuals the deployment of run folder `run` scales, its record):
     the run's fit, or its fine-tuned parameters (`deploy`)."""
-    from .learned import run as causal
-    from .learned.load import causal_channel
-
     manifest = causal.read_manifest(run)
     record = manifest.get("deployment")
     if not record:

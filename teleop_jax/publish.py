@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 
+from .io.atomic import save_figure as save
+
 OUTPUTS = ("N1", "M2")
 LEARNER_LABELS = {"prophet_lstm": "LSTM+Prophet", "lstm_kmeans_rf": "LSTM+K-means+RF", "cnn_lstm": "LSTM+CNN",
                   "stack": "Meta Model (XGBoost)"}
@@ -138,7 +140,6 @@ def save_figure(fig, stem) -> list[str]:
     """`fig` as `stem`.png and `stem`.pdf (through the atomic writer); the two paths."""
     import matplotlib.pyplot as plt
 
-    from .io.atomic import save_figure as save
 
     paths = [f"{stem}.png", f"{stem}.pdf"]
     save(fig, paths[0], dpi=110)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ..io.jsonfile import dumps
+
 
 # the command's line in `teleop-jax --help`
 HELP = "inspect stored datasets"
@@ -19,7 +21,6 @@ def add_parser(sub) -> None:
 
 def run_info(args) -> int:
     from ..data.dataset import format_summary, summarize
-    from ..io.jsonfile import dumps
 
     summary = summarize(args.path, verify=not args.no_verify)
     print(dumps(summary, sort_keys=False) if args.json else format_summary(summary))

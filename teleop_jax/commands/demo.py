@@ -16,7 +16,9 @@ A stage whose output is already complete is kept (rerun after a kill to resume);
 
 from __future__ import annotations
 
-from ..pipeline import STAGES
+from ..errors import UserError
+from ..pipeline import STAGES, demo
+from .generate import field_names_help
 
 
 # the command's line in `teleop-jax --help`
@@ -24,8 +26,6 @@ HELP = "the main job on the embedded small default: a run folder with report and
 
 
 def add_parser(sub) -> None:
-    from .generate import field_names_help
-
     p = sub.add_parser("demo", help=HELP,
                        description=__doc__.splitlines()[0])
     p.add_argument("--out", default="runs/demo", help="run folder")
@@ -48,8 +48,6 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from ..data.config import parse_overrides
-    from ..errors import UserError
-    from ..pipeline import demo
 
     if args.tune_trials < 1:                     # here, not after the responses and data stages
         raise UserError(f"--tune-trials must be >= 1, got {args.tune_trials}")

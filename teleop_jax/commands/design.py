@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
+from ..errors import UserError
+from ..io.atomic import check_output, write_text
 from ..io.files import make_dirs
+from ..io.jsonfile import write_json
 
 
 # the command's line in `teleop-jax --help`
@@ -32,17 +36,10 @@ def add_parser(subparsers) -> None:
 
 
 def _write_json(path: Path, data) -> None:
-    from ..io.jsonfile import write_json
-
     write_json(path, data, indent=1, sort_keys=False)
 
 
 def run(args) -> int:
-    import dataclasses
-
-    from ..errors import UserError
-    from ..io.atomic import check_output, write_text
-
     # before anything is imported or compiled: a design resumes its own folder, so it may exist
     out = check_output(args.out, overwrite=True, folder=True, what="--out")
     if args.iterations is not None and args.iterations < 1:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import io
 import shlex
 import sys
 import time
@@ -10,7 +11,7 @@ from pathlib import Path
 
 from ..errors import UserError
 from ..io.files import read_bytes, remove
-from ..io.jsonfile import read_json
+from ..io.jsonfile import dumps, read_json, to_jsonable
 from . import settings
 
 
@@ -199,9 +200,6 @@ def _files(source, cfg, params, result, report, old_metrics, rescored, record) -
     """What the new run folder gets beside the source's files: the parameter files of `params`
     (per side, in the source's layout), the re-scored metrics (with a line saying the run was
     fine-tuned) and finetune.json / .md / .png."""
-    import io
-
-    from ..io.jsonfile import dumps, to_jsonable
     from ..learned import finetune as ft
     from ..learned import finetune_report as ft_report
     from ..learned import run as causal

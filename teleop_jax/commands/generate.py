@@ -6,6 +6,9 @@ import sys
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.atomic import check_output
+from ..io.jsonfile import dumps
+from ..pipeline import generate_data
 
 
 # the command's line in `teleop-jax --help`
@@ -75,9 +78,6 @@ def build_configs(args) -> list:
 
 def run(args) -> int:
     from ..data.dataset import format_summary, generate_dataset
-    from ..io.atomic import check_output
-    from ..io.jsonfile import dumps
-    from ..pipeline import generate_data
 
     configs = build_configs(args)           # every config is validated before any work starts
     outs = [Path(args.out.replace("{noise_power}", f"{c.noise_power:g}")) for c in configs]

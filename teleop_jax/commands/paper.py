@@ -13,7 +13,11 @@ or `--data`, its `verify.json` if present, the sweep of `--sweep` if given). Wri
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from ..errors import UserError
+from ..io.atomic import check_output
+from ..pipeline import paper, paper_pipeline
 
 
 # the command's line in `teleop-jax --help`
@@ -35,11 +39,6 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    from ..io.atomic import check_output
-    from ..pipeline import paper, paper_pipeline
-
     out = Path(args.out)
     if args.run is None:
         if args.data or args.sweep:

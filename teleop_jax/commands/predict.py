@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 
 from ..errors import UserError
+from ..io.atomic import check_output
+from ..io.jsonfile import read_json, to_jsonable
 
 
 # the command's line in `teleop-jax --help`
@@ -36,7 +38,6 @@ def _diff(a, b, path=""):
 
 
 def run(args) -> int:
-    from ..io.atomic import check_output
     from ..learned.load import recipe_of
 
     if args.json:                                   # before the scoring, not after it
@@ -70,8 +71,6 @@ def _report(args, same_data: bool, metrics: dict, stored: dict, payload: dict, l
 
 def run_causal(args) -> int:
     from ..ensemble import run as runlib
-    from ..io.jsonfile import to_jsonable
-    from ..io.jsonfile import read_json
     from ..learned import run as causal
     from ..learned.data import causal_data
 
@@ -99,7 +98,6 @@ def run_causal(args) -> int:
 
 def run_paper(args) -> int:
     from ..ensemble import run as runlib
-    from ..io.jsonfile import to_jsonable
 
     stack, info, ridge, stored = runlib.read_run(args.run_dir)
     ds, prep = runlib.load_data(args.data, info["dataset"]["window"], info["dataset"]["stride"])

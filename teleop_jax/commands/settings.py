@@ -13,6 +13,7 @@ from __future__ import annotations
 import tomllib
 
 from ..errors import UserError
+from ..io.toml import read_toml
 
 
 def add_arguments(p, name: str, settings: dict) -> None:
@@ -35,8 +36,6 @@ def _value(text: str):
 def resolve(args, name: str, settings: dict) -> dict:
     """The settings of `args` (defaults, then --config's table, then every --set), also set as
     attributes of `args`; returns them all, resolved."""
-    from ..io.toml import read_toml
-
     values = {k: s[0] for k, s in settings.items()}
     kinds = {k: s[2] if len(s) > 2 else type(s[0]) for k, s in settings.items()}
     chosen = {}

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UserError
+from ..io.atomic import FIGURE_SUFFIXES, check_distinct, check_output, save_npz
+from ..io.inputs import load_array
 
 SIGNAL_HELP = "t,x_m,v_m,x_s,v_s,F_h,F_e,M1,M2,N1,N2,T_f,T_b,E (and age_f,age_b: the age of what each side holds)"
 UNITS = {"x_m": "m", "x_s": "m", "v_m": "m/s", "v_s": "m/s", "E": "J", "F_h": "N", "F_e": "N", "T_f": "s",
@@ -138,7 +140,6 @@ def parse_loss(text: str):
 
 def network_from_args(args):
     """The packet network of the flags (`sim.packets`), or None for the interpolated lines."""
-    from ..io.inputs import load_array
     from ..sim.packets import Bernoulli, PacketNetwork, Trace
 
     if getattr(args, "network", None):
@@ -157,7 +158,6 @@ def network_from_args(args):
 
 def scenario_from_args(args):
     """The `Scenario` of the simulate flags: files read here (the file boundary), the rest typed."""
-    from ..io.inputs import load_array
     from ..scenario import build_scenario
 
     if not (args.dt > 0 and math.isfinite(args.dt)):
@@ -223,7 +223,6 @@ def summary_line(records: dict) -> str:
 
 
 def run(args) -> int:
-    from ..io.atomic import FIGURE_SUFFIXES, check_distinct, check_output, save_npz
     from ..scenario import divergence_message, run_scenario
 
     check_distinct(("--out", args.out), ("--plot", args.plot))          # before any work

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ..pipeline import sweep
+
 
 # the command's line in `teleop-jax --help`
 HELP = "sweep delay / jitter / noise / stiffness over the channels, with resume"
@@ -18,7 +20,5 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from ..pipeline import sweep
-
     sweep(args.config, args.out, fresh=args.fresh)
     return 0

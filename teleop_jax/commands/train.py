@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from .. import recipes
 from ..errors import UserError
+from ..pipeline import train
 
 
 # the command's line in `teleop-jax --help`
@@ -48,9 +50,6 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from .. import recipes
-    from ..pipeline import train
-
     learners = None if args.learners is None else [s.strip() for s in args.learners.split(",") if s.strip()]
     if learners is not None and not learners:
         raise UserError("--learners names no learner")

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..pipeline import tune
+
 
 
 # the command's line in `teleop-jax --help`
@@ -55,8 +57,6 @@ def default_out(learner: str, storage: str | None) -> Path:
 
 
 def run(args) -> int:
-    from ..pipeline import tune
-
     out = Path(args.out) if args.out is not None else default_out(args.learner, args.storage)
     body = tune(args.data, out, learner=args.learner, trials=args.trials, recipe=args.recipe, preset=args.preset,
                 storage=args.storage, study=args.study, window=args.window, stride=args.stride, seed=args.seed,

@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 
 from ..errors import UserError
-from ..pipeline import QUICK_DURATION_S, QUICK_ROLLOUTS
+from ..io.atomic import write_text
+from ..pipeline import QUICK_DURATION_S, QUICK_ROLLOUTS, passive_shares_line, verify
 from ..recipes.suite import DEFAULTS, SIZES
 from . import settings
 
@@ -110,9 +111,6 @@ def trust_of(values) -> tuple | None:
 
 
 def run(args) -> int:
-    from ..io.atomic import write_text
-    from ..pipeline import passive_shares_line, verify
-
     resolved = settings.resolve(args, "verify", SETTINGS)
     trust = args.trust
     result = verify(args.run_dir, data=args.data, out=args.out, quick=args.quick, rollouts=args.rollouts,

@@ -16,6 +16,9 @@ import math
 from typing import Any
 
 from ..errors import UserError
+from ..io.toml import read_toml
+from ..sim.channels import LAWS
+from ..sim.params import params_from_dict
 
 FORCE_KINDS = ("step", "sine", "multisine", "chirp", "spline", "mixture")
 RECORD_MODES = {
@@ -151,7 +154,6 @@ def validate(c: DataConfig) -> None:
         _fail(f"decimate {c.decimate} must divide the number of steps {c.n_steps}")
     if c.min_frequency >= c.max_frequency:
         _fail(f"min_frequency {c.min_frequency} must be below max_frequency {c.max_frequency}")
-    from ..sim.channels import LAWS
     if c.channel not in LAWS:
         _fail(f"channel must be one of {list(LAWS)} (an analytic law generates the data), got {c.channel!r}")
     if c.noise_mode not in ("in_loop", "measurement"):
@@ -177,7 +179,6 @@ def validate(c: DataConfig) -> None:
         _fail("at least one force kind needs a positive weight")
     if len(set(c.kind_names())) != len(c.kinds):
         _fail("force kinds are listed twice")
-    from ..sim.params import params_from_dict
     try:
         params_from_dict(dict(c.params))
     except ValueError as err:
@@ -317,8 +318,6 @@ def load_config(path, overrides: dict | None = None) -> DataConfig:
     """A TOML dataset config. ``preset = "small"`` (or "paper") picks the base; every other key
     (top level or inside any table, e.g. ``[simulation]``, ``[disturbance]``, ``[forces]``,
     ``[preprocessing]``) overrides one field; ``[params]`` overrides plant parameters."""
-    from ..io.toml import read_toml
-
     flat = _flatten_toml(read_toml(path))
     base_name = flat.pop("preset", None)
     values = dict(PRESETS[base_name]) if base_name is not None and base_name in PRESETS else {}

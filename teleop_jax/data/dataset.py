@@ -9,11 +9,15 @@ import time
 from pathlib import Path
 from typing import Callable, Iterable
 
+import jax
 import numpy as np
 
 from ..errors import UserError
 from ..io import store
+from ..io.atomic import check_output
 from .config import DataConfig, config_from_dict
+from .generate import SNRAccumulator, assign_kinds, generate_chunks, learning_arrays
+from .windows import make_splits, prepare
 
 
 @dataclasses.dataclass
@@ -35,16 +39,12 @@ class StoredDataset:
         return (self.arrays["status/ideal"] < 0) & (self.arrays["status/disturbed"] < 0)
 
     def learning_arrays(self):
-        from .generate import learning_arrays
-
         return learning_arrays(self.config, self.arrays)
 
     def prepare(self, **overrides):
         """Splits, scalers and outlier rule (defaults from the stored config; `overrides` such as
         window=, stride=, test_fraction=, validation_fraction=, n_folds=, drop_outliers=,
         outlier_quantile=, outlier_margin=)."""
-        from .windows import prepare
-
         c = self.config
         options = dict(window=c.window, stride=c.stride, test_fraction=c.test_fraction,
                        validation_fraction=c.validation_fraction, n_folds=c.n_folds, drop_outliers=c.drop_outliers,
@@ -79,8 +79,6 @@ PREPARE_LIMIT = 50_000_000  # samples: above this, info skips the outlier pass (
 
 def summarize(path, verify: bool = True) -> dict:
     """Everything `data info` prints, as a dict."""
-    from .windows import make_splits
-
     ds = load_dataset(path, verify=verify, signals=())
     c, healthy = ds.config, ds.healthy
     kinds = ds.kinds
@@ -191,11 +189,6 @@ def generate_dataset(config: DataConfig, path, *, n_devices: int | None = None, 
 
     Under ``jax.distributed`` (several processes) every process must call this; they share the
     simulation, process 0 alone writes the file and returns the hash, the others return None."""
-    import jax
-
-    from ..io.atomic import check_output
-    from .generate import SNRAccumulator, assign_kinds, generate_chunks
-
     path = Path(path)
     writer = jax.process_index() == 0
     if writer:                                           # before any work starts

@@ -11,6 +11,7 @@ import dataclasses
 import math
 from pathlib import Path
 
+from ..channels import check_name, needs_run
 from ..errors import UserError
 from ..io.toml import read_toml
 from ..sim import PARAM_NAMES
@@ -159,7 +160,6 @@ class DesignConfig:
 
     def validate(self) -> "DesignConfig":
         p = self.problem
-        from ..channels import check_name, needs_run
 
         check_name(p.channel)
         if needs_run(p.channel):

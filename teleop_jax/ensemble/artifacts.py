@@ -20,8 +20,12 @@ missing or altered file is a `UserError` naming the problem.
 from __future__ import annotations
 
 import dataclasses
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
+from flax import serialization
+
+from teleop_jax.ensemble.stacking import StackedModel
 from teleop_jax.errors import UserError
 from teleop_jax.io.manifest import ManifestReader, ManifestWriter, read_manifest
 from teleop_jax.models import config as cfg
@@ -48,16 +52,12 @@ def _config_from(d):
 
 
 def _save_net(out: ManifestWriter, rel: str, net: NetModel) -> dict:
-    from flax import serialization
-
     out.bytes(rel, serialization.msgpack_serialize({"params": net.params}))
     return {"file": rel, "net": _config_dict(net.net), "window": net.window, "eval_batch": net.eval_batch,
             "best_val": net.best_val, "best_epoch": net.best_epoch, "epochs": net.epochs}
 
 
 def _load_net(inp: ManifestReader, d: dict) -> NetModel:
-    from flax import serialization
-
     params = serialization.msgpack_restore(inp.bytes(d["file"]))["params"]
     best_val = float("nan") if d["best_val"] is None else float(d["best_val"])   # JSON has no NaN: null
     return NetModel(_config_from(d["net"]), params, int(d["window"]), int(d["eval_batch"]), best_val,
@@ -104,8 +104,6 @@ def _load_learner(inp: ManifestReader, name: str, d: dict):
 
 
 def _versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
     out = {}
     for pkg in ("teleop-jax", "jax", "flax", "numpy", "prophet", "xgboost", "scikit-learn"):
         try:
@@ -154,7 +152,6 @@ def load_stack(path):
     """The `StackedModel` of a folder written by `save_stack` (fold models are not kept)."""
     from xgboost import XGBRegressor
 
-    from teleop_jax.ensemble.stacking import StackedModel
 
     manifest, inp = _read(path, "stack")
     base = {name: _load_learner(inp, name, manifest["base"][name]) for name in manifest["learners"]}

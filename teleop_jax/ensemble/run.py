@@ -25,9 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from teleop_jax.data.windows import Scaler
+from teleop_jax.data.dataset import load_dataset
+from teleop_jax.data.windows import Scaler, gather
+from teleop_jax.ensemble.artifacts import load_stack
+from teleop_jax.ensemble.stacking import score_stack, timeline_times
 from teleop_jax.errors import UserError
 from teleop_jax.io.files import read_bytes
+from teleop_jax.io.jsonfile import read_json
 from teleop_jax.models import metrics as metrics_lib
 
 RUN_FORMAT = "teleop-jax.train-run"
@@ -71,8 +75,6 @@ class Scalers:
 
 def load_data(path, window: int | None = None, stride: int | None = None):
     """(dataset, prepared) with the dataset's own preprocessing, window / stride overridable."""
-    from teleop_jax.data.dataset import load_dataset
-
     ds = load_dataset(path)
     overrides = {k: v for k, v in (("window", window), ("stride", stride)) if v is not None}
     prep = ds.prepare(**overrides)
@@ -84,9 +86,6 @@ def load_data(path, window: int | None = None, stride: int | None = None):
 
 def split(ds, prep, name: str, scalers: Scalers) -> Split:
     """The rows of split `name`, standardised with `scalers` (the run's, not necessarily `prep`'s)."""
-    from teleop_jax.data.windows import gather
-    from teleop_jax.ensemble.stacking import timeline_times
-
     windows = prep.splits.windows[name]
     if windows.shape[0] == 0:
         raise UserError(f"{ds.path}: split {name!r} holds no window")
@@ -126,8 +125,6 @@ def score(stack, data: Split, scalers: Scalers, ridge, registry=None) -> dict:
     """Test metrics of the stack and every refit base learner (`stacking.score_stack`) and of both
     baselines, with inference seconds per learner. The same code runs in `train` and `predict`, so
     the numbers agree."""
-    from teleop_jax.ensemble.stacking import score_stack
-
     report = score_stack(stack, data.X, data.y, mean=scalers.out_mean, scale=scalers.out_scale, t=data.t,
                          registry=registry)
     out, inference = report["metrics"], report["inference_s"]
@@ -186,9 +183,6 @@ def sha256(data: bytes) -> str:
 
 def read_run(path):
     """(stack, run info, ridge, stored metrics) of a run folder; any problem is a one-line UserError."""
-    from teleop_jax.ensemble.artifacts import load_stack
-    from teleop_jax.io.jsonfile import read_json
-
     root = Path(path)
     if not root.is_dir():
         raise UserError(f"run folder {root} does not exist")

@@ -28,6 +28,7 @@ from teleop_jax.errors import UserError
 from teleop_jax.models import checks
 from teleop_jax.models.config import N_INPUTS, N_OUTPUTS, MetaConfig
 from teleop_jax.models.learners import LEARNERS, fit_times, predict_times
+from teleop_jax.models.metrics import evaluate
 
 DEFAULT_LEARNERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
 
@@ -173,8 +174,6 @@ def score_stack(model: StackedModel, X, y, *, mean, scale, standardised_input: b
 
     Returns {"metrics": {learner: ..., "stack": ...}, "inference_s": {learner: s, "meta": s,
     "stack": s}, "inference_per_window_s", "n_rows"}."""
-    from teleop_jax.models.metrics import evaluate
-
     registry = LEARNERS if registry is None else registry
     X = checks.windows(X, "X", n_channels=N_INPUTS, window=model.window)
     y = checks.targets(y, X.shape[0], "y", n_outputs=N_OUTPUTS)

@@ -20,11 +20,20 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import time
+import warnings
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import UserError
+from ..io.atomic import write_text
 from ..io.files import file_lock
+from ..io.jsonfile import dumps
+from ..models import presets
+from ..models import train as train_lib
+from ..models.learners import LEARNERS
 
 TUNABLE = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
 
@@ -95,8 +104,6 @@ def _creation_lock(url: str):
 
 def open_storage(url: str, heartbeat: int = 30):
     """An RDBStorage for `url`; SQLite waits for locks (several workers) instead of failing."""
-    import warnings
-
     import optuna
 
     kwargs = {}
@@ -127,8 +134,6 @@ def open_storage(url: str, heartbeat: int = 30):
 
 def safe_url(url: str) -> str:
     """The URL without a password."""
-    import re
-
     return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", url)
 
 
@@ -151,12 +156,8 @@ def n_complete(study) -> int:
 
 def make_objective(learner: str, preset: str, data, quiet: bool = True):
     """Objective of one learner on (fit, validation) `data` = (Xf, yf, tf, Xv, yv, tv)."""
-    import numpy as np
     import optuna
 
-    from ..models import presets
-    from ..models import train as train_lib
-    from ..models.learners import LEARNERS
 
     Xf, yf, tf, Xv, yv, tv = data
     base = presets.learner_configs(preset)[learner]
@@ -209,9 +210,6 @@ def write_best(study, learner: str, preset: str, path: Path, storage_url: str, r
                params_of=best_params) -> dict:
     """The best trial's parameters, in the `train --params` format (`params_of(learner,
     trial params, preset)`: the recipe's), to `path` (.json or .toml)."""
-    from ..io.atomic import write_text
-    from ..io.jsonfile import dumps
-
     best = study.best_trial
     params = params_of(learner, best.params, preset)
     body = {"learner": learner, "recipe": recipe, "study": study.study_name, "storage": safe_url(storage_url),

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UserError, os_error
+from .atomic import write_text
 
 
 def to_jsonable(obj, *, allow_nan: bool = False):
@@ -41,8 +42,6 @@ def dumps(obj, *, allow_nan: bool = False, indent: int | None = 2, sort_keys: bo
 
 def write_json(path, obj, *, allow_nan: bool = False, indent: int | None = 2, sort_keys: bool = True) -> None:
     """`obj`, made JSON-safe by `to_jsonable`, written atomically to `path`."""
-    from .atomic import write_text
-
     write_text(path, dumps(obj, allow_nan=allow_nan, indent=indent, sort_keys=sort_keys))
 
 

@@ -36,6 +36,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from .. import __version__
 from ..errors import UserError
 from .atomic import atomic_path
 from .jsonfile import to_jsonable
@@ -107,8 +108,6 @@ def write_dataset(path, config, chunks: Iterable[tuple[int, dict]], *, kinds: np
     accumulator) and stored. Returns the content hash. Chunks must cover every trajectory once,
     in order: anything else is an error and leaves no file behind.
     """
-    from .. import __version__
-
     h5 = _h5py()
     path = Path(path)
     if compression not in COMPRESSIONS:

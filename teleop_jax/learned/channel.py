@@ -19,8 +19,9 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
-from ..sim.channels import ChannelBase, Ports, freeze
 from ..sim import received as feat
+from ..sim.channels import ChannelBase, Ports, freeze
+from .model import Side, check_trust
 
 
 @struct.dataclass
@@ -70,8 +71,6 @@ class CausalChannel(ChannelBase):
         """The same channel with both sides' residuals trusted over `trust` (`model.Side.trust_weight`;
         () everywhere; None keeps the run's own): a setting of where to deploy the residual, not of
         what was learned."""
-        from .model import check_trust
-
         if trust is None:
             return self
         trust = check_trust(trust)
@@ -97,8 +96,6 @@ class CausalChannel(ChannelBase):
 
 def zero_residual_channel(nominal: float) -> "CausalChannel":
     """The analytic part alone (no learning): the modified wave law through playout buffers at T0."""
-    from .model import Side
-
     zero, one = jnp.float32(0.0), jnp.float32(1.0)
     zeros = jnp.zeros(feat.N_FEATURES, jnp.float32)          # float32 as trained, also under --x64
     empty = {"mean": zeros, "scale": jnp.ones(feat.N_FEATURES, jnp.float32), "out_mean": zero,

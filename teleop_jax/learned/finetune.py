@@ -56,12 +56,16 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from ..errors import UserError
 # the batches and the checkpoint live beside this module; their names are this module's too (ft.draw_batch, ...)
 from .finetune_batch import (SIGNALS, Batch, _gap, contact_mask, draw_batch, forces,  # noqa: F401
                              heldout_batch, operator_mask, sim_config, training_batch)  # noqa: F401
 from .finetune_checkpoint import _checkpoint, check_checkpoint, fingerprint, read_checkpoint  # noqa: F401
+from ..sim import DelayLineChannel, modified_wave, rollout, simulate
+from ..sim.channels import Wrapper
+from ..sim.observer import in_the_loop
 
 LEARNABLE = ("lin_w", "lin_b", "local_w", "blend", "nets", "residual_gain")
 GAIN = "residual_gain"                # its own learning rate (`FinetuneConfig.gain_learning_rate`)
@@ -155,8 +159,6 @@ def optimiser(settings: tuple, params):
     """Adam after global-norm clipping on the learnable leaves, Adam at its own rate on the
     residual gains, zero updates elsewhere; `settings` = (learning_rate, clip_norm, learn,
     gain_learning_rate) (`FinetuneConfig.optimiser`)."""
-    import optax
-
     learning_rate, clip_norm, learn, gain_rate = settings
     inner = optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate))
     return optax.multi_transform({"train": inner, "gain": optax.adam(gain_rate), "fixed": optax.set_to_zero()},
@@ -191,16 +193,12 @@ def deployed(channel, data_config, cfg: FinetuneConfig):
     `cfg.inside_controller` that inside the two-port passivity controller
     (`PassivityControlled.around`, the `+pc` channel verify reports), so that what is tuned is
     what is deployed rather than what the controller then corrects."""
-    from ..sim.observer import in_the_loop
-
     return in_the_loop(channel, pass_time=cfg.observer_pass_time, sample_time=data_config.noise_sample_time,
                        controller=cfg.inside_controller)
 
 
 def with_params(channel, params):
     """`channel` with the learned channel's parameters `params`, also through wrappers (the observer)."""
-    from ..sim.channels import Wrapper
-
     if isinstance(channel, Wrapper):
         return channel.replace(inner=with_params(channel.inner, params))
     return channel.replace(params=params)
@@ -299,8 +297,6 @@ def terms_of(records, status, ideal, weights: LossWeights, wave=None) -> dict:
 
 def loss_terms(params, channel, batch: Batch, config, weights) -> dict:
     """The closed-loop loss of `channel` with parameters `params` on `batch` (differentiable in `params`)."""
-    from ..sim import rollout
-
     records, status = rollout(batch.plant, batch.drive, config, with_params(channel, params))
     return terms_of(records, status, batch.ideal, weights, batch.wave)
 
@@ -321,8 +317,6 @@ class Step(NamedTuple):
 def train_step(params, opt_state, channel, batch: Batch, config, weights, tx) -> Step:
     """One optimiser step; a non-finite loss or gradient leaves the parameters and the optimiser
     state as they were."""
-    import optax
-
     (_, terms), grads = jax.value_and_grad(_loss, has_aux=True)(params, channel, batch, config, weights)
     finite = jnp.isfinite(terms["loss"]) & jnp.all(jnp.asarray([jnp.all(jnp.isfinite(g))
                                                                 for g in jax.tree.leaves(grads)]))
@@ -388,7 +382,6 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
             f"{best_iteration})")
 
     held_out = heldout_batch(data_config, plant, cfg, eval_config)
-    from ..sim import DelayLineChannel, modified_wave
 
     reference = _floats(terms_of(*simulate_records(DelayLineChannel(modified_wave), held_out, eval_config),
                                  held_out.ideal, weights, held_out.wave))
@@ -434,8 +427,6 @@ def _line(t: dict) -> str:
 
 
 def simulate_records(channel, batch: Batch, config):
-    from ..sim import simulate
-
     return simulate(batch.plant, batch.drive, config, channel)
 
 

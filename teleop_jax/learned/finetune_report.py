@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..conditions import CONTACT_STIFFNESS, FORCE_SEED, OPERATOR, default_conditions, held_out_rollouts
+from ..evaluate import Condition, build_drive, public, summarise, tally_of
 from .finetune import TARGET_TEXT, LossWeights, draw_batch, sim_config, simulate_records, terms_of
 
 
@@ -24,8 +25,6 @@ def compare(channels: dict, data_config, plant, rollouts: int, duration: float, 
     channel's loss terms against the ideal response on those very rollouts, and the ideal response
     itself (the modified wave channel on the ideal network) for reference. One simulation per
     channel (the three conditions in one batch, recorded)."""
-    from ..evaluate import Condition, build_drive, public, summarise, tally_of
-
     say = progress or (lambda message: None)
     c = data_config
     setup, force = held_out_rollouts(c, rollouts, duration)

@@ -10,13 +10,12 @@ from __future__ import annotations
 import functools
 
 from ..errors import UserError
+from . import run as causal
 
 NOT_CAUSAL = "not network-causal: reads the remote port's current sample"
 
 
 def recipe_of(run) -> str:
-    from . import run as causal
-
     return causal.RECIPE if causal.is_causal(causal.read_manifest(run)) else "paper"
 
 
@@ -29,8 +28,6 @@ def check_sample_time(run, sample_time: float, dt: float | None) -> None:
 @functools.lru_cache(maxsize=4)
 def causal_channel(run: str, dt: float | None = None):
     """The `CausalChannel` of a network-causal run folder (cached: loading and rebuilding is slow)."""
-    from . import run as causal
-
     channel, manifest = causal.load(run)
     check_sample_time(run, float(manifest["dataset"]["sample_time"]), dt)
     return channel

@@ -25,15 +25,25 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import serialization
 
+from .. import __version__
 from ..errors import UserError
+from ..io.atomic import atomic_dir, write_bytes
 from ..io.files import read_bytes
+from ..io.jsonfile import dumps, read_json, to_jsonable
+from ..models.config import MetaConfig, ProphetConfig
+from ..models.evaluators import ForestEval, ProphetEval, XGBTrees
+from ..models.metrics import evaluate
+from ..models.presets import config_dict
+from ..models.trees import ForestArrays
 from ..sim import received as feat
 from .channel import CausalChannel
 from .config import CausalConfig
 from .data import CausalData, causal_data
 from .fit import _net, check, fit_side
 from .model import Member, Side
+from .train import SequenceConfig
 
 RUN_FORMAT = "teleop-jax.train-run"
 CAUSAL_VERSION = 2
@@ -121,8 +131,6 @@ def error_breakdown(pred: dict, y, data: CausalData, models=("stack", "linear", 
 
 
 def score(channel: CausalChannel, data: CausalData, target_scaler) -> dict:
-    from ..models.metrics import evaluate
-
     start = time.perf_counter()
     pred = test_predictions(channel, data)
     seconds = time.perf_counter() - start
@@ -143,16 +151,12 @@ def _arrays_bytes(arrays: dict) -> bytes:
 def params_files(name: str, p: dict) -> dict:
     """The files of one side's array parameters: ``{name}.params.npz`` (everything but the
     networks) and ``{name}.nets.msgpack`` (the networks), name → bytes."""
-    from flax import serialization
-
     return {f"{name}.params.npz": _arrays_bytes({k: v for k, v in p.items() if k != "nets"}),
             f"{name}.nets.msgpack": serialization.msgpack_serialize(jax.tree.map(np.asarray, p["nets"]))}
 
 
 def read_params_files(name: str, files: dict) -> dict:
     """One side's array parameters back from the files of `params_files` (name → bytes)."""
-    from flax import serialization
-
     with np.load(io.BytesIO(files[f"{name}.params.npz"]), allow_pickle=False) as z:
         p = {k: jnp.asarray(z[k]) for k in z.files}
     p["nets"] = jax.tree.map(jnp.asarray, serialization.msgpack_restore(files[f"{name}.nets.msgpack"]))
@@ -184,9 +188,6 @@ def _side_files(fitted) -> tuple[dict, dict]:
 def save(out, fitted_sides: dict, info: dict, result: dict) -> Path:
     """The run folder, built under a hidden name and renamed at the end (`io.atomic.atomic_dir`);
     an existing `out` is replaced (the caller has checked that it may be)."""
-    from ..io.atomic import atomic_dir, write_bytes
-    from ..io.jsonfile import dumps, to_jsonable
-
     out = Path(out)
     files, sides = {}, {}
     for name, fitted in fitted_sides.items():
@@ -209,9 +210,6 @@ def save_derived(source, out, files: dict, manifest_updates: dict, drop=()) -> P
     `params_files`): the files the source's manifest lists, with `files` (name → bytes) replacing
     or joining them, every SHA-256 in the manifest recomputed and `manifest_updates` merged into
     it, and the files named in `drop` left out. Built under a hidden name and renamed at the end, as `save`."""
-    from ..io.atomic import atomic_dir, write_bytes
-    from ..io.jsonfile import dumps, to_jsonable
-
     source, out = Path(source), Path(out)
     manifest = read_manifest(source)
     data = {name: read_bytes(source / name) for name in manifest["files"] if name not in drop}
@@ -225,8 +223,6 @@ def save_derived(source, out, files: dict, manifest_updates: dict, drop=()) -> P
 
 
 def read_manifest(path) -> dict:
-    from ..io.jsonfile import read_json
-
     root = Path(path)
     if not root.is_dir():
         raise UserError(f"run folder {root} does not exist")
@@ -244,8 +240,6 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
     `prune` (the default, for the loop) members the combinations ignore are left out; without it
     every member stays (to score each one)."""
 
-    from ..models.trees import ForestArrays
-    from ..models.evaluators import ForestEval, ProphetEval, XGBTrees
 
     root = Path(path)
     manifest = read_manifest(root)
@@ -302,9 +296,6 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
 
 
 def config_from_dict(d: dict) -> CausalConfig:
-    from ..models.config import MetaConfig, ProphetConfig
-    from .train import SequenceConfig
-
     d = dict(d)
     d["prophet"] = ProphetConfig(**{k: (tuple(tuple(x) for x in v) if k == "seasonalities" else v)
                                     for k, v in d["prophet"].items()})
@@ -320,9 +311,6 @@ def config_from_dict(d: dict) -> CausalConfig:
 
 def train(ds, prep, cfg: CausalConfig, out, *, preset: str = "", progress=None) -> dict:
     """Fit both sides on a dataset, score them on the test steps and write the run folder."""
-    from .. import __version__
-    from ..models.presets import config_dict
-
     say = progress or (lambda message: None)
     start = time.perf_counter()
     data = causal_data(ds, prep, cfg.n_folds)

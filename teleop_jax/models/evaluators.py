@@ -16,6 +16,7 @@ import numpy as np
 from teleop_jax.dtypes import wide_float
 from teleop_jax.errors import UserError
 from teleop_jax.models import networks as nets
+from teleop_jax.models.learners import prophet_quiet
 from teleop_jax.models.trees import ForestArrays, tree_depth, walk_forest
 
 _DAYS_1970_TO_2000 = 10957          # pd.Timestamp("2000-01-01") − pd.Timestamp("1970-01-01"), days
@@ -151,7 +152,6 @@ class ProphetEval:
         row = {"ds": [pm.start]}
         for name in pm.extra_regressors:
             row[name] = [0.0]
-        from teleop_jax.models.learners import prophet_quiet
 
         with prophet_quiet():
             df = pm.setup_dataframe(pd.DataFrame(row))

@@ -24,6 +24,7 @@ import dataclasses
 import logging
 import warnings
 
+import jax
 import numpy as np
 
 from . import checks, train
@@ -64,8 +65,6 @@ def _train_nets(net, tc, x, y, masks, x_val, y_val, seed_offset=0):
 
 def _predict_stacked(models, x):
     """(M, n, d) predictions of M same-config networks on shared windows, one vmapped call."""
-    import jax
-
     stacked = jax.tree.map(lambda *a: np.stack(a), *[m.params for m in models])
     return train.predict(models[0].net, stacked, x, eval_batch=models[0].eval_batch, stacked=True)
 

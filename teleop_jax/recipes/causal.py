@@ -3,25 +3,37 @@ has arrived; the exact modified wave law through playout buffers plus learned re
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
+import jax
+
+from .. import deploy as deployment
+from ..ensemble import run as runlib
 from ..errors import UserError
+from ..evaluate import Setup
+from ..io.atomic import check_output
 from ..io.inputs import check_dataset_file
+from ..io.jsonfile import read_json
+from ..learned import config as causal_config
+from ..learned import run as causal
+from ..learned import tune as causal_tune
+from ..learned.data import causal_data
+from ..learned.load import causal_channel
+from ..learned.tune import overrides_from_params
+from ..models import presets
 from ..progress import printer, stage_timer
-from . import suite
+from ..publish import CAUSAL_LABELS
+from ..sim import SimConfig, params_from_dict
+from ..verify import closed_loop, report
+from ..verify import causal as evidence
+from ..verify.causal import report_markdown
+from . import Recipe, suite
 
 
 def fit(data, out, *, preset, params, learners, folds, window, stride, seed, overwrite, quiet) -> dict:
     """Fit the network-causal channel and write its run folder."""
-    import dataclasses
-
-    from ..ensemble import run as runlib
-    from ..io.atomic import check_output
-    from ..learned import config as causal_config
-    from ..learned import run as causal
-    from ..models import presets
-
     out = check_output(out, overwrite=overwrite, folder=True, what="run folder")
     cfg = causal_config.preset(preset, seed)
     changes = {"n_folds": folds}
@@ -52,8 +64,6 @@ def train(data, out, *, preset, params, learners, folds, gap, window, stride, se
     """`fit`, then the run's deployment (`teleop_jax.deploy`) with the settings of `deploy`: a
     `DeploySettings`, a TOML file, ``"default"`` for ``configs/deploy.toml``'s; None or ``"off"``:
     the fit alone. `gap` is the paper recipe's (here a held-out fold's gap is the side's window)."""
-    from .. import deploy as deployment
-
     settings = deploy if isinstance(deploy, deployment.DeploySettings) else (
         None if deploy in (None, "off") else deployment.read_settings(None if deploy == "default" else deploy))
     if settings is not None:
@@ -67,16 +77,6 @@ def train(data, out, *, preset, params, learners, folds, gap, window, stride, se
 
 def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer, quiet: bool,
            trust, select_gains: bool = False) -> dict:
-    import jax
-
-    from ..ensemble import run as runlib
-    from ..evaluate import Setup
-    from ..learned import run as causal
-    from ..learned.data import causal_data
-    from ..sim import SimConfig, params_from_dict
-    from ..verify import causal as evidence
-    from ..verify import closed_loop, report
-
     say, stages, start = stage_timer(quiet)
     channel, manifest = causal.load(run_dir)
     channel = channel.with_trust(trust)
@@ -119,11 +119,6 @@ def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer,
 
 
 def predictions(run_dir: Path, data_path: Path | None):
-    from ..ensemble import run as runlib
-    from ..io.jsonfile import read_json
-    from ..learned import run as causal
-    from ..learned.data import causal_data
-
     channel, manifest = causal.load(run_dir, prune=False)
     info = manifest["dataset"]
     data_path = Path(data_path or info["path"])
@@ -142,15 +137,10 @@ def predictions(run_dir: Path, data_path: Path | None):
 
 
 def objective(learner: str, preset: str, ds, prep, progress=None):
-    from ..learned import config as causal_config
-    from ..learned import tune as causal_tune
-
     return causal_tune.make_objective(learner, causal_config.preset(preset), ds, prep, progress=progress)
 
 
 def best_params(learner: str, trial_params: dict, preset: str) -> dict:
-    from ..learned.tune import overrides_from_params
-
     return {"causal": overrides_from_params(learner, trial_params)}
 
 
@@ -176,21 +166,14 @@ def summary(result: dict) -> str:
 
 
 def _verify_markdown(result: dict, figure_names: dict | None = None) -> str:
-    from ..verify.causal import report_markdown
-
     return report_markdown(result, figure_names)
 
 
 def _channel(run: str, dt: float | None = None):
-    from ..learned.load import causal_channel
-
     return causal_channel(run, dt)
 
 
 def _recipe():
-    from ..publish import CAUSAL_LABELS
-    from . import Recipe
-
     return Recipe(name="causal", train=train, verify=verify, predictions=predictions, objective=objective,
                   best_params=best_params, times=times, summary=summary, channel=_channel,
                   verify_markdown=_verify_markdown, study_prefix="teleop-jax-causal-", learner_labels=CAUSAL_LABELS,

@@ -8,22 +8,38 @@ import math
 import time
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import __version__
+from ..data.dataset import load_dataset
 from ..dtypes import wide_float
+from ..ensemble import tuning
+from ..ensemble import run as runlib
+from ..ensemble.artifacts import save_stack
+from ..ensemble.stacking import DEFAULT_LEARNERS, StackConfig, fit_stack, predict_stack
+from ..ensemble.tuning import best_params as paper_params
 from ..errors import UserError
+from ..io.atomic import atomic_dir, check_output, write_bytes, write_text
 from ..io.inputs import check_dataset_file
-from ..sim import WindowChannel
+from ..io.jsonfile import to_jsonable, write_json
+from ..learned.load import check_sample_time
+from ..models import presets
+from ..models import train as train_lib
+from ..models.learners import Learner, LEARNERS
+from ..plotting.verify import plot_jacobians
 from ..progress import Progress, printer, stage_timer
-from . import suite
+from ..publish import LEARNER_LABELS
+from ..sim import WindowChannel
+from ..verify import report
+from ..verify.ensemble_jax import EnsembleJax
+from ..verify.report import markdown
+from . import Recipe, suite
 
 
 def _registry(progress: Progress, configs: dict, n_folds: int):
     """The learners, wrapped so that training shows an epoch bar and out-of-fold prediction a fold bar."""
-    from ..models import train as train_lib
-    from ..models.learners import LEARNERS, Learner
-
     out = {}
     for name, learner in LEARNERS.items():
         def fit_members(X, y, masks, X_val, y_val, config=None, _name=name, _learner=learner, **kw):
@@ -51,14 +67,6 @@ def _registry(progress: Progress, configs: dict, n_folds: int):
 
 def fit(data, out, *, preset, params, learners, folds, gap, window, stride, seed, overwrite, quiet) -> dict:
     """The paper recipe: the stacked ensemble of Algorithms 1 to 5 on both ports' current windows."""
-    from .. import __version__
-    from ..ensemble import run as runlib
-    from ..ensemble.artifacts import save_stack
-    from ..ensemble.stacking import DEFAULT_LEARNERS, StackConfig, fit_stack
-    from ..io.atomic import atomic_dir, check_output, write_bytes, write_text
-    from ..io.jsonfile import to_jsonable, write_json
-    from ..models import presets
-
     out = check_output(out, overwrite=overwrite, folder=True, what="run folder")
     learners = tuple(DEFAULT_LEARNERS if learners is None else learners)
     bad = [n for n in learners if n not in DEFAULT_LEARNERS]
@@ -143,14 +151,6 @@ def train(data, out, *, preset, params, learners, folds, gap, window, stride, se
 
 def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer, quiet: bool, trust=None,
            select_gains: bool = False) -> dict:
-    import jax
-
-    from ..ensemble import run as runlib
-    from ..ensemble.stacking import predict_stack
-    from ..plotting.verify import plot_jacobians
-    from ..verify import report
-    from ..verify.ensemble_jax import EnsembleJax
-
     say, stages, start = stage_timer(quiet)
     stack, info, _ridge, _stored = runlib.read_run(run_dir)
     data = Path(data or info["dataset"]["path"])
@@ -225,8 +225,6 @@ def predictions(run_dir: Path, data_path: Path | None):
     """Test-split targets, base-learner (member) and stacked predictions, wave-channel outputs, in
     newtons. The dataset is the run's own (as its manifest records it)
     unless `data_path` is given."""
-    from ..ensemble import run as runlib
-    from ..ensemble.stacking import predict_stack
     stack, info, _, stored = runlib.read_run(run_dir)
     data_path = Path(data_path or info["dataset"]["path"])
     check_dataset_file(data_path, "pass --data")
@@ -245,11 +243,6 @@ def predictions(run_dir: Path, data_path: Path | None):
 @functools.lru_cache(maxsize=4)
 def channel(run: str, dt: float | None = None):
     """The paper-recipe run's stack as a `WindowChannel` (`paper_window_channel`; cached)."""
-    from ..data.dataset import load_dataset
-    from ..ensemble import run as runlib
-    from ..learned.load import check_sample_time
-    from ..verify.ensemble_jax import EnsembleJax
-
     stack, info, _, _ = runlib.read_run(run)
     sample_time = float(info["dataset"]["sample_time"])
     check_sample_time(run, sample_time, dt)
@@ -294,9 +287,6 @@ def paper_window_channel(ensemble, scalers, t0_nominal: float, dt: float, t_offs
 
 
 def objective(learner: str, preset: str, ds, prep, progress=None):
-    from ..ensemble import run as runlib
-    from ..ensemble import tuning
-
     scalers = runlib.Scalers.of(prep)
     fit_split = runlib.split(ds, prep, "fit", scalers)
     val = runlib.split(ds, prep, "validation", scalers)
@@ -304,8 +294,6 @@ def objective(learner: str, preset: str, ds, prep, progress=None):
 
 
 def best_params(learner: str, trial_params: dict, preset: str) -> dict:
-    from ..ensemble.tuning import best_params as paper_params
-
     return paper_params(learner, trial_params, preset)
 
 
@@ -314,8 +302,6 @@ def times(stored: dict) -> tuple[dict, dict]:
 
 
 def summary(result: dict) -> str:
-    from ..ensemble import run as runlib
-
     m = result["test"]["metrics"]
     r2 = lambda k: "/".join(f"{m[k]['standardised'][o]['r2']:.4f}" for o in runlib.OUTPUT_NAMES)  # noqa: E731
     names = [n for n in m if n not in ("stack", "ridge_baseline", "wave_baseline")]
@@ -325,15 +311,10 @@ def summary(result: dict) -> str:
 
 
 def _verify_markdown(result: dict, figure_names: dict | None = None) -> str:
-    from ..verify.report import markdown
-
     return markdown(result, figure_names)
 
 
 def _recipe():
-    from ..publish import LEARNER_LABELS
-    from . import Recipe
-
     return Recipe(name="paper", train=train, verify=verify, predictions=predictions, objective=objective,
                   best_params=best_params, times=times, summary=summary, channel=channel,
                   verify_markdown=_verify_markdown, study_prefix="teleop-jax-", learner_labels=LEARNER_LABELS,

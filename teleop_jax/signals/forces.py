@@ -7,6 +7,7 @@ into a generator.
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import Callable
 
@@ -165,8 +166,6 @@ def draw(gen: Callable, key, batch: int, t):
 
 
 def _check_kwargs(kind, fn, kwargs) -> dict:
-    import inspect
-
     params = {name: p for name, p in inspect.signature(fn).parameters.items() if name not in ("t", "key")}
     bad = sorted(set(kwargs) - set(params))
     if bad:

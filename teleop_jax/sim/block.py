@@ -55,6 +55,7 @@ import jax.numpy as jnp
 
 from .channels import DelayLineChannel, Lines
 from .rounding import add_compensated
+from .step import LoopState, _equations, step
 
 SUB = 10                # steps per matmul of the recurrence
 FALLBACK_LANES = 16     # trajectories of a tile a block may send through the step loop before it steps the whole tile
@@ -101,8 +102,6 @@ def _recurrence(config, params, law):
     """(A, H): the loop's step as ``s_j = A s_{j−1} + H r_j`` when the line reads are inputs, from the
     Jacobian of the two residuals (exact: they are affine) with respect to the previous state and the
     two velocities."""
-    from .step import _equations
-
     dtype = config.dtype
     zero = jnp.zeros((), dtype)
 
@@ -207,8 +206,6 @@ def _step_lanes(config, params, channel, carry: _Carry, lanes, k0, inputs, names
     step k0 for as many steps as `inputs` (batch-first force, delays, noise) have columns.
 
     Returns the per-lane records (S, n) of `names`, the final state and the n samples each line got."""
-    from .step import LoopState, step
-
     take = lambda a: jnp.take(a, lanes, axis=0, mode="clip")
     force, t_f, t_b, noise = (take(a) for a in inputs)
     n = force.shape[1]
@@ -260,8 +257,6 @@ def block_rollout(params, drive, config, channel):
 
 
 def _tile_rollout(params, drive, config, channel):
-    from .step import _equations
-
     L, r, dtype, dt = config.block, config.decimate, config.dtype, config.dt
     batch = drive.force.shape[0]
     n_blocks = config.n_steps // L

@@ -56,6 +56,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from .channels import DelayLineChannel, Ports, Wrapper, freeze, modified_wave
+from .passivity import PassivityControlled
 from .step import hold_steps
 
 
@@ -145,8 +146,6 @@ def behind_observer(channel, pass_time=PASS_TIME, charge=50.0, floor=10.0, sampl
 def in_the_loop(channel, *, pass_time: float | None, sample_time: float, controller: bool = True):
     """`channel` placed as it is deployed: behind the observer at `pass_time` on the noise clock
     `sample_time` (None: not behind it), inside the two-port passivity controller (`controller`)."""
-    from .passivity import PassivityControlled
-
     if pass_time is not None:
         channel = behind_observer(channel, pass_time=float(pass_time), sample_time=sample_time)
     return PassivityControlled.around(channel) if controller else channel

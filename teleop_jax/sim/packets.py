@@ -44,6 +44,7 @@ import numpy as np
 from flax import struct
 
 from ..errors import UserError
+from .step import Held
 
 WHOLE_STEP = 1e-3   # a delay within this many steps above a whole step arrives at that step (float rounding)
 
@@ -276,8 +277,6 @@ class Trace:
 
     def apply(self, key, drive, dt: float):
         """`drive` on this trace: its delays and packets replaced by the trace's (`key` unused)."""
-        from .step import Held
-
         del key
         batch, n_steps = drive.force.shape
         delay = jnp.broadcast_to(jnp.asarray(self.delay_profile(n_steps, dt)), (batch, n_steps))

@@ -66,6 +66,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from . import delay as delay_line
+from .affine import solve
 from .channels import Lines, PortAction, Ports, StepSystem, Wrapper, empty_lines, freeze, write_lines
 from .rounding import add_compensated
 
@@ -195,8 +196,6 @@ class PassivityControlled(Wrapper):
         return n1, m2, dict(shown, inner=memo, received_m=received_m, received_s=received_s)
 
     def damping(self, state: PCState, memo, system: StepSystem):
-        from .affine import solve
-
         e, dt = state.energy, system.dt
         v_m, v_s = solve(system.master, system.slave)          # undamped, for the other port's velocity
         along_m = lambda x: (x.c + x.s * v_s, x.a)              # (constant, slope) along v_m

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.atomic import check_output, write_text
 
 
 def generate_data(config, out, *, overwrite: bool = False, plot_dir=None, report=None, progress: bool = True,
@@ -15,7 +16,6 @@ def generate_data(config, out, *, overwrite: bool = False, plot_dir=None, report
     `plot_dir`, the split figure and an ideal-vs-disturbed overlay go there; with `report`, a
     Markdown report of the summary and the figures is written to that path."""
     from ..data.dataset import format_summary, generate_dataset, summarize
-    from ..io.atomic import check_output, write_text
 
     out = check_output(out, overwrite=overwrite, what="dataset")
     if report is not None:

@@ -8,9 +8,10 @@ import time
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.atomic import check_output, write_text
 from ..io.files import remove
+from ..io.jsonfile import read_json, write_json
 from ..progress import printer
-
 from . import STAGES
 from .data import generate_data
 from .paper import paper
@@ -57,8 +58,6 @@ DEMO_VERIFY = {"small": (32, 10.0)}      # closed-loop rollouts × s of the demo
 def paper_pipeline(out, *, quick: bool = False, seed: int = 0, quiet: bool = False) -> tuple[Path, Path, Path]:
     """The demo's learning and sweep stages into ``out/pipeline`` (finished stages kept): (run, dataset,
     sweep folder). `quick`: tiny sizes (about a minute)."""
-    from ..io.atomic import write_text
-
     root = Path(out) / "pipeline"
     sweep_config = None
     if quick:
@@ -88,8 +87,6 @@ SMALL_SWEEP = "[sweep]\nduration = 10.0\n"
 def _sweep_config(sweep_config, out: Path) -> Path:
     """The given sweep config, else the shipped sweeps/small.toml when it is here (a source
     checkout), else the same values written into the run folder."""
-    from ..io.atomic import write_text
-
     if sweep_config:
         return Path(sweep_config)
     shipped = Path(__file__).resolve().parents[1] / "sweeps" / "small.toml"
@@ -103,8 +100,6 @@ def _sweep_config(sweep_config, out: Path) -> Path:
 def _headline(run_dir: Path) -> list[str]:
     """The demo's result first: the deployed channel against the modified wave channel and the best
     analytic channel, offline (deploy.json) and in closed loop (verify's leaderboard)."""
-    from ..io.jsonfile import read_json
-
     lines = []
     try:
         deployment = read_json(run_dir / "deploy.json") if (run_dir / "deploy.json").is_file() else None
@@ -143,8 +138,6 @@ def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_tria
     duration and seed) is kept, so a killed demo rerun resumes; `fresh` redoes all. `deploy`: the
     run's deploy settings (default `_demo_deploy(learn_preset)`; "off": the fit alone)."""
     from ..data.config import config_from_dict, preset
-    from ..io.atomic import check_output, write_text
-    from ..io.jsonfile import read_json, write_json
 
     unknown = [s for s in stages if s not in STAGES]
     if unknown or not stages:

@@ -5,11 +5,12 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from ..errors import UserError
-from ..io.files import read_text
-from ..progress import printer
-
 from .. import recipes
+from ..errors import UserError
+from ..io.atomic import check_output, copy_file, write_text
+from ..io.files import read_text
+from ..io.jsonfile import read_json, write_json
+from ..progress import printer
 
 
 def _split_figure(ds, stem: str) -> list[str]:
@@ -41,8 +42,6 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
     beside the paper's, into `out` (README.md links all of it; paper.json lists it). The inputs are
     read and checked before `out` is created, so a broken run leaves no folder behind."""
     from .. import publish
-    from ..io.atomic import check_output, copy_file, write_text
-    from ..io.jsonfile import read_json, write_json
     from ..plotting.sweep import plot_sweep
 
     start = time.perf_counter()

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UserError
+from ..io.atomic import save_npz, write_text
+from ..io.jsonfile import read_json, write_json
 from ..progress import printer
 
 DEMO_INPUTS = [
@@ -28,8 +30,6 @@ def responses_settings(duration: float, seed: int) -> dict:
 
 def responses_done(out: Path, duration: float, seed: int) -> bool:
     """True when `out` holds the responses of these settings (the demo keeps them then)."""
-    from ..io.jsonfile import read_json
-
     path = Path(out) / "summary.json"
     if not path.is_file() or not (Path(out) / "report.md").is_file():
         return False
@@ -43,8 +43,6 @@ def responses(out, *, duration: float = 20.0, seed: int = 0, quiet: bool = False
     """The paper preset, ideal (constant 0.1 s delay, no noise) against disturbed (the paper's jitter
     and in-loop noise), for a step, a sine, a chirp and a random spline of 100 N: one npz and one
     figure per input, `summary.json` and `report.md` in `out`."""
-    from ..io.atomic import save_npz, write_text
-    from ..io.jsonfile import write_json
     from ..plotting.rollout import plot_rollout
     from ..scenario import build_scenario, divergence_message, run_scenario
 

@@ -2,24 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import math
 import time
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.atomic import check_output, write_text
 from ..io.files import remove
+from ..io.jsonfile import read_json, write_json
 
 
 def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict:
     """The sweep of a config file into `out`: one file per finished (channel, stiffness) group (a
     rerun with the same config keeps them; `fresh` redoes all), then sweep.json, sweep.md and
     sweep.png."""
-    import dataclasses
-    import hashlib
-    import json
-
-    from ..io.atomic import check_output, write_text
-    from ..io.jsonfile import read_json, write_json
     from ..plotting.sweep import plot_sweep
     from ..sweep import load_sweep_config, run_group
 
@@ -64,8 +63,6 @@ def _check_sweep_resume(out: Path, digest: str, config_path, fresh: bool, group_
     this config's groups) of another config are never replaced without `fresh` (the README's rule
     for resumable outputs). With `fresh` the old sweep.json goes at once, so that a fresh run
     killed half-way resumes with its own config."""
-    from ..io.jsonfile import read_json
-
     if fresh:
         remove(out / "sweep.json")
         return

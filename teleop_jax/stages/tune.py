@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 
+from .. import recipes
 from ..errors import UserError
+from ..io.atomic import check_output
 from ..io.files import make_dirs
 from ..progress import printer
-
-from .. import recipes
 
 
 def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "causal", preset: str = "small",
@@ -20,14 +21,11 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
     `recipe`: ``causal`` tunes a member of the network-causal channel (`teleop_jax.learned.tune`),
     ``paper`` a base learner of the paper's recipe. The storage defaults to
     ``sqlite:///<out's folder>/optuna.db``."""
-    import warnings
-
     import jax
     import optuna
 
     from ..ensemble import run as runlib
     from ..ensemble import tuning
-    from ..io.atomic import check_output
 
     if learner not in tuning.TUNABLE:
         raise UserError(f"unknown learner {learner!r}; choose from {', '.join(tuning.TUNABLE)}")

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import UserError
-from ..recipes import suite
-
 from .. import recipes
+from ..errors import UserError
+from ..io.atomic import check_output
+from ..recipes import suite
 
 
 def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int | None = None,
@@ -26,8 +26,6 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     keeps it). `select_gains` (a causal run behind the observer) first chooses how much of each
     side's residual to deploy (`closed_loop.select_residual_gains`, on those same rollouts) and
     runs the closed loop with it."""
-    from ..io.atomic import check_output
-
     for n in (rollouts, extra_rollouts):
         if n is not None and n < 1:
             raise UserError("rollouts / extra_rollouts must be >= 1")

@@ -16,22 +16,24 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..evaluate import build_drive
+from ..sim import RECEIVED_SIGNALS, SIGNALS, simulate
 from ..sim import received as feat
+from ..sim.realtime import Stepper
 from . import report as paper_report
+from .closed_loop import markdown as closed_loop_markdown
 from .lipschitz import jacobian_spectral_norms
 
 
 def equivalence(channel, force, params, setup, condition) -> dict:
     """Closed loop vs the offline sequence functions on the recorded signals (a few rollouts)."""
-    from ..evaluate import build_drive
-    from ..sim import RECEIVED_SIGNALS, SIGNALS, simulate
-
     config = setup.sim_config([condition], record=SIGNALS + RECEIVED_SIGNALS)
     r, status = simulate(params.replace(**condition.plant()), build_drive(force, [condition], setup), config, channel)
     rec = {k: np.asarray(v) for k, v in r.items()}
@@ -108,10 +110,6 @@ def jacobians(channel, data, key, n_points: int, horizon: int = 64, n_iter: int 
 def latency(channel, params, config, n_calls: int = 500) -> dict:
     """One loop step (the channel's outputs, the implicit solve, the update) for one trajectory, as a
     controller calls it (`sim.realtime.Stepper`), on the cores this process may use."""
-    import os
-
-    from ..sim.realtime import Stepper
-
     stepper = Stepper(dataclasses.replace(config, record=("N1", "M2")), params, channel)
     one = jnp.ones((1,), config.dtype)
     inputs = (10.0 * one, 0.1 * one, 0.1 * one, jnp.zeros((1, 2), config.dtype))
@@ -168,8 +166,6 @@ def _trust_line(trust) -> str:
 
 def report_markdown(result: dict, figure_names: dict | None = None) -> str:
     """verify.md of a network-causal run's verification result (`figure_names` as `report.markdown`)."""
-    from .closed_loop import markdown as closed_loop_markdown
-
     r = result
     lines = [f"# Verification of run `{r['run']}` (network-causal recipe)", "",
              f"Dataset `{r['dataset']}`; {'quick' if r['quick'] else 'full'} mode, seed {r['seed']}, "

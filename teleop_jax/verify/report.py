@@ -31,18 +31,21 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from teleop_jax.dtypes import wide_float
-from teleop_jax.models.networks import dense_layers
-
+from .closed_loop import markdown as closed_loop_markdown
 from .lipschitz import (jacobian_spectral_norm, jacobian_spectral_norms, modulus_of_continuity_lower_bound,
                         sampled_lipschitz_lower_bound)
-from .closed_loop import markdown as closed_loop_markdown
 from .passivity import non_expansive_share
+from teleop_jax.dtypes import wide_float
+from teleop_jax.io.atomic import write_text
+from teleop_jax.io.jsonfile import write_json
+from teleop_jax.models.networks import dense_layers
 
 PERCENTILES = (5, 25, 50, 75, 95, 99)
 DELTAS = (0.01, 0.1, 0.5)
@@ -88,8 +91,6 @@ def _spectral(matrix) -> float:
 def _conv_norm(kernel, length, key) -> float:
     """Spectral norm of a 'valid' 1-D convolution (no bias) over `length` steps, exact for a linear map
     up to power-iteration convergence (200 iterations)."""
-    import flax.linen as nn
-
     k = jnp.asarray(kernel, jnp.float32)
     conv = nn.Conv(k.shape[-1], (k.shape[0],), padding="VALID", use_bias=False)
     lin = lambda x: conv.apply({"params": {"kernel": k}}, x[None])[0]
@@ -303,11 +304,6 @@ def markdown(result: dict, figure_names: dict | None = None) -> str:
 
 def write(result: dict, out_dir, render=markdown) -> None:
     """verify.json and verify.md (`render(result)`: the recipe's markdown)."""
-    from pathlib import Path
-
-    from teleop_jax.io.atomic import write_text
-    from teleop_jax.io.jsonfile import write_json
-
     out = Path(out_dir)
     write_json(out / "verify.json", result)
     write_text(out / "verify.md", render(result))
