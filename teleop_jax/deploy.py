@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -359,8 +360,6 @@ def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet:
 
     def say(message):
         if not quiet:
-            import sys
-
             print(f"[deploy {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
 
     channel, manifest = causal.load(run_dir)

@@ -34,6 +34,7 @@ from ..io.files import read_bytes
 from ..io.jsonfile import dumps, read_json, to_jsonable
 from ..models.config import MetaConfig, ProphetConfig
 from ..models.evaluators import ForestEval, ProphetEval, XGBTrees
+from ..models.learners import prophet_quiet
 from ..models.metrics import evaluate
 from ..models.presets import config_dict
 from ..models.trees import ForestArrays
@@ -268,8 +269,6 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
             prophet = centres = forest = None
             if f"{name}.{m}.prophet.json" in data:
                 from prophet.serialize import model_from_json
-
-                from ..models.learners import prophet_quiet
 
                 with prophet_quiet():
                     pm = model_from_json(data[f"{name}.{m}.prophet.json"].decode())

@@ -18,6 +18,8 @@ import dataclasses
 from pathlib import Path
 
 from teleop_jax.errors import UserError
+from teleop_jax.io.jsonfile import read_json
+from teleop_jax.io.toml import read_toml
 
 from .config import (CNNLSTMConfig, CNNLSTMLearnerConfig, LSTMConfig, LSTMKMRFConfig, MetaConfig,
                      ProphetConfig, ProphetLSTMConfig, TrainConfig)
@@ -84,12 +86,8 @@ def read_params(path) -> dict:
     a ``"params"`` key next to other information (study, value)."""
     path = Path(path)
     if path.suffix == ".json":
-        from teleop_jax.io.jsonfile import read_json
-
         data = read_json(path, "parameter file")
     else:
-        from teleop_jax.io.toml import read_toml
-
         data = read_toml(path, "parameter file")
     if not isinstance(data, dict):
         raise UserError(f"parameter file {path} must hold a table")

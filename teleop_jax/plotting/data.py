@@ -10,6 +10,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
 from ..io.atomic import save_figure  # noqa: E402
+from .rollout import mark_divergence  # noqa: E402
 
 _MAX_POINTS = 20000
 UNITS = {"M1": "N", "N2": "N", "N1": "N", "M2": "N", "T_d": "s", "T_d_backward": "s", "x_m": "m", "x_s": "m",
@@ -88,8 +89,6 @@ def plot_overlay(arrays: dict, sample_time: float, index: int = 0, path=None, ti
     axes[0].legend(loc="upper right", fontsize=8, ncol=2)
     axes[-1].set_xlabel("time [s]")
     if status is not None and status >= 0:
-        from .rollout import mark_divergence
-
         mark_divergence(axes, status * (dt or sample_time), "disturbed rollout diverged")
         title = (title + " — " if title else "") + "DIVERGED"
     if title:

@@ -106,9 +106,7 @@ def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer,
     result["latency"] = evidence.latency(channel, params, SimConfig(n_steps=1, dt=cfg.dt, max_delay=cfg.max_delay))
     deployed = None
     if manifest.get("deployment"):
-        from ..deploy import deployed_of_run
-
-        deployed = deployed_of_run(str(run_dir), cfg.dt)
+        deployed = deployment.deployed_of_run(str(run_dir), cfg.dt)
     result["closed_loop"] = suite.run_closed_loop(cfg, channel, sizes, quick, seed, say, out, observer, select_gains,
                                          deployed)
     say("report")
@@ -159,9 +157,7 @@ def summary(result: dict) -> str:
     line = (f"test R² (N1/M2) stack {r2('stack')}, linear {r2('linear')}, analytic part {r2('analytic')}, wave "
             f"channel {r2('wave')}; trained in {result['train_s']:.1f} s")
     if result.get("deployment"):
-        from ..deploy import describe
-
-        line += f"\ndeployed: {describe(result['deployment'])} (deploy.md)"
+        line += f"\ndeployed: {deployment.describe(result['deployment'])} (deploy.md)"
     return line
 
 
