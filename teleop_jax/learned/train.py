@@ -17,6 +17,13 @@ epoch, without recomputing overlapping windows.
 Validation and prediction are streaming: a scan over whole trajectories from k = 0, the exact
 function the channel runs. Early stopping per member on the validation MSE, best parameters kept;
 the members train as one `vmap`ped program (one compile for the folds and the refit).
+
+Shared with the paper recipe's trainer (`models/train.py`): the optimiser, the equal-shape
+minibatches (`batch_slots`), the step skipped on a batch of padding (`guarded_step`), the
+early-stopping rule, the member keys and the result (`TrainResult`). What differs is the data
+(whole trajectories in chunks with burn-in, not windows) and the epoch loop: here on the host
+around one compiled epoch (the streaming validation is a separate program), there one
+`while_loop` inside the compiled program.
 """
 
 from __future__ import annotations
