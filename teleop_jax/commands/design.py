@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
+
+from ..errors import UserError
+from ..io.atomic import check_output, write_text
+from ..io.files import make_dirs
+from ..io.jsonfile import write_json
 
 
 # the command's line in `teleop-jax --help`
@@ -30,17 +36,10 @@ def add_parser(subparsers) -> None:
 
 
 def _write_json(path: Path, data) -> None:
-    from ..io.jsonfile import write_json
-
     write_json(path, data, indent=1, sort_keys=False)
 
 
 def run(args) -> int:
-    import dataclasses
-
-    from ..errors import UserError
-    from ..io.atomic import check_output, write_text
-
     # before anything is imported or compiled: a design resumes its own folder, so it may exist
     out = check_output(args.out, overwrite=True, folder=True, what="--out")
     if args.iterations is not None and args.iterations < 1:
@@ -57,7 +56,7 @@ def run(args) -> int:
     config = load_config(args.config)
     if args.iterations is not None:
         config = dataclasses.replace(config, optimiser=dataclasses.replace(config.optimiser, iterations=args.iterations))
-    out.mkdir(parents=True, exist_ok=True)
+    make_dirs(out)
 
     problem = DesignProblem(config)
     say(f"design: {problem.n_conditions} conditions x {config.problem.duration:g} s, "

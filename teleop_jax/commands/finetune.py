@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
-import json
+import io
 import shlex
 import sys
 import time
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.files import read_bytes, remove
+from ..io.jsonfile import dumps, read_json, to_jsonable
 from . import settings
 
 
@@ -122,7 +124,7 @@ def run(args) -> int:
                             force_weight=args.force_weight, contact_share=args.contact_share,
                             operator_share=args.operator_share, inside_controller=args.inside_controller,
                             packet_period=args.packet_period, loss=args.loss, burst=args.burst)
-    fingerprint = ft.fingerprint((source / "manifest.json").read_bytes(), cfg)
+    fingerprint = ft.fingerprint(read_bytes(source / "manifest.json"), cfg)
     ckpt = checkpoint_path(out)
     if ckpt.exists() and not args.fresh:
         ft.check_checkpoint(ckpt, fingerprint, cfg)          # before the slow part: refused at once
@@ -166,13 +168,13 @@ def run(args) -> int:
     say("offline test metrics of the fine-tuned channel")
     cdata = causal_data(ds, prep, manifest["config"]["n_folds"])
     rescored = causal.score(tuned, cdata, prep.target_scaler)
-    old_metrics = json.loads((source / causal.METRICS_JSON).read_text())
+    old_metrics = read_json(source / causal.METRICS_JSON)
     command = _command(args, resolved)
     disturbance = (f"T0 {dcfg.delay:g} s, jitter variance {dcfg.jitter_variance:g} s² held "
                    f"{dcfg.jitter_sample_time:g} s, noise power {dcfg.noise_power:g} held "
                    f"{dcfg.noise_sample_time:g} s, {dcfg.noise_mode}"
                    + (f", {dcfg.network.describe(dcfg.dt)}" if dcfg.network is not None else ""))
-    record = {"source": str(source), "source_manifest_sha256": causal._sha((source / "manifest.json").read_bytes()),
+    record = {"source": str(source), "source_manifest_sha256": causal._sha(read_bytes(source / "manifest.json")),
               "config": cfg.as_dict(), "trainable": trainable, "history": result["history"],
               "best_iteration": result["best_iteration"], "held_out_before": result["before"],
               "held_out_after": result["after"], "seconds": result["seconds"], "command": command}
@@ -187,8 +189,7 @@ def run(args) -> int:
     files = _files(source, cfg, written, result, report, old_metrics, rescored, record)
     files["finetune.toml"] = settings.to_toml("finetune", resolved).encode()       # how this run was made
     causal.save_derived(source, out, files, {"finetune": record})
-    if ckpt.exists():
-        ckpt.unlink()
+    remove(ckpt)
     if not args.quiet:
         b, a = result["before"], result["after"]
         row = lambda label, name: next(r for r in comparison["rows"] if r["channel"] == label and r["name"] == name)
@@ -204,9 +205,6 @@ def _files(source, cfg, params, result, report, old_metrics, rescored, record) -
     """What the new run folder gets beside the source's files: the parameter files of `params`
     (per side, in the source's layout), the re-scored metrics (with a line saying the run was
     fine-tuned) and finetune.json / .md / .png."""
-    import io
-
-    from ..io.jsonfile import dumps, to_jsonable
     from ..learned import finetune as ft
     from ..learned import finetune_report as ft_report
     from ..learned import run as causal

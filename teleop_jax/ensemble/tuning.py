@@ -20,10 +20,20 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import time
+import warnings
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import UserError
+from ..io.atomic import write_text
+from ..io.files import file_lock
+from ..io.jsonfile import dumps
+from ..models import presets
+from ..models import train as train_lib
+from ..models.learners import LEARNERS
 
 TUNABLE = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
 
@@ -88,35 +98,12 @@ def _creation_lock(url: str):
     if not path or path == ":memory:":
         yield
         return
-    import fcntl
-
-    lock = Path(path).with_name(Path(path).name + ".lock")
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    while True:
-        fh = open(lock, "a")
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            same = os.fstat(fh.fileno()).st_ino == os.stat(lock).st_ino
-        except FileNotFoundError:
-            same = False
-        if same:
-            break
-        fh.close()                                   # held a removed file: take the current one
-    try:
+    with file_lock(Path(path).with_name(Path(path).name + ".lock")):
         yield
-    finally:
-        try:
-            lock.unlink()
-        except FileNotFoundError:
-            pass
-        fcntl.flock(fh, fcntl.LOCK_UN)
-        fh.close()
 
 
 def open_storage(url: str, heartbeat: int = 30):
     """An RDBStorage for `url`; SQLite waits for locks (several workers) instead of failing."""
-    import warnings
-
     import optuna
 
     kwargs = {}
@@ -147,8 +134,6 @@ def open_storage(url: str, heartbeat: int = 30):
 
 def safe_url(url: str) -> str:
     """The URL without a password."""
-    import re
-
     return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", url)
 
 
@@ -171,12 +156,8 @@ def n_complete(study) -> int:
 
 def make_objective(learner: str, preset: str, data, quiet: bool = True):
     """Objective of one learner on (fit, validation) `data` = (Xf, yf, tf, Xv, yv, tv)."""
-    import numpy as np
     import optuna
 
-    from ..models import presets
-    from ..models import train as train_lib
-    from ..models.learners import LEARNERS
 
     Xf, yf, tf, Xv, yv, tv = data
     base = presets.learner_configs(preset)[learner]
@@ -229,9 +210,6 @@ def write_best(study, learner: str, preset: str, path: Path, storage_url: str, r
                params_of=best_params) -> dict:
     """The best trial's parameters, in the `train --params` format (`params_of(learner,
     trial params, preset)`: the recipe's), to `path` (.json or .toml)."""
-    from ..io.atomic import write_text
-    from ..io.jsonfile import dumps
-
     best = study.best_trial
     params = params_of(learner, best.params, preset)
     body = {"learner": learner, "recipe": recipe, "study": study.study_name, "storage": safe_url(storage_url),

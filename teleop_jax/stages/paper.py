@@ -5,10 +5,12 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from ..errors import UserError
-from ..progress import printer
-
 from .. import recipes
+from ..errors import UserError
+from ..io.atomic import check_output, copy_file, write_text
+from ..io.files import read_text
+from ..io.jsonfile import read_json, write_json
+from ..progress import printer
 
 
 def _split_figure(ds, stem: str) -> list[str]:
@@ -40,8 +42,6 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
     beside the paper's, into `out` (README.md links all of it; paper.json lists it). The inputs are
     read and checked before `out` is created, so a broken run leaves no folder behind."""
     from .. import publish
-    from ..io.atomic import check_output, copy_file, write_text
-    from ..io.jsonfile import read_json, write_json
     from ..plotting.sweep import plot_sweep
 
     start = time.perf_counter()
@@ -117,7 +117,7 @@ def paper(run_dir, out, *, data=None, sweep_dir=None, overwrite: bool = False, q
              "non-expansiveness, not passivity (the closed-loop energy in verify.md is).", ""]
     for title, key in (("Table 2: performance comparison", "table2"), ("Table 3: training durations", "table3"),
                        ("Stability and passivity of the meta-model", "stability")):
-        lines += [f"## {title}", "", (out / f"{key}.md").read_text(), f"LaTeX: [{key}.tex]({key}.tex)", ""]
+        lines += [f"## {title}", "", read_text(out / f"{key}.md"), f"LaTeX: [{key}.tex]({key}.tex)", ""]
     if not stability:
         lines += ["(No verify.json in the run: run `teleop-jax verify RUN` for the stability numbers.)", ""]
     lines += ["## Figures", ""]

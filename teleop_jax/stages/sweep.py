@@ -2,22 +2,22 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import time
 from pathlib import Path
 
 from ..errors import UserError
+from ..io.atomic import check_output, write_text
+from ..io.files import remove
+from ..io.jsonfile import read_json, write_json
 
 
 def sweep(config_path, out, *, fresh: bool = False, quiet: bool = False) -> dict:
     """The sweep of a config file into `out`: one file per finished (channel, stiffness) group (a
     rerun with the same config keeps them; `fresh` redoes all), then sweep.json, sweep.md and
     sweep.png."""
-    import hashlib
-    import json
-
-    from ..io.atomic import check_output, write_text
-    from ..io.jsonfile import read_json, write_json
     from ..plotting.sweep import plot_sweep
     from ..sweep import load_sweep_config, run_group
 
@@ -62,10 +62,8 @@ def _check_sweep_resume(out: Path, digest: str, config_path, fresh: bool, group_
     this config's groups) of another config are never replaced without `fresh` (the README's rule
     for resumable outputs). With `fresh` the old sweep.json goes at once, so that a fresh run
     killed half-way resumes with its own config."""
-    from ..io.jsonfile import read_json
-
     if fresh:
-        (out / "sweep.json").unlink(missing_ok=True)
+        remove(out / "sweep.json")
         return
     for path in [out / "sweep.json", *group_files]:
         try:

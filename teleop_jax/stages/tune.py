@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 
-from ..errors import UserError
-from ..progress import printer
-
 from .. import recipes
+from ..errors import UserError
+from ..io.atomic import check_output
+from ..io.files import make_dirs
+from ..progress import printer
 
 
 def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "causal", preset: str = "small",
@@ -19,14 +21,11 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
     `recipe`: ``causal`` tunes a member of the network-causal channel (`teleop_jax.learned.tune`),
     ``paper`` a base learner of the paper's recipe. The storage defaults to
     ``sqlite:///<out's folder>/optuna.db``."""
-    import warnings
-
     import jax
     import optuna
 
     from ..ensemble import run as runlib
     from ..ensemble import tuning
-    from ..io.atomic import check_output
 
     if learner not in tuning.TUNABLE:
         raise UserError(f"unknown learner {learner!r}; choose from {', '.join(tuning.TUNABLE)}")
@@ -37,7 +36,7 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
     url = storage or f"sqlite:///{out.parent / 'optuna.db'}"
     if url.startswith("sqlite:///"):
         check_output(Path(url[len("sqlite:///"):]), overwrite=True, what="study storage")
-        Path(url[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+        make_dirs(Path(url[len("sqlite:///"):]).parent)
     name = study or f"{the_recipe.study_prefix}{learner}"
 
     ds, prep = runlib.load_data(data, window, stride)
