@@ -34,7 +34,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's teleop_jax
 
 from common import add_run_arguments, data_config, deployed_runs, write_results  # noqa: E402
-from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax import registry  # noqa: E402
 from teleop_jax.evaluate import build_drive  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_contact_tradeoff  # noqa: E402
 from teleop_jax.sim import DelayLineChannel, modified_wave, params_from_dict, simulate  # noqa: E402

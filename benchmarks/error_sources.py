@@ -37,7 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import data_config, write_results  # noqa: E402
-from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax import registry  # noqa: E402
 from teleop_jax.commands.verify import add_trust_argument, trust_of  # noqa: E402
 from teleop_jax.evaluate import build_drive, evaluate, public, records_of  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_tracking  # noqa: E402

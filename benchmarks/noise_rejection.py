@@ -47,7 +47,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's teleop_jax
 
 from common import data_config, gains_label, learned_channel, write_results  # noqa: E402
-from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax import registry  # noqa: E402
 from teleop_jax.evaluate import evaluate, public  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_pass_time_curve, plot_tracking  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402

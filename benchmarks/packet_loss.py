@@ -40,7 +40,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common import add_run_arguments, data_config, learned_channel, write_results  # noqa: E402
-from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax import registry  # noqa: E402
 from teleop_jax.deploy import deployed_of_run  # noqa: E402
 from teleop_jax.evaluate import Condition, build_drive, evaluate, public  # noqa: E402
 from teleop_jax.learned.run import read_manifest  # noqa: E402

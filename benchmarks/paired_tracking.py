@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's
 import numpy as np  # noqa: E402
 
 from common import write_results  # noqa: E402
-from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax import registry  # noqa: E402
 from teleop_jax.commands.verify import add_trust_argument, trust_of  # noqa: E402
 from teleop_jax.data.dataset import load_dataset  # noqa: E402
 from teleop_jax.evaluate import evaluate  # noqa: E402

@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's
 import numpy as np  # noqa: E402
 
 from common import add_run_arguments, data_config, deployed_runs, write_results  # noqa: E402
-from teleop_jax import channels as registry  # noqa: E402
+from teleop_jax import registry  # noqa: E402
 from teleop_jax.evaluate import build_drive  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_drift  # noqa: E402
 from teleop_jax.sim import params_from_dict, simulate  # noqa: E402

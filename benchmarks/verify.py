@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 
 from common import timed, write_results
-from teleop_jax import channels
+from teleop_jax import registry
 from teleop_jax.evaluate import Setup, build_drive
 from teleop_jax.data.dataset import load_dataset
 from teleop_jax.recipes import channel_of_run
@@ -163,7 +163,7 @@ def main():
     force = closed_loop.held_out_forces(cfg, max(batches), int(cfg.seed) + 20_000, setup.n_steps)
     drive_all = build_drive(force, [condition], setup)
     compared = {"learned": learned, "learned+pc": PassivityControlled(learned),
-                "modified-wave": channels.make("modified-wave"), "modified-wave+pc": channels.make("modified-wave+pc")}
+                "modified-wave": registry.make("modified-wave"), "modified-wave+pc": registry.make("modified-wave+pc")}
     if args.paper_run:
         compared["paper-recipe window channel"] = channel_of_run(args.paper_run, None)
     loop = {}

@@ -28,7 +28,7 @@ class Scenario:
 
     params: object
     config: object              # SimConfig
-    channel: object             # the channel value (`teleop_jax.channels.make`)
+    channel: object             # the channel value (`teleop_jax.registry.make`)
     force: np.ndarray           # (B, N)
     delay: np.ndarray | None    # (B, N) per-step delay profile, or None for a constant
     delay_value: float
@@ -127,19 +127,19 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
     `delay`: a one-way delay in s (both directions) or an (N,) / (B, N) per-step profile;
     `jitter`: (variance s², sample time s) of held Gaussian delay jitter; `noise`: (power, sample
     time s) of band-limited white noise on M1 and N2; `channel`: a registered channel name
-    (`teleop_jax.channels`; `learned` needs `run`, a training run folder), inside the passivity
+    (`teleop_jax.registry`; `learned` needs `run`, a training run folder), inside the passivity
     controller with `passivity_control`; `network`: a packet network (`sim.packets.PacketNetwork`
     or `Trace`; None, the interpolated lines), whose ages are recorded too (`age_f`, `age_b`) when
     `record` is not given; `max_delay`: the delay-line capacity (default 2 s or the largest delay
     given, jitter included, or the oldest sample a trace leaves a side holding). `force_name` /
     `delay_name` name a given array in messages (e.g. the file it came from)."""
-    from . import channels
+    from . import registry
     from .sim import SimConfig
     from .sim.loop import AGE_SIGNALS, SIGNALS
     from .sim.packets import Trace
 
     notes = tuple(w for w in (check_dt(dt),) if w)
-    spec = channels.check_name(channel + (channels.PC_SUFFIX if passivity_control else ""))
+    spec = registry.check_name(channel + (registry.PC_SUFFIX if passivity_control else ""))
     if max_delay is not None and not (math.isfinite(max_delay) and max_delay > 0):
         raise UserError(f"max_delay must be a delay-line capacity > 0 s, got {max_delay}")
     for name, pair in (("jitter", jitter), ("noise", noise)):
@@ -175,7 +175,7 @@ def build_scenario(*, force, dt: float = 1e-3, duration: float | None = None, ba
                            dtype="float64" if x64 else "float32", **({"record": tuple(record)} if record else {}))
     except ValueError as err:               # SimConfig's own checks (record names, noise mode)
         raise UserError(str(err)) from None
-    value_of_channel = channels.make(spec, run=run, dt=dt, **({"noise_sample_time": noise[1]} if noise else {}))
+    value_of_channel = registry.make(spec, run=run, dt=dt, **({"noise_sample_time": noise[1]} if noise else {}))
     return Scenario(params, config, value_of_channel, values, profile, value, jitter, noise, notes, network)
 
 

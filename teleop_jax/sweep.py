@@ -1,6 +1,6 @@
 """Delay / jitter / noise / stiffness / packet-network sweeps of the channels, side by side.
 
-Any registered channel (`teleop_jax.channels`), with ``+pc`` for the passivity controller; with
+Any registered channel (`teleop_jax.registry`), with ``+pc`` for the passivity controller; with
 ``run = "RUN"`` in the config the learned channel of a trained run (`learned`, `learned+pc`).
 
 Pure numerics: a grid of conditions, run through the one evaluation layer (`teleop_jax.evaluate`:
@@ -17,7 +17,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from . import channels as channel_registry
+from . import registry
 from .errors import UserError
 from .evaluate import Condition, Setup, evaluate, public
 from .io.toml import read_toml
@@ -52,8 +52,8 @@ class SweepConfig:
 
     def __post_init__(self):
         for name in self.channels:
-            channel_registry.check_name(name)
-            if channel_registry.needs_run(name) and not self.run:
+            registry.check_name(name)
+            if registry.needs_run(name) and not self.run:
                 raise UserError(f"sweep: channel {name!r} needs run = \"RUN\" (a folder of `teleop-jax train`)")
         for field, low in (("delays", 0.0), ("jitter_variances", 0.0), ("noise_powers", 0.0), ("env_stiffness", 0.0)):
             values = getattr(self, field)
@@ -134,7 +134,7 @@ def load_sweep_config(path) -> SweepConfig:
 def run_group(config: SweepConfig, channel: str, stiffness: float, progress=None) -> list[dict]:
     """Every condition of the grid for one channel at one environment stiffness (one batched,
     compiled rollout with every condition on the batch axis)."""
-    value = channel_registry.make(channel, run=config.run, dt=config.dt, noise_sample_time=config.noise_sample_time)
+    value = registry.make(channel, run=config.run, dt=config.dt, noise_sample_time=config.noise_sample_time)
     rows = evaluate({channel: value}, config.conditions(stiffness), config.forces(), load_preset(config.preset),
                     config.setup(), progress=progress)
     keep = ("delay", "jitter_variance", "noise_power", "env_stiffness")

@@ -6,14 +6,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from teleop_jax import channels
+from teleop_jax import registry
 from teleop_jax.evaluate import PASSIVE_RELATIVE, passive_tolerance
 from teleop_jax.signals import forces, make_drive
 from teleop_jax.sim import (DelayLineChannel, Drive, Held, PassivityControlled, SimConfig, WindowChannel,
                             paper_params, simulate)
 
 DT = 1e-3
-ANALYTIC = [name + pc for name in channels.BUILTIN for pc in ("", channels.PC_SUFFIX)]
+ANALYTIC = [name + pc for name in registry.BUILTIN for pc in ("", registry.PC_SUFFIX)]
 
 
 def _mixture(n, batch=2, seed=0, amplitude=100.0):
@@ -63,7 +63,7 @@ def assert_network_causal(channel, delay=0.05, k0=400, n=900, batch=1, dtype="fl
 
 @pytest.mark.parametrize("name", ANALYTIC)
 def test_every_registered_analytic_channel_is_network_causal(name):
-    channel = channels.make(name)
+    channel = registry.make(name)
     assert channel.causal
     assert_network_causal(channel)
 
@@ -90,7 +90,7 @@ def test_wave_channels_are_passive_at_constant_delay(name):
     line = Held(jnp.asarray([[0.0], [0.1], [0.5]]), n)
     drive = Drive(force, line, line, Held(jnp.zeros((3, 1, 2)), n))
     r, status = simulate(paper_params(), drive, SimConfig(n_steps=n, max_delay=0.6, dtype="float64",
-                                                          record=("E",)), channels.make(name))
+                                                          record=("E",)), registry.make(name))
     energy = np.asarray(r["E"])
     assert (np.asarray(status) == -1).all() and energy.max() > 1.0
     assert energy.min() >= -1e-9 * energy.max()
@@ -99,7 +99,7 @@ def test_wave_channels_are_passive_at_constant_delay(name):
 def test_pure_delay_is_not_passive():
     n = 4_000
     r, _ = simulate(paper_params(), _disturbed(n), SimConfig(n_steps=n, max_delay=0.5, dtype="float64", record=("E",)),
-                    channels.make("pure-delay"))
+                    registry.make("pure-delay"))
     assert float(np.nanmin(np.asarray(r["E"]))) < -1.0
 
 
@@ -157,11 +157,11 @@ def test_the_controller_keeps_a_long_float32_rollout_passive_to_evaluates_tolera
 
 
 @pytest.mark.parametrize("dtype, tolerance", [("float64", 1e-9), ("float32", PASSIVE_RELATIVE)])
-@pytest.mark.parametrize("name", channels.BUILTIN)
+@pytest.mark.parametrize("name", registry.BUILTIN)
 def test_every_analytic_channel_with_the_controller_stays_passive_under_the_paper_disturbance(name, dtype, tolerance):
     n = 4_000
     config = SimConfig(n_steps=n, max_delay=0.5, dtype=dtype, record=("E",), divergence_threshold=1e12)
-    r, _ = simulate(paper_params(), _disturbed(n, batch=8), config, channels.make(name + channels.PC_SUFFIX))
+    r, _ = simulate(paper_params(), _disturbed(n, batch=8), config, registry.make(name + registry.PC_SUFFIX))
     energy = np.asarray(r["E"], np.float64)
     assert energy.min() >= -tolerance * max(1.0, energy.max())
 
@@ -170,8 +170,8 @@ def test_the_controller_leaves_the_modified_wave_channel_alone_at_constant_delay
     n = 3_000
     drive = _constant(_mixture(n, batch=2), 0.1)
     config = SimConfig(n_steps=n, max_delay=0.5, dtype="float64")
-    plain, _ = simulate(paper_params(), drive, config, channels.make("modified-wave"))
-    controlled, _ = simulate(paper_params(), drive, config, channels.make("modified-wave+pc"))
+    plain, _ = simulate(paper_params(), drive, config, registry.make("modified-wave"))
+    controlled, _ = simulate(paper_params(), drive, config, registry.make("modified-wave+pc"))
     for name in ("x_m", "x_s", "N1", "M2", "E"):       # (the two programs may round their last bits apart)
         np.testing.assert_allclose(np.asarray(controlled[name]), np.asarray(plain[name]), rtol=1e-12, atol=1e-12,
                                    err_msg=name)
@@ -199,9 +199,9 @@ def test_a_passive_channel_can_still_leave_an_unstable_loop():
 
 
 def test_registry_names_and_errors():
-    assert set(channels.BUILTIN) <= set(channels.REGISTRY)
-    assert isinstance(channels.make("wave+pc"), PassivityControlled)
+    assert set(registry.BUILTIN) <= set(registry.REGISTRY)
+    assert isinstance(registry.make("wave+pc"), PassivityControlled)
     with pytest.raises(ValueError, match="unknown channel"):
-        channels.make("telepathy")
+        registry.make("telepathy")
     with pytest.raises(ValueError, match="needs a trained run"):
-        channels.make("learned")
+        registry.make("learned")

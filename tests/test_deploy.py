@@ -146,7 +146,7 @@ def test_the_default_config_reproduces_the_selection_recorded_in_the_run(causal_
     rows = again["rows"]
     assert all(r["validation_r2"]["N1"] >= rows[0]["validation_r2"]["N1"] for r in rows if r["admissible"])
     assert (again["base"], again["factors"]) == (record["base"], record["factors"])
-    from teleop_jax import channels as registry
+    from teleop_jax import registry
 
     deployed = registry.make("deployed", run=str(run))
     assert deployed.record == record and deployed.for_loop(params_from_dict(dict(data_config.params))) is deployed.trained

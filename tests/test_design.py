@@ -234,7 +234,7 @@ def test_steady_state_positions_match_the_paper_step_response():
 def test_fir_channel_with_the_identity_filter_is_the_modified_wave_and_causal():
     import jax
 
-    from teleop_jax import channels
+    from teleop_jax import registry
     from teleop_jax.sim.fir import FIRWaveChannel, identity_taps
     from teleop_jax.signals import forces, make_drive
     from teleop_jax.sim import SimConfig, simulate
@@ -245,12 +245,12 @@ def test_fir_channel_with_the_identity_filter_is_the_modified_wave_and_causal():
                        jitter_variance=0.0005, jitter_sample_time=0.1, noise_power=0.5)
     config = SimConfig(n_steps=600, max_delay=0.3, dtype="float64", record=("x_m", "x_s", "E"))
     fir, _ = simulate(paper_params(), drive, config, FIRWaveChannel(identity_taps(8, jnp.float64)))
-    plain, _ = simulate(paper_params(), drive, config, channels.make("modified-wave"))
+    plain, _ = simulate(paper_params(), drive, config, registry.make("modified-wave"))
     for name in plain:
         np.testing.assert_allclose(np.asarray(fir[name]), np.asarray(plain[name]), rtol=1e-12, atol=1e-14)
     taps = identity_taps(8, jnp.float64).at[:3].set(jnp.asarray([0.5, 0.3, 0.2]))
     assert_network_causal(FIRWaveChannel(taps))
-    assert channels.make("fir-wave").taps.shape == (32,)
+    assert registry.make("fir-wave").taps.shape == (32,)
 
 
 def test_a_fir_design_problem_has_a_finite_gradient_for_every_tap(config):

@@ -284,9 +284,9 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     kept = record["best_iteration"]
     assert record["held_out_after"] == record["history"][kept]["held_out"]
     # the run is a run: the registry builds its channel, at the training sample time
-    from teleop_jax import channels
+    from teleop_jax import registry
 
-    assert channels.make("learned+pc", run=str(out), dt=1e-3).causal
+    assert registry.make("learned+pc", run=str(out), dt=1e-3).causal
 
 
 def test_the_command_refuses_a_paper_recipe_run(tmp_path, capsys):

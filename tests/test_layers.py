@@ -66,7 +66,7 @@ LAYERS = (
     ("the network-causal channel", {"learned"}),
     ("its deployment", {"deploy"}),
     ("the recipes as values", {"recipes"}),
-    ("channels by name", {"channels"}),
+    ("channels by name", {"registry"}),
     ("design, one scenario, sweeps", {"design", "scenario", "sweep"}),
     ("the stages", {"stages"}),
     ("the stages by name", {"pipeline"}),

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from teleop_jax import channels
+from teleop_jax import registry
 from teleop_jax.cli import main
 from teleop_jax.sim import received as feat
 from teleop_jax.recipes import channel_of_run
@@ -111,10 +111,10 @@ def test_simulate_runs_a_trained_channel_with_and_without_the_controller(causal_
 
 
 def test_registry_knows_the_learned_channel(causal_run):
-    channel = channels.make("learned+pc", run=str(causal_run), dt=1e-3)
+    channel = registry.make("learned+pc", run=str(causal_run), dt=1e-3)
     assert isinstance(channel, PassivityControlled) and channel.causal
     with pytest.raises(ValueError, match="sample time"):
-        channels.make("learned", run=str(causal_run), dt=2e-3)
+        registry.make("learned", run=str(causal_run), dt=2e-3)
 
 
 def test_the_stack_is_never_worse_than_its_best_member_on_the_validation_slice():
@@ -251,7 +251,7 @@ def test_beyond_the_trained_lateness_the_channel_is_the_wave_law():
     drive = make_drive(jax.random.PRNGKey(0), force, 1e-3, delay=0.3, jitter_variance=0.0,
                        jitter_sample_time=0.3, noise_power=1.0)        # lateness 0.2 s: z = 6.7
     config = SimConfig(n_steps=n, max_delay=0.5, record=("x_m", "x_s", "N1", "M2"))
-    wave, _ = simulate(paper_params(), drive, config, channels.make("modified-wave"))
+    wave, _ = simulate(paper_params(), drive, config, registry.make("modified-wave"))
     for channel, same in ((trusted, True), (bare, False)):
         out, _ = simulate(paper_params(), drive, config, channel)
         gap = max(float(jnp.max(jnp.abs(out[s] - wave[s])) / float(jnp.max(jnp.abs(wave[s])))) for s in config.record)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from teleop_jax import channels
+from teleop_jax import registry
 from teleop_jax.errors import UserError
 from teleop_jax.signals import make_drive
 from teleop_jax.sim import DelayLineChannel, PassivityControlled, SimConfig, modified_wave, paper_params, simulate
@@ -40,7 +40,7 @@ REJECTING = HeldNoiseObserver(DelayLineChannel(modified_wave))     # τ = 0: pas
 @pytest.fixture(scope="module")
 def runs():
     observed = REJECTING
-    wave = channels.make("modified-wave")
+    wave = registry.make("modified-wave")
     return {"clean wave": _run(wave, 0.0), "noisy wave": _run(wave, 1.0), "noisy observed": _run(observed, 1.0),
             "clean observed": _run(observed, 0.0)}
 
@@ -98,21 +98,21 @@ def test_rejecting_the_noise_gives_up_the_passivity_the_wave_law_had(runs):
     passes no noise no longer draws the noise's energy. Inside the controller E ≥ 0 holds again."""
     assert runs["noisy wave"]["E"].min() >= -1e-9
     assert runs["noisy observed"]["E"].min() < -1e-3
-    for channel in (PassivityControlled.around(REJECTING), channels.make("observed-wave+pc")):
+    for channel in (PassivityControlled.around(REJECTING), registry.make("observed-wave+pc")):
         controlled = _run(channel, 1.0, jitter=0.001)
         assert controlled["E"].min() >= -1e-9 * max(1.0, controlled["E"].max())
 
 
 def test_the_registered_observed_channel_asks_the_controller_for_per_port_budgets():
-    controlled = channels.make("observed-wave+pc")
+    controlled = registry.make("observed-wave+pc")
     assert (controlled.master_share, controlled.slave_share) == (1.0, 1.0)
-    assert channels.make("modified-wave+pc").master_share == 0.0
+    assert registry.make("modified-wave+pc").master_share == 0.0
 
 
-@pytest.mark.parametrize("pc", ["", channels.PC_SUFFIX])
+@pytest.mark.parametrize("pc", ["", registry.PC_SUFFIX])
 def test_the_observed_channel_is_network_causal(pc):
     # k0 off the noise's sample instants (every 100 steps): a jump there is what the observer removes
-    assert_network_causal(channels.make("observed-wave" + pc), k0=450)
+    assert_network_causal(registry.make("observed-wave" + pc), k0=450)
 
 
 def test_a_scenario_gives_the_observer_its_noise_clock():

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from teleop_jax import channels as registry
+from teleop_jax import registry
 from teleop_jax.cli import main
 from teleop_jax.errors import UserError
 from teleop_jax.evaluate import passive_tolerance

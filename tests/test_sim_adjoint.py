@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from teleop_jax import channels
+from teleop_jax import registry
 from teleop_jax.sim.fir import FIRWaveChannel
 from teleop_jax.sim import Drive, Held, SimConfig, paper_params, rollout, tally_rollout
 
@@ -56,7 +56,7 @@ def make_channel(name):
     if name == "learned":      # the network-causal learned channel: its features' lines, a CNN-LSTM's state
         from test_finetune import tiny_channel
         return tiny_channel(jnp.float64)
-    return channels.make(name)
+    return registry.make(name)
 
 
 @pytest.mark.parametrize("name,decimate,tally,backward_block", CASES)
@@ -90,7 +90,7 @@ def test_the_backward_pass_updates_the_adjoint_rings_in_place():
     drive, params = edge_drive(0.03), paper_params()
 
     def copies(config):
-        text = jax.jit(jax.grad(loss), static_argnums=(2, 3, 4)).lower(params, drive, config, channels.make("wave"),
+        text = jax.jit(jax.grad(loss), static_argnums=(2, 3, 4)).lower(params, drive, config, registry.make("wave"),
                                                                          False).compile().as_text()
         count, in_entry = 0, False
         for line in text.splitlines():
@@ -110,7 +110,7 @@ def test_the_backward_steps_compile_into_one_function():
     drive, params = edge_drive(0.03), paper_params()
 
     def one_function_loops(config):
-        text = jax.jit(jax.grad(loss), static_argnums=(2, 3, 4)).lower(params, drive, config, channels.make("wave"),
+        text = jax.jit(jax.grad(loss), static_argnums=(2, 3, 4)).lower(params, drive, config, registry.make("wave"),
                                                                          False).compile().as_text()
         return text.count('xla_cpu_small_call="true"')
 
@@ -127,7 +127,7 @@ def test_the_passivity_controllers_gradient_is_finite_and_right():
     params = paper_params().replace(env_stiffness=0.2, env_damping=0.1, operator_damping=0.3)
     drive = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), edge_drive(0.03))
     f = jax.jit(loss, static_argnums=(2, 3, 4))
-    channel = channels.make("modified-wave+pc")
+    channel = registry.make("modified-wave+pc")
     g = jax.jit(jax.grad(loss), static_argnums=(2, 3, 4))(params, drive, config, channel, False)
     assert all(np.isfinite(float(x)) for x in jax.tree.leaves(g))
     for name in ("c1_p", "c4_p", "b"):

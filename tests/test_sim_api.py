@@ -10,7 +10,7 @@ import pytest
 import teleop_jax.sim as sim
 from teleop_jax.errors import UserError
 from teleop_jax.signals import band_limited_noise, forces, jitter_delay, make_drive
-from teleop_jax import channels
+from teleop_jax import registry
 from teleop_jax.sim import SimConfig, WindowChannel, paper_params, rollout, simulate
 from teleop_jax.sim.loop import _rollout_jit
 
@@ -30,11 +30,11 @@ GRAD_NAMES = ["c1_p", "c1_i", "c2", "c3", "c4_p", "c4_i", "c5", "c6", "b",
 
 def tracking_loss(params, delay, config, name):
     drive = sine_drive(delay, n=config.n_steps)
-    r, _ = rollout(params, drive, config, channels.make(name))
+    r, _ = rollout(params, drive, config, registry.make(name))
     return jnp.mean((r["x_m"] - r["x_s"]) ** 2) + 1e-3 * jnp.mean((r["F_h"] - r["F_e"]) ** 2)
 
 
-@pytest.mark.parametrize("name", channels.BUILTIN)
+@pytest.mark.parametrize("name", registry.BUILTIN)
 def test_gradients_agree_with_finite_differences(name):
     config = SimConfig(n_steps=N if name == "modified-wave" else 600, dtype="float64",
                        record=("x_m", "x_s", "F_h", "F_e"), max_delay=0.5)
@@ -125,7 +125,7 @@ def test_learned_channel_history_is_ordered_oldest_first():
     channel = WindowChannel(params=(), init_state=(), apply=_pure_delay_from_history, window=12)
     config = SimConfig(n_steps=600, max_delay=0.5, dtype="float64")
     learned, _ = simulate(paper_params(), drive, config, channel)
-    builtin, _ = simulate(paper_params(), drive, config, channels.make("pure-delay"))
+    builtin, _ = simulate(paper_params(), drive, config, registry.make("pure-delay"))
     for name in ("x_m", "x_s", "N1", "M2"):
         np.testing.assert_allclose(learned[name], builtin[name], rtol=1e-9, atol=1e-12, err_msg=name)
 
@@ -154,7 +154,7 @@ def test_the_recorded_delay_is_the_applied_one():
     drive = make_drive(jax.random.PRNGKey(4), sine_drive(0.1, n).force, DT, delay=0.1, jitter_variance=0.001,
                        jitter_sample_time=0.1)
     r, _ = simulate(paper_params(), drive, SimConfig(n_steps=n, max_delay=0.3, dtype="float64"),
-                    channels.make("pure-delay"))
+                    registry.make("pure-delay"))
     m1, m2, t_f = (np.asarray(r[k][0]) for k in ("M1", "M2", "T_f"))
     k = np.arange(300, n)
     lag = t_f[k] / DT
@@ -198,7 +198,7 @@ def test_config_validation():
     with pytest.raises(ValueError, match="dt must be"):
         SimConfig(n_steps=10, dt=0.0)
     with pytest.raises(UserError, match="unknown channel"):
-        channels.make("telepathy")
+        registry.make("telepathy")
     with pytest.raises(ValueError, match="divide n_steps"):
         SimConfig(n_steps=10, decimate=3)
     with pytest.raises(ValueError, match="unknown signal"):
@@ -289,7 +289,7 @@ def test_the_real_time_stepper_is_the_rollout_step_by_step():
     drive = make_drive(jax.random.PRNGKey(3), sine_drive(0.1, n, batch=2).force, DT, delay=0.1,
                        jitter_variance=0.001, noise_power=1.0)
     config = SimConfig(n_steps=n, dt=DT, max_delay=0.5, record=("x_m", "x_s", "E"), dtype="float64")
-    channel = channels.make("modified-wave+pc")
+    channel = registry.make("modified-wave+pc")
     params = paper_params()
     records, _ = simulate(params, drive, config, channel)
     stepper = sim.Stepper(config, params, channel, batch=2)

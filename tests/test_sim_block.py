@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from teleop_jax import channels
+from teleop_jax import registry
 from teleop_jax.signals import forces, make_drive
 from teleop_jax.sim import RECEIVED_SIGNALS, SIGNALS, Held, SimConfig, paper_params, rollout, simulate
 from teleop_jax.sim import block as block_path
@@ -37,7 +37,7 @@ def assert_same(got, ref, status_got, status_ref, rtol=1e-10):
         np.testing.assert_allclose(value, expected, rtol=rtol, atol=rtol * scale, err_msg=name)
 
 
-@pytest.mark.parametrize("name", channels.BUILTIN)
+@pytest.mark.parametrize("name", registry.BUILTIN)
 def test_blocks_match_the_step_loop_on_every_law(name):
     # 603 steps: 30 blocks of 20 and a 3-step tail on the step loop; jitter held 150 steps (not a
     # multiple of the block: delays change inside blocks).
@@ -45,13 +45,13 @@ def test_blocks_match_the_step_loop_on_every_law(name):
     drive = jittered(n)
     params = paper_params().replace(env_stiffness=0.05, env_damping=0.02, operator_damping=0.3, operator_stiffness=0.2)
     config = SimConfig(n_steps=n, max_delay=0.3, dtype="float64", record=SIGNALS + RECEIVED_SIGNALS)
-    ref, status_ref = simulate(params, drive, config, channels.make(name))
-    got, status = simulate(params, drive, dataclasses.replace(config, block=BLOCK), channels.make(name))
+    ref, status_ref = simulate(params, drive, config, registry.make(name))
+    got, status = simulate(params, drive, dataclasses.replace(config, block=BLOCK), registry.make(name))
     assert_same(got, ref, status, status_ref)
     if name == "modified-wave":   # divergence: reported at the same step, records NaN and lines zero after it
         stiff = params.replace(env_stiffness=200.0)
-        ref, status_ref = simulate(stiff, drive, config, channels.make(name))
-        got, status = simulate(stiff, drive, dataclasses.replace(config, block=BLOCK), channels.make(name))
+        ref, status_ref = simulate(stiff, drive, config, registry.make(name))
+        got, status = simulate(stiff, drive, dataclasses.replace(config, block=BLOCK), registry.make(name))
         assert (np.asarray(status_ref) >= 0).all()        # the check is not vacuous: every rollout diverges
         assert_same(got, ref, status, status_ref)
 
@@ -75,11 +75,11 @@ def test_other_channels_ignore_the_block_setting():
     drive = jittered(100, batch=2)
     config = SimConfig(n_steps=100, max_delay=0.3, record=("x_m", "E"))
     window = WindowChannel({"b": 62.1208}, (), lambda p, h, s: (p["b"] * h[-1, 0] + h[-1, 1], h[-1, 0], s), window=1)
-    for channel in (channels.make("modified-wave+pc"), window):
+    for channel in (registry.make("modified-wave+pc"), window):
         assert not block_path.supports(channel)
         trace = lambda c: str(jax.make_jaxpr(lambda p, d: rollout(p, d, c, channel))(paper_params(), drive))
         assert trace(dataclasses.replace(config, block=BLOCK)) == trace(config)
-    assert block_path.supports(channels.make("modified-wave"))
+    assert block_path.supports(registry.make("modified-wave"))
 
 
 def _loss(params, drive, config):

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from teleop_jax import channels
+from teleop_jax import registry
 from teleop_jax.reference import simulate_numpy
 from teleop_jax.signals import forces, make_drive
 from teleop_jax.sim import Drive, Held, SimConfig, paper_params, simulate
@@ -94,7 +94,7 @@ def test_contact_and_pure_delay_are_reported_as_diverged():
     _, status = simulate(paper_params().replace(env_stiffness=0.5), drive, config)
     assert 0 < int(status[0]) < n
     r, status = simulate(paper_params(), constant_drive(force, [0.0]),
-                         SimConfig(n_steps=n, divergence_threshold=1e3, dtype="float64"), channels.make("pure-delay"))
+                         SimConfig(n_steps=n, divergence_threshold=1e3, dtype="float64"), registry.make("pure-delay"))
     k = int(status[0])
     assert 0 < k < n
     x = np.asarray(r["x_m"][0])
@@ -108,18 +108,18 @@ def test_contact_and_pure_delay_are_reported_as_diverged():
 def test_original_wave_form_drifts():
     n = 20_000
     r, status = simulate(paper_params(), constant_drive(forces.step(times(n), 1.0, 1.0)[None], [0.1]),
-                         SimConfig(n_steps=n, dtype="float64", record=("x_m",)), channels.make("wave"))
+                         SimConfig(n_steps=n, dtype="float64", record=("x_m",)), registry.make("wave"))
     x = np.asarray(r["x_m"][0])
     assert x[-1] > 10 * 0.01614 and x[-1] > x[n // 2]
 
 
-@pytest.mark.parametrize("name", channels.BUILTIN)
+@pytest.mark.parametrize("name", registry.BUILTIN)
 def test_first_order_convergence_as_dt_shrinks(name):
     def final_positions(dt):
         n = int(round(4.0 / dt))
         drive = constant_drive(forces.sine(times(n, dt), 1.0, 0.5)[None], [0.1])
         r, _ = simulate(paper_params(), drive, SimConfig(n_steps=n, dt=dt, dtype="float64", record=("x_s",)),
-                        channels.make(name))
+                        registry.make(name))
         return np.asarray(r["x_s"][0])[:: int(round(0.004 / dt))]
 
     reference = final_positions(0.125e-3)
@@ -128,7 +128,7 @@ def test_first_order_convergence_as_dt_shrinks(name):
     assert all(1.7 < q < 2.6 for q in ratios), ratios
 
 
-@pytest.mark.parametrize("name", channels.BUILTIN)
+@pytest.mark.parametrize("name", registry.BUILTIN)
 def test_jitted_batch_matches_plain_numpy_loop_in_float64(name):
     n = 1_500
     t = times(n)
@@ -137,7 +137,7 @@ def test_jitted_batch_matches_plain_numpy_loop_in_float64(name):
     drive = make_drive(jax.random.PRNGKey(0), force, DT, jitter_variance=0.001, jitter_sample_time=0.3, noise_power=1.0)
     drive = drive.replace(delay_backward=Held(drive.delay_forward.values[::-1], drive.delay_forward.hold_steps))
     params = paper_params().replace(env_stiffness=0.05, env_damping=0.02, operator_damping=0.3, operator_stiffness=0.2)
-    r, status = simulate(params, drive, SimConfig(n_steps=n, dtype="float64"), channels.make(name))
+    r, status = simulate(params, drive, SimConfig(n_steps=n, dtype="float64"), registry.make(name))
     per_step = lambda h: np.asarray(h.values)[:, np.minimum(np.arange(n) // h.hold_steps, h.values.shape[1] - 1)]
     ref = simulate_numpy(params.to_dict(), np.asarray(force), per_step(drive.delay_forward),
                          per_step(drive.delay_backward), per_step(drive.noise), DT, law=name)

@@ -86,7 +86,7 @@ def test_integral_passivity_says_passive_for_modified_wave_and_not_for_gain_abov
 def test_error_sources_put_the_wave_channels_error_on_the_noise_at_m1():
     """The training disturbance taken apart on the same draws: a noise scale per port changes only
     that port's column, and for the modified wave channel the noise on M1 is the whole error."""
-    from teleop_jax import channels as registry
+    from teleop_jax import registry
     from teleop_jax.data.config import preset
     from teleop_jax.evaluate import Condition, Setup, build_drive, evaluate
     from teleop_jax.verify.closed_loop import error_source_conditions
@@ -121,7 +121,7 @@ def test_error_sources_put_the_wave_channels_error_on_the_noise_at_m1():
 
 
 def test_evaluate_steps_a_delay_line_channel_in_groups_and_gets_the_whole_batchs_summary(monkeypatch):
-    from teleop_jax import channels as registry
+    from teleop_jax import registry
     from teleop_jax.evaluate import Condition, Setup, evaluate
     from teleop_jax.sim.channels import DelayLineChannel
 
@@ -205,7 +205,7 @@ def test_the_contact_tradeoff_figure_shades_the_target_regions(tmp_path, monkeyp
 def test_only_the_contact_with_the_operators_impedance_lets_the_channel_move_f_h():
     """verify's two contact conditions: with the rigid-free operator F_h is the commanded force
     whatever the channel; with the operator's impedance it depends on the channel."""
-    from teleop_jax import channels as registry
+    from teleop_jax import registry
     from teleop_jax.data.config import preset
     from teleop_jax.evaluate import records_of
     from teleop_jax.verify.closed_loop import CONTACT_STIFFNESS, OPERATOR, default_conditions, held_out_rollouts
@@ -233,7 +233,7 @@ def test_the_stiff_contact_runs_on_the_designed_gains_where_the_papers_diverge()
     a loop parameter, or one that is the plant's own, is refused."""
     from pathlib import Path
 
-    from teleop_jax import channels as registry
+    from teleop_jax import registry
     from teleop_jax.data.config import load_config, preset
     from teleop_jax.evaluate import Condition, evaluate
     from teleop_jax.sim.params import DESIGNED_GAINS

@@ -147,7 +147,7 @@ def run(args) -> int:
     tuned = channel.replace(params=jax.tree.map(lambda a: a.astype("float32"), result["params"]))
 
     say(f"comparison: {args.report_rollouts} held-out rollouts × {args.report_duration:g} s per condition")
-    from .. import channels as registry
+    from .. import registry
 
     # both as they run in the loop (behind the observer where it was fine-tuned there), each ± controller
     # (the +pc rows are the deployment `--inside-controller` tunes)

@@ -11,7 +11,7 @@ import dataclasses
 import math
 from pathlib import Path
 
-from ..channels import check_name, needs_run
+from ..registry import check_name, needs_run
 from ..errors import UserError
 from ..io.toml import read_toml
 from ..sim import PARAM_NAMES

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from .. import channels
+from .. import registry
 from ..evaluate import Condition, Setup, build_drive
 from ..signals import forces as force_lib
 from ..sim import Drive, Held, Params, SimConfig, load_preset, rollout
@@ -209,7 +209,7 @@ def design_channel(config: DesignConfig, u=None):
 
         taps = identity_taps(config.fir_taps) if u is None else Space.from_config(config).taps(u)
         return FIRWaveChannel(taps)
-    return channels.make(config.problem.channel)
+    return registry.make(config.problem.channel)
 
 
 def _simulate_groups(params: Params, conditions: Conditions, sim: SimConfig, channel):

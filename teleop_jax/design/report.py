@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .. import channels
+from .. import registry
 from ..evaluate import Condition, Setup, build_drive
 from ..signals import forces as force_lib
 from ..sim import Params, SimConfig, simulate
@@ -39,7 +39,7 @@ def responses(problem: DesignProblem, designs: dict[str, Params], duration: floa
                        record=("t", "x_m", "x_s", "F_h", "F_e"), dtype=p.dtype)
     ideal = [Condition(delay=p.delays[0])]        # the first nominal delay, no jitter, no noise
     setup = Setup(duration=n * p.dt, dt=p.dt, dtype=p.dtype)
-    channel = channels.make(p.channel)
+    channel = registry.make(p.channel)
     out = {}
     for env_name, (be, ke) in envs.items():
         for input_name, force in inputs.items():

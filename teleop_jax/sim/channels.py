@@ -33,7 +33,7 @@ and a law that maps the current inputs and the readers to (N1, M2) and the value
 eqs. 4, 5, 18, 19, 30, 31. `WindowChannel` is a function of the last `window` samples of both
 ports (the paper's offline recipe as a channel; not network-causal).
 
-Names exist only in the registry (`teleop_jax.channels`) that the CLI and the configs use; a
+Names exist only in the registry (`teleop_jax.registry`) that the CLI and the configs use; a
 researcher adds a channel with one class and one registry entry.
 """
 
@@ -157,7 +157,7 @@ def pure_delay(b, m1, n2, read_forward, read_backward):
 
 
 # The analytic laws by name: what a dataset is generated with, and the registry's built-in channels
-# (`teleop_jax.channels`, which also names the learned and composed ones).
+# (`teleop_jax.registry`, which also names the learned and composed ones).
 LAWS = {"modified-wave": modified_wave, "wave": original_wave, "pure-delay": pure_delay}
 
 

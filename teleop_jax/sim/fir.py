@@ -8,7 +8,7 @@ forward line and its own port, so the channel is network-causal; it is affine, s
 its step exactly. Passivity is not built in (a filter with gain above 1 at some frequency can
 generate energy): the design's passivity constraint, measured on every rollout, decides.
 
-Registered as ``fir-wave`` (32 taps, identity filter) in `teleop_jax.channels`; the design
+Registered as ``fir-wave`` (32 taps, identity filter) in `teleop_jax.registry`; the design
 problem designs the taps with ``[design] fir_taps = K``. The delay line must hold T_f + (K − 1)·dt
 (`SimConfig.max_delay`): reads past it are clipped to the oldest sample, as for any delay. It
 takes the step loop (it is not a plain `DelayLineChannel`), one gather of K − 1 samples per step.

@@ -161,7 +161,7 @@ def _budget(allowed, out):
     return jnp.maximum(allowed - out - margin, 0.0)
 
 
-PC_SUFFIX = "+pc"   # a channel's name with it: that channel inside the controller (`teleop_jax.channels`)
+PC_SUFFIX = "+pc"   # a channel's name with it: that channel inside the controller (`teleop_jax.registry`)
 
 
 @struct.dataclass
