@@ -14,14 +14,21 @@ from ..models.config import MetaConfig, ProphetConfig
 from .model import check_trust
 from .train import SequenceConfig
 
-MEMBERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
+MEMBERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "gbt")        # every member a side can have
+DEFAULT_MEMBERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
+# Time constants (s) of the linear member's filter bank (`model.filter_update`): first-order
+# low-pass filters of the standardised feature rows, from about one step to half a second.
+FILTER_TAUS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
 
 
 @dataclasses.dataclass(frozen=True)
 class CausalConfig:
-    window: int = 32                      # feature rows a side keeps (the linear member's history)
+    window: int = 32                      # feature rows a side keeps (the linear member's short history)
     ridge_alpha: float = 1.0              # on standardised features and targets
-    members: tuple = MEMBERS
+    # The linear member's long history: the states of first-order low-pass filters of the feature
+    # rows at these time constants (s), O(1) per step; () for none (the window alone).
+    filter_taus: tuple = ()
+    members: tuple = DEFAULT_MEMBERS
     n_folds: int = 5
     # networks
     lstm_units: int = 24                  # LSTM of LSTM-KMeans-RF
@@ -39,6 +46,9 @@ class CausalConfig:
     max_depth: int = 12
     tab_lags: int = 1
     forest_rows: int = 0                  # cap on the forest's training rows (0: all)
+    # the gradient-boosted member (`gbt`): XGBoost on `model.gbt_features`, its training rows capped
+    gbt: MetaConfig = MetaConfig(n_estimators=200, learning_rate=0.1, max_depth=6, n_jobs=2)
+    gbt_rows: int = 0
     train: SequenceConfig = SequenceConfig()
     meta: MetaConfig = MetaConfig(n_estimators=100, learning_rate=0.1, max_depth=4)
     combinations: tuple = ("select", "blend", "xgboost")
@@ -59,6 +69,13 @@ class CausalConfig:
         if self.cnn_kernel > self.window or self.tab_lags > self.window:
             raise UserError(f"cnn_kernel ({self.cnn_kernel}) and tab_lags ({self.tab_lags}) must fit in the "
                             f"window ({self.window})")
+        try:
+            taus = tuple(float(x) for x in self.filter_taus)
+        except (TypeError, ValueError):
+            taus = (-1.0,)
+        if not all(x > 0 for x in taus):
+            raise UserError(f"filter_taus must be positive time constants in seconds, got {self.filter_taus!r}")
+        object.__setattr__(self, "filter_taus", taus)
         if self.n_folds < 2 or self.window < 1:
             raise UserError("n_folds must be >= 2 and window >= 1")
         if not self.tolerance >= 0:

@@ -7,12 +7,14 @@ steps either side, so that no copy trains on a target next to one it is later as
 predict), copy K on the whole fit part (the refit, the one that ships).
 
 1. **Linear member**: ridge on this step's own port sample (the *local gain*, kept outside the
-   members: the one term that may use the current sample) and the last `window` standardised
-   feature rows, closed form.
+   members: the one term that may use the current sample), the last `window` standardised
+   feature rows and, with `filter_taus`, the states of a bank of first-order low-pass filters of
+   those rows (`model.filter_states`: a history of ~max τ at O(1) per step), closed form.
 2. **Residual members** on top of it (each member's own target is the residual of its copy's
    linear member): Prophet-LSTM (Prophet of (t, u(k)), then a streaming LSTM on what is left),
    LSTM-KMeans-RF (streaming LSTM; K-Means on [last rows, LSTM output]; a random forest on the
-   LSTM's residual), CNN-LSTM; the networks trained in sequence mode (`train.py`).
+   LSTM's residual), CNN-LSTM; the networks trained in sequence mode (`train.py`); ``gbt``:
+   XGBoost on hand features of the received history (`model.gbt_features`), no network.
 3. **Out-of-fold columns**: copy k's prediction on fold k, for [linear, members...].
 4. **Combination**, chosen on the validation slice (never on the rows it was fitted on):
    ``select`` each column alone (the analytic part with no residual is a column too), ``blend`` (non-negative least squares on the out-of-fold
@@ -58,17 +60,24 @@ def _rows(mask):
     return traj.astype(np.int64), step.astype(np.int64)
 
 
-def fit_linear(U_pad, L, Y, masks, window: int, alpha: float, chunk: int = 20_000):
-    """Ridge per member on [the standardised own port sample now, the flattened window]
-    (unpenalised intercept): (local gain (M,), w (M, R·F), b (M,))."""
+def _linear_inputs(U_pad, extra, t, s, window: int):
+    """(n, R·F + E) inputs of the linear member at rows (t, s): the flattened window, then the
+    extra columns (the filter-bank states, `extra` (B, N, E)) when there are any."""
+    x = _windows(U_pad, t, s, window).reshape(t.size, -1)
+    return x if extra is None else np.concatenate([x, extra[t, s]], axis=1)
+
+
+def fit_linear(U_pad, L, Y, masks, window: int, alpha: float, chunk: int = 20_000, extra=None):
+    """Ridge per member on [the standardised own port sample now, the flattened window, `extra`]
+    (unpenalised intercept): (local gain (M,), w (M, R·F + E), b (M,))."""
     M = masks.shape[0]
-    d = window * U_pad.shape[2]
+    d = window * U_pad.shape[2] + (0 if extra is None else extra.shape[2])
     gram = np.zeros((M, d + 2, d + 2))
     rhs = np.zeros((M, d + 2))
     traj, step = _rows(masks.any(axis=0))
     for i in range(0, traj.size, chunk):
         t, s = traj[i:i + chunk], step[i:i + chunk]
-        x = np.concatenate([L[t, s][:, None], _windows(U_pad, t, s, window).reshape(t.size, d),
+        x = np.concatenate([L[t, s][:, None], _linear_inputs(U_pad, extra, t, s, window),
                             np.ones((t.size, 1), F32)], axis=1).astype(np.float64)
         y = Y[t, s].astype(np.float64)
         for m in range(M):
@@ -81,13 +90,13 @@ def fit_linear(U_pad, L, Y, masks, window: int, alpha: float, chunk: int = 20_00
     return theta[:, 0].astype(F32), theta[:, 1:d + 1].astype(F32), theta[:, d + 1].astype(F32)
 
 
-def predict_linear(U_pad, w, b, window: int, shape, chunk: int = 20_000):
+def predict_linear(U_pad, w, b, window: int, shape, chunk: int = 20_000, extra=None):
     """(M, B, N) linear-member outputs at every step."""
     B, N = shape
     traj, step = _rows(np.ones((B, N), bool))
     out = np.empty((w.shape[0], B * N), F32)
     for i in range(0, traj.size, chunk):
-        x = _windows(U_pad, traj[i:i + chunk], step[i:i + chunk], window).reshape(-1, w.shape[1])
+        x = _linear_inputs(U_pad, extra, traj[i:i + chunk], step[i:i + chunk], window)
         out[:, i:i + chunk] = (x @ w.T + b).T
     return out.reshape(-1, B, N)
 
@@ -156,6 +165,8 @@ def _trees(cfg: CausalConfig, U_pad, lstm_out, target, masks, shape, seed: int):
 
 
 def _net(name: str, cfg: CausalConfig):
+    if name == "gbt":
+        return None
     if name == "cnn_lstm":
         return CNNLSTMNet(cfg.cnn_filters, cfg.cnn_kernel, cfg.cnn_pool, cfg.cnn_units, cfg.dropout, cfg.cnn_dense)
     units = cfg.prophet_lstm_units if name == "prophet_lstm" else cfg.lstm_units
@@ -166,7 +177,26 @@ def _mse(a, b):
     return float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
 
 
-COST = {"local": 0, "linear": 1, "prophet_lstm": 2, "lstm_kmeans_rf": 3, "cnn_lstm": 4, "blend": 5, "xgboost": 6}
+COST = {"local": 0, "linear": 1, "prophet_lstm": 2, "lstm_kmeans_rf": 3, "cnn_lstm": 4, "gbt": 5, "blend": 6,
+        "xgboost": 7}
+
+
+def _gbt_parts(cfg: CausalConfig, X, target, masks, seed: int):
+    """Per copy: XGBoost on the inputs X (B·N, D) of `Side.history` fitted to its target (the residual of its linear
+    member); ([regressors], (M, B, N) predictions)."""
+    from ..ensemble.stacking import _meta_regressor
+
+    M, B, N = target.shape
+    rng = np.random.default_rng(seed)
+    regs, preds = [], []
+    for m in range(M):
+        rows = np.flatnonzero(masks[m].reshape(-1))
+        if cfg.gbt_rows and rows.size > cfg.gbt_rows:
+            rows = np.sort(rng.choice(rows, cfg.gbt_rows, replace=False))
+        reg = _meta_regressor(cfg.gbt).fit(X[rows], target[m].reshape(-1)[rows])
+        regs.append(reg)
+        preds.append(reg.predict(X).astype(F32).reshape(B, N))
+    return regs, np.stack(preds)
 
 
 def choose_combination(cols_oof, y_oof, cols_val, y_val, names, cfg: CausalConfig):
@@ -218,9 +248,21 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
     t = data.t0[:, None] + np.arange(N)[None] * data.dt
 
     start = time.perf_counter()
-    say(f"{name}: linear member (ridge on the own port sample and {cfg.window} feature rows, {K} folds + refit)")
-    local_w, lin_w, lin_b = fit_linear(U_pad, L_std, Y, masks, cfg.window, cfg.ridge_alpha)
-    linear = predict_linear(U_pad, lin_w, lin_b, cfg.window, (B, N))
+    poles = extra = None
+    history = {"mean": jnp.asarray(mean, jnp.float32), "scale": jnp.asarray(scale, jnp.float32)}
+    if cfg.filter_taus:
+        poles = np.exp(-data.dt / np.asarray(cfg.filter_taus, np.float64)).astype(F32)
+        history["filter_poles"] = jnp.asarray(poles)
+    # the filter states and the trees' inputs as the side itself computes them, bit for bit
+    X_gbt, filters = Side(name, cfg.window, ()).history(history, sd.U)
+    X_gbt = np.asarray(X_gbt).reshape(B * N, -1)
+    if filters is not None:
+        extra = np.asarray(filters).reshape(B, N, -1)
+    say(f"{name}: linear member (ridge on the own port sample, {cfg.window} feature rows"
+        + (f" and {len(cfg.filter_taus)} low-pass filters of them" if poles is not None else "")
+        + f", {K} folds + refit)")
+    local_w, lin_w, lin_b = fit_linear(U_pad, L_std, Y, masks, cfg.window, cfg.ridge_alpha, extra=extra)
+    linear = predict_linear(U_pad, lin_w, lin_b, cfg.window, (B, N), extra=extra)
     Y = Y[None] - local_w[:, None, None] * L_std[None]                       # (K + 1, B, N): beyond the local gain
     timings["linear"] = time.perf_counter() - start
 
@@ -231,6 +273,17 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
     for member in cfg.members:
         start = time.perf_counter()
         target = Y - linear
+        if member == "gbt":
+            say(f"{name}: {member}: {K + 1} gradient-boosted tree fits ({cfg.gbt.n_estimators} trees of depth "
+                f"{cfg.gbt.max_depth})")
+            regs, part = _gbt_parts(cfg, X_gbt, target, masks, cfg.train.seed)
+            columns.append(linear + part)
+            names.append(member)
+            members.append(Member(member, None, gbt=XGBTrees(regs[-1].get_booster(), 1)))
+            reports[member] = {"seconds": time.perf_counter() - start}
+            pieces[member] = {"gbt": regs[-1]}
+            timings[member] = time.perf_counter() - start
+            continue
         net = _net(member, cfg)
         prophets = centres = forests = None
         prophet_pred = 0.0
@@ -279,6 +332,8 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
               "lin_w": jnp.asarray(lin_w[K]), "lin_b": jnp.float32(lin_b[K]), "local_w": jnp.float32(local_w[K]),
               "local_mean": jnp.float32(local_mean), "local_scale": jnp.float32(local_scale),
               "residual_gain": jnp.float32(1.0), "nets": jax.tree.map(jnp.asarray, net_params)}
+    if poles is not None:
+        params["filter_poles"] = jnp.asarray(poles)
     if kind == "blend":
         params["blend"] = jnp.asarray(blend, jnp.float32)
     side = Side(name, cfg.window, tuple(members), kind, choice, XGBTrees(xgb.get_booster(), 1) if kind == "xgboost"

@@ -1,12 +1,14 @@
 """One side of the network-causal channel as a streaming JAX function: residual members and their combination.
 
 A `Side` holds everything one side learned: the feature and target standardisation, the linear
-member (ridge on the last `window` feature rows), the residual members and the combination.
-`Side.step(params, carry, u, t, local)` is one control step for a batch: the new feature row u
-(B, 5) in raw units goes into the side's ring of the last `window` rows; every member reads the
-ring; the result is the side's residual (B,) in physical units, added by the channel to the exact
-analytic output. The residual is ``residual_gain`` times the sum, de-standardised, of
-``local_w · local(k)`` and the members' combination. ``local_w · local(k)`` is a learned gain on
+member (ridge on the last `window` feature rows and, when the side has ``filter_poles``, the
+states of a bank of first-order low-pass filters of the standardised rows), the residual members
+and the combination. `Side.step(params, carry, u, t, local)` is one control step for a batch:
+the new feature row u (B, 5) in raw units goes into the side's ring of the last `window` rows;
+every member reads the ring (the filter bank, when the side has one, moves one step:
+`filter_update`, O(1)); the result is the side's residual (B,) in physical units, added by the
+channel to the exact analytic output. The residual is ``residual_gain`` times the sum,
+de-standardised, of ``local_w · local(k)`` and the members' combination. ``local_w · local(k)`` is a learned gain on
 this step's own port sample (M1(k) at the master, N2(k) at the slave: known to that side, and
 affine, so the loop's implicit solve stays exact; it lets the side react to a noise jump in its
 own port within the step). The members' combination depends on the past only. ``residual_gain``
@@ -24,7 +26,15 @@ the linear member):
   features, evaluated exactly as `Prophet.predict` — plus a streaming LSTM on its residual;
 * ``lstm_kmeans_rf``: a streaming LSTM; K-Means on [the last `tab_lags` rows, LSTM output]; a
   random forest on [those, the cluster] predicts the LSTM's residual;
-* ``cnn_lstm``: the streaming CNN-LSTM.
+* ``cnn_lstm``: the streaming CNN-LSTM;
+* ``gbt``: gradient-boosted trees (XGBoost, evaluated as node arrays by `XGBTrees`) on hand
+  features of the received history (`gbt_features`: the newest row and its differences to
+  earlier rows of the window).
+
+The filter bank: per pole a_j = exp(−dt/τ_j) and feature f, s_j(k) = a_j s_j(k−1) + (1 − a_j) u_f(k)
+on the standardised rows, from the rest row at k = −1 (the loop at rest, as the ring starts). It
+gives the linear member a history of ~τ_max at the cost of J·F numbers per step instead of a ring
+as long; the fit computes the states with this same function (`Side.history`).
 
 Combinations (chosen on a held-out slice by `fit.py`): ``select`` one column of [local (the
 local gain alone), linear, members...], ``blend`` (non-negative weights), or ``xgboost`` on the
@@ -69,6 +79,7 @@ class Member:
     name: str
     net: Any                       # a streaming linen module (`networks.py`)
     prophet: Any = None            # `ProphetEval` evaluator of (u_std(k), t) (prophet_lstm)
+    gbt: Any = None                # `XGBTrees` evaluator of `gbt_features` (gbt; no network)
     centres: Any = None            # (C, D) K-Means centres (lstm_kmeans_rf)
     forest: Any = None             # `ForestEval` evaluator (lstm_kmeans_rf)
     tab_lags: int = 1
@@ -92,18 +103,53 @@ class Side:
         for the gradient checks of `finetune`)."""
         dtype = jnp.result_type(params["mean"])
         ring = jnp.zeros((batch, self.window, params["mean"].shape[0]), dtype)
-        return {"ring": ring, "nets": {m.name: m.net.init_carry(batch, dtype) for m in self.members}}
+        carry = {"ring": ring, "nets": {m.name: m.net.init_carry(batch, dtype) for m in self.members if m.net is not None}}
+        if "filter_poles" in params:
+            rest = ((0.0 - params["mean"]) / params["scale"]).astype(dtype)
+            carry["filters"] = jnp.broadcast_to(rest[None, None], (batch, params["filter_poles"].shape[0],
+                                                                   rest.shape[0]))
+        return carry
 
     # ------------------------------------------------------------------ one step
+    def history_step(self, params, carry, u):
+        """({"ring", and "filters" when the side has a filter bank}, the standardised window (B, R, F))
+        after the newest raw row u (B, F): what every member reads."""
+        ring = jnp.concatenate([carry["ring"][:, 1:], u[:, None].astype(carry["ring"].dtype)], axis=1)
+        window = (ring - params["mean"][None, None]) / params["scale"][None, None]
+        new = {"ring": ring}
+        if "filter_poles" in params:
+            new["filters"] = filter_update(carry["filters"], window[:, -1], params["filter_poles"])
+        return new, window
+
+    def history(self, params, U):
+        """Over whole trajectories U (B, N, F) raw, from rest: (the gradient-boosted member's inputs
+        (B, N, D), the filter states (B, N, J, F) or None), by the arithmetic of `history_step`
+        itself, so that the fit's trees and linear member read the very values the loop computes."""
+        U = jnp.asarray(U, jnp.float32)
+        carry = self.init_carry(U.shape[0], params)
+        carry = {k: v for k, v in carry.items() if k != "nets"}
+
+        def one(carry, u):
+            carry, window = self.history_step(params, carry, u)
+            return carry, (gbt_features(window), carry.get("filters"))
+
+        _, (x, filters) = jax.lax.scan(one, carry, jnp.swapaxes(U, 0, 1))
+        return jnp.swapaxes(x, 0, 1), (None if filters is None else jnp.swapaxes(filters, 0, 1))
+
     def columns(self, params, carry, u, t):
         """(new carry, columns (B, 2 + J)) in standardised residual units, each strictly causal:
         [local (nothing beyond the local gain), linear, members...]."""
-        ring = jnp.concatenate([carry["ring"][:, 1:], u[:, None].astype(carry["ring"].dtype)], axis=1)
-        window = (ring - params["mean"][None, None]) / params["scale"][None, None]
+        new, window = self.history_step(params, carry, u)
         flat = window.reshape(window.shape[0], -1)
+        if "filters" in new:
+            flat = jnp.concatenate([flat, new["filters"].reshape(flat.shape[0], -1)], axis=1)
         linear = flat @ params["lin_w"] + params["lin_b"]
         cols, nets = [jnp.zeros_like(linear), linear], {}
         for m in self.members:
+            if m.gbt is not None:
+                x = gbt_features(window)
+                cols.append(linear + jax.vmap(lambda v: m.gbt(v)[0])(x).astype(linear.dtype))
+                continue
             nets[m.name], part = m.net.apply({"params": params["nets"][m.name]}, carry["nets"][m.name], window)
             if m.prophet is not None:
                 times = jnp.broadcast_to(t, window.shape[:1])
@@ -113,7 +159,7 @@ class Side:
                 rf_in = jnp.concatenate([aug, cluster_labels(aug, m.centres).astype(jnp.float32)[:, None]], axis=1)
                 part = part + jax.vmap(lambda x: m.forest(x)[0].astype(jnp.float32))(rf_in)
             cols.append(linear + part)
-        return {"ring": ring, "nets": nets}, jnp.stack(cols, axis=1)
+        return dict(new, nets=nets), jnp.stack(cols, axis=1)
 
     def combine(self, params, cols):
         if self.combination == "select":
@@ -165,7 +211,7 @@ class Side:
             return self, params
         keep = self._kept_columns(params)
         members = tuple(self.members[j - 2] for j in keep if j >= 2)
-        out = dict(params, nets={m.name: params["nets"][m.name] for m in members})
+        out = dict(params, nets={m.name: params["nets"][m.name] for m in members if m.name in params["nets"]})
         choice = keep.index(self.choice) if self.combination == "select" else 0
         if self.combination == "blend":
             out["blend"] = jnp.asarray(np.asarray(params["blend"])[keep])
@@ -204,6 +250,27 @@ class Side:
         xs = (jnp.arange(n), jnp.swapaxes(U, 0, 1), jnp.swapaxes(jnp.asarray(local, jnp.float32), 0, 1))
         _, out = jax.lax.scan(one, self.init_carry(batch, params), xs)
         return jnp.swapaxes(out, 0, 1)
+
+
+def filter_update(states, u, poles):
+    """One step of the filter bank: states (B, J, F), the newest standardised row u (B, F), poles
+    (J,) → a_j s_j + (1 − a_j) u."""
+    a = poles.astype(states.dtype)[None, :, None]
+    return a * states + (1 - a) * u.astype(states.dtype)[:, None, :]
+
+
+GBT_LAGS = (1, 2, 4, 8, 16, 31)     # the gradient-boosted member's differences, in steps back (those < window)
+
+
+def gbt_features(window):
+    """The gradient-boosted member's inputs (B, D) from the side's window of standardised rows, all
+    strictly causal: the newest row and its differences to the rows `GBT_LAGS` steps back. Only
+    subtractions of the window's rows, so the fit reads the same bits at every batch size (a
+    tree's split never falls between the fit's value and the loop's; the filter states, which XLA
+    rounds differently at different batch sizes, measured, are left to the linear member)."""
+    newest = window[:, -1]
+    lags = [lag for lag in GBT_LAGS if lag < window.shape[1]]
+    return jnp.concatenate([newest] + [newest - window[:, -1 - lag] for lag in lags], axis=1)
 
 
 def cluster_labels(aug, centres):

@@ -4,8 +4,8 @@ The run folder (written under a hidden name and renamed at the end) holds ``mani
 (format, version, recipe, dataset hash, config, each side's structure, every file's SHA-256) and
 per side: ``{side}.params.npz`` (standardisation, linear member, blend weights, residual gain),
 ``{side}.nets.msgpack`` (the networks), ``{side}.prophet.json`` (the Prophet model),
-``{side}.trees.npz`` (K-Means centres and the forest as arrays), ``{side}.meta.ubj`` (the XGBoost
-combination when chosen); plus ``metrics.json`` and ``metrics.md``. Nothing is pickled; a
+``{side}.trees.npz`` (K-Means centres and the forest as arrays), ``{side}.gbt.ubj`` (the
+gradient-boosted member's trees), ``{side}.meta.ubj`` (the XGBoost combination when chosen); plus ``metrics.json`` and ``metrics.md``. Nothing is pickled; a
 missing or altered file is a one-line error.
 
 Test metrics are those of the streaming channel itself (each side's function scanned over the
@@ -172,6 +172,8 @@ def _side_files(fitted) -> tuple[dict, dict]:
 
             files[f"{side.name}.{m.name}.prophet.json"] = model_to_json(piece["prophet_model"]).encode()
             structure[f"{m.name}.prophet_channels"] = list(piece["prophet_channels"])
+        if m.gbt is not None:
+            files[f"{side.name}.{m.name}.ubj"] = bytes(piece["gbt"].get_booster().save_raw("ubj"))
         if m.forest is not None:
             files[f"{side.name}.{m.name}.trees.npz"] = _arrays_bytes(
                 {"centres": piece["centres"], **{f"forest_{k}": v for k, v in piece["forest"].items()}})
@@ -284,20 +286,27 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
                     centres = z["centres"]
                     forest = ForestEval(ForestArrays(*(z[f"forest_{k}"] for k in ("left", "right", "feature",
                                                                                   "threshold", "value", "roots"))))
-            members.append(Member(m, _net(m, cfg), prophet=prophet, centres=centres, forest=forest,
+            gbt = None
+            if f"{name}.{m}.ubj" in data:
+                gbt = XGBTrees(_booster(data[f"{name}.{m}.ubj"]), 1)
+            members.append(Member(m, _net(m, cfg), prophet=prophet, centres=centres, forest=forest, gbt=gbt,
                                   tab_lags=cfg.tab_lags))
         meta = None
         if s["combination"] == "xgboost":
-            from xgboost import XGBRegressor
-
-            reg = XGBRegressor()
-            reg.load_model(bytearray(data[f"{name}.meta.ubj"]))
-            meta = XGBTrees(reg.get_booster(), 1)
+            meta = XGBTrees(_booster(data[f"{name}.meta.ubj"]), 1)
         sides[name] = Side(name, cfg.window, tuple(members), s["combination"], int(s["choice"]), meta, cfg.trust)
         params[name] = p
     channel = CausalChannel(params, sides["master"], sides["slave"], float(manifest["nominal"]),
                             float(manifest["t_offset"]))
     return (channel.pruned() if prune else channel), manifest
+
+
+def _booster(raw: bytes):
+    from xgboost import XGBRegressor
+
+    reg = XGBRegressor()
+    reg.load_model(bytearray(raw))
+    return reg.get_booster()
 
 
 def config_from_dict(d: dict) -> CausalConfig:
@@ -309,6 +318,9 @@ def config_from_dict(d: dict) -> CausalConfig:
                                     for k, v in d["prophet"].items()})
     d["train"] = SequenceConfig(**d["train"])
     d["meta"] = MetaConfig(**d["meta"])
+    if "gbt" in d:                             # a run written before the gradient-boosted member: the default
+        d["gbt"] = MetaConfig(**d["gbt"])
+    d["filter_taus"] = tuple(d.get("filter_taus", ()))     # a run written before the filter bank had none
     d["members"] = tuple(d["members"])
     d["combinations"] = tuple(d["combinations"])
     d["trust"] = tuple(d.get("trust", ()))     # a run written before the field trusted its residual everywhere
@@ -352,8 +364,9 @@ def train(ds, prep, cfg: CausalConfig, out, *, preset: str = "", progress=None) 
     return result
 
 
-MODELS = ("stack", "linear", "prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "local", "analytic", "wave")
+MODELS = ("stack", "linear", "prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "gbt", "local", "analytic", "wave")
 LABELS = {"stack": "stack (causal)", "linear": "linear member (ridge on causal inputs)",
+          "gbt": "gradient-boosted trees on features of the received history",
           "local": "analytic part + learned local gain",
           "analytic": "analytic part alone (modified wave, playout at T0)", "wave": "wave channel (no learning)"}
 
