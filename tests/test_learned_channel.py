@@ -347,3 +347,71 @@ def test_verify_deploys_the_residual_gains_it_chose(causal_run, causal_dataset, 
     assert f"× {g['master']:g} (master), × {g['slave']:g} (slave)" in loop["notes"]["learned"]
     assert "(chosen)" in "\n".join(closed_loop.markdown(loop)).split("select_residual_gains")[1]
     assert main(["verify", str(causal_run), "--quick", "--out", str(tmp_path / "r"), "--set", "select_gains=true"]) == 2
+
+
+def test_the_filter_bank_and_the_gradient_boosted_member_stream_what_the_fit_computed(causal_dataset):
+    """The linear member on [window, filter states] and the `gbt` member: the side's streaming
+    function gives the columns the fit computed (the trees split on the very values the loop
+    computes), and the side keeps O(1) state per step for the long history."""
+    import dataclasses
+
+    from teleop_jax.data.dataset import load_dataset
+    from teleop_jax.learned import config as causal_config
+    from teleop_jax.learned.data import causal_data
+    from teleop_jax.learned.fit import check, fit_side
+
+    ds = load_dataset(causal_dataset)
+    data = causal_data(ds, ds.prepare(window=20, stride=10))
+    cfg = dataclasses.replace(causal_config.preset("tiny"), members=("gbt",), filter_taus=(0.002, 0.02, 0.2))
+    fitted = fit_side("master", data.sides["master"], data, cfg)
+    assert fitted.report["columns"] == ["local", "linear", "gbt"]
+    assert fitted.params["lin_w"].shape == ((cfg.window + 3) * feat.N_FEATURES,)
+    carry = fitted.side.init_carry(2, fitted.params)
+    assert carry["filters"].shape == (2, 3, feat.N_FEATURES) and carry["ring"].shape[1] == cfg.window
+    rows = np.arange(min(3, data.shape[0]))
+    for r in (rows, rows[:1]):                          # at two batch sizes: the trees see the same bits
+        assert check(fitted, data.sides["master"], data, r) < 1e-4
+    cols = fitted.columns
+    assert np.abs(cols[..., 2] - cols[..., 1]).max() > 1e-3      # the trees do act
+
+
+def test_a_config_with_the_new_members_round_trips_and_older_runs_read_without_them():
+    import dataclasses
+
+    from teleop_jax.learned import config as causal_config
+    from teleop_jax.learned.run import config_from_dict
+    from teleop_jax.models.presets import config_dict
+
+    cfg = dataclasses.replace(causal_config.preset("small"), members=("cnn_lstm", "gbt"),
+                              filter_taus=causal_config.FILTER_TAUS)
+    assert config_from_dict(json.loads(json.dumps(config_dict(cfg)))) == cfg
+    old = config_dict(causal_config.CausalConfig())
+    del old["filter_taus"], old["gbt"], old["gbt_rows"]
+    back = config_from_dict(old)
+    assert back.filter_taus == () and back.gbt == causal_config.CausalConfig().gbt
+    with pytest.raises(Exception, match="filter_taus"):
+        causal_config.CausalConfig(filter_taus=(0.01, -1.0))
+
+
+def test_the_r2_intervals_contain_the_estimate_and_narrow_with_more_data():
+    from teleop_jax.models.metrics import block_bootstrap_r2, per_output
+
+    rng = np.random.default_rng(0)
+
+    def series(n):
+        y = np.cumsum(rng.normal(size=(n, 2)), axis=0)
+        e = np.convolve(rng.normal(size=n + 19), np.ones(20) / 20, mode="valid")[:, None] * np.array([[2.0, 4.0]])
+        return y, y + e
+
+    widths = []
+    for n in (400, 4000):
+        y, p = series(n)
+        ci = block_bootstrap_r2(y, {"model": p, "exact": y}, block=40)
+        r2 = per_output(y, p)
+        for out in ("N1", "M2"):
+            lo, hi = ci["model"][out]
+            assert lo < r2[out]["r2"] < hi
+            assert ci["exact"][out] == [1.0, 1.0]
+        widths.append(np.mean([ci["model"][o][1] - ci["model"][o][0] for o in ("N1", "M2")]))
+        assert ci == block_bootstrap_r2(y, {"model": p, "exact": y}, block=40)      # a fixed seed
+    assert widths[1] < 0.6 * widths[0]

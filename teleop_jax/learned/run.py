@@ -120,15 +120,35 @@ def error_breakdown(pred: dict, y, data: CausalData, models=("stack", "linear", 
 
 
 def score(channel: CausalChannel, data: CausalData, target_scaler) -> dict:
-    from ..models.metrics import evaluate
+    from ..models.metrics import block_bootstrap_r2, evaluate
 
     start = time.perf_counter()
     pred = test_predictions(channel, data)
     seconds = time.perf_counter() - start
     y = pred.pop("target")
     metrics = {k: evaluate(y, v, mean=target_scaler.mean, scale=target_scaler.scale) for k, v in pred.items()}
+    block = bootstrap_block(data)
+    for k, ci in block_bootstrap_r2(y, pred, block, n_boot=BOOTSTRAP["resamples"], seed=BOOTSTRAP["seed"]).items():
+        metrics[k]["r2_ci95"] = ci
     return {"metrics": metrics, "n_steps": int(y.shape[0]), "inference_s": seconds,
-            "error_breakdown": error_breakdown(pred, y, data)}
+            "error_breakdown": error_breakdown(pred, y, data),
+            "bootstrap": dict(BOOTSTRAP, block_steps=block, level=0.95,
+                              method="moving-block bootstrap over the scored test steps in time order, percentile "
+                                     "interval, the same resamples for every model")}
+
+
+# The offline R² intervals (`score`): blocks of about 0.1 s of scored test steps, 1 000 resamples.
+BOOTSTRAP = {"block_s": 0.1, "resamples": 1000, "seed": 0}
+
+
+def bootstrap_block(data: CausalData) -> int:
+    """Scored test steps per bootstrap block: `BOOTSTRAP["block_s"]` at their spacing in time (the
+    test windows' stride)."""
+    steps = data.test_steps
+    same = steps[1:, 0] == steps[:-1, 0]
+    gaps = (steps[1:, 1] - steps[:-1, 1])[same]
+    spacing = float(np.median(gaps[gaps > 0])) if (gaps > 0).any() else 1.0
+    return max(1, int(round(BOOTSTRAP["block_s"] / (spacing * data.dt))))
 
 
 # --------------------------------------------------------------------------- save / load
@@ -382,6 +402,13 @@ def markdown(result: dict) -> str:
              "Combination per side: " + ", ".join(
                  f"{n} {s['combination']}" + (f" ({s['choice']})" if s["choice"] else "")
                  for n, s in result["sides"].items()), ""]
+    boot = test.get("bootstrap")
+    if boot:
+        lines += [f"R² [low, high]: the 95 % interval of a moving-block bootstrap over the {test['n_steps']} scored "
+                  f"test steps (blocks of {boot['block_steps']} steps, about {boot['block_s']:g} s; "
+                  f"{boot['resamples']} resamples, seed {boot['seed']}, the same for every model).", ""]
+    ci = lambda name, out: (f" [{m[name]['r2_ci95'][out][0]:.5f}, {m[name]['r2_ci95'][out][1]:.5f}]"  # noqa: E731
+                            if "r2_ci95" in m[name] else "")
     for units in ("standardised", "physical"):
         lines += [f"## {units.capitalize()} units", "", "| model | output | RMSE | MAE | R² |", "|---|---|---|---|---|"]
         for name in MODELS:
@@ -389,7 +416,8 @@ def markdown(result: dict) -> str:
                 continue
             for out in ("N1", "M2"):
                 v = m[name][units][out]
-                lines.append(f"| {LABELS.get(name, name)} | {out} | {v['rmse']:.5g} | {v['mae']:.5g} | {v['r2']:.5f} |")
+                lines.append(f"| {LABELS.get(name, name)} | {out} | {v['rmse']:.5g} | {v['mae']:.5g} | "
+                             f"{v['r2']:.5f}{ci(name, out)} |")
         lines.append("")
     if "local" in m:
         lines += [f"*{LABELS['local']}* is a diagnostic, not a channel: the local gain is the current-sample "

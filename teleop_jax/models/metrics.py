@@ -68,3 +68,38 @@ def evaluate(y_true, y_pred, *, mean, scale, names=DEFAULT_NAMES, standardised_i
     else:
         z_true, z_pred = scaler.transform(y_true), scaler.transform(y_pred)
     return {"physical": per_output(y_true, y_pred, names), "standardised": per_output(z_true, z_pred, names)}
+
+
+def block_bootstrap_r2(y_true, y_preds: dict, block: int, *, n_boot: int = 1000, seed: int = 0, level: float = 0.95,
+                       names=DEFAULT_NAMES) -> dict:
+    """Percentile intervals of R² per model and output by a moving-block bootstrap over the rows
+    (in time order): each resample joins ceil(n / block) blocks of `block` consecutive rows, drawn
+    with replacement from the n − block + 1 starts, so that the error's correlation in time stays in
+    each block. Every model is scored on the same resamples (the intervals are paired), with a fixed
+    `seed`. Returns {model: {output: [low, high]}}."""
+    y = np.asarray(y_true, np.float64)
+    y = y[:, None] if y.ndim == 1 else y
+    n = y.shape[0]
+    if n < 2:
+        raise UserError("a bootstrap interval needs at least 2 rows")
+    names = list(names)[: y.shape[1]] + [f"y{i}" for i in range(len(names), y.shape[1])]
+    length = int(min(max(int(block), 1), n))
+    starts = np.random.default_rng(seed).integers(0, n - length + 1, size=(n_boot, -(-n // length)))
+    total = starts.shape[1] * length
+
+    def block_sums(x):                                   # (n − length + 1, outputs): the sum of each block
+        c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+        return (c[length:] - c[:-length])[starts].sum(axis=1)        # (n_boot, outputs) per resample
+
+    s_y, s_yy = block_sums(y), block_sums(y * y)
+    ss_tot = s_yy - s_y * s_y / total
+    tail = 100 * (1 - level) / 2
+    out = {}
+    for model, pred in y_preds.items():
+        p = np.asarray(pred, np.float64)
+        p = p[:, None] if p.ndim == 1 else p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r2 = 1.0 - block_sums((p - y) ** 2) / ss_tot
+        lo, hi = np.nanpercentile(r2, [tail, 100 - tail], axis=0)
+        out[model] = {name: [float(lo[i]), float(hi[i])] for i, name in enumerate(names)}
+    return out

@@ -99,6 +99,30 @@ def _sweep_config(sweep_config, out: Path) -> Path:
     return path
 
 
+def _fit_intervals(run_dir: Path) -> list[str]:
+    """The fit's offline test table with each R²'s 95 % interval (`learned.run.score`), when the
+    run's metrics.json holds them."""
+    from ..io.jsonfile import read_json
+
+    try:
+        result = read_json(run_dir / "metrics.json") if (run_dir / "metrics.json").is_file() else None
+    except UserError:
+        return []
+    test = (result or {}).get("test", {})
+    m, boot = test.get("metrics", {}), test.get("bootstrap")
+    if not boot:
+        return []
+    from ..learned.run import LABELS, MODELS
+
+    cell = lambda name, out: (f"{100 * m[name]['standardised'][out]['r2']:.2f} % "  # noqa: E731
+                              f"[{100 * m[name]['r2_ci95'][out][0]:.2f}, {100 * m[name]['r2_ci95'][out][1]:.2f}]")
+    rows = [f"| {LABELS.get(name, name)} | {cell(name, 'N1')} | {cell(name, 'M2')} |"
+            for name in MODELS if name in m and "r2_ci95" in m[name] and name != "local"]
+    return [f"Offline test R² [95 % interval] of the fit, before its deployment ({test['n_steps']} scored test "
+            f"steps; moving-block bootstrap, blocks of about {boot['block_s']:g} s, {boot['resamples']} resamples):",
+            "", "| model | R² N1 | R² M2 |", "|---|---|---|", *rows, ""]
+
+
 def _headline(run_dir: Path) -> list[str]:
     """The demo's result first: the deployed channel against the modified wave channel and the best
     analytic channel, offline (deploy.json) and in closed loop (verify's leaderboard)."""
@@ -118,6 +142,7 @@ def _headline(run_dir: Path) -> list[str]:
         lines += [f"**Deployed channel**: {describe(deployment)}.", "",
                   f"Offline test R²: deployed {r2('stack')}; its analytic part {r2('analytic')}; the wave channel "
                   f"{r2('wave')}.", ""]
+    lines += _fit_intervals(run_dir)
     board = (verified or {}).get("closed_loop", {}).get("leaderboard") or []
     shown = [e for e in board if e["channel"] in ("deployed", "modified-wave+pc")
              or e["channel"].startswith("observed-wave") and e["channel"].endswith("+pc")]
