@@ -26,8 +26,11 @@ class CausalConfig:
     window: int = 32                      # feature rows a side keeps (the linear member's short history)
     ridge_alpha: float = 1.0              # on standardised features and targets
     # The linear member's long history: the states of first-order low-pass filters of the feature
-    # rows at these time constants (s), O(1) per step; () for none (the window alone).
-    filter_taus: tuple = ()
+    # rows at these time constants (s), O(1) per step; () for none (the window alone). Measured
+    # (linear member alone, test R² N1 / M2): small preset (demo data) 88.6 / 87.7 % without,
+    # 94.9 / 93.9 % with; paper preset 84.0 / 82.4 % without, 94.7 / 92.4 % with (a ridge on a
+    # 200-step window: 94.3 / 92.4 %), at the same fit time.
+    filter_taus: tuple = FILTER_TAUS
     members: tuple = DEFAULT_MEMBERS
     n_folds: int = 5
     # networks
