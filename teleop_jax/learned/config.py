@@ -16,7 +16,7 @@ from .train import SequenceConfig
 
 MEMBERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "gbt")        # every member a side can have
 DEFAULT_MEMBERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
-# Time constants (s) of the linear member's filter bank (`model.filter_update`): first-order
+# Time constants (s) of the linear member's filter bank when it has one (`model.filter_update`): first-order
 # low-pass filters of the standardised feature rows, from about one step to half a second.
 FILTER_TAUS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
 
@@ -26,11 +26,14 @@ class CausalConfig:
     window: int = 32                      # feature rows a side keeps (the linear member's short history)
     ridge_alpha: float = 1.0              # on standardised features and targets
     # The linear member's long history: the states of first-order low-pass filters of the feature
-    # rows at these time constants (s), O(1) per step; () for none (the window alone). Measured
-    # (linear member alone, test R² N1 / M2): small preset (demo data) 88.6 / 87.7 % without,
-    # 94.9 / 93.9 % with; paper preset 84.0 / 82.4 % without, 94.7 / 92.4 % with (a ridge on a
-    # 200-step window: 94.3 / 92.4 %), at the same fit time.
-    filter_taus: tuple = FILTER_TAUS
+    # rows at these time constants (s), O(1) per step; () for none (the window alone). Off by
+    # default, measured: the linear member alone gains (test R² N1 / M2, small preset on the demo's
+    # data: 88.6 / 87.7 % without, 94.9 / 93.9 % with; paper preset: 84.0 / 82.4 % without,
+    # 94.7 / 92.4 % with, a ridge on a 200-step window 94.3 / 92.4 %), but the residual members,
+    # which learn on top of the linear member, lose more: the small preset's stack goes from
+    # 96.0 / 95.1 % (validation MSE 0.079 / 0.111) to 95.2 / 94.1 % (0.086 / 0.114). Set it
+    # (`FILTER_TAUS`) for a linear-only or `gbt` channel.
+    filter_taus: tuple = ()
     members: tuple = DEFAULT_MEMBERS
     n_folds: int = 5
     # networks
@@ -49,7 +52,11 @@ class CausalConfig:
     max_depth: int = 12
     tab_lags: int = 1
     forest_rows: int = 0                  # cap on the forest's training rows (0: all)
-    # the gradient-boosted member (`gbt`): XGBoost on `model.gbt_features`, its training rows capped
+    # The gradient-boosted member (`gbt`, not in the default members): XGBoost on `model.gbt_features`,
+    # its training rows capped at `gbt_rows` (0: all). Measured on the filter-bank linear member:
+    # test R² 95.9 / 96.5 % at the small preset (the linear member 94.9 / 93.9 %) and 96.8 / 95.0 %
+    # at the paper preset (94.7 / 92.4 %), below the networks, at 2 to 7 min per preset on 2 loaded
+    # cores for its 2 × 6 fits: too dear for the default.
     gbt: MetaConfig = MetaConfig(n_estimators=200, learning_rate=0.1, max_depth=6, n_jobs=2)
     gbt_rows: int = 0
     train: SequenceConfig = SequenceConfig()
