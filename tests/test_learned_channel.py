@@ -365,7 +365,8 @@ def test_the_filter_bank_and_the_gradient_boosted_member_stream_what_the_fit_com
     cfg = dataclasses.replace(causal_config.preset("tiny"), members=("gbt",), filter_taus=(0.002, 0.02, 0.2))
     fitted = fit_side("master", data.sides["master"], data, cfg)
     assert fitted.report["columns"] == ["local", "linear", "gbt"]
-    assert fitted.params["lin_w"].shape == ((cfg.window + 3) * feat.N_FEATURES,)
+    assert fitted.params["hist_w"].shape == ((cfg.window + 3) * feat.N_FEATURES,)
+    assert fitted.params["lin_w"].shape == (cfg.window * feat.N_FEATURES,)             # the members' base
     carry = fitted.side.init_carry(2, fitted.params)
     assert carry["filters"].shape == (2, 3, feat.N_FEATURES) and carry["ring"].shape[1] == cfg.window
     rows = np.arange(min(3, data.shape[0]))

@@ -7,9 +7,12 @@ steps either side, so that no copy trains on a target next to one it is later as
 predict), copy K on the whole fit part (the refit, the one that ships).
 
 1. **Linear member**: ridge on this step's own port sample (the *local gain*, kept outside the
-   members: the one term that may use the current sample), the last `window` standardised
-   feature rows and, with `filter_taus`, the states of a bank of first-order low-pass filters of
-   those rows (`model.filter_states`: a history of ~max τ at O(1) per step), closed form.
+   members: the one term that may use the current sample) and the last `window` standardised
+   feature rows, closed form: the base of the residual members. With `filter_taus`, the linear
+   *column* is a second ridge (on the target beyond the local gain) on the window and the states
+   of a bank of first-order low-pass filters of the rows (`Side.history`: a history of ~max τ at
+   O(1) per step); the members stay on the window-only base (on top of the filter-bank ridge
+   they learn worse, measured).
 2. **Residual members** on top of it (each member's own target is the residual of its copy's
    linear member): Prophet-LSTM (Prophet of (t, u(k)), then a streaming LSTM on what is left),
    LSTM-KMeans-RF (streaming LSTM; K-Means on [last rows, LSTM output]; a random forest on the
@@ -79,11 +82,11 @@ def fit_linear(U_pad, L, Y, masks, window: int, alpha: float, chunk: int = 20_00
         t, s = traj[i:i + chunk], step[i:i + chunk]
         x = np.concatenate([L[t, s][:, None], _linear_inputs(U_pad, extra, t, s, window),
                             np.ones((t.size, 1), F32)], axis=1).astype(np.float64)
-        y = Y[t, s].astype(np.float64)
+        y = (Y[t, s] if Y.ndim == 2 else Y[:, t, s]).astype(np.float64)          # Y (B, N) or one per member
         for m in range(M):
             xm = x[masks[m, t, s]]
             gram[m] += xm.T @ xm                                                  # BLAS, not einsum
-            rhs[m] += xm.T @ y[masks[m, t, s]]
+            rhs[m] += xm.T @ (y if Y.ndim == 2 else y[m])[masks[m, t, s]]
     reg = alpha * np.eye(d + 2)
     reg[-1, -1] = 0.0
     theta = np.stack([np.linalg.solve(gram[m] + reg, rhs[m]) for m in range(M)])
@@ -261,9 +264,14 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
     say(f"{name}: linear member (ridge on the own port sample, {cfg.window} feature rows"
         + (f" and {len(cfg.filter_taus)} low-pass filters of them" if poles is not None else "")
         + f", {K} folds + refit)")
-    local_w, lin_w, lin_b = fit_linear(U_pad, L_std, Y, masks, cfg.window, cfg.ridge_alpha, extra=extra)
-    linear = predict_linear(U_pad, lin_w, lin_b, cfg.window, (B, N), extra=extra)
+    local_w, lin_w, lin_b = fit_linear(U_pad, L_std, Y, masks, cfg.window, cfg.ridge_alpha)
+    base = predict_linear(U_pad, lin_w, lin_b, cfg.window, (B, N))
     Y = Y[None] - local_w[:, None, None] * L_std[None]                       # (K + 1, B, N): beyond the local gain
+    linear = base
+    if extra is not None:        # the linear column with the filter states, beside the members' base
+        _, hist_w, hist_b = fit_linear(U_pad, np.zeros_like(L_std), Y, masks, cfg.window, cfg.ridge_alpha,
+                                       extra=extra)
+        linear = predict_linear(U_pad, hist_w, hist_b, cfg.window, (B, N), extra=extra)
     timings["linear"] = time.perf_counter() - start
 
     val_rows = np.flatnonzero(val.any(axis=1))
@@ -272,12 +280,12 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
         {}, {}, {}
     for member in cfg.members:
         start = time.perf_counter()
-        target = Y - linear
+        target = Y - base
         if member == "gbt":
             say(f"{name}: {member}: {K + 1} gradient-boosted tree fits ({cfg.gbt.n_estimators} trees of depth "
                 f"{cfg.gbt.max_depth})")
             regs, part = _gbt_parts(cfg, X_gbt, target, masks, cfg.train.seed)
-            columns.append(linear + part)
+            columns.append(base + part)
             names.append(member)
             members.append(Member(member, None, gbt=XGBTrees(regs[-1].get_booster(), 1)))
             reports[member] = {"seconds": time.perf_counter() - start}
@@ -300,7 +308,7 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
             say(f"{name}: {member}: K-Means and forests")
             centres, forests, rf = _trees(cfg, U_pad, part, target, masks, (B, N), cfg.train.seed)
             part = part + rf
-        columns.append(linear + prophet_pred + part)
+        columns.append(base + prophet_pred + part)
         names.append(member)
         members.append(Member(member, net, prophet=prophets[-1][2] if prophets else None,
                               centres=centres[-1] if centres else None,
@@ -333,7 +341,7 @@ def fit_side(name: str, sd: SideData, data: CausalData, cfg: CausalConfig, progr
               "local_mean": jnp.float32(local_mean), "local_scale": jnp.float32(local_scale),
               "residual_gain": jnp.float32(1.0), "nets": jax.tree.map(jnp.asarray, net_params)}
     if poles is not None:
-        params["filter_poles"] = jnp.asarray(poles)
+        params.update(filter_poles=jnp.asarray(poles), hist_w=jnp.asarray(hist_w[K]), hist_b=jnp.float32(hist_b[K]))
     if kind == "blend":
         params["blend"] = jnp.asarray(blend, jnp.float32)
     side = Side(name, cfg.window, tuple(members), kind, choice, XGBTrees(xgb.get_booster(), 1) if kind == "xgboost"

@@ -1,9 +1,10 @@
 """One side of the network-causal channel as a streaming JAX function: residual members and their combination.
 
 A `Side` holds everything one side learned: the feature and target standardisation, the linear
-member (ridge on the last `window` feature rows and, when the side has ``filter_poles``, the
-states of a bank of first-order low-pass filters of the standardised rows), the residual members
-and the combination. `Side.step(params, carry, u, t, local)` is one control step for a batch:
+member (ridge on the last `window` feature rows: the residual members' base; when the side has
+``filter_poles``, the linear column is a second ridge, ``hist_w``, on the window and the states of
+a bank of first-order low-pass filters of the standardised rows), the residual members and the
+combination. `Side.step(params, carry, u, t, local)` is one control step for a batch:
 the new feature row u (B, 5) in raw units goes into the side's ring of the last `window` rows;
 every member reads the ring (the filter bank, when the side has one, moves one step:
 `filter_update`, O(1)); the result is the side's residual (B,) in physical units, added by the
@@ -20,7 +21,7 @@ received sample is later than the training data had it, the residual fades out
 (`Side.trust_weight`), leaving the exact wave law.
 
 Members, each predicting on top of the linear member (so a member whose own part is zero *is*
-the linear member):
+the linear member; with a filter bank, the window-only ridge ``lin_w``):
 
 * ``prophet_lstm``: Prophet of (t, u(k)) — a per-step function of time and the current
   features, evaluated exactly as `Prophet.predict` — plus a streaming LSTM on its residual;
@@ -141,14 +142,15 @@ class Side:
         [local (nothing beyond the local gain), linear, members...]."""
         new, window = self.history_step(params, carry, u)
         flat = window.reshape(window.shape[0], -1)
-        if "filters" in new:
+        linear = base = flat @ params["lin_w"] + params["lin_b"]           # the members' base
+        if "filters" in new:                                              # the linear column: with the filters
             flat = jnp.concatenate([flat, new["filters"].reshape(flat.shape[0], -1)], axis=1)
-        linear = flat @ params["lin_w"] + params["lin_b"]
+            linear = flat @ params["hist_w"] + params["hist_b"]
         cols, nets = [jnp.zeros_like(linear), linear], {}
         for m in self.members:
             if m.gbt is not None:
                 x = gbt_features(window)
-                cols.append(linear + jax.vmap(lambda v: m.gbt(v)[0])(x).astype(linear.dtype))
+                cols.append(base + jax.vmap(lambda v: m.gbt(v)[0])(x).astype(base.dtype))
                 continue
             nets[m.name], part = m.net.apply({"params": params["nets"][m.name]}, carry["nets"][m.name], window)
             if m.prophet is not None:
@@ -158,7 +160,7 @@ class Side:
                 aug = jnp.concatenate([window[:, -m.tab_lags:, :].reshape(window.shape[0], -1), part[:, None]], axis=1)
                 rf_in = jnp.concatenate([aug, cluster_labels(aug, m.centres).astype(jnp.float32)[:, None]], axis=1)
                 part = part + jax.vmap(lambda x: m.forest(x)[0].astype(jnp.float32))(rf_in)
-            cols.append(linear + part)
+            cols.append(base + part)
         return dict(new, nets=nets), jnp.stack(cols, axis=1)
 
     def combine(self, params, cols):
