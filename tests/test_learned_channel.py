@@ -148,6 +148,8 @@ def test_members_with_their_residual_part_zeroed_are_the_linear_member(causal_ru
     ds = load_dataset(causal_dataset)
     data = causal_data(ds, ds.prepare(window=manifest["dataset"]["window"], stride=manifest["dataset"]["stride"]))
     side, params = channel.master, channel.params["master"]
+    # without the filter bank's linear column (when the run has one), the members' base is the linear column
+    params = {k: v for k, v in params.items() if k not in ("filter_poles", "hist_w", "hist_b")}
     zero_head = lambda tree: {k: (jax.tree.map(jnp.zeros_like, v) if k == max(
         (n for n in tree if n.startswith("Dense_")), key=lambda n: int(n.split("_")[1])) else v) for k, v in tree.items()}
     params = dict(params, nets={name: zero_head(p) for name, p in params["nets"].items()})

@@ -25,15 +25,15 @@ FILTER_TAUS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
 class CausalConfig:
     window: int = 32                      # feature rows a side keeps (the linear member's short history)
     ridge_alpha: float = 1.0              # on standardised features and targets
-    # The linear member's long history: the states of first-order low-pass filters of the feature
-    # rows at these time constants (s), O(1) per step; () for none (the window alone). Off by
-    # default, measured: the linear member alone gains (test R² N1 / M2, small preset on the demo's
-    # data: 88.6 / 87.7 % without, 94.9 / 93.9 % with; paper preset: 84.0 / 82.4 % without,
-    # 94.7 / 92.4 % with, a ridge on a 200-step window 94.3 / 92.4 %), but the residual members,
-    # which learn on top of the linear member, lose more: the small preset's stack goes from
-    # 96.0 / 95.1 % (validation MSE 0.079 / 0.111) to 95.2 / 94.1 % (0.086 / 0.114). Set it
-    # (`FILTER_TAUS`) for a linear-only or `gbt` channel.
-    filter_taus: tuple = ()
+    # The linear column's long history: a second ridge on the window and the states of first-order
+    # low-pass filters of the feature rows at these time constants (s), O(1) per step, while the
+    # residual members stay on the window-only ridge; () for none. Measured (test R² N1 / M2): the
+    # linear column on the demo's data 88.6 / 87.7 % without, 95.1 / 93.9 % with; on the paper
+    # dataset 84.0 / 82.4 % without, 94.7 / 92.4 % with (a ridge on a 200-step window: 94.3 /
+    # 92.4 %). The small preset's stack 96.0 / 95.1 % → 96.7 / 95.1 % (master validation MSE
+    # 0.079 → 0.071, a blend of CNN-LSTM and the linear column). With the members on top of the
+    # filter-bank ridge instead they learned worse (stack 95.2 / 94.1 %).
+    filter_taus: tuple = FILTER_TAUS
     members: tuple = DEFAULT_MEMBERS
     n_folds: int = 5
     # networks
