@@ -109,7 +109,7 @@ def run(args) -> int:
 
     # the cached loader: repeated commands in one process (tests) share the compiled programs
     channel, manifest = causal_channel(str(source)), causal.read_manifest(source)
-    frozen = ("lin_w", "lin_b", "local_w") * args.freeze_linear + (ft.GAIN,) * args.freeze_gain
+    frozen = ("lin_w", "lin_b", "hist_w", "hist_b", "local_w") * args.freeze_linear + (ft.GAIN,) * args.freeze_gain
     learn = tuple(k for k in ft.LEARNABLE if k not in frozen)
     cfg = ft.FinetuneConfig(iterations=args.iterations, batch=args.batch, horizon=args.horizon,
                             learning_rate=args.learning_rate, gain_learning_rate=args.gain_learning_rate,

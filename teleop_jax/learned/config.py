@@ -52,13 +52,16 @@ class CausalConfig:
     max_depth: int = 12
     tab_lags: int = 1
     forest_rows: int = 0                  # cap on the forest's training rows (0: all)
-    # The gradient-boosted member (`gbt`, not in the default members): XGBoost on `model.gbt_features`,
-    # its training rows capped at `gbt_rows` (0: all). Measured on the filter-bank linear member:
-    # test R² 95.9 / 96.5 % at the small preset (the linear member 94.9 / 93.9 %) and 96.8 / 95.0 %
-    # at the paper preset (94.7 / 92.4 %), below the networks, at 2 to 7 min per preset on 2 loaded
-    # cores for its 2 × 6 fits: too dear for the default.
-    gbt: MetaConfig = MetaConfig(n_estimators=200, learning_rate=0.1, max_depth=6, n_jobs=2)
-    gbt_rows: int = 0
+    # The gradient-boosted member (`gbt`, not in the default members): XGBoost on `model.gbt_features`
+    # on top of the window-only ridge, out of fold, its training rows capped at `gbt_rows` (0: all).
+    # Measured at the small preset (demo data; members linear + gbt only, these settings): gbt's
+    # column 97.8 / 97.6 % test R² (the default stack of the three networks: 96.7 / 95.1 %), the
+    # combination's validation MSE 0.055 / 0.063 (the default's 0.071 / 0.111); but its 2 × 6 fits
+    # took 116 s on 2 loaded cores, about the whole default fit's time: not negligible, so not a
+    # default member (`train --learners prophet_lstm,lstm_kmeans_rf,cnn_lstm,gbt` or `[causal]
+    # members`). Not measured at the paper preset in this layout.
+    gbt: MetaConfig = MetaConfig(n_estimators=100, learning_rate=0.2, max_depth=6, n_jobs=2)
+    gbt_rows: int = 20_000
     train: SequenceConfig = SequenceConfig()
     meta: MetaConfig = MetaConfig(n_estimators=100, learning_rate=0.1, max_depth=4)
     combinations: tuple = ("select", "blend", "xgboost")

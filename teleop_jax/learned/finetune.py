@@ -63,7 +63,7 @@ from .finetune_batch import (SIGNALS, Batch, _gap, contact_mask, draw_batch, for
                              heldout_batch, operator_mask, sim_config, training_batch)  # noqa: F401
 from .finetune_checkpoint import _checkpoint, check_checkpoint, fingerprint, read_checkpoint  # noqa: F401
 
-LEARNABLE = ("lin_w", "lin_b", "local_w", "blend", "nets", "residual_gain")
+LEARNABLE = ("lin_w", "lin_b", "hist_w", "hist_b", "local_w", "blend", "nets", "residual_gain")
 GAIN = "residual_gain"                # its own learning rate (`FinetuneConfig.gain_learning_rate`)
 FIXED = ("mean", "scale", "out_mean", "out_scale", "local_mean", "local_scale")
 
@@ -175,9 +175,12 @@ def trainable_summary(channel, learn=LEARNABLE) -> dict:
         if side.combination != "xgboost":
             used = {"local", "linear"} | {m.name for m in side.members}
             if side.combination == "select":
-                column = (["local", "linear"] + [m.name for m in side.members])[side.choice]
-                used = {column} | ({"linear"} if column != "local" else set())
-            reach += [k for k in ("lin_w", "lin_b") if k in learn and "linear" in used]
+                used = {(["local", "linear"] + [m.name for m in side.members])[side.choice]}
+            # the members build on the window-only ridge (lin_w); the linear column is the filter
+            # bank's ridge (hist_w) when the side has one, else that same ridge
+            base = bool(used - {"local", "linear"}) or ("linear" in used and "hist_w" not in p)
+            reach += [k for k in ("lin_w", "lin_b") if k in learn and base]
+            reach += [k for k in ("hist_w", "hist_b") if k in learn and k in p and "linear" in used]
             reach += [f"nets/{m}" for m in p.get("nets", {}) if "nets" in learn and m in used]
             if side.combination == "blend" and "blend" in learn:
                 reach.append("blend")
