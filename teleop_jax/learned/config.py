@@ -59,7 +59,8 @@ class CausalConfig:
     # combination's validation MSE 0.055 / 0.063 (the default's 0.071 / 0.111); but its 2 × 6 fits
     # took 116 s on 2 loaded cores, about the whole default fit's time: not negligible, so not a
     # default member (`train --learners prophet_lstm,lstm_kmeans_rf,cnn_lstm,gbt` or `[causal]
-    # members`). Not measured at the paper preset in this layout.
+    # members`). At the paper preset (linear + gbt only): gbt 97.3 / 97.5 %, below the default
+    # stack's 98.2 / 97.6 %, its fits 217 s on 2 loaded cores (over the ~2 min a member may cost).
     gbt: MetaConfig = MetaConfig(n_estimators=100, learning_rate=0.2, max_depth=6, n_jobs=2)
     gbt_rows: int = 20_000
     train: SequenceConfig = SequenceConfig()
