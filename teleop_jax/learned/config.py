@@ -14,14 +14,27 @@ from ..models.config import MetaConfig, ProphetConfig
 from .model import check_trust
 from .train import SequenceConfig
 
-MEMBERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
+MEMBERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "gbt")        # every member a side can have
+DEFAULT_MEMBERS = ("prophet_lstm", "lstm_kmeans_rf", "cnn_lstm")
+# Time constants (s) of the linear member's filter bank when it has one (`model.filter_update`): first-order
+# low-pass filters of the standardised feature rows, from about one step to half a second.
+FILTER_TAUS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5)
 
 
 @dataclasses.dataclass(frozen=True)
 class CausalConfig:
-    window: int = 32                      # feature rows a side keeps (the linear member's history)
+    window: int = 32                      # feature rows a side keeps (the linear member's short history)
     ridge_alpha: float = 1.0              # on standardised features and targets
-    members: tuple = MEMBERS
+    # The linear column's long history: a second ridge on the window and the states of first-order
+    # low-pass filters of the feature rows at these time constants (s), O(1) per step, while the
+    # residual members stay on the window-only ridge; () for none. Measured (test R² N1 / M2): the
+    # linear column on the demo's data 88.6 / 87.7 % without, 95.1 / 93.9 % with; on the paper
+    # dataset 84.0 / 82.4 % without, 94.7 / 92.4 % with (a ridge on a 200-step window: 94.3 /
+    # 92.4 %). The small preset's stack 96.0 / 95.1 % → 96.7 / 95.1 % (master validation MSE
+    # 0.079 → 0.071, a blend of CNN-LSTM and the linear column). With the members on top of the
+    # filter-bank ridge instead they learned worse (stack 95.2 / 94.1 %).
+    filter_taus: tuple = FILTER_TAUS
+    members: tuple = DEFAULT_MEMBERS
     n_folds: int = 5
     # networks
     lstm_units: int = 24                  # LSTM of LSTM-KMeans-RF
@@ -39,6 +52,17 @@ class CausalConfig:
     max_depth: int = 12
     tab_lags: int = 1
     forest_rows: int = 0                  # cap on the forest's training rows (0: all)
+    # The gradient-boosted member (`gbt`, not in the default members): XGBoost on `model.gbt_features`
+    # on top of the window-only ridge, out of fold, its training rows capped at `gbt_rows` (0: all).
+    # Measured at the small preset (demo data; members linear + gbt only, these settings): gbt's
+    # column 97.8 / 97.6 % test R² (the default stack of the three networks: 96.7 / 95.1 %), the
+    # combination's validation MSE 0.055 / 0.063 (the default's 0.071 / 0.111); but its 2 × 6 fits
+    # took 116 s on 2 loaded cores, about the whole default fit's time: not negligible, so not a
+    # default member (`train --learners prophet_lstm,lstm_kmeans_rf,cnn_lstm,gbt` or `[causal]
+    # members`). At the paper preset (linear + gbt only): gbt 97.3 / 97.5 %, below the default
+    # stack's 98.2 / 97.6 %, its fits 217 s on 2 loaded cores (over the ~2 min a member may cost).
+    gbt: MetaConfig = MetaConfig(n_estimators=100, learning_rate=0.2, max_depth=6, n_jobs=2)
+    gbt_rows: int = 20_000
     train: SequenceConfig = SequenceConfig()
     meta: MetaConfig = MetaConfig(n_estimators=100, learning_rate=0.1, max_depth=4)
     combinations: tuple = ("select", "blend", "xgboost")
@@ -59,6 +83,13 @@ class CausalConfig:
         if self.cnn_kernel > self.window or self.tab_lags > self.window:
             raise UserError(f"cnn_kernel ({self.cnn_kernel}) and tab_lags ({self.tab_lags}) must fit in the "
                             f"window ({self.window})")
+        try:
+            taus = tuple(float(x) for x in self.filter_taus)
+        except (TypeError, ValueError):
+            taus = (-1.0,)
+        if not all(x > 0 for x in taus):
+            raise UserError(f"filter_taus must be positive time constants in seconds, got {self.filter_taus!r}")
+        object.__setattr__(self, "filter_taus", taus)
         if self.n_folds < 2 or self.window < 1:
             raise UserError("n_folds must be >= 2 and window >= 1")
         if not self.tolerance >= 0:

@@ -4,8 +4,8 @@ The run folder (written under a hidden name and renamed at the end) holds ``mani
 (format, version, recipe, dataset hash, config, each side's structure, every file's SHA-256) and
 per side: ``{side}.params.npz`` (standardisation, linear member, blend weights, residual gain),
 ``{side}.nets.msgpack`` (the networks), ``{side}.prophet.json`` (the Prophet model),
-``{side}.trees.npz`` (K-Means centres and the forest as arrays), ``{side}.meta.ubj`` (the XGBoost
-combination when chosen); plus ``metrics.json`` and ``metrics.md``. Nothing is pickled; a
+``{side}.trees.npz`` (K-Means centres and the forest as arrays), ``{side}.gbt.ubj`` (the
+gradient-boosted member's trees), ``{side}.meta.ubj`` (the XGBoost combination when chosen); plus ``metrics.json`` and ``metrics.md``. Nothing is pickled; a
 missing or altered file is a one-line error.
 
 Test metrics are those of the streaming channel itself (each side's function scanned over the
@@ -35,7 +35,7 @@ from ..io.jsonfile import dumps, read_json, to_jsonable
 from ..models.config import MetaConfig, ProphetConfig
 from ..models.evaluators import ForestEval, ProphetEval, XGBTrees
 from ..models.learners import prophet_quiet
-from ..models.metrics import evaluate
+from ..models.metrics import block_bootstrap_r2, evaluate
 from ..models.presets import config_dict
 from ..models.trees import ForestArrays
 from ..sim import received as feat
@@ -137,8 +137,28 @@ def score(channel: CausalChannel, data: CausalData, target_scaler) -> dict:
     seconds = time.perf_counter() - start
     y = pred.pop("target")
     metrics = {k: evaluate(y, v, mean=target_scaler.mean, scale=target_scaler.scale) for k, v in pred.items()}
+    block = bootstrap_block(data)
+    for k, ci in block_bootstrap_r2(y, pred, block, n_boot=BOOTSTRAP["resamples"], seed=BOOTSTRAP["seed"]).items():
+        metrics[k]["r2_ci95"] = ci
     return {"metrics": metrics, "n_steps": int(y.shape[0]), "inference_s": seconds,
-            "error_breakdown": error_breakdown(pred, y, data)}
+            "error_breakdown": error_breakdown(pred, y, data),
+            "bootstrap": dict(BOOTSTRAP, block_steps=block, level=0.95,
+                              method="moving-block bootstrap over the scored test steps in time order, percentile "
+                                     "interval, the same resamples for every model")}
+
+
+# The offline R² intervals (`score`): blocks of about 0.1 s of scored test steps, 1 000 resamples.
+BOOTSTRAP = {"block_s": 0.1, "resamples": 1000, "seed": 0}
+
+
+def bootstrap_block(data: CausalData) -> int:
+    """Scored test steps per bootstrap block: `BOOTSTRAP["block_s"]` at their spacing in time (the
+    test windows' stride)."""
+    steps = data.test_steps
+    same = steps[1:, 0] == steps[:-1, 0]
+    gaps = (steps[1:, 1] - steps[:-1, 1])[same]
+    spacing = float(np.median(gaps[gaps > 0])) if (gaps > 0).any() else 1.0
+    return max(1, int(round(BOOTSTRAP["block_s"] / (spacing * data.dt))))
 
 
 # --------------------------------------------------------------------------- save / load
@@ -178,6 +198,8 @@ def _side_files(fitted) -> tuple[dict, dict]:
 
             files[f"{side.name}.{m.name}.prophet.json"] = model_to_json(piece["prophet_model"]).encode()
             structure[f"{m.name}.prophet_channels"] = list(piece["prophet_channels"])
+        if m.gbt is not None:
+            files[f"{side.name}.{m.name}.ubj"] = bytes(piece["gbt"].get_booster().save_raw("ubj"))
         if m.forest is not None:
             files[f"{side.name}.{m.name}.trees.npz"] = _arrays_bytes(
                 {"centres": piece["centres"], **{f"forest_{k}": v for k, v in piece["forest"].items()}})
@@ -278,20 +300,27 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
                     centres = z["centres"]
                     forest = ForestEval(ForestArrays(*(z[f"forest_{k}"] for k in ("left", "right", "feature",
                                                                                   "threshold", "value", "roots"))))
-            members.append(Member(m, _net(m, cfg), prophet=prophet, centres=centres, forest=forest,
+            gbt = None
+            if f"{name}.{m}.ubj" in data:
+                gbt = XGBTrees(_booster(data[f"{name}.{m}.ubj"]), 1)
+            members.append(Member(m, _net(m, cfg), prophet=prophet, centres=centres, forest=forest, gbt=gbt,
                                   tab_lags=cfg.tab_lags))
         meta = None
         if s["combination"] == "xgboost":
-            from xgboost import XGBRegressor
-
-            reg = XGBRegressor()
-            reg.load_model(bytearray(data[f"{name}.meta.ubj"]))
-            meta = XGBTrees(reg.get_booster(), 1)
+            meta = XGBTrees(_booster(data[f"{name}.meta.ubj"]), 1)
         sides[name] = Side(name, cfg.window, tuple(members), s["combination"], int(s["choice"]), meta, cfg.trust)
         params[name] = p
     channel = CausalChannel(params, sides["master"], sides["slave"], float(manifest["nominal"]),
                             float(manifest["t_offset"]))
     return (channel.pruned() if prune else channel), manifest
+
+
+def _booster(raw: bytes):
+    from xgboost import XGBRegressor
+
+    reg = XGBRegressor()
+    reg.load_model(bytearray(raw))
+    return reg.get_booster()
 
 
 def config_from_dict(d: dict) -> CausalConfig:
@@ -300,6 +329,9 @@ def config_from_dict(d: dict) -> CausalConfig:
                                     for k, v in d["prophet"].items()})
     d["train"] = SequenceConfig(**d["train"])
     d["meta"] = MetaConfig(**d["meta"])
+    if "gbt" in d:                             # a run written before the gradient-boosted member: the default
+        d["gbt"] = MetaConfig(**d["gbt"])
+    d["filter_taus"] = tuple(d.get("filter_taus", ()))     # a run written before the filter bank had none
     d["members"] = tuple(d["members"])
     d["combinations"] = tuple(d["combinations"])
     d["trust"] = tuple(d.get("trust", ()))     # a run written before the field trusted its residual everywhere
@@ -340,8 +372,9 @@ def train(ds, prep, cfg: CausalConfig, out, *, preset: str = "", progress=None) 
     return result
 
 
-MODELS = ("stack", "linear", "prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "local", "analytic", "wave")
+MODELS = ("stack", "linear", "prophet_lstm", "lstm_kmeans_rf", "cnn_lstm", "gbt", "local", "analytic", "wave")
 LABELS = {"stack": "stack (causal)", "linear": "linear member (ridge on causal inputs)",
+          "gbt": "gradient-boosted trees on features of the received history",
           "local": "analytic part + learned local gain",
           "analytic": "analytic part alone (modified wave, playout at T0)", "wave": "wave channel (no learning)"}
 
@@ -357,6 +390,13 @@ def markdown(result: dict) -> str:
              "Combination per side: " + ", ".join(
                  f"{n} {s['combination']}" + (f" ({s['choice']})" if s["choice"] else "")
                  for n, s in result["sides"].items()), ""]
+    boot = test.get("bootstrap")
+    if boot:
+        lines += [f"R² [low, high]: the 95 % interval of a moving-block bootstrap over the {test['n_steps']} scored "
+                  f"test steps (blocks of {boot['block_steps']} steps, about {boot['block_s']:g} s; "
+                  f"{boot['resamples']} resamples, seed {boot['seed']}, the same for every model).", ""]
+    ci = lambda name, out: (f" [{m[name]['r2_ci95'][out][0]:.5f}, {m[name]['r2_ci95'][out][1]:.5f}]"  # noqa: E731
+                            if "r2_ci95" in m[name] else "")
     for units in ("standardised", "physical"):
         lines += [f"## {units.capitalize()} units", "", "| model | output | RMSE | MAE | R² |", "|---|---|---|---|---|"]
         for name in MODELS:
@@ -364,7 +404,8 @@ def markdown(result: dict) -> str:
                 continue
             for out in ("N1", "M2"):
                 v = m[name][units][out]
-                lines.append(f"| {LABELS.get(name, name)} | {out} | {v['rmse']:.5g} | {v['mae']:.5g} | {v['r2']:.5f} |")
+                lines.append(f"| {LABELS.get(name, name)} | {out} | {v['rmse']:.5g} | {v['mae']:.5g} | "
+                             f"{v['r2']:.5f}{ci(name, out)} |")
         lines.append("")
     if "local" in m:
         lines += [f"*{LABELS['local']}* is a diagnostic, not a channel: the local gain is the current-sample "
