@@ -82,7 +82,7 @@ def test_prophet_linear_trend_seasonality_and_mixed_modes_match_prophet():
     """The tiny preset's Prophet is flat with multiplicative regressors; here a linear trend with
     changepoints, a Fourier seasonality (multiplicative) and additive regressors."""
     from teleop_jax.models.config import ProphetConfig
-    from teleop_jax.models.learners import _fit_prophet, _prophet_predict
+    from teleop_jax.models.learners import fit_prophet, _prophet_predict
     from teleop_jax.models.evaluators import ProphetEval
 
     rng = np.random.default_rng(0)
@@ -92,7 +92,7 @@ def test_prophet_linear_trend_seasonality_and_mixed_modes_match_prophet():
     y = 2.0 + 0.3 * t + 0.5 * np.sin(2 * np.pi * t / 0.5) + x[:, 0] - 0.5 * x[:, 2] + 0.05 * rng.normal(size=n)
     cfg = ProphetConfig(seasonality_mode="multiplicative", regressor_mode="additive", growth="linear",
                         seasonalities=(("half", 0.5, 2),), n_changepoints=4)
-    pm, channels = _fit_prophet(cfg, t, x, y)
+    pm, channels = fit_prophet(cfg, t, x, y)
     jp = ProphetEval(pm, channels)
     t_new = np.concatenate([t[::7], t[-1] + 0.013 * np.arange(1, 30)])       # in and beyond the history
     x_new = rng.normal(size=(t_new.size, 3)).astype(np.float32)

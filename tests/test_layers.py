@@ -112,6 +112,18 @@ def test_commands_use_no_private_names_of_other_modules():
             assert not private, (path.name, module, private)
 
 
+def test_no_private_name_is_imported_from_another_package():
+    """A name that starts with an underscore stays inside its package (room)."""
+    leaks = []
+    for path in _modules(""):
+        module = ".".join(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+        for target, names in _internal(path):
+            private = [n for n in names if n.startswith("_") and n not in ("__version__", "__all__")]
+            if private and _room(target) != _room(module):
+                leaks.append(f"{module} imports {private} from {target}")
+    assert not leaks, leaks
+
+
 def test_public_api_lists_only_existing_names():
     import importlib
 

@@ -90,7 +90,9 @@ def contiguous_folds(n: int, n_folds: int, gap: int = 0):
     return fold_of, masks
 
 
-def _meta_regressor(cfg: MetaConfig):
+def meta_regressor(cfg: MetaConfig):
+    """The XGBoost regressor of `cfg` (the paper's meta-learner; the causal recipe's combination and
+    its gradient-boosted member use it too)."""
     from xgboost import XGBRegressor
 
     return XGBRegressor(n_estimators=cfg.n_estimators, learning_rate=cfg.learning_rate, max_depth=cfg.max_depth,
@@ -141,7 +143,7 @@ def fit_stack(X, y, X_val, y_val, learner_configs: dict | None = None, config: S
         raise RuntimeError("a base learner returned non-finite out-of-fold predictions")
     say("meta-learner")
     start = time.perf_counter()
-    meta = _meta_regressor(config.meta).fit(oof, y)
+    meta = meta_regressor(config.meta).fit(oof, y)
     timings["meta.fit"] = time.perf_counter() - start
     return StackedModel(tuple(learners), base, meta, oof, fold_of, float(max(t.max(), t_val.max())), config.dt,
                         X.shape[1], timings, folds if keep_fold_models else None)

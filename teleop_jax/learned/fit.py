@@ -117,7 +117,7 @@ class FittedSide:
 def _prophet_parts(cfg: CausalConfig, U_std, target, masks, t, rows_cap: int = 0):
     """Per member copy: Prophet on (t, u(k)) fitted to its target; ([(model, channels, evaluator)],
     (M, B, N) predictions)."""
-    from ..models.learners import _fit_prophet
+    from ..models.learners import fit_prophet
     from ..models.evaluators import ProphetEval
 
     B, N, F = U_std.shape
@@ -126,7 +126,7 @@ def _prophet_parts(cfg: CausalConfig, U_std, target, masks, t, rows_cap: int = 0
     prophets, preds = [], []
     for m in range(masks.shape[0]):
         rows = np.flatnonzero(masks[m].reshape(-1))
-        pm, channels = _fit_prophet(cfg.prophet, flat_t[rows], flat_u[rows], target[m].reshape(-1)[rows])
+        pm, channels = fit_prophet(cfg.prophet, flat_t[rows], flat_u[rows], target[m].reshape(-1)[rows])
         evaluator = ProphetEval(pm, channels)
         f = jax.jit(jax.vmap(lambda x, tt: evaluator(x, tt).astype(jnp.float32)))
         pred = np.concatenate([np.asarray(f(jnp.asarray(flat_u[i:i + 65536]), jnp.asarray(flat_t[i:i + 65536])))
@@ -187,7 +187,7 @@ COST = {"local": 0, "linear": 1, "prophet_lstm": 2, "lstm_kmeans_rf": 3, "cnn_ls
 def _gbt_parts(cfg: CausalConfig, X, target, masks, seed: int):
     """Per copy: XGBoost on the inputs X (B·N, D) of `Side.history` fitted to its target (the residual of its linear
     member); ([regressors], (M, B, N) predictions)."""
-    from ..ensemble.stacking import _meta_regressor
+    from ..ensemble.stacking import meta_regressor
 
     M, B, N = target.shape
     rng = np.random.default_rng(seed)
@@ -196,7 +196,7 @@ def _gbt_parts(cfg: CausalConfig, X, target, masks, seed: int):
         rows = np.flatnonzero(masks[m].reshape(-1))
         if cfg.gbt_rows and rows.size > cfg.gbt_rows:
             rows = np.sort(rng.choice(rows, cfg.gbt_rows, replace=False))
-        reg = _meta_regressor(cfg.gbt).fit(X[rows], target[m].reshape(-1)[rows])
+        reg = meta_regressor(cfg.gbt).fit(X[rows], target[m].reshape(-1)[rows])
         regs.append(reg)
         preds.append(reg.predict(X).astype(F32).reshape(B, N))
     return regs, np.stack(preds)
@@ -214,9 +214,9 @@ def choose_combination(cols_oof, y_oof, cols_val, y_val, names, cfg: CausalConfi
         blend, _ = nnls(cols_oof.astype(np.float64), y_oof.astype(np.float64))
         scores["blend"] = _mse(cols_val @ blend, y_val)
     if "xgboost" in cfg.combinations:
-        from ..ensemble.stacking import _meta_regressor
+        from ..ensemble.stacking import meta_regressor
 
-        xgb = _meta_regressor(cfg.meta).fit(cols_oof, y_oof)
+        xgb = meta_regressor(cfg.meta).fit(cols_oof, y_oof)
         scores["xgboost"] = _mse(xgb.predict(cols_val), y_val)
     best = min(scores.values())
     best_member = min(v for k, v in scores.items() if k.startswith("select:"))

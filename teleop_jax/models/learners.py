@@ -210,7 +210,9 @@ def _quiet_stan():
         handler.setLevel(logging.WARNING)
 
 
-def _fit_prophet(cfg: ProphetConfig, t, x_last, y_d):
+def fit_prophet(cfg: ProphetConfig, t, x_last, y_d):
+    """(model, regressor columns): a Prophet fit of one output `y_d` on times `t` with the input
+    columns of `x_last` that vary as regressors (both recipes' Prophet-LSTM members use it)."""
     from prophet import Prophet
 
     _quiet_stan()
@@ -278,7 +280,7 @@ def prophet_lstm_fit_members(X, y, train_masks, X_val, y_val, config: ProphetLST
     for m in range(M):
         rows = masks[m]
         for d in range(N_OUTPUTS):
-            pm, ch = _fit_prophet(config.prophet, t[rows], last[rows], y[rows, d])
+            pm, ch = fit_prophet(config.prophet, t[rows], last[rows], y[rows, d])
             prophets.append(pm)
             regressors.append(ch)
             res[2 * m + d, :, 0] = y[:, d] - _prophet_predict(pm, ch, t, last)

@@ -163,7 +163,7 @@ def passive_shares_line(result: dict) -> str:
 
 def sizes_of(sizes, cfg, quick: bool, causal: bool) -> dict:
     """(rollouts, seconds) of the main and the extra closed-loop conditions: the settings, and for
-    those unset the sizes of verify/default.toml."""
+    those unset the sizes of teleop_jax/verify/default.toml."""
     rollouts, duration, extra_rollouts, extra_duration = sizes
     if quick:
         main = (rollouts or QUICK_ROLLOUTS, duration or min(QUICK_DURATION_S, cfg.duration))
