@@ -3,7 +3,7 @@
     python benchmarks/noise_rejection.py [--data PATH.h5] [--run RUN] [--taus 0,0.05,...,inf]
         [--frontier-rollouts 256] [--frontier-duration 20] [--rollouts 1024] [--duration 60]
         [--extra-rollouts 128] [--extra-duration 20] [--skip-curve] [--quick]
-        [--run-pass-time auto|S] [--select-gains] [--select-rollouts 64] [--select-duration 60]
+        [--run-pass-time auto|S] [--select-rollouts 64] [--select-duration 60]
         [--only NAME,...] [--condition NAME ...]
 
 The held-noise observer (`teleop_jax.sim.observer`) estimates the held noise on each port from
@@ -26,9 +26,9 @@ constant τ. Two parts, every channel on the same held-out operator inputs and d
    (`verify.closed_loop.select_pass_time`: inside the controller, on `--select-rollouts` ×
    `--select-duration` rollouts of seed `--seed` + 1, never the reported ones). `--only` keeps
    the named channels (the learned channel can be slow in the loop: per 1 024 × 60 s, about
-   50 min for a run that blends every member, 10 min for one that selects one). `--select-gains`
-   then also chooses, on the same selection rollouts and by the same rule, the factors (0, 0.5
-   or 1 per side) on the run's residual gains (`verify.closed_loop.select_residual_gains`).
+   50 min for a run that blends every member, 10 min for one that selects one). Factors on the
+   run's residual gains: `--run RUN@GM:GS` (`benchmarks/common.learned_channel`); the ones a
+   run deploys are its deployment's choice (`teleop-jax deploy`, the channel `deployed`).
 
 The dataset's config (delay, jitter, noise, plant) comes from `--data`, else the `paper` preset.
 Writes benchmarks/results/noise_rejection.json, the curve (noise_rejection.png) and the scenario
@@ -46,15 +46,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # this checkout's teleop_jax
 
-from common import data_config, gains_label, learned_channel, write_results  # noqa: E402
+from common import data_config, learned_channel, write_results  # noqa: E402
 from teleop_jax import registry  # noqa: E402
 from teleop_jax.evaluate import evaluate, public  # noqa: E402
 from teleop_jax.plotting.closed_loop import plot_pass_time_curve, plot_tracking  # noqa: E402
 from teleop_jax.sim import PassivityControlled, params_from_dict  # noqa: E402
 from teleop_jax.sim.observer import PASS_TIME, observed_wave  # noqa: E402
 from teleop_jax.verify.closed_loop import (SELECTION_ROLLOUTS, SELECTION_SEED, compared_channels,  # noqa: E402
-                                          default_conditions, held_out_rollouts, select_pass_time,
-                                          select_residual_gains)
+                                          default_conditions, held_out_rollouts, select_pass_time)
 
 PC = registry.PC_SUFFIX
 # (key in the results, channel-name suffix, controller suffix)
@@ -160,9 +159,6 @@ def main():
     parser.add_argument("--skip-curve", action="store_true", help="the scenarios only (part 2)")
     parser.add_argument("--run-pass-time", default="auto", metavar="auto|S",
                         help="the run's pass time behind the observer (default auto: chosen on other rollouts)")
-    parser.add_argument("--select-gains", action="store_true",
-                        help="also choose how much of each side's residual to deploy (factors 0, 0.5, 1 on its gain), "
-                             "by the worst rollout on the selection rollouts (`select_residual_gains`)")
     parser.add_argument("--select-rollouts", type=int, default=SELECTION_ROLLOUTS)
     parser.add_argument("--select-duration", type=float, default=60.0)
     parser.add_argument("--only", default=None, metavar="NAME,...", help="scenario channels to keep")
@@ -176,8 +172,6 @@ def main():
     parser.add_argument("--plot", default="benchmarks/results/noise_rejection.png")
     parser.add_argument("--scenario-plot", default="benchmarks/results/noise_rejection_scenarios.png")
     args = parser.parse_args()
-    if args.select_gains and not args.run:
-        parser.error("--select-gains needs --run")
     if args.quick:
         args.frontier_rollouts = args.rollouts = args.extra_rollouts = 32
         args.frontier_duration = args.duration = args.extra_duration = 10.0
@@ -194,7 +188,7 @@ def main():
         _print_curve(curve)
         plot_pass_time_curve(curve, args.plot)
         print(f"wrote {args.plot}")
-    learned, pass_time, selection, run_label, gains = None, PASS_TIME, None, None, None
+    learned, pass_time, selection, run_label = None, PASS_TIME, None, None
     if args.run:
         learned, run_label = learned_channel(args.run, cfg.dt)
         if args.run_pass_time == "auto":
@@ -208,17 +202,6 @@ def main():
                   f"rollout): {tried}; chosen by the worst, {pass_time:g} s")
         else:
             pass_time = float(args.run_pass_time)
-        if args.select_gains:
-            gains = select_residual_gains(learned, cfg, params, pass_time=pass_time, rollouts=args.select_rollouts,
-                                          duration=args.select_duration, seed=args.seed + SELECTION_SEED,
-                                          progress=lambda m: print(m, flush=True))
-            tried = ", ".join(f"{r['factors']['master']:g}:{r['factors']['slave']:g} {r['position_rms_m']:.4f} / "
-                              f"{r['position_rms_worst_m']:.3f} m" for r in gains["rows"])
-            chosen = gains["factors"]
-            print(f"residual gain factors master:slave (position RMS pooled / worst rollout): {tried}; chosen by the "
-                  f"worst, {chosen['master']:g}:{chosen['slave']:g}")
-            learned = learned.scaled_residuals(chosen["master"], chosen["slave"])
-            run_label += gains_label(chosen["master"], chosen["slave"]) + " (selected)"
     rows = scenarios(cfg, params, args.rollouts, args.duration, args.extra_rollouts, args.extra_duration, args.seed,
                      learned, pass_time, args.only.split(",") if args.only else None, args.condition)
     print("\nscenarios: position RMS [m], force RMS [N], share passive")
@@ -230,7 +213,6 @@ def main():
     write_results(args.out, {"dataset": args.data or "paper preset", "run": args.run, "seed": args.seed,
                              "load": os.getloadavg(), "seconds": time.perf_counter() - start, "curve": curve,
                              "run_pass_time": pass_time if args.run else None, "pass_time_selection": selection,
-                             "gain_selection": gains,
                              "scenarios": rows})
 
 

@@ -183,23 +183,10 @@ def test_a_residual_gain_of_zero_is_the_exact_wave_law(tiny64):
     assert abs(float(learned["loss"]) - float(expected["loss"])) > 1e-6 * float(expected["loss"])   # gain 1 differs
 
 
-def test_the_residual_gains_deployed_are_chosen_by_the_worst_rollout_on_other_rollouts():
-    """`select_residual_gains` scores every (master, slave) pair of factors on the residual gains,
-    behind the observer inside the controller, on the selection seed's rollouts, and keeps the pair
-    whose worst rollout tracks best."""
-    from teleop_jax.verify.closed_loop import select_residual_gains
-
+def test_scaled_residuals_scale_each_sides_residual_gain():
+    """`CausalChannel.scaled_residuals(master, slave)` multiplies each side's residual gain by its factor."""
     channel = tiny_channel()
-    chosen = select_residual_gains(channel, preset("small"), paper_params(), pass_time=0.02, factors=(1.0, 0.0, 1.0),
-                                   rollouts=2, duration=0.5, seed=1)
-    rows = chosen["rows"]
-    assert [(r["factors"]["master"], r["factors"]["slave"]) for r in rows] == [(0, 0), (0, 1), (1, 0), (1, 1)]
-    assert chosen["factors"] == min(rows, key=lambda r: r["position_rms_worst_m"])["factors"] and chosen["seed"] == 1
-    assert len({r["position_rms_worst_m"] for r in rows}) == 4          # each side's residual moves the loop
-    assert all(r["share_passive"] == 1.0 for r in rows)                # inside the controller
     assert float(channel.scaled_residuals(0.5, 2.0).params["slave"]["residual_gain"]) == 2.0
-    with pytest.raises(UserError, match="factors"):
-        select_residual_gains(channel, preset("small"), paper_params(), pass_time=0.02, factors=(-1.0,))
 
 
 @pytest.mark.parametrize("combination", ["select", "blend"])

@@ -311,39 +311,3 @@ def test_a_run_trusted_everywhere_scores_its_columns_with_the_sums_older_runs_st
     old = (sd.analytic[trajectories][rows, steps] + (local_term + cols[:, 1]) * float(params["out_scale"])
            + float(params["out_mean"]))
     np.testing.assert_array_equal(got["linear"][:, 0], old)
-
-
-def test_verify_deploys_the_residual_gains_it_chose(causal_run, causal_dataset, monkeypatch, tmp_path):
-    """`verify --select-gains` (`recipes.suite.run_closed_loop`) scores every pair of factors on the residual
-    gains behind the observer, keeps the pair whose worst rollout tracks best, runs every row of
-    the run's channel with it (the closed loop itself is stubbed out: it is verify's own, tested
-    elsewhere) and says so in the report."""
-    from teleop_jax.recipes import suite
-    from teleop_jax.data.dataset import load_dataset
-    from teleop_jax.plotting import closed_loop as plots
-    from teleop_jax.verify import closed_loop
-
-    ran = {}
-
-    def closed_loop_run(channels, conditions, force, params, setup, progress=None):
-        ran.update(channels)
-        return {"rows": [], "pc_effect": [], "worst": [], "leaderboard": [], "seconds": 0.0}
-
-    monkeypatch.setattr(closed_loop, "run", closed_loop_run)
-    monkeypatch.setattr(plots, "plot_tracking", lambda *a, **k: None)
-    cfg = load_dataset(causal_dataset, verify=False, signals=()).config
-    learned = channel_of_run(str(causal_run), cfg.dt)
-    sizes = {"main": (2, 0.3), "extra": (2, 0.3)}
-    loop = suite.run_closed_loop(cfg, learned, sizes, True, 0, lambda m: None, tmp_path, 0.02, select_gains=True)
-    chosen = loop["gain_selection"]
-    assert len(chosen["rows"]) == len(closed_loop.GAIN_FACTORS) ** 2 and chosen["pass_time"] == 0.02
-    assert chosen["seed"] == closed_loop.SELECTION_SEED and chosen["rollouts"] == 2
-    assert chosen["factors"] == min(chosen["rows"], key=lambda r: r["position_rms_worst_m"])["factors"]
-    for name, channel in (("learned", ran["learned"]), ("observed-learned", ran["observed-learned"].inner)):
-        for side in ("master", "slave"):
-            expected = chosen["factors"][side] * float(learned.params[side]["residual_gain"])
-            assert float(channel.params[side]["residual_gain"]) == expected, (name, side)
-    g = chosen["factors"]
-    assert f"× {g['master']:g} (master), × {g['slave']:g} (slave)" in loop["notes"]["learned"]
-    assert "(chosen)" in "\n".join(closed_loop.markdown(loop)).split("select_residual_gains")[1]
-    assert main(["verify", str(causal_run), "--quick", "--out", str(tmp_path / "r"), "--set", "select_gains=true"]) == 2

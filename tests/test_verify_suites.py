@@ -70,7 +70,7 @@ def test_verify_command_defaults_are_default_toml():
     assert {k: s[0] for k, s in SETTINGS.items()} == {k: table.get(k) for k in SETTINGS}
     args = build_parser("verify").parse_args(["verify", "RUN", "--set", "observer=true"])
     resolved = settings_lib.resolve(args, "verify", SETTINGS)
-    assert resolved["observer"] is True and resolved["select_gains"] is table["select_gains"]
+    assert resolved["observer"] is True and resolved["packet_period"] == table["packet_period"]
 
 
 def test_verify_default_toml_is_package_data():

@@ -39,8 +39,6 @@ _HELP = {
                       "config's key)", int),
     "loss": ("their loss rates, one closed-loop condition (at the extra size) per rate, [] for none",),
     "burst": ("their mean burst length in packets (Gilbert-Elliott; 0: Bernoulli losses)", float),
-    "select_gains": ("a network-causal run behind the observer: first choose how much of each side's residual "
-                     "to deploy (factors 0, 0.5, 1) on the pass time's selection rollouts",),
 }
 
 
@@ -135,7 +133,7 @@ def run(args) -> int:
                     duration=args.duration, extra_rollouts=args.extra_rollouts, extra_duration=args.extra_duration,
                     seed=args.seed, trust=trust_of(["off"] if trust == "off" else trust),
                     observer=args.observer or args.observer_pass_time is not None,
-                    observer_pass_time=args.observer_pass_time, select_gains=args.select_gains,
+                    observer_pass_time=args.observer_pass_time,
                     networks=networks_of(args.packet_period, args.loss, args.burst, "verify"),
                     overwrite=args.overwrite,
                     quiet=args.quiet)

@@ -23,7 +23,7 @@ class Recipe:
     train: Callable            # (data, out, *, preset, params, learners, folds, gap, window, stride, seed,
                                #  overwrite, quiet, deploy) -> result dict
     verify: Callable           # (run_dir, *, data, out, quick, sizes, seed, observer, quiet, trust,
-                               #  select_gains) -> result dict
+                               #  networks) -> result dict
     predictions: Callable      # (run_dir, data_path) -> test targets, stack, members, wave (N), ...
     objective: Callable        # (learner, preset, ds, prep, progress=None) -> Optuna objective
     best_params: Callable      # (learner, trial params, preset) -> the `train --params` tables

@@ -76,7 +76,7 @@ def train(data, out, *, preset, params, learners, folds, gap, window, stride, se
 
 
 def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer, quiet: bool,
-           trust, select_gains: bool = False, networks=None) -> dict:
+           trust, networks=None) -> dict:
     say, stages, start = stage_timer(quiet)
     channel, manifest = causal.load(run_dir)
     channel = channel.with_trust(trust)
@@ -107,8 +107,8 @@ def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer,
     deployed = None
     if manifest.get("deployment"):
         deployed = deployment.deployed_of_run(str(run_dir), cfg.dt)
-    result["closed_loop"] = suite.run_closed_loop(cfg, channel, sizes, quick, seed, say, out, observer, select_gains,
-                                         deployed, networks=networks)
+    result["closed_loop"] = suite.run_closed_loop(cfg, channel, sizes, quick, seed, say, out, observer, deployed,
+                                                  networks=networks)
     say("report")
     result["stage_s"], result["seconds"] = stages, time.perf_counter() - start
     result["plots"] = list(result["closed_loop"]["plots"])

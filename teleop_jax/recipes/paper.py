@@ -150,7 +150,7 @@ def train(data, out, *, preset, params, learners, folds, gap, window, stride, se
 
 
 def verify(run_dir, *, data, out: Path, quick: bool, sizes, seed: int, observer, quiet: bool, trust=None,
-           select_gains: bool = False, networks=None) -> dict:
+           networks=None) -> dict:
     say, stages, start = stage_timer(quiet)
     stack, info, _ridge, _stored = runlib.read_run(run_dir)
     data = Path(data or info["dataset"]["path"])

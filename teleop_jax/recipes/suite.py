@@ -47,15 +47,14 @@ def deployed_rivals(deployed, noise_sample_time: float, observer_on: bool, obser
 
 
 def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out: Path, observer=False,
-                 select_gains: bool = False, deployed=None, networks=None) -> dict:
+                    deployed=None, networks=None) -> dict:
     """The run's channel beside the modified wave channel, each with and without the controller,
     under the default conditions on held-out inputs: the main conditions at ``sizes["main"]``
     (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted.
     With `observer` (False, the learned channel's pass time in s, or "auto": `select_pass_time`
     on the main size's rollouts of seed `seed` + 1, at most 64), also the run's channel behind the
-    held-noise observer, and `observed-wave`; with `select_gains` then also the factors on the
-    run's residual gains (`select_residual_gains`, the same rollouts), which every row of the run's
-    channel uses. `networks`: the packet networks of the packet-loss conditions (None: the default)."""
+    held-noise observer, and `observed-wave`. `deployed`: the run's deployment (`teleop_jax.deploy`),
+    its rows beside the rest. `networks`: the packet networks of the packet-loss conditions (None: the default)."""
     from ..sim.passivity import PC_SUFFIX
     from ..learned.load import NOT_CAUSAL
     from ..plotting.closed_loop import plot_rollout_per_channel, plot_tracking
@@ -66,19 +65,15 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
 
     groups = dict(zip(("main", "extra"), closed_loop.default_conditions(cfg, quick, networks)))
     params = params_from_dict(dict(cfg.params))
-    selection = gain_selection = None
-    # both choices are made on the main size's rollouts (at most 64) of another seed than the report's
-    chooser = dict(rollouts=min(sizes["main"][0], closed_loop.SELECTION_ROLLOUTS), duration=sizes["main"][1],
-                   seed=seed + closed_loop.SELECTION_SEED, progress=say)
-    on_what = f"on {chooser['rollouts']} rollouts × {chooser['duration']:g} s of seed {chooser['seed']}"
+    selection = None
     if observer == "auto":
-        say(f"observer: its pass time for the run's channel, {on_what}")
+        # chosen on the main size's rollouts (at most 64) of another seed than the report's
+        chooser = dict(rollouts=min(sizes["main"][0], closed_loop.SELECTION_ROLLOUTS), duration=sizes["main"][1],
+                       seed=seed + closed_loop.SELECTION_SEED, progress=say)
+        say(f"observer: its pass time for the run's channel, on {chooser['rollouts']} rollouts × "
+            f"{chooser['duration']:g} s of seed {chooser['seed']}")
         selection = closed_loop.select_pass_time(learned, cfg, params, **chooser)
         observer = selection["pass_time"]
-    if select_gains:
-        say(f"residual gains: how much of each side's residual to deploy, {on_what}")
-        gain_selection = closed_loop.select_residual_gains(learned, cfg, params, pass_time=observer, **chooser)
-        learned = learned.scaled_residuals(gain_selection["factors"]["master"], gain_selection["factors"]["slave"])
     on = observer is not False
     channels = closed_loop.compared_channels(learned, observer_sample_time=cfg.noise_sample_time if on else None,
                                              observer_pass_time=observer if on else PASS_TIME)
@@ -89,13 +84,6 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
         channels |= deployed_rivals(deployed, cfg.noise_sample_time, on, observer)
     force_seed = int(cfg.seed) + closed_loop.FORCE_SEED + int(seed)
     notes = {} if learned.causal else {"learned": NOT_CAUSAL}
-    if gain_selection:
-        g = gain_selection["factors"]
-        notes["learned"] = (f"residual gains × {g['master']:g} (master), × {g['slave']:g} (slave): chosen among "
-                            f"factors {', '.join(format(x, 'g') for x in closed_loop.GAIN_FACTORS)} per side on "
-                            f"{gain_selection['rollouts']} rollouts × {gain_selection['duration_s']:g} s of seed "
-                            f"{gain_selection['seed']}, behind the observer inside the controller, by the worst "
-                            "rollout; every row of the run's channel (bare, behind the observer) deploys them")
     if on:
         obs = channels[closed_loop.OBSERVED]
         tried = ", ".join(format(r["pass_time"], "g") for r in selection["rows"]) if selection else ""
@@ -111,7 +99,7 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
 
         notes["deployed"] = f"the run's deployment: {describe(deployed.record)} (deploy.md)"
     loop = {"rows": [], "pc_effect": [], "force_seed": force_seed, "sizes": {}, "notes": notes, "plots": [],
-            "seconds": 0.0, "pass_time_selection": selection, "gain_selection": gain_selection, "leaderboard": []}
+            "seconds": 0.0, "pass_time_selection": selection, "leaderboard": []}
     for group, conditions in groups.items():
         if not conditions:
             continue

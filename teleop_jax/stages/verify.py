@@ -13,8 +13,7 @@ from ..recipes import suite
 def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int | None = None,
            duration: float | None = None, extra_rollouts: int | None = None, extra_duration: float | None = None,
            seed: int = 0, trust: tuple | None = None, observer: bool = False,
-           observer_pass_time: float | str | None = None, select_gains: bool = False, networks=None,
-           overwrite: bool = False,
+           observer_pass_time: float | str | None = None, networks=None, overwrite: bool = False,
            quiet: bool = False) -> dict:
     """Evidence about a trained channel, and the channel in the closed loop beside the modified wave
     channel (with `observer`, also behind the held-noise observer, beside `observed-wave`); writes
@@ -24,9 +23,8 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     channel's behind the observer (None: observed-wave's), or ``"auto"``: chosen by
     `closed_loop.select_pass_time` on rollouts of seed `seed` + 1, not the report's own. `trust`
     replaces a causal run's own lateness range of its residual (`CausalChannel.with_trust`; None
-    keeps it). `select_gains` (a causal run behind the observer) first chooses how much of each
-    side's residual to deploy (`closed_loop.select_residual_gains`, on those same rollouts) and
-    runs the closed loop with it. `networks`: the packet networks of the packet-loss conditions, one
+    keeps it). How much of each side's residual to deploy is the run's deployment's choice
+    (`teleop_jax.deploy`, `teleop-jax deploy`), reported as the channel `deployed`. `networks`: the packet networks of the packet-loss conditions, one
     condition each (None: `conditions.PACKET_LOSS`)."""
     for n in (rollouts, extra_rollouts):
         if n is not None and n < 1:
@@ -43,11 +41,7 @@ def verify(run_dir, *, data=None, out=None, quick: bool = False, rollouts: int |
     kw = dict(data=data, out=out_dir, quick=quick, sizes=(rollouts, duration, extra_rollouts, extra_duration),
               seed=seed, observer=suite.observer_setting(observer, observer_pass_time), quiet=quiet,
               networks=networks)
-    if select_gains and kw["observer"] is False:
-        raise UserError("select_gains chooses the residual gains behind the observer: set observer = true or "
-                        "observer_pass_time")
     recipe = recipes.of_run(run_dir)
-    if not recipe.residual and (trust is not None or select_gains):
-        raise UserError("trust and select_gains apply to network-causal runs only (a paper-recipe run has no "
-                        "residual on a law)")
-    return recipe.verify(run_dir, trust=trust, select_gains=select_gains, **kw)
+    if not recipe.residual and trust is not None:
+        raise UserError("trust applies to network-causal runs only (a paper-recipe run has no residual on a law)")
+    return recipe.verify(run_dir, trust=trust, **kw)

@@ -111,41 +111,6 @@ def select_pass_time(channel, data_config, params, *, taus=PASS_TIMES, rollouts:
     return {"pass_time": best, "seed": int(seed), "rollouts": rollouts, "duration_s": duration, "rows": rows}
 
 
-GAIN_FACTORS = (0.0, 0.5, 1.0)   # per side: the factors on the residual gains `select_residual_gains` tries
-
-
-def select_residual_gains(channel, data_config, params, *, pass_time: float, factors=GAIN_FACTORS,
-                          rollouts: int = SELECTION_ROLLOUTS, duration: float = 60.0, seed: int = SELECTION_SEED,
-                          progress=None) -> dict:
-    """How much of each side's learned residual to deploy, chosen as `select_pass_time` chooses
-    the pass time: every pair (master, slave) of `factors` on the residual gains of `channel` (a
-    network-causal learned channel; `learned.model.Side`: at 0 a side is the exact wave law),
-    behind the observer at `pass_time` inside the controller, on the held-out rollouts of `seed`;
-    the pair whose worst rollout tracks best.
-
-    Why: fine-tuning scores 6–30 s rollouts against the ideal trajectories, and there the
-    master's residual helps; over a minute it lets x_m wander from x_s in a few rollouts
-    (`benchmarks/tracking_drift.py`), which the pooled figure at 1 024 × 60 s is then made of.
-    Returns ``{"factors": {"master", "slave"}, "pass_time", "seed", "rollouts", "duration_s",
-    "rows"}`` with one row per pair.
-
-    Not `deploy.select`, which decides what `train` deploys: that one keeps a residual only where
-    it is no worse than the analytic part on paired rollouts of several conditions (and offline),
-    then takes the lowest mean ratio; this one is verify's experiment on a run's own channel, at
-    verify's pass time, judged by its worst rollout under the training disturbance alone."""
-    factors = sorted({float(f) for f in factors})
-    if not factors or any(not 0 <= f < np.inf for f in factors):
-        raise UserError(f"residual gain factors must be finite and >= 0, got {factors}")
-    candidates = {(fm, fs): in_the_loop(channel.scaled_residuals(fm, fs), pass_time=pass_time,
-                                        sample_time=data_config.noise_sample_time)
-                  for fm in factors for fs in factors}
-    best, rows = _by_worst_rollout(candidates, "factors", data_config, params, rollouts, duration, seed, progress)
-    for row in rows:
-        row["factors"] = dict(zip(("master", "slave"), row["factors"]))
-    return {"factors": dict(zip(("master", "slave"), best)), "pass_time": float(pass_time), "seed": int(seed),
-            "rollouts": rollouts, "duration_s": duration, "rows": rows}
-
-
 def _by_worst_rollout(candidates: dict, key: str, data_config, params, rollouts, duration, seed, progress):
     """(the key of the best, one row per candidate with its key under `key`): each candidate
     channel (placed by `in_the_loop`: inside the controller) under the training disturbance on the
@@ -223,16 +188,6 @@ def markdown(cl: dict, figure_names: dict | None = None) -> list[str]:
                   "|---|---|---|---|"]
         lines += [candidate_row(f"{r['pass_time']:g}", r, r["pass_time"] == selection["pass_time"])
                   for r in selection["rows"]]
-    gains = cl.get("gain_selection")
-    if gains:
-        lines += ["", f"How much of each side's residual to deploy, chosen on {gains['rollouts']} rollouts × "
-                      f"{gains['duration_s']:g} s of seed {gains['seed']} under the training disturbance, behind the "
-                      f"observer at {gains['pass_time']:g} s inside the controller, by its worst rollout "
-                      "(`select_residual_gains`; factor 0: that side is the exact wave law):", "",
-                  "| factor on the master's / slave's residual gain | position RMS [m] (pooled / worst rollout) | "
-                  "passive | diverged |", "|---|---|---|---|"]
-        lines += [candidate_row(f"{r['factors']['master']:g} / {r['factors']['slave']:g}", r,
-                                r["factors"] == gains["factors"]) for r in gains["rows"]]
     lines += ["", "*min E*: the lowest channel energy E(t) of a rollout, E(0) = 0 included (so <= 0: 0 when the "
               "channel never gave back more energy than it had absorbed; `teleop_jax/evaluate.py`).",
               "", "| condition | rollouts × s | channel | passive | min E [J] (worst / median) | diverged | "
