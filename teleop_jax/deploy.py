@@ -11,8 +11,9 @@ learned residual per side. `deploy` turns a run into the channel that goes into 
    linear member alone and on the fine-tuned residual, with the analytic part (both factors 0)
    always a candidate. A candidate
    is *admissible* only if, in every selection condition, it diverges no more often and tracks
-   position no worse than the analytic part does on the same rollouts (and force no worse where
-   the operator's impedance makes force depend on the channel). Of the admissible ones the lowest
+   position no worse than the analytic part does on the same rollouts, beyond the paired standard
+   error (and force no worse where the operator's impedance makes force depend on the channel,
+   beyond its standard error or `Selection.force_tolerance`, 0.1 %, whichever is larger). Of the admissible ones the lowest
    mean position RMS relative to the analytic part wins, so where the residual does not help the
    deployment *is* its analytic part.
 3. **Guard** the loops it was trained for: the dataset's gains, and an environment and operator
@@ -78,6 +79,10 @@ class Selection:
     rollouts: int = 32
     duration: float = 20.0                # s
     conditions: tuple = ("training disturbance", "training disturbance, contact", "operator impedance")
+    # Force under the operator's impedance may be worse by its paired SE or by this share, whichever
+    # is larger: its SE is often ~1e-5 there, and a slave residual that halves the contact error then
+    # failed on a force 0.002 % above the analytic part's (paper preset under bursty loss).
+    force_tolerance: float = 0.001
 
     def replace(self, table: dict) -> "Selection":
         """These settings with the keys of a TOML table or a record (its lists as tuples)."""
@@ -308,9 +313,9 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
             # paired on the same rollouts; "no worse" allows the ratio's own standard error, since
             # verify then reports on other rollouts
             pos, force_ = (paired_ratio(r, a, k) for k in ("_position_sq", "_force_sq"))
-            worse = lambda x: not x["ratio"] <= 1.0 + x["se"]       # noqa: E731  (NaN: worse)
+            worse = lambda x, floor=0.0: not x["ratio"] <= 1.0 + max(x["se"], floor)   # noqa: E731  (NaN: worse)
             ok &= r["share_diverged"] <= a["share_diverged"] and not worse(pos)
-            ok &= not (operator(c.as_dict()) and worse(force_))
+            ok &= not (operator(c.as_dict()) and worse(force_, sel.force_tolerance))
             ratios.append({"condition": c.name, "position_rms_m": r["position_rms_m"],
                            "force_rms_N": r["force_rms_N"], "share_diverged": r["share_diverged"],
                            "share_passive": r["share_passive"],
@@ -327,7 +332,8 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
         table.append(dict(row, admissible=bool(ok)))
     best = min((r for r in table if r["admissible"]), key=lambda r: r["score"])
     return {"base": best["base"], "factors": best["factors"], "rows": table, "conditions": list(sel.conditions),
-            "rollouts": sel.rollouts, "duration_s": sel.duration, "seed": SELECTION_SEED}
+            "rollouts": sel.rollouts, "duration_s": sel.duration, "seed": SELECTION_SEED,
+            "force_tolerance": sel.force_tolerance}
 
 
 # --------------------------------------------------------------------------- the stage
@@ -425,7 +431,7 @@ def markdown(report: dict) -> str:
              f"Chosen on {sel['rollouts']} held-out rollouts × {sel['duration_s']:g} s (seed offset {sel['seed']}, "
              "not verify's) per condition. A candidate is admissible when, in every condition, it diverges no more "
              "often and tracks position no worse than the analytic part beyond the paired standard error (and force "
-             "too under operator impedance), and scores no worse offline on the validation slice, output by output; "
+             f"too under operator impedance, beyond its standard error or {100 * sel.get('force_tolerance', 0.0):g} %), and scores no worse offline on the validation slice, output by output; "
              "the admissible one with the lowest mean position ratio wins. Cells: position RMS relative to the "
              "analytic part's on the same rollouts ± its paired standard error (force RMS relative likewise).", "",
              "| candidate | admissible | mean position ratio | " + " | ".join(sel["conditions"])
