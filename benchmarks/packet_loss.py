@@ -43,7 +43,7 @@ from common import add_run_arguments, data_config, learned_channel, write_result
 from teleop_jax import registry  # noqa: E402
 from teleop_jax.deploy import deployed_of_run  # noqa: E402
 from teleop_jax.evaluate import Condition, build_drive, evaluate, public  # noqa: E402
-from teleop_jax.learned.run import read_manifest  # noqa: E402
+from teleop_jax.io.run_folder import read_manifest  # noqa: E402
 from teleop_jax.plotting.packets import plot_packet_loss  # noqa: E402
 from teleop_jax.sim import SIGNALS, PassivityControlled, SimConfig, paper_params, params_from_dict, simulate  # noqa: E402
 from teleop_jax.sim.loop import AGE_SIGNALS  # noqa: E402

@@ -131,9 +131,9 @@ def main():
     batches = [int(b) for b in args.batches.split(",")]
 
     learned = channel_of_run(args.run, None)
-    from teleop_jax.learned import run as causal
+    from teleop_jax.io import run_folder
 
-    manifest = causal.read_manifest(args.run)
+    manifest = run_folder.read_manifest(args.run)
     cfg = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config
     params = params_from_dict(dict(cfg.params))
     results = {"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,

@@ -46,7 +46,7 @@ from .conditions import CONTACT_STIFFNESS, OPERATOR, default_conditions, held_ou
 from .ensemble import run as runlib
 from .errors import UserError
 from .evaluate import PLANT, evaluate
-from .io.files import read_bytes
+from .io import run_folder
 from .io.inputs import check_dataset_file
 from .io.jsonfile import dumps, to_jsonable
 from .io.toml import read_toml
@@ -352,7 +352,7 @@ def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet:
     settings = settings or DeploySettings()
     check_settings(settings)
     run_dir = Path(run_dir)
-    manifest = causal.read_manifest(run_dir)
+    manifest = run_folder.read_manifest(run_dir)
     if not causal.is_causal(manifest):
         raise UserError(f"{run_dir} is a paper-recipe run: only a network-causal run has an analytic part to "
                         "deploy on (train --recipe causal)")
@@ -451,7 +451,7 @@ def markdown(report: dict) -> str:
 def deployed_base(run, dt: float | None = None):
     """(the causal channel whose residuals the deployment of run folder `run` scales, its record):
     the run's fit, or its fine-tuned parameters (`deploy`)."""
-    manifest = causal.read_manifest(run)
+    manifest = run_folder.read_manifest(run)
     record = manifest.get("deployment")
     if not record:
         raise UserError(f"{run} has no deployment: run `teleop-jax deploy {run}` (train makes one by default)")
@@ -459,7 +459,7 @@ def deployed_base(run, dt: float | None = None):
     if record["base"] == LINEAR:
         channel = linear_only(channel)
     if record["base"] == "fine-tuned":
-        files = {n: read_bytes(Path(run) / n) for n in manifest["files"] if n.startswith(DEPLOYED_PREFIX)}
+        files = run_folder.read_files(run, {n: d for n, d in manifest["files"].items() if n.startswith(DEPLOYED_PREFIX)})
         channel = channel.replace(params={side: causal.read_params_files(DEPLOYED_PREFIX + side, files)
                                           for side in ("master", "slave")})
     return channel, record

@@ -12,6 +12,7 @@ import pytest
 
 from teleop_jax import deploy
 from teleop_jax.cli import main
+from teleop_jax.io import run_folder
 from teleop_jax.data.config import preset
 from teleop_jax.errors import UserError
 from teleop_jax.evaluate import Condition, Setup, evaluate
@@ -122,7 +123,7 @@ def test_the_default_config_reproduces_the_selection_recorded_in_the_run(causal_
     assert main(["deploy", str(run), "--config", str(config), "--quiet"]) == 0
     from teleop_jax.learned import run as causal
 
-    manifest = causal.read_manifest(run)
+    manifest = run_folder.read_manifest(run)
     record = manifest["deployment"]
     assert (run / "deploy.md").is_file() and deploy.settings_from_dict(record["settings"]) == deploy.read_settings(config)
     assert record["base"] in ("analytic", "fitted", "fine-tuned")

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from teleop_jax.cli import main
+from teleop_jax.io import run_folder
 from teleop_jax.data.config import preset
 from teleop_jax.errors import UserError
 from teleop_jax.learned import finetune as ft
@@ -236,7 +237,7 @@ def test_the_command_writes_a_loadable_run_resumes_and_refuses(causal_run, tmp_p
     config.write_text("[finetune]\nbatch = 2\nhorizon = 0.2\neval_rollouts = 2\neval_horizon = 0.3\n"
                       "observer_pass_time = 0.02\n")
     flags = ["--config", str(config), "--set", "learning_rate=0.003"]
-    manifest = causal.read_manifest(causal_run)
+    manifest = run_folder.read_manifest(causal_run)
     data_config = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config
     cfg = ft.FinetuneConfig(iterations=1, batch=2, horizon=0.2, eval_rollouts=2, eval_horizon=0.3,
                             learning_rate=0.003, observer_pass_time=0.02)

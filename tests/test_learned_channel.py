@@ -10,6 +10,7 @@ import pytest
 
 from teleop_jax import registry
 from teleop_jax.cli import main
+from teleop_jax.io import run_folder
 from teleop_jax.sim import received as feat
 from teleop_jax.recipes import channel_of_run
 from teleop_jax.signals import make_drive
@@ -261,7 +262,7 @@ def test_beyond_the_trained_lateness_the_channel_is_the_wave_law():
 def test_a_run_keeps_its_trust_range_and_older_runs_load_as_trusted_everywhere(causal_run):
     from teleop_jax.learned import run as causal
 
-    manifest = causal.read_manifest(causal_run)
+    manifest = run_folder.read_manifest(causal_run)
     assert tuple(manifest["config"]["trust"]) == (3.0, 4.0) == channel_of_run(str(causal_run)).trust
     older = {k: v for k, v in manifest["config"].items() if k != "trust"}
     assert causal.config_from_dict(older).trust == ()
@@ -284,7 +285,7 @@ def test_runs_written_before_the_residual_gain_load_with_gain_one(causal_run, tm
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
         (older / name).write_bytes(buffer.getvalue())
-        manifest["files"][name] = causal._sha(buffer.getvalue())
+        manifest["files"][name] = run_folder.sha256(buffer.getvalue())
     (older / "manifest.json").write_text(json.dumps(manifest))
     channel, _ = causal.load(older)
     assert all(float(p["residual_gain"]) == 1.0 for p in channel.params.values())

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from teleop_jax.cli import main
+from teleop_jax.io import run_folder
 from teleop_jax.data.config import config_from_dict, preset
 from teleop_jax.errors import UserError
 from teleop_jax.sim import AGE_SIGNALS, RECEIVED_SIGNALS, SIGNALS, SimConfig, paper_params, simulate
@@ -295,11 +296,10 @@ def test_finetuning_runs_on_a_lossy_packet_network(packet_run):
     any delay), and a fine-tuning iteration on them is finite."""
     from teleop_jax.data.dataset import load_dataset
     from teleop_jax.learned import finetune as ft
-    from teleop_jax.learned import run as causal
     from teleop_jax.recipes import channel_of_run
     from teleop_jax.sim import params_from_dict
 
-    manifest = causal.read_manifest(packet_run)
+    manifest = run_folder.read_manifest(packet_run)
     dataset = load_dataset(manifest["dataset"]["path"], verify=False, signals=()).config
     cfg = ft.FinetuneConfig(iterations=1, batch=2, horizon=0.4, eval_rollouts=2, packet_period=5, loss=0.3, burst=4.0)
     data_config = cfg.data_config(dataset)

@@ -84,11 +84,12 @@ def run(args) -> int:
     import jax
 
     from ..ensemble import run as runlib
+    from ..io import run_folder
     from ..learned import finetune as ft
     from ..learned import finetune_report as ft_report
     from ..learned import run as causal
     from ..learned.data import causal_data
-    from ..learned.load import causal_channel, recipe_of
+    from ..learned.load import causal_channel
     from ..sim import params_from_dict
 
     resolved = settings.resolve(args, "finetune", SETTINGS)
@@ -96,7 +97,7 @@ def run(args) -> int:
     if args.iterations < 1:
         raise UserError(f"--iterations must be >= 1, got {args.iterations}: with none the \"fine-tuned\" run would "
                         "be its source unchanged")
-    if recipe_of(str(source)) != causal.RECIPE:
+    if not causal.is_causal(run_folder.read_manifest(source)):
         raise UserError(f"{source} is a paper-recipe run (a window of both ports, not network-causal): fine-tuning "
                         "needs a run of `train --recipe causal`")
     if out.exists() and (not out.is_dir() or any(p.name != CHECKPOINT for p in out.iterdir())):
@@ -114,7 +115,7 @@ def run(args) -> int:
             print(f"[finetune {time.perf_counter() - start:7.1f} s] {message}", file=sys.stderr, flush=True)
 
     # the cached loader: repeated commands in one process (tests) share the compiled programs
-    channel, manifest = causal_channel(str(source)), causal.read_manifest(source)
+    channel, manifest = causal_channel(str(source)), run_folder.read_manifest(source)
     frozen = ("lin_w", "lin_b", "local_w") * args.freeze_linear + (ft.GAIN,) * args.freeze_gain
     learn = tuple(k for k in ft.LEARNABLE if k not in frozen)
     cfg = ft.FinetuneConfig(iterations=args.iterations, batch=args.batch, horizon=args.horizon,
@@ -174,7 +175,7 @@ def run(args) -> int:
                    f"{dcfg.jitter_sample_time:g} s, noise power {dcfg.noise_power:g} held "
                    f"{dcfg.noise_sample_time:g} s, {dcfg.noise_mode}"
                    + (f", {dcfg.network.describe(dcfg.dt)}" if dcfg.network is not None else ""))
-    record = {"source": str(source), "source_manifest_sha256": causal._sha(read_bytes(source / "manifest.json")),
+    record = {"source": str(source), "source_manifest_sha256": run_folder.sha256(read_bytes(source / run_folder.MANIFEST)),
               "config": cfg.as_dict(), "trainable": trainable, "history": result["history"],
               "best_iteration": result["best_iteration"], "held_out_before": result["before"],
               "held_out_after": result["after"], "seconds": result["seconds"], "command": command}

@@ -38,11 +38,11 @@ def _diff(a, b, path=""):
 
 
 def run(args) -> int:
-    from ..learned.load import recipe_of
+    from ..recipes import of_run
 
     if args.json:                                   # before the scoring, not after it
         check_output(args.json, overwrite=args.overwrite, what="--json")
-    return run_causal(args) if recipe_of(args.run_dir) == "causal" else run_paper(args)
+    return run_causal(args) if of_run(args.run_dir).name == "causal" else run_paper(args)
 
 
 def _report(args, same_data: bool, metrics: dict, stored: dict, payload: dict, line: str) -> int:

@@ -12,7 +12,8 @@ No pickle anywhere:
   (`teleop_jax.models.trees`), which reproduce scikit-learn's `predict` exactly.
 
 A folder holds one artifact: ``manifest.json`` (format, version, kind, configs, library versions,
-every file with its SHA-256) plus the files it names (`teleop_jax.io.manifest`). Loading checks the
+every file with its SHA-256) plus the files it names (`teleop_jax.io.manifest`, in the run-folder
+format of `teleop_jax.io.run_folder`). Loading checks the
 format, version and every digest first: a folder of another kind, another version, or with a
 missing or altered file is a `UserError` naming the problem.
 """
@@ -27,7 +28,8 @@ from flax import serialization
 
 from teleop_jax.ensemble.stacking import StackedModel
 from teleop_jax.errors import UserError
-from teleop_jax.io.manifest import ManifestReader, ManifestWriter, read_manifest
+from teleop_jax.io.manifest import ManifestReader, ManifestWriter, new_dir, read_manifest
+from teleop_jax.io.run_folder import write_folder
 from teleop_jax.models import config as cfg
 from teleop_jax.models.learners import CNNLSTMModel, LSTMKMRFModel, NetModel, ProphetLSTMModel, prophet_quiet
 from teleop_jax.models.trees import ForestArrays, KMeansArrays
@@ -113,8 +115,8 @@ def _versions() -> dict:
     return out
 
 
-def _finish(out: ManifestWriter, kind: str, body: dict, extra: dict | None) -> Path:
-    return out.finish(FORMAT, VERSION, kind, {"versions": _versions(), **body}, extra)
+def _manifest(kind: str, body: dict, extra: dict | None) -> dict:
+    return ManifestWriter.manifest(FORMAT, VERSION, kind, {"versions": _versions(), **body}, extra)
 
 
 def _read(path, kind: str):
@@ -125,9 +127,10 @@ def _read(path, kind: str):
 
 def save_learner(model, name: str, path, *, extra: dict | None = None) -> Path:
     """Write one fitted base learner (`name` as in `LEARNERS`) to a new or empty folder."""
-    out = ManifestWriter(path)
+    new_dir(path)
+    out = ManifestWriter()
     body = {"learner": name, "model": _save_learner(out, name, name, model)}
-    return _finish(out, "learner", body, extra)
+    return write_folder(path, out.data, _manifest("learner", body, extra))
 
 
 def load_learner(path):
@@ -137,15 +140,23 @@ def load_learner(path):
 
 
 def save_stack(model, path, *, extra: dict | None = None) -> Path:
-    """Write a fitted `StackedModel`: every refit base learner, the meta-learner, the OOF features."""
-    out = ManifestWriter(path)
+    """Write a fitted `StackedModel` to a new or empty folder (`stack_files`)."""
+    new_dir(path)
+    return write_folder(path, *stack_files(model, extra=extra))
+
+
+def stack_files(model, *, extra: dict | None = None) -> tuple[dict, dict]:
+    """(files name → bytes, manifest without its files table) of a fitted `StackedModel`: every
+    refit base learner, the meta-learner, the OOF features. A paper-recipe run folder is these
+    files and this manifest, with its own files beside them (`recipes/paper.py`)."""
+    out = ManifestWriter()
     learners = {name: _save_learner(out, name, name, model.base_models[name]) for name in model.learner_names}
     out.bytes("meta.ubj", bytes(model.meta.get_booster().save_raw("ubj")))
     out.npz("oof.npz", {"oof": model.oof, "fold_of": model.fold_of})
     body = {"learners": list(model.learner_names), "base": learners, "meta": "meta.ubj", "t_end": model.t_end,
             "dt": model.dt, "window": model.window, "timings": model.timings,
             "meta_params": {k: v for k, v in model.meta.get_params().items() if isinstance(v, (int, float, str))}}
-    return _finish(out, "stack", body, extra)
+    return out.data, _manifest("stack", body, extra)
 
 
 def load_stack(path):

@@ -1,8 +1,9 @@
 """A training run end to end: dataset → stack → metrics (Tables 2 and 3) → run folder, and back.
 
-Used by `teleop-jax train` and `teleop-jax predict`. A run folder holds the stack's artifacts
-(`ensemble/artifacts.py`: ``manifest.json`` and the model files), ``baselines.npz`` (the ridge filter's
-coefficients), ``metrics.json`` and ``metrics.md``. The manifest's ``extra.run`` records what
+Used by `teleop-jax train` and `teleop-jax predict`. A run folder (`io/run_folder.py`) holds the
+stack's artifacts (`ensemble/artifacts.py`: ``manifest.json`` and the model files), ``baselines.npz``
+(the ridge filter's coefficients), ``metrics.json`` and ``metrics.md``, every file with its SHA-256
+in the manifest, whose ``recipe`` is ``paper``. Its ``extra.run`` records what
 `predict` needs to rebuild the same test rows: the dataset's content hash, window, stride, the
 scalers (float32 values, exact in JSON), the presets and configs.
 
@@ -17,7 +18,6 @@ Baselines scored next to the learners, on the same test windows:
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import time
@@ -30,12 +30,11 @@ from teleop_jax.data.windows import Scaler, gather
 from teleop_jax.ensemble.artifacts import load_stack
 from teleop_jax.ensemble.stacking import score_stack, timeline_times
 from teleop_jax.errors import UserError
-from teleop_jax.io.files import read_bytes
+from teleop_jax.io import run_folder
 from teleop_jax.io.jsonfile import read_json
 from teleop_jax.models import metrics as metrics_lib
 
-RUN_FORMAT = "teleop-jax.train-run"
-RUN_VERSION = 1
+RUN_VERSION = 1      # of the run record (manifest extra.run); the stack artifact has its own version
 METRICS_JSON = "metrics.json"
 METRICS_MD = "metrics.md"
 BASELINES = "baselines.npz"
@@ -177,33 +176,25 @@ def markdown(result: dict) -> str:
 
 # --------------------------------------------------------------------------- run folder
 
-def sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
 def read_run(path):
-    """(stack, run info, ridge, stored metrics) of a run folder; any problem is a one-line UserError."""
+    """(stack, run info, ridge, stored metrics) of a run folder; any problem is a one-line UserError.
+
+    Runs written before the manifest listed every file (only the stack's) still load: their
+    ``baselines.npz`` is checked against the run record's ``baselines_sha256``."""
     root = Path(path)
-    if not root.is_dir():
-        raise UserError(f"run folder {root} does not exist")
-    manifest_path = root / "manifest.json"
-    if not manifest_path.is_file():
-        raise UserError(f"{root} is not a training run (no manifest.json)")
-    manifest = read_json(manifest_path)
+    manifest = run_folder.read_manifest(root)
     run = (manifest.get("extra") or {}).get("run")
-    if not isinstance(run, dict) or run.get("format") != RUN_FORMAT:
+    if not isinstance(run, dict) or run.get("format") != run_folder.RUN_FORMAT:
         raise UserError(f"{root} is not a teleop-jax training run (its manifest has no run record)")
     if run.get("version") != RUN_VERSION:
         raise UserError(f"{root} was written as run format version {run.get('version')} "
                         f"(teleop-jax {run.get('teleop_jax')}); this teleop-jax reads version {RUN_VERSION}")
-    for name in (BASELINES, METRICS_JSON):
-        if not (root / name).is_file():
-            raise UserError(f"{root}: file {name} is missing")
-    stack = load_stack(root)                     # checks format, version and every model file's SHA-256
-    data = read_bytes(root / BASELINES)
-    if sha256(data) != run["baselines_sha256"]:
-        raise UserError(f"{root}: file {BASELINES} does not match its SHA-256 in the manifest")
-    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+    stack = load_stack(root)                     # checks format, version and every listed file's SHA-256
+    listed = manifest.get("files", {})
+    data = run_folder.read_files(root, {BASELINES: listed.get(BASELINES, run["baselines_sha256"])})
+    with np.load(io.BytesIO(data[BASELINES]), allow_pickle=False) as z:
         ridge = (z["ridge_coef"], z["ridge_intercept"])
+    if not (root / METRICS_JSON).is_file():
+        raise UserError(f"{root}: file {METRICS_JSON} named in the manifest is missing")
     stored = read_json(root / METRICS_JSON)
     return stack, run, ridge, stored

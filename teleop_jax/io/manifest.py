@@ -1,32 +1,22 @@
-"""Folders described by a manifest: ``manifest.json`` (format, version, kind, body, every file with
-its SHA-256) plus the files it names.
+"""Artifact folders (fitted learners, stacks) in the run-folder format (`io/run_folder.py`), their
+manifest labelled with format, version and kind instead of a recipe.
 
-`ManifestWriter` writes the files of a new (or empty) folder and then the manifest; `read_manifest`
-checks a folder's format, version and kind and every file's digest before anything is loaded, and
-returns a `ManifestReader` of its files. Any problem is a one-line `UserError` naming it. What the
-files mean is the caller's business (`teleop_jax.ensemble.artifacts` stores fitted learners).
+`ManifestWriter` collects the files (name → bytes) of an artifact and `manifest` gives its manifest
+(format, version, kind, body); `run_folder.write_folder` writes both (into a `new_dir`). `read_manifest` checks
+a folder's format, version and kind and every file's digest before anything is loaded, and returns
+a `ManifestReader` of its files. Any problem is a one-line `UserError` naming it. What the files
+mean is the caller's business (`teleop_jax.ensemble.artifacts` stores fitted learners).
 """
 
 from __future__ import annotations
 
-import hashlib
 import io
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import UserError, os_error
-from .atomic import write_bytes
-from .jsonfile import read_json, write_json
-
-MANIFEST = "manifest.json"
-
-
-def sha256_file(path: Path) -> str:
-    try:
-        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    except OSError as err:
-        raise os_error("read", path, err) from None
+from . import run_folder
 
 
 def new_dir(path) -> Path:
@@ -42,14 +32,13 @@ def new_dir(path) -> Path:
 
 
 class ManifestWriter:
-    """Files into a new or empty folder, each recorded with its SHA-256; `finish` writes the manifest."""
+    """The files of an artifact (name → bytes), in memory until `run_folder.write_folder` writes them."""
 
-    def __init__(self, root):
-        self.root, self.files = new_dir(root), {}
+    def __init__(self):
+        self.data = {}
 
     def bytes(self, rel: str, data: bytes) -> str:
-        write_bytes(self.root / rel, data)
-        self.files[rel] = hashlib.sha256(data).hexdigest()
+        self.data[rel] = data
         return rel
 
     def npz(self, rel: str, arrays: dict) -> str:
@@ -57,26 +46,22 @@ class ManifestWriter:
         np.savez(buf, **arrays)
         return self.bytes(rel, buf.getvalue())
 
-    def finish(self, format: str, version: int, kind: str, body: dict, extra: dict | None = None) -> Path:
-        manifest = {"format": format, "version": version, "kind": kind, **body, "extra": extra or {},
-                    "files": self.files}
-        write_json(self.root / MANIFEST, manifest)
-        return self.root
+    @staticmethod
+    def manifest(format: str, version: int, kind: str, body: dict, extra: dict | None = None) -> dict:
+        """The manifest without its ``files`` table (`run_folder.write_folder` adds it)."""
+        return {"format": format, "version": version, "kind": kind, **body, "extra": extra or {}}
 
 
 class ManifestReader:
-    """The files a checked manifest names (`read_manifest`)."""
+    """The files a checked manifest names, already read and checked (`read_manifest`)."""
 
-    def __init__(self, root: Path, files: dict):
-        self.root, self.files = root, files
+    def __init__(self, root: Path, data: dict):
+        self.root, self.data = root, data
 
     def bytes(self, rel: str) -> bytes:
-        if rel not in self.files:
+        if rel not in self.data:
             raise UserError(f"{self.root}: manifest names no file {rel!r}")
-        try:
-            return (self.root / rel).read_bytes()
-        except OSError as err:
-            raise os_error("read", self.root / rel, err) from None
+        return self.data[rel]
 
     def npz(self, rel: str) -> dict:
         try:
@@ -90,23 +75,12 @@ def read_manifest(path, format: str, version: int, kind: str, what: str = "artif
     """(manifest dict, ManifestReader) of a folder, after checking format, version, kind and every
     file's SHA-256."""
     root = Path(path)
-    mpath = root / MANIFEST
-    if not mpath.is_file():
-        raise UserError(f"{root} is not a {what} folder (no {MANIFEST})")
-    manifest = read_json(mpath)
-    if not isinstance(manifest, dict) or manifest.get("format") != format:
-        got = manifest.get("format") if isinstance(manifest, dict) else None
-        raise UserError(f"{root} holds {got!r}, not a {format} {what}")
+    manifest = run_folder.read_manifest(root, what=f"{what} folder")
+    if manifest.get("format") != format:
+        raise UserError(f"{root} holds {manifest.get('format')!r}, not a {format} {what}")
     if manifest.get("version") != version:
         raise UserError(f"{root} was written in {what} format version {manifest.get('version')}; this "
                         f"teleop-jax reads version {version}")
     if manifest.get("kind") != kind:
         raise UserError(f"{root} holds a {manifest.get('kind')!r} {what}, not a {kind!r}")
-    files = manifest.get("files", {})
-    for rel, digest in files.items():
-        f = root / rel
-        if not f.is_file():
-            raise UserError(f"{root}: file {rel} named in the manifest is missing")
-        if sha256_file(f) != digest:
-            raise UserError(f"{root}: file {rel} does not match its SHA-256 in the manifest (altered or corrupt)")
-    return manifest, ManifestReader(root, files)
+    return manifest, ManifestReader(root, run_folder.read_files(root, manifest.get("files", {})))

@@ -1,4 +1,4 @@
-"""A network-causal run's channel, and which recipe wrote a run folder.
+"""A network-causal run's channel.
 
 A causal run (`learned/`) is a `CausalChannel`: two sides fed by the delay lines, each knowing
 only its own port and what has arrived. Any run's channel, of either recipe:
@@ -13,10 +13,6 @@ from ..errors import UserError
 from . import run as causal
 
 NOT_CAUSAL = "not network-causal: reads the remote port's current sample"
-
-
-def recipe_of(run) -> str:
-    return causal.RECIPE if causal.is_causal(causal.read_manifest(run)) else "paper"
 
 
 def check_sample_time(run, sample_time: float, dt: float | None) -> None:

@@ -1,7 +1,8 @@
 """A network-causal training run end to end: dataset → both sides → test metrics → run folder, and back.
 
-The run folder (written under a hidden name and renamed at the end) holds ``manifest.json``
-(format, version, recipe, dataset hash, config, each side's structure, every file's SHA-256) and
+The run folder (`io/run_folder.py`: written under a hidden name and renamed at the end) holds
+``manifest.json`` (format, version, recipe, dataset hash, config, each side's structure, every
+file's SHA-256) and
 per side: ``{side}.params.npz`` (standardisation, linear member, blend weights, residual gain),
 ``{side}.nets.msgpack`` (the networks), ``{side}.prophet.json`` (the Prophet model),
 ``{side}.trees.npz`` (K-Means centres and the forest as arrays), ``{side}.meta.ubj`` (the XGBoost
@@ -17,7 +18,6 @@ disturbance (the wave channel, what the paper recipe calls `wave_baseline`).
 
 from __future__ import annotations
 
-import hashlib
 import io
 import time
 from pathlib import Path
@@ -28,10 +28,8 @@ import numpy as np
 from flax import serialization
 
 from .. import __version__
-from ..errors import UserError
-from ..io.atomic import atomic_dir, write_bytes
-from ..io.files import read_bytes
-from ..io.jsonfile import dumps, read_json, to_jsonable
+from ..io import run_folder
+from ..io.jsonfile import dumps
 from ..models.config import MetaConfig, ProphetConfig
 from ..models.evaluators import ForestEval, ProphetEval, XGBTrees
 from ..models.learners import prophet_quiet
@@ -46,14 +44,9 @@ from .fit import _net, check, fit_side
 from .model import Member, Side
 from .train import SequenceConfig
 
-RUN_FORMAT = "teleop-jax.train-run"
 CAUSAL_VERSION = 2
 RECIPE = "causal"
 METRICS_JSON, METRICS_MD = "metrics.json", "metrics.md"
-
-
-def _sha(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 # --------------------------------------------------------------------------- scoring
@@ -187,9 +180,8 @@ def _side_files(fitted) -> tuple[dict, dict]:
 
 
 def save(out, fitted_sides: dict, info: dict, result: dict) -> Path:
-    """The run folder, built under a hidden name and renamed at the end (`io.atomic.atomic_dir`);
-    an existing `out` is replaced (the caller has checked that it may be)."""
-    out = Path(out)
+    """The run folder (`io.run_folder.write`: atomic, every file's SHA-256 in the manifest); an
+    existing `out` is replaced (the caller has checked that it may be)."""
     files, sides = {}, {}
     for name, fitted in fitted_sides.items():
         f, s = _side_files(fitted)
@@ -197,39 +189,18 @@ def save(out, fitted_sides: dict, info: dict, result: dict) -> Path:
         sides[name] = s
     files[METRICS_JSON] = dumps(result).encode()
     files[METRICS_MD] = markdown(result).encode()
-    manifest = dict(info, format=RUN_FORMAT, version=CAUSAL_VERSION, recipe=RECIPE, sides=sides,
-                    files={n: _sha(d) for n, d in files.items()})
-    with atomic_dir(out) as partial:
-        for name, data in files.items():
-            write_bytes(partial / name, data)
-        write_bytes(partial / "manifest.json", dumps(to_jsonable(manifest)).encode())
-    return out
+    return run_folder.write(out, files, dict(info, sides=sides), recipe=RECIPE, version=CAUSAL_VERSION)
 
 
 def save_derived(source, out, files: dict, manifest_updates: dict, drop=()) -> Path:
     """A run folder `out` derived from the causal run `source` (e.g. with fine-tuned parameters,
-    `params_files`): the files the source's manifest lists, with `files` (name → bytes) replacing
-    or joining them, every SHA-256 in the manifest recomputed and `manifest_updates` merged into
-    it, and the files named in `drop` left out. Built under a hidden name and renamed at the end, as `save`."""
-    source, out = Path(source), Path(out)
-    manifest = read_manifest(source)
-    data = {name: read_bytes(source / name) for name in manifest["files"] if name not in drop}
+    `params_files`): the source's files (each checked against its SHA-256), with `files` (name →
+    bytes) replacing or joining them, `manifest_updates` merged into its manifest, and the files
+    named in `drop` left out. Written as `save` writes, the SHA-256s recomputed."""
+    manifest = run_folder.read_manifest(source)
+    data = run_folder.read_files(source, {n: d for n, d in manifest["files"].items() if n not in drop})
     data.update(files)
-    manifest = dict(manifest, **manifest_updates, files={n: _sha(d) for n, d in data.items()})
-    with atomic_dir(out) as partial:
-        for name, content in data.items():
-            write_bytes(partial / name, content)
-        write_bytes(partial / "manifest.json", dumps(to_jsonable(manifest)).encode())
-    return out
-
-
-def read_manifest(path) -> dict:
-    root = Path(path)
-    if not root.is_dir():
-        raise UserError(f"run folder {root} does not exist")
-    if not (root / "manifest.json").is_file():
-        raise UserError(f"{root} is not a training run (no manifest.json)")
-    return read_json(root / "manifest.json")
+    return run_folder.write_folder(out, data, dict(manifest, **manifest_updates))
 
 
 def is_causal(manifest: dict) -> bool:
@@ -240,23 +211,7 @@ def load(path, prune: bool = True) -> tuple[CausalChannel, dict]:
     """(channel, manifest) of a causal run folder; every file's SHA-256 checked first. With
     `prune` (the default, for the loop) members the combinations ignore are left out; without it
     every member stays (to score each one)."""
-
-
-    root = Path(path)
-    manifest = read_manifest(root)
-    if not is_causal(manifest) or manifest.get("format") != RUN_FORMAT:
-        raise UserError(f"{root} is not a network-causal training run")
-    if manifest.get("version") != CAUSAL_VERSION:
-        raise UserError(f"{root} was written as causal run version {manifest.get('version')}; this teleop-jax reads "
-                        f"version {CAUSAL_VERSION}")
-    data = {}
-    for name, digest in manifest["files"].items():
-        f = root / name
-        if not f.is_file():
-            raise UserError(f"{root}: file {name} is missing")
-        data[name] = read_bytes(f)
-        if _sha(data[name]) != digest:
-            raise UserError(f"{root}: file {name} does not match its SHA-256 in the manifest")
+    manifest, data = run_folder.read(path, recipe=RECIPE, version=CAUSAL_VERSION)
     cfg = config_from_dict(manifest["config"])
     sides = {}
     params = {}

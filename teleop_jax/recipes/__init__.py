@@ -55,7 +55,8 @@ def channel_of_run(run, dt: float | None = None):
 
 
 def of_run(run) -> Recipe:
-    """The recipe that wrote the run folder `run` (from its manifest)."""
-    from ..learned.load import recipe_of
+    """The recipe that wrote the run folder `run`: its manifest's ``recipe`` (`io.run_folder`).
+    Paper-recipe runs written before the field existed name none; `read_run` checks them."""
+    from ..io.run_folder import read_manifest
 
-    return named(recipe_of(str(run)))
+    return named(read_manifest(run).get("recipe", "paper"))

@@ -17,13 +17,14 @@ from ..data.dataset import load_dataset
 from ..dtypes import wide_float
 from ..ensemble import tuning
 from ..ensemble import run as runlib
-from ..ensemble.artifacts import save_stack
+from ..ensemble.artifacts import stack_files
 from ..ensemble.stacking import DEFAULT_LEARNERS, StackConfig, fit_stack, predict_stack
 from ..ensemble.tuning import best_params as paper_params
 from ..errors import UserError
-from ..io.atomic import atomic_dir, check_output, write_bytes, write_text
+from ..io import run_folder
+from ..io.atomic import check_output
 from ..io.inputs import check_dataset_file
-from ..io.jsonfile import to_jsonable, write_json
+from ..io.jsonfile import dumps, to_jsonable
 from ..learned.load import check_sample_time
 from ..models import presets
 from ..models import train as train_lib
@@ -121,20 +122,19 @@ def fit(data, out, *, preset, params, learners, folds, gap, window, stride, seed
                "sample_time": ds.config.sample_time, "rows": {"fit": int(fit.X.shape[0]),
                                                               "validation": int(val.X.shape[0]),
                                                               "test": int(test.X.shape[0])}}
-    run_info = {"format": runlib.RUN_FORMAT, "version": runlib.RUN_VERSION, "teleop_jax": __version__,
+    run_info = {"format": run_folder.RUN_FORMAT, "version": runlib.RUN_VERSION, "teleop_jax": __version__,
                 "preset": preset, "seed": seed, "learners": list(learners), "dataset": dataset,
                 "scalers": scalers.to_dict(), "stack": presets.config_dict(stack_cfg),
                 "configs": {n: presets.config_dict(configs[n]) for n in learners},
                 "params_file": None if params is None else str(params), "overrides": overrides,
-                "baselines_sha256": runlib.sha256(ridge_data)}
+                "baselines_sha256": run_folder.sha256(ridge_data)}     # what runs before the files table read
     result = {"preset": preset, "dataset": dataset, "train_s": train_s, "stage_s": stack.timings, "test": report}
-    # Built in a hidden sibling folder and renamed at the end: a killed run leaves no folder that
-    # looks like a complete run.
-    with atomic_dir(out) as partial:
-        save_stack(stack, partial, extra={"run": run_info, "test_metrics": to_jsonable(report["metrics"])})
-        write_bytes(partial / runlib.BASELINES, ridge_data)
-        write_json(partial / runlib.METRICS_JSON, result)
-        write_text(partial / runlib.METRICS_MD, runlib.markdown(result))
+    # The stack artifact's layout (its manifest labelled as the artifact), with the run's files
+    # beside the model files and the recipe named as in a causal run's manifest.
+    files, manifest = stack_files(stack, extra={"run": run_info, "test_metrics": to_jsonable(report["metrics"])})
+    files.update({runlib.BASELINES: ridge_data, runlib.METRICS_JSON: dumps(to_jsonable(result)).encode(),
+                  runlib.METRICS_MD: runlib.markdown(result).encode()})
+    run_folder.write_folder(out, files, dict(manifest, recipe="paper"))
     return result
 
 
