@@ -117,6 +117,27 @@ def test_predict_rejects_a_run_of_another_version(run_dir, learn_dataset, tmp_pa
     _one_line_error(capsys, ["predict", str(bad), "--data", str(learn_dataset)], "version")
 
 
+def test_a_paper_run_written_before_the_shared_run_folder_still_loads(run_dir, learn_dataset, tmp_path, capsys):
+    """Such a run named no recipe and listed only the stack's files; its baselines were checked by
+    the run record's digest, as they still are."""
+    from teleop_jax.ensemble import run as runlib
+    from teleop_jax.recipes import of_run
+
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["recipe"] == "paper" and {"baselines.npz", "metrics.json", "metrics.md"} <= set(manifest["files"])
+    old = _copy(run_dir, tmp_path)
+    del manifest["recipe"]
+    for name in ("baselines.npz", "metrics.json", "metrics.md"):
+        del manifest["files"][name]
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    assert of_run(old).name == "paper"
+    _, _, ridge, _ = runlib.read_run(old)
+    assert ridge[0].ndim == 2
+    (old / "baselines.npz").write_bytes((old / "baselines.npz").read_bytes()[:-2] + b"xx")
+    _one_line_error(capsys, ["predict", str(old), "--data", str(learn_dataset)], "baselines.npz",
+                    "does not match its SHA-256")
+
+
 def test_predict_rejects_a_folder_that_is_no_run(learn_dataset, tmp_path, capsys):
     _one_line_error(capsys, ["predict", str(tmp_path), "--data", str(learn_dataset)], "not a training run")
     _one_line_error(capsys, ["predict", str(tmp_path / "nope"), "--data", str(learn_dataset)], "does not exist")
