@@ -125,7 +125,7 @@ def run(args) -> int:
                             force_weight=args.force_weight, contact_share=args.contact_share,
                             operator_share=args.operator_share, inside_controller=args.inside_controller,
                             packet_period=args.packet_period, loss=args.loss, burst=args.burst)
-    fingerprint = ft.fingerprint(read_bytes(source / "manifest.json"), cfg)
+    fingerprint = ft.fingerprint(read_bytes(source / run_folder.MANIFEST), cfg)
     ckpt = checkpoint_path(out)
     if ckpt.exists() and not args.fresh:
         ft.check_checkpoint(ckpt, fingerprint, cfg)          # before the slow part: refused at once
