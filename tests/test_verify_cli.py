@@ -92,7 +92,7 @@ def test_missing_or_incomplete_run_folder_is_one_line_exit_2(run_dir, tmp_path, 
     (broken / "metrics.json").unlink()
     assert main(["verify", str(broken), "--quick"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "metrics.json is missing" in err and len(err.splitlines()) == 1
+    assert "metrics.json named in the manifest is missing" in err and len(err.splitlines()) == 1
 
 
 def test_a_bad_or_misplaced_trust_range_is_one_line_exit_2(run_dir, tmp_path, capsys):
