@@ -305,8 +305,7 @@ def test_finetuning_runs_on_a_lossy_packet_network(packet_run):
     data_config = cfg.data_config(dataset)
     config = ft.with_lines_for(ft.sim_config(data_config, 400), data_config)
     plant = params_from_dict(dict(data_config.params))
-    batch = ft.on_network(ft.training_batch(data_config, plant, cfg, 0, config), data_config,
-                          jax.random.PRNGKey(0), config)
+    batch = ft.training_batch(data_config, plant, cfg, 0, config)
     from teleop_jax.sim.packets import per_step
 
     age = np.asarray(batch.drive.packets.age_forward)

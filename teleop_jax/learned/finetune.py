@@ -165,31 +165,9 @@ class FinetuneConfig:
 NETWORK_SETTINGS = ("packet_period", "loss", "burst")
 
 
-def on_network(batch, data_config, key, config):
-    """`batch` with its disturbed drive on `data_config`'s packet network (losses drawn from `key`,
-    ages capped at the lines of `config`: `packets.capped`), and its modified-wave reference (target
-    "wave") on that drive too; unchanged without a network. The ideal records stay those of the
-    interpolated nominal line, as in the datasets."""
-    from ..evaluate import LOSS_DRAWS
-    from ..sim import DelayLineChannel, modified_wave, simulate
-    from ..sim.packets import capped
-
-    network = data_config.network
-    if network is None:
-        return batch
-    drive = network.apply(jax.random.fold_in(key, LOSS_DRAWS), batch.drive, data_config.dt)
-    drive = drive.replace(packets=capped(drive.packets, config.max_delay, data_config.dt))
-    batch = batch.replace(drive=drive)
-    if batch.wave is None:
-        return batch
-    disturbed, _ = simulate(batch.plant, drive, config, DelayLineChannel(modified_wave))
-    ok = jnp.isfinite(disturbed["E"])
-    return batch.replace(wave={"position": _gap(disturbed, "x_m", "x_s", ok), "force": _gap(disturbed, "F_h", "F_e", ok)})
-
-
 def with_lines_for(config, data_config):
     """`config` with lines long enough for the ages of `data_config`'s packet network: its
-    ``max_delay`` (the dataset's line capacity), beyond which `on_network` caps them."""
+    ``max_delay`` (the dataset's line capacity), beyond which `draw_batch` caps them."""
     if data_config.network is None:
         return config
     return dataclasses.replace(config, max_delay=max(config.max_delay, float(data_config.max_delay)))
@@ -440,8 +418,7 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
         say(f"resumed from {path} after iteration {done} (best held-out {best['loss']:.4g} at iteration "
             f"{best_iteration})")
 
-    held_out = on_network(heldout_batch(data_config, plant, cfg, eval_config), data_config,
-                          jax.random.PRNGKey(int(data_config.seed) + EVAL_DRAW_SEED), eval_config)
+    held_out = heldout_batch(data_config, plant, cfg, eval_config)
 
     reference = _floats(terms_of(*simulate_records(DelayLineChannel(modified_wave), held_out, eval_config),
                                  held_out.ideal, weights, held_out.wave))
@@ -457,9 +434,7 @@ def run(channel, data_config, plant, cfg: FinetuneConfig, *, checkpoint=None, fi
         _checkpoint(path, params, opt_state, best_params, 0, history, best, 0, fingerprint_, cfg)
     for i in range(done, cfg.iterations):
         t0 = time.perf_counter()
-        batch = on_network(training_batch(data_config, plant, cfg, i, config), data_config,
-                           jax.random.fold_in(jax.random.PRNGKey(int(data_config.seed) + TRAIN_SEED + int(cfg.seed)), i),
-                           config)
+        batch = training_batch(data_config, plant, cfg, i, config)
         params, opt_state, terms, finite, _ = step(params, opt_state, batch)
         evaluated = _floats(score(params, held_out))
         terms = _floats(terms)

@@ -16,8 +16,9 @@ from flax import struct
 from ..conditions import CONTACT_STIFFNESS, OPERATOR
 from ..data.generate import disturbance, force_of_kind
 from ..errors import UserError
-from ..evaluate import ideal_and_disturbed
+from ..evaluate import LOSS_DRAWS, ideal_and_disturbed
 from ..sim import DelayLineChannel, SimConfig, check_drive, modified_wave, simulate
+from ..sim.packets import capped
 
 SIGNALS = ("x_m", "x_s", "F_h", "F_e", "E")
 TRAIN_SEED, EVAL_FORCE_SEED, EVAL_DRAW_SEED = 40_000, 60_000, 70_000
@@ -64,14 +65,20 @@ def operator_mask(n: int, share: float) -> np.ndarray:
 
 
 def draw_batch(data_config, plant, force, contact, key, config, drives=None, wave_reference=False,
-               operator=None) -> Batch:
+               operator=None, network_key=None) -> Batch:
     """The batch of operator forces `force` (B, N) under the training disturbance drawn from `key`
     (`evaluate.build_drive`'s drives for the same key), or given as
     `drives` = (disturbed, ideal); the plant `plant` with K_e = 0.19 N/m where `contact` and
     verify's operator impedance where `operator` (B,) (default: nowhere); and the ideal records
     (constant T0, no noise, modified wave channel); with `wave_reference` also the modified wave
-    channel's tracking under the disturbance (`Batch.wave`, one more rollout)."""
+    channel's tracking under the disturbance (`Batch.wave`, one more rollout). With `network_key`,
+    the disturbed drive is on `data_config`'s packet network (if it has one), its losses drawn from
+    that key and its ages capped at the lines of `config` (`packets.capped`); the ideal records stay
+    those of the interpolated nominal line, as in the datasets."""
     drive, ideal_drive = drives or training_drives(data_config, key, jnp.asarray(force, jnp.float32))
+    if network_key is not None and data_config.network is not None:
+        drive = data_config.network.apply(jax.random.fold_in(network_key, LOSS_DRAWS), drive, data_config.dt)
+        drive = drive.replace(packets=capped(drive.packets, config.max_delay, data_config.dt))
     check_drive(drive, config)
     where = lambda mask, value, name: jnp.where(jnp.asarray(mask), jnp.asarray(value, config.dtype),
                                                 jnp.asarray(getattr(plant, name), config.dtype))
@@ -107,7 +114,8 @@ def training_batch(data_config, plant, cfg, iteration: int, config) -> Batch:
     k_force, k_draw = jax.random.split(key)
     force = forces(data_config, k_force, cfg.batch, config.n_steps)
     return draw_batch(data_config, plant, force, contact_mask(cfg.batch, cfg.contact_share), k_draw, config,
-                      wave_reference=cfg.wave_reference, operator=operator_mask(cfg.batch, cfg.operator_share))
+                      wave_reference=cfg.wave_reference, operator=operator_mask(cfg.batch, cfg.operator_share),
+                      network_key=key)
 
 
 def heldout_batch(data_config, plant, cfg, config) -> Batch:
@@ -116,7 +124,8 @@ def heldout_batch(data_config, plant, cfg, config) -> Batch:
     force = forces(data_config, jax.random.PRNGKey(s0 + EVAL_FORCE_SEED), cfg.eval_rollouts, config.n_steps)
     return draw_batch(data_config, plant, force, contact_mask(cfg.eval_rollouts, cfg.contact_share),
                       jax.random.PRNGKey(s0 + EVAL_DRAW_SEED), config, wave_reference=cfg.wave_reference,
-                      operator=operator_mask(cfg.eval_rollouts, cfg.operator_share))
+                      operator=operator_mask(cfg.eval_rollouts, cfg.operator_share),
+                      network_key=jax.random.PRNGKey(s0 + EVAL_DRAW_SEED))
 
 
 def _gap(records, a, b, ok):
