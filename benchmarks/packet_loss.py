@@ -73,9 +73,10 @@ def channels_of(runs, dt: float) -> dict:
         channel, label = learned_channel(spec, dt)
         out[label] = (channel, label, False)
         out[label + registry.PC_SUFFIX] = (PassivityControlled.around(channel), label, True)
-        if read_manifest(spec.partition("@")[0]).get("deployment"):
+        run = spec.partition("@")[0]
+        if read_manifest(run).get("deployment"):
             # The deployment runs inside the controller already: it has no bare twin.
-            out[label + ", deployed"] = (deployed_of_run(spec.partition("@")[0], dt), label + ", deployed", True)
+            out[label + ", deployed"] = (deployed_of_run(run, dt), label + ", deployed", True)
     return out
 
 

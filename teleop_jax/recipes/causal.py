@@ -161,18 +161,10 @@ def summary(result: dict) -> str:
     return line
 
 
-def _verify_markdown(result: dict, figure_names: dict | None = None) -> str:
-    return report_markdown(result, figure_names)
-
-
-def _channel(run: str, dt: float | None = None):
-    return causal_channel(run, dt)
-
-
 def _recipe():
     return Recipe(name="causal", train=train, verify=verify, predictions=predictions, objective=objective,
-                  best_params=best_params, times=times, summary=summary, channel=_channel,
-                  verify_markdown=_verify_markdown, study_prefix="teleop-jax-causal-", learner_labels=CAUSAL_LABELS,
+                  best_params=best_params, times=times, summary=summary, channel=causal_channel,
+                  verify_markdown=report_markdown, study_prefix="teleop-jax-causal-", learner_labels=CAUSAL_LABELS,
                   description="network-causal recipe",
                   stack_title="The network-causal channel's outputs on the test set (its streaming function)",
                   residual=True, network_causal=True)

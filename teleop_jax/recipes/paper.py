@@ -310,14 +310,10 @@ def summary(result: dict) -> str:
             f"trained in {result['train_s']['total']:.1f} s")
 
 
-def _verify_markdown(result: dict, figure_names: dict | None = None) -> str:
-    return markdown(result, figure_names)
-
-
 def _recipe():
     return Recipe(name="paper", train=train, verify=verify, predictions=predictions, objective=objective,
                   best_params=best_params, times=times, summary=summary, channel=channel,
-                  verify_markdown=_verify_markdown, study_prefix="teleop-jax-", learner_labels=LEARNER_LABELS,
+                  verify_markdown=markdown, study_prefix="teleop-jax-", learner_labels=LEARNER_LABELS,
                   description="paper recipe, not network-causal: it reads the remote port current sample",
                   stack_title="Meta-learner's final predictions on the test set", residual=False,
                   network_causal=False)
