@@ -13,11 +13,12 @@ learned residual per side. `deploy` turns a run into the channel that goes into 
    is *admissible* only if, in every selection condition, it diverges no more often and tracks
    position no worse than the analytic part does on the same rollouts, beyond the paired standard
    error (and force no worse where the operator's impedance makes force depend on the channel,
-   beyond its standard error or `Selection.force_tolerance`, 0.1 %, whichever is larger). Of the admissible ones the lowest
-   mean position RMS relative to the analytic part wins, so where the residual does not help the
+   beyond its standard error or `Selection.force_tolerance`, 0.1 %, whichever is larger). Of the admissible ones the
+   lowest worst-condition position RMS relative to the analytic part wins (`Selection.rank`), so where the residual does not help the
    deployment *is* its analytic part.
-3. **Guard** the loops it was trained for: the dataset's gains, and an environment and operator
-   no stiffer or more damped than the training and the fine-tuning saw (`Envelope`). On any
+3. **Guard** the loops it was trained for: the dataset's gains, an environment and operator no
+   stiffer or more damped than the training and the fine-tuning saw, and a line with noise on it
+   where the training line had noise (`Envelope`). On any
    other loop the deployment runs the law it replaces, the modified wave channel, inside the
    controller (the observer's settings and the playout buffers are as much the training loop's as
    the residual), with a warning that says so (`Deployed.for_loop`, which `sim.simulate` and
@@ -63,6 +64,8 @@ from .sim import DelayLineChannel, PARAM_NAMES, PassivityControlled, modified_wa
 from .sim.observer import in_the_loop
 from .verify.leaderboard import paired_ratio
 
+# a candidate's figure over the selection conditions' position ratios (`Selection.rank`)
+RANKS = {"worst": lambda ratios: float(np.max(ratios)), "mean": lambda ratios: float(np.mean(ratios))}
 SELECTION_SEED = 2      # offset of the selection's held-out rollouts (verify reports on 0, its own choices on 1)
 ANALYTIC = "analytic"
 
@@ -83,6 +86,13 @@ class Selection:
     # is larger: its SE is often ~1e-5 there, and a slave residual that halves the contact error then
     # failed on a force 0.002 % above the analytic part's (paper preset under bursty loss).
     force_tolerance: float = 0.001
+    # How the admissible candidates are ranked: by their worst condition's position ratio to the
+    # analytic part ("worst"), or the mean over conditions ("mean"). The deployment is to beat its
+    # analytic part in each condition, not on average: on a paper run "mean" chose the fine-tuned
+    # residual x (0.5, 1) (contact 0.60 of the analytic part, free space 1.007), "worst" chose
+    # x (0.5, 0.5) (0.77 and 0.96); on verify's rollouts they track free space at 0.501 and 0.476
+    # of the modified wave channel's error, contact at 0.582 and 0.751.
+    rank: str = "worst"
 
     def replace(self, table: dict) -> "Selection":
         """These settings with the keys of a TOML table or a record (its lists as tuples)."""
@@ -141,8 +151,9 @@ def read_settings(path=None) -> DeploySettings:
 
 def settings_from_dict(d: dict) -> DeploySettings:
     """The settings of `DeploySettings.as_dict` (a run's deployment record) back."""
+    # records before `Selection.rank` ranked by the mean
     return DeploySettings(pass_time=d["pass_time"], finetune=dict(d["finetune"]),
-                          selection=Selection().replace(d["selection"]))
+                          selection=Selection().replace({"rank": "mean", **d["selection"]}))
 
 
 def check_settings(s: DeploySettings) -> None:
@@ -155,6 +166,8 @@ def check_settings(s: DeploySettings) -> None:
         raise UserError("[selection] rollouts must be >= 1 and duration > 0 s")
     if not sel.conditions:
         raise UserError("[selection] conditions must name at least one of verify's conditions")
+    if sel.rank not in RANKS:
+        raise UserError(f"[selection] rank must be one of {', '.join(RANKS)}, got {sel.rank!r}")
     if int(s.finetune.get("iterations", 0)) < 0:
         raise UserError("[finetune] iterations must be >= 0 (0: no fine-tuning)")
     s.finetune_config()
@@ -162,17 +175,38 @@ def check_settings(s: DeploySettings) -> None:
 
 # --------------------------------------------------------------------------- the guard
 
+def _per_rollout(flags, what: str):
+    """True / False when every rollout of a batch is / is not `what`; a batch that mixes them is an
+    error: one channel runs per batch (`evaluate` runs each kind of line in its own batches)."""
+    flags = np.asarray(flags, bool)
+    if flags.all() or not flags.any():
+        return bool(flags.all())
+    raise UserError(f"a deployed channel runs one channel per batch, and this one mixes {int(flags.sum())} "
+                    f"rollout(s) {what} and {int((~flags).sum())} not: run them apart")
+
+
 @dataclasses.dataclass(frozen=True)
 class Envelope:
-    """The loops a deployment was trained for: exactly these gains, and each plant field between 0
-    and its largest trained value."""
+    """The loops and lines a deployment was trained for. The loop: exactly these gains, each plant
+    field between 0 and its largest trained value. The line: noise on it if the training line had
+    noise; the training's nominal delay, within one standard deviation of its jitter (at least a
+    tenth of it); the same kind of line (packets or interpolated)."""
 
     gains: tuple                  # (name, value) of every loop parameter that is not the plant
     plant_max: tuple              # (name, largest trained value) of `evaluate.PLANT`
+    # Trained on a noisy line. On a clean one the observer takes the ports' own jumps (an operator
+    # force step at a noise instant) for noise and keeps them (`sim.observer`): on the ideal network
+    # (paper run, 128 x 20 s) the deployment tracked at 1.29x the modified wave channel's position
+    # error, the wave law behind the same observer at 1.18x, the bare fit at 1.02x.
+    noisy_line: bool = True
+    delay: float | None = None    # s, the training's nominal delay (None: not checked, records before it)
+    jitter_std: float = 0.0       # s, the training's jitter standard deviation
+    packets: bool | None = None   # trained on a packet network (None: not checked)
 
     @classmethod
-    def of(cls, params, finetune=None) -> "Envelope":
-        """The dataset's loop `params` (`sim.Params`), widened by what fine-tuning's batches held."""
+    def of(cls, params, finetune=None, data_config=None) -> "Envelope":
+        """The dataset's loop `params` (`sim.Params`), widened by what fine-tuning's batches held;
+        the line of `data_config` (its noise, nominal delay, jitter and network), if given."""
         plant = {k: float(getattr(params, k)) for k in PLANT}
         if finetune is not None and finetune.iterations > 0:
             if finetune.contact_share > 0:
@@ -181,7 +215,11 @@ class Envelope:
                 for k, v in OPERATOR.items():
                     plant[k] = max(plant[k], float(v))
         gains = tuple((k, float(getattr(params, k))) for k in PARAM_NAMES if k not in PLANT)
-        return cls(gains, tuple(plant.items()))
+        if data_config is None:
+            return cls(gains, tuple(plant.items()))
+        return cls(gains, tuple(plant.items()), noisy_line=data_config.noise_power > 0,
+                   delay=float(data_config.delay), jitter_std=math.sqrt(float(data_config.jitter_variance)),
+                   packets=getattr(data_config, "network", None) is not None)
 
     def reason(self, params) -> str | None:
         """Why the loop of `params` is outside this envelope, or None inside it."""
@@ -198,40 +236,101 @@ class Envelope:
             return ", ".join(f"{k} = {values[k]:.4g} (trained 0 to {dict(self.plant_max)[k]:.4g})" for k in beyond)
         return None
 
+    def clean_line_reason(self, drive) -> str | None:
+        """Why the line of `drive` (`sim.Drive`) has none of the noise the training line had, or None."""
+        values = np.asarray(drive.noise.values)
+        if not self.noisy_line or _per_rollout(np.any(values.reshape(values.shape[0], -1) != 0, axis=1),
+                                               "with noise on the line"):
+            return None
+        return "no noise on the line (trained on a noisy one: its observer would take the ports' own jumps for noise)"
+
+    def line_reason(self, drive) -> str | None:
+        """Why the line of `drive` has another nominal delay or is another kind of line than the
+        training's, or None. The nominal delay of a rollout is the median of its delay table, each way."""
+        if self.packets is not None and _per_rollout(np.full(drive.force.shape[0], drive.packets is not None),
+                                                     "on packets") != self.packets:
+            return ("a packet network (trained on interpolated lines)" if not self.packets
+                    else "interpolated lines (trained on a packet network)")
+        if self.delay is None:
+            return None
+        nominal = np.stack([np.median(np.asarray(h.values).reshape(h.values.shape[0], -1), axis=1)
+                            for h in (drive.delay_forward, drive.delay_backward)], axis=1)
+        tolerance = self.delay_tolerance
+        off = _per_rollout(np.any(np.abs(nominal - self.delay) > tolerance, axis=1), "at another nominal delay")
+        return (f"nominal delay {np.median(nominal):.4g} s (trained {self.delay:.4g} s ± {tolerance:.2g} s)"
+                if off else None)
+
+    @property
+    def delay_tolerance(self) -> float:
+        """s: how far a rollout's nominal delay may be from the training's (one jitter standard
+        deviation, at least a tenth of the delay)."""
+        return max(self.jitter_std, 0.1 * self.delay)
+
     def as_dict(self) -> dict:
-        return {"gains": dict(self.gains), "plant_max": dict(self.plant_max)}
+        return {"gains": dict(self.gains), "plant_max": dict(self.plant_max), "noisy_line": self.noisy_line,
+                "delay": self.delay, "jitter_std": self.jitter_std, "packets": self.packets}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Envelope":
+        # records before the line checks leave their keys out: every dataset preset's line has noise,
+        # and their delay and kind of line go unchecked
         return cls(tuple((k, float(v)) for k, v in d["gains"].items()),
-                   tuple((k, float(v)) for k, v in d["plant_max"].items()))
+                   tuple((k, float(v)) for k, v in d["plant_max"].items()), bool(d.get("noisy_line", True)),
+                   d.get("delay"), float(d.get("jitter_std", 0.0)), d.get("packets"))
+
+
+LAW = "the modified wave law"           # what runs instead (`Deployed.fallback_of`), as rows name it
+ANALYTIC_PART = "its analytic part"
+PLACED = {LAW: "inside the passivity controller",
+          ANALYTIC_PART: "(no learned residual) behind the observer, inside the passivity controller"}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Deployed:
-    """A deployment: the channel for the loops of `envelope`, and the modified wave law (inside the
-    controller) for any other.
-    Not itself a channel: `for_loop(params)` says which channel runs on the loop of `params`."""
+    """A deployment: the channel for the loops and lines of `envelope`. On a loop it was not
+    trained for (other gains, a stiffer plant) or a line without the noise its observer models it
+    runs the law it replaces, the modified wave channel (inside the controller): there the observer
+    and the playout buffers are as untested as the residual. On a line with another nominal delay,
+    or another kind of line, it runs its analytic part behind the observer (`analytic`): the
+    residual extrapolates there (paper run, 128 x 20 s: at twice the delay the deployment tracked
+    at 0.532 of the modified wave channel's error, its analytic part at 0.504; on 10 ms packets with
+    bursty loss 0.701 and 0.516).
+    Not itself a channel: `for_loop(params, drive)` says which channel runs there."""
 
     trained: Any
     fallback: Any
     envelope: Envelope
     record: dict = dataclasses.field(default_factory=dict)    # the manifest's deployment record
+    analytic: Any = None          # the channel on lines it was not trained for (None: `fallback`)
 
     @property
     def group(self):
         return getattr(self.trained, "group", 0)
 
-    def fallback_reason(self, params) -> str | None:
-        return self.envelope.reason(params)
+    def fallback_of(self, params, drive=None) -> tuple[Any, str, str] | None:
+        """(the channel that runs instead, what it is, why) on the loop of `params` driven by
+        `drive` (when given), where this deployment was not trained for it; None where it was."""
+        reason = self.envelope.reason(params) or (None if drive is None else self.envelope.clean_line_reason(drive))
+        if reason:
+            return self.fallback, LAW, reason
+        reason = None if drive is None else self.envelope.line_reason(drive)
+        if reason:
+            return (self.fallback, LAW, reason) if self.analytic is None else (self.analytic, ANALYTIC_PART, reason)
+        return None
 
-    def for_loop(self, params):
-        reason = self.fallback_reason(params)
-        if reason is None:
+    def fallback_reason(self, params, drive=None) -> str | None:
+        """Why the loop of `params` (driven by `drive`) is not one this deployment was trained for, or None."""
+        chosen = self.fallback_of(params, drive)
+        return None if chosen is None else chosen[2]
+
+    def for_loop(self, params, drive=None):
+        chosen = self.fallback_of(params, drive)
+        if chosen is None:
             return self.trained
-        warnings.warn(f"the deployed channel was not trained for this loop ({reason}): it runs the modified wave "
-                      "law inside the passivity controller", FallbackWarning, stacklevel=3)
-        return self.fallback
+        channel, runs, reason = chosen
+        warnings.warn(f"the deployed channel was not trained for this loop ({reason}): it runs {runs} {PLACED[runs]}",
+                      FallbackWarning, stacklevel=3)
+        return channel
 
 
 def deployment(channel, record: dict) -> Deployed:
@@ -244,8 +343,9 @@ def deployment(channel, record: dict) -> Deployed:
     # (128 x 20 s, paper data) the analytic part behind the observer tracked at 1.78x the modified
     # wave channel's position error and without it at 1.02x; the law itself at 1.00x.
     fallback = PassivityControlled.around(DelayLineChannel(modified_wave))
-    trained = in_the_loop(scaled, pass_time=record["pass_time"], sample_time=float(record["noise_sample_time"]))
-    return Deployed(trained, fallback, Envelope.from_dict(record["envelope"]), record)
+    place = lambda c: in_the_loop(c, pass_time=record["pass_time"], sample_time=float(record["noise_sample_time"]))  # noqa: E731
+    return Deployed(place(scaled), fallback, Envelope.from_dict(record["envelope"]), record,
+                    analytic=place(zero_residual_channel(channel.nominal)))
 
 
 # --------------------------------------------------------------------------- the selection
@@ -322,7 +422,7 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
                            "position_ratio": pos["ratio"] if math.isfinite(pos["ratio"]) else math.inf,
                            "position_se": pos["se"], "force_ratio": force_["ratio"], "force_se": force_["se"]})
         row = {"base": key[0], "factors": {"master": key[1], "slave": key[2]},
-               "score": float(np.mean([x["position_ratio"] for x in ratios])), "conditions": ratios}
+               "score": float(RANKS[sel.rank]([x["position_ratio"] for x in ratios])), "conditions": ratios}
         if offline:
             label = key[0] if key[0] != ANALYTIC else next(iter(offline))
             analytic, residual, target = offline[label]
@@ -333,7 +433,7 @@ def select(bases: dict, data_config, params, settings: DeploySettings, *, offlin
     best = min((r for r in table if r["admissible"]), key=lambda r: r["score"])
     return {"base": best["base"], "factors": best["factors"], "rows": table, "conditions": list(sel.conditions),
             "rollouts": sel.rollouts, "duration_s": sel.duration, "seed": SELECTION_SEED,
-            "force_tolerance": sel.force_tolerance}
+            "force_tolerance": sel.force_tolerance, "rank": sel.rank}
 
 
 # --------------------------------------------------------------------------- the stage
@@ -393,7 +493,7 @@ def deploy(run_dir, *, settings: DeploySettings | None = None, data=None, quiet:
     chosen = select(bases, dcfg, plant, settings, offline=validation_parts(bases, cdata), progress=say)
     base = bases.get(chosen["base"], channel)
     factors = chosen["factors"] if chosen["base"] != ANALYTIC else {"master": 0.0, "slave": 0.0}
-    envelope = Envelope.of(plant, ft_cfg)
+    envelope = Envelope.of(plant, ft_cfg, dcfg)
     say("offline test metrics of the deployment")
     offline = causal.score(base.scaled_residuals(factors["master"], factors["slave"]), cdata, prep.target_scaler)
     record = {"base": chosen["base"], "factors": factors, "pass_time": settings.pass_time, "controller": True,
@@ -427,14 +527,15 @@ def describe(record: dict) -> str:
 
 def markdown(report: dict) -> str:
     sel = report["selection"]
+    rank = sel.get("rank", "mean")          # records before the setting ranked by the mean
     lines = ["# Deployment", "", f"Deployed: {describe(report)}.", "",
              f"Chosen on {sel['rollouts']} held-out rollouts × {sel['duration_s']:g} s (seed offset {sel['seed']}, "
              "not verify's) per condition. A candidate is admissible when, in every condition, it diverges no more "
              "often and tracks position no worse than the analytic part beyond the paired standard error (and force "
              f"too under operator impedance, beyond its standard error or {100 * sel.get('force_tolerance', 0.0):g} %), and scores no worse offline on the validation slice, output by output; "
-             "the admissible one with the lowest mean position ratio wins. Cells: position RMS relative to the "
+             f"the admissible one with the lowest {rank} position ratio wins. Cells: position RMS relative to the "
              "analytic part's on the same rollouts ± its paired standard error (force RMS relative likewise).", "",
-             "| candidate | admissible | mean position ratio | " + " | ".join(sel["conditions"])
+             f"| candidate | admissible | {rank} position ratio | " + " | ".join(sel["conditions"])
              + " | validation R² N1 / M2 |", "|---|---|---|" + "---|" * len(sel["conditions"]) + "---|"]
     for r in report["rows"]:
         cells = [f"{c['position_ratio']:.3f} ± {c['position_se']:.3f} (force {c['force_ratio']:.3f})"
@@ -450,8 +551,22 @@ def markdown(report: dict) -> str:
         f"{k} N1 {100 * v['N1']:.2f} %, M2 {100 * v['M2']:.2f} %" for k, v in off.items()), "",
         "Trained for: gains " + ", ".join(f"{k} = {v:.4g}" for k, v in report["envelope"]["gains"].items())
         + "; plant up to " + ", ".join(f"{k} {v:g}" for k, v in report["envelope"]["plant_max"].items())
-        + ". On any other loop the deployment runs the modified wave law inside the controller.", ""]
+        + "; " + line_of(report["envelope"])
+        + ". On another loop, or a line without noise where it was trained with noise, the deployment runs the "
+        "modified wave law inside the controller; on another nominal delay or kind of line, its analytic part "
+        "behind the observer inside the controller.", ""]
     return "\n".join(lines)
+
+
+def line_of(envelope: dict) -> str:
+    """The line of an envelope record, in words."""
+    env = Envelope.from_dict(envelope)
+    parts = ["a line with noise" if env.noisy_line else "a line with or without noise"]
+    if env.delay is not None:
+        parts.append(f"nominal delay {env.delay:g} s ± {env.delay_tolerance:.2g} s")
+    if env.packets is not None:
+        parts.append("a packet network" if env.packets else "interpolated lines")
+    return ", ".join(parts)
 
 
 def deployed_base(run, dt: float | None = None):

@@ -255,11 +255,14 @@ def sim_config_of(setup: Setup, conditions: Sequence[Condition], drive: Drive, *
 
 
 def _groups(conditions: Sequence[Condition], n_inputs: int, n_steps: int, max_samples: int):
-    """Indices of conditions that share a plant and a kind of line (interpolated or packets), in
-    chunks of at most `max_samples` steps in all."""
+    """Indices of conditions that share a plant and a line (interpolated or packets, with noise or
+    without, the nominal delay: a deployment picks its channel by the line, `deploy.Deployed`), in
+    chunks of at most `max_samples` steps in all. Every condition has its own draws whatever its
+    chunk (`build_drive`), so the grouping changes no rollout."""
     by_plant: dict = {}
     for i, c in enumerate(conditions):
-        by_plant.setdefault((tuple(c.plant().items()), c.network is None), []).append(i)
+        noisy = c.noise_power > 0 and any(p > 0 for p in c.noise_ports)
+        by_plant.setdefault((tuple(c.plant().items()), c.network is None, noisy, c.delay), []).append(i)
     per_chunk = max(1, max_samples // max(1, n_inputs * n_steps))
     for indices in by_plant.values():
         for start in range(0, len(indices), per_chunk):
@@ -290,12 +293,13 @@ def evaluate(channels: Mapping[str, object], conditions: Sequence[Condition], fo
             tally, status = simulate_tally(params.replace(**chunk[0].plant()), drive, config, channel)
             jax.block_until_ready(status)
             seconds = time.perf_counter() - start
-            reason = getattr(channel, "fallback_reason", lambda _: None)(params.replace(**chunk[0].plant()))
+            fallback = getattr(channel, "fallback_of", lambda *_: None)(params.replace(**chunk[0].plant()), drive)
+            note = {} if fallback is None else {"fallback": fallback[2], "fallback_to": fallback[1]}
             for j, i in enumerate(indices):
                 part = slice(j * n_inputs, (j + 1) * n_inputs)
                 summary = summarise(jax.tree.map(lambda a: a[part], tally), status[part])
                 rows[(label, i)] = dict(conditions[i].as_dict(), channel=label, **summary,
-                                        seconds=seconds / len(indices), **({"fallback": reason} if reason else {}))
+                                        seconds=seconds / len(indices), **note)
     return [rows[(label, i)] for label in channels for i in range(len(conditions))]
 
 

@@ -31,7 +31,8 @@ def test_the_shipped_config_is_the_default():
 
 @pytest.mark.parametrize("text, match", [("[nope]\n", "unknown table"), ("[selection]\nfactors = [-1.0]\n", "factors"),
                                          ("[finetune]\nwobble = 1\n", "finetune"),
-                                         ("[deploy]\npass_time = -1.0\n", "pass_time")])
+                                         ("[deploy]\npass_time = -1.0\n", "pass_time"),
+                                         ('[selection]\nrank = "best"\n', "rank must be one of worst, mean")])
 def test_bad_deploy_configs_are_one_line_errors(tmp_path, text, match):
     path = tmp_path / "d.toml"
     path.write_text(text)
@@ -67,6 +68,8 @@ def test_a_member_built_to_overfit_leaves_the_deployment_equal_to_the_analytic_l
     assert deploy.linear_only(channel).master.members == () and deploy.linear_only(channel).master.choice == 1
     assert not any(r["admissible"] for k, r in rows.items() if k[0] == "fitted")
     assert rows[("fitted", 1.0, 1.0)]["score"] > 1.0          # it diverges or tracks worse
+    # ranked by the worst condition (`Selection.rank`)
+    assert all(r["score"] == max(c["position_ratio"] for c in r["conditions"]) for r in rows.values())
     # the deployment of that choice is the analytic law itself: same records as the zero-residual channel
     from teleop_jax.learned.channel import zero_residual_channel
 
@@ -98,9 +101,10 @@ def test_a_run_deployed_on_other_gains_falls_back_with_a_message():
     # evaluate runs the fallback there and says so in the row; the trained loop's row has no such note
     setup = Setup(duration=0.2, seed=1)
     force = 20.0 * jax.random.normal(jax.random.PRNGKey(1), (2, setup.n_steps))
-    gains = Condition(delay=0.1, gains=(("c1_p", 2.0),), name="other gains")
+    noisy = dict(delay=0.1, jitter_variance=0.001, noise_power=1.0)
+    gains = Condition(**noisy, gains=(("c1_p", 2.0),), name="other gains")
     with pytest.warns(deploy.FallbackWarning):
-        own, moved = evaluate({"d": deployed}, [Condition(delay=0.1, name="own"), gains], force, paper_params(), setup)
+        own, moved = evaluate({"d": deployed}, [Condition(**noisy, name="own"), gains], force, paper_params(), setup)
     assert "fallback" not in own and "c1_p" in moved["fallback"]
     fallback, = evaluate({"f": deployed.fallback}, [gains], force, paper_params(), setup)
     assert fallback["position_rms_m"] == moved["position_rms_m"]
@@ -110,6 +114,61 @@ def test_a_run_deployed_on_other_gains_falls_back_with_a_message():
     cfg = FinetuneConfig(iterations=1, contact_share=0.5, operator_share=0.5)
     wide = deploy.Envelope.of(paper_params(), cfg)
     assert wide.reason(paper_params().replace(env_stiffness=0.19, operator_damping=2.0, operator_stiffness=10.0)) is None
+
+
+def test_a_deployment_falls_back_on_lines_it_was_not_trained_for():
+    """On a line without the noise its observer models the deployment runs the modified wave law;
+    at another nominal delay, or on packets where it was trained on lines, its analytic part behind
+    the observer. Each says so; `evaluate` runs each line in its own batches, so every row gets its
+    own channel, and a batch that mixes two lines is refused."""
+    from teleop_jax.data.config import DataConfig
+    from teleop_jax.evaluate import build_drive
+    from teleop_jax.learned.channel import zero_residual_channel
+    from teleop_jax.sim.observer import in_the_loop
+    from teleop_jax.sim.packets import PacketNetwork
+
+    envelope = deploy.Envelope.of(paper_params(), None, DataConfig(delay=0.1, jitter_variance=0.001, noise_power=1.0))
+    assert (envelope.delay, envelope.packets, envelope.noisy_line) == (0.1, False, True)
+    record = {"factors": {"master": 0.05, "slave": 0.05}, "pass_time": 0.1, "noise_sample_time": 0.1,
+              "envelope": envelope.as_dict()}       # a small residual: no rollout diverges
+    deployed = deploy.deployment(_overfit_channel(), record)
+    setup = Setup(duration=0.3, seed=4)
+    force = 20.0 * jax.random.normal(jax.random.PRNGKey(2), (2, setup.n_steps))
+    line = dict(jitter_variance=0.001, noise_power=1.0)
+    own = Condition(delay=0.1, **line, name="own")
+    clean = Condition(delay=0.1, jitter_variance=0.001, name="clean")
+    later = Condition(delay=0.2, **line, name="twice the delay")
+    packets = Condition(delay=0.1, **line, network=PacketNetwork(period=10), name="packets")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert deployed.for_loop(paper_params(), build_drive(force, [own], setup)) is deployed.trained
+    for cond, channel, what in ((clean, deployed.fallback, "no noise on the line"),
+                                (later, deployed.analytic, r"nominal delay 0\.\d+ s \(trained 0\.1 s"),
+                                (packets, deployed.analytic, "a packet network")):
+        with pytest.warns(deploy.FallbackWarning, match=what):
+            assert deployed.for_loop(paper_params(), build_drive(force, [cond], setup)) is channel
+    for pair in ((own, clean), (own, later)):
+        with pytest.raises(UserError, match="mixes 2 rollout"):
+            deployed.for_loop(paper_params(), build_drive(force, list(pair), setup))
+    with pytest.warns(deploy.FallbackWarning):
+        rows = evaluate({"d": deployed}, [own, clean, later], force, paper_params(), setup)
+    assert "fallback" not in rows[0]
+    assert [r["fallback_to"] for r in rows[1:]] == [deploy.LAW, deploy.ANALYTIC_PART]
+    # each row is its channel's: the trained one on its own line, the law on the clean one, the
+    # analytic part behind the observer (not the bare analytic part) at the other delay
+    analytic = in_the_loop(zero_residual_channel(0.1), pass_time=0.1, sample_time=0.1)
+    rms = lambda c, cond: evaluate({"c": c}, [cond], force, paper_params(), setup)[0]["position_rms_m"]  # noqa: E731
+    for row, channel, cond in zip(rows, (deployed.trained, deployed.fallback, analytic), (own, clean, later)):
+        assert np.isfinite(row["position_rms_m"]) and row["position_rms_m"] == rms(channel, cond)
+    assert rows[0]["position_rms_m"] != rms(deployed.fallback, own) and rows[2]["position_rms_m"] != rms(
+        deployed.trained, later)
+    # a deployment trained on a clean line keeps its channel there; records before the line checks
+    # had a noisy line and check neither the delay nor the kind of line
+    clean_trained = deploy.Envelope.of(paper_params(), None, DataConfig(delay=0.1, noise_power=0.0))
+    assert clean_trained.clean_line_reason(build_drive(force, [clean], setup)) is None
+    old = {k: v for k, v in envelope.as_dict().items() if k in ("gains", "plant_max")}
+    assert deploy.Envelope.from_dict(old).noisy_line and deploy.Envelope.from_dict(old).line_reason(
+        build_drive(force, [later], setup)) is None
 
 
 def test_the_default_config_reproduces_the_selection_recorded_in_the_run(causal_run, tmp_path):

@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
                         "the learners and the verification's held-out inputs")
     p.add_argument("--stages", default=",".join(STAGES), metavar="A,B",
                    help=f"stages to run, in pipeline order (default all: {','.join(STAGES)})")
-    p.add_argument("--tune-trials", type=int, default=3, help="complete Optuna trials of the short tuning study")
+    p.add_argument("--tune-trials", type=int, default=2, help="complete Optuna trials of the short tuning study")
     p.add_argument("--learn-preset", default="small", choices=["small", "tiny"],
                    help="learner sizes for tune and train (tiny: seconds, for tests)")
     p.add_argument("--data-set", action="append", default=[], metavar="NAME=VALUE",

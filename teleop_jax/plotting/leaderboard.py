@@ -53,7 +53,7 @@ def plot_leaderboard(table: list[dict], path, reference: str = "modified-wave", 
                 if e["share_diverged"] > 0:
                     extra += f"\n{100 * e['share_diverged']:.0f} % diverged"
                 if e.get("fallback"):
-                    extra += "\n(fallback: the wave law)"
+                    extra += f"\nfallback:\n{e.get('fallback_to', 'the modified wave law')}"
                 strong = np.isfinite(x["ratio"]) and abs(np.log2(max(x["ratio"], 1e-9))) > 0.6 * np.log2(SPAN)
                 ax.text(j, i, text + extra, ha="center", va="center", fontsize=6.5,
                         color="white" if strong else "black")

@@ -50,7 +50,8 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
                     deployed=None, networks=None) -> dict:
     """The run's channel beside the modified wave channel, each with and without the controller,
     under the default conditions on held-out inputs: the main conditions at ``sizes["main"]``
-    (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted.
+    (rollouts, seconds), the others at ``sizes["extra"]``; the worst learned rollouts plotted (with a
+    deployment, the deployment's; the bare fit then runs the main conditions at the extra size too).
     With `observer` (False, the learned channel's pass time in s, or "auto": `select_pass_time`
     on the main size's rollouts of seed `seed` + 1, at most 64), also the run's channel behind the
     held-noise observer, and `observed-wave`. `deployed`: the run's deployment (`teleop_jax.deploy`),
@@ -61,7 +62,7 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
     from ..plotting.leaderboard import plot_leaderboard
     from ..sim import params_from_dict
     from ..sim.observer import PASS_TIME
-    from ..verify import closed_loop
+    from ..verify import closed_loop, leaderboard
 
     groups = dict(zip(("main", "extra"), closed_loop.default_conditions(cfg, quick, networks)))
     params = params_from_dict(dict(cfg.params))
@@ -94,28 +95,49 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
                                        f"plus its noise high-passed at {obs.pass_time:g} s{chosen}, with a "
                                        f"{obs.charge:g} J energy reserve per port (docs/channels.md); `observed-wave` "
                                        f"is the modified wave law behind it, at the same pass time")
+    # With a deployment, what runs is the deployment: the bare fit is evidence beside it and runs every
+    # condition at the extra size, the main ones included (at 1 024 x 60 s it was the costliest channel
+    # of all: 644 of the 1 441 s of a paper run's closed loop, the deployment 411 s). Worst rollouts:
+    # the deployment's.
+    apart = ("learned",) if deployed is not None and sizes["main"] != sizes["extra"] and groups["main"] else ()
+    shown = "learned" if deployed is None else "deployed"
     if deployed is not None:
         from ..deploy import describe
 
         notes["deployed"] = f"the run's deployment: {describe(deployed.record)} (deploy.md)"
+    if apart:
+        notes["learned"] = (f"the bare fit, at {sizes['extra'][0]} × {sizes['extra'][1]:g} s in every condition: "
+                            "evidence beside the deployment, which is what runs at the main size")
     loop = {"rows": [], "pc_effect": [], "force_seed": force_seed, "sizes": {}, "notes": notes, "plots": [],
             "seconds": 0.0, "pass_time_selection": selection, "leaderboard": []}
+
+    def add(part, duration, only=None):
+        """`closed_loop.run`'s rows and leaderboard entries (of the channels `only`, if given)."""
+        keep = lambda r: only is None or r["channel"] in only        # noqa: E731
+        for r in part["rows"]:
+            r["duration_s"] = duration
+        loop["rows"] += [r for r in part["rows"] if keep(r)]
+        loop["pc_effect"] += [e for e in part["pc_effect"] if keep(e)]
+        loop["leaderboard"] += [e for e in part["leaderboard"] if keep(e)]
+        loop["seconds"] += part["seconds"]
+
     for group, conditions in groups.items():
         if not conditions:
             continue
         n_rollouts, duration = sizes[group]
         setup, force = closed_loop.held_out_rollouts(cfg, n_rollouts, duration, seed)
-        part = closed_loop.run(channels, conditions, force, params, setup, progress=say)
-        for r in part["rows"]:
-            r["duration_s"] = duration
-        loop["rows"] += part["rows"]
-        loop["pc_effect"] += part["pc_effect"]
-        loop["leaderboard"] += part["leaderboard"]
+        here = {k: c for k, c in channels.items() if not (group == "main" and k in apart)}
+        part = closed_loop.run(here, conditions, force, params, setup, learned=shown, progress=say)
+        add(part, duration)
         loop["sizes"][group] = {"rollouts": n_rollouts, "duration_s": duration}
-        loop["seconds"] += part["seconds"]
+        if group == "main" and apart:
+            small, small_force = closed_loop.held_out_rollouts(cfg, *sizes["extra"], seed)
+            bare = {k: channels[k] for k in (*apart, leaderboard.REFERENCE)}
+            add(closed_loop.run(bare, conditions, small_force, params, small, learned=apart[0], progress=say),
+                sizes["extra"][1], only=apart)
         for w in part["worst"]:
             name = f"verify_worst_rollout_{len(loop['plots'])}.png"
-            plot_rollout_per_channel(w, out / name, title=f"worst learned rollout (#{w['index']} of {n_rollouts}) "
+            plot_rollout_per_channel(w, out / name, title=f"worst {shown} rollout (#{w['index']} of {n_rollouts}) "
                                                           f"under {w['condition'].describe()}: every channel on "
                                                           "its inputs and draws")
             loop["plots"].append(name)

@@ -194,13 +194,14 @@ def check_drive(drive: Drive, config: SimConfig) -> None:
             raise UserError(f"the {name} holds non-finite values")
 
 
-def for_loop(channel, params: Params):
-    """The channel that runs on the loop of `params`: `channel` itself, or what a value with a
-    ``for_loop(params)`` method (a deployment guarding the loops it was trained for) says."""
+def for_loop(channel, params: Params, drive: Drive | None = None):
+    """The channel that runs on the loop of `params` driven by `drive`: `channel` itself, or what a
+    value with a ``for_loop(params, drive)`` method (a deployment guarding the loops and lines it
+    was trained for) says."""
     if channel is None:
         return default_channel()
     hook = getattr(channel, "for_loop", None)
-    return channel if hook is None else hook(params)
+    return channel if hook is None else hook(params, drive)
 
 
 def simulate(params: Params, drive: Drive, config: SimConfig, channel=None):
@@ -208,13 +209,13 @@ def simulate(params: Params, drive: Drive, config: SimConfig, channel=None):
     the program, so new parameter, force, delay, noise or channel-parameter values reuse it. The
     drive is checked first (`check_drive`)."""
     check_drive(drive, config)
-    return _rollout_jit(params, drive, config, for_loop(channel, params))
+    return _rollout_jit(params, drive, config, for_loop(channel, params, drive))
 
 
 def simulate_tally(params: Params, drive: Drive, config: SimConfig, channel=None):
     """The jit boundary over `tally_rollout` (the drive is checked first)."""
     check_drive(drive, config)
-    return _tally_jit(params, drive, config, for_loop(channel, params))
+    return _tally_jit(params, drive, config, for_loop(channel, params, drive))
 
 
 def describe_status(status) -> list[str]:

@@ -48,7 +48,9 @@ def _demo_deploy(learn_preset: str):
     if learn_preset == "tiny":
         return DeploySettings(pass_time=base.pass_time, selection=Selection(factors=(0.0, 1.0), rollouts=2, duration=0.5),
                               finetune=dict(base.finetune, iterations=1, batch=2, horizon=0.3, eval_rollouts=2))
-    return DeploySettings(pass_time=base.pass_time, finetune=dict(base.finetune, iterations=20, eval_rollouts=8),
+    # 10 fine-tuning steps: each costs ~7 s at this size, and 20 took the demo past 10 minutes on 2
+    # cores (656 s idle) for a held-out loss 0.7 % lower
+    return DeploySettings(pass_time=base.pass_time, finetune=dict(base.finetune, iterations=10, eval_rollouts=8),
                           selection=Selection(rollouts=16, duration=10.0))
 
 
@@ -155,7 +157,7 @@ def _headline(run_dir: Path) -> list[str]:
     return lines
 
 
-def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_trials: int = 3,
+def demo(out, *, stages=STAGES, duration: float = 20.0, seed: int = 0, tune_trials: int = 2,
          learn_preset: str = "small", data_overrides: dict | None = None, sweep_config=None, fresh: bool = False,
          quiet: bool = False, deploy=None) -> dict:
     """The whole pipeline on the small preset, each stage in a subfolder of `out`, and `report.md`

@@ -66,7 +66,7 @@ def entries(rows: list[dict], condition_names: list[str], reference: str = REFER
                      "share_passive": r["share_passive"], "share_diverged": r["share_diverged"],
                      "position": paired_ratio(r, ref, "_position_sq"), "force": paired_ratio(r, ref, "_force_sq")}
             if r.get("fallback"):
-                entry["fallback"] = r["fallback"]
+                entry["fallback"], entry["fallback_to"] = r["fallback"], r.get("fallback_to", "the modified wave law")
             out.append(entry)
     return out
 
@@ -87,7 +87,7 @@ def markdown(table: list[dict], reference: str = REFERENCE) -> list[str]:
              "| condition | channel | position ratio [95 %] | force ratio [95 %] | passive | diverged | position RMS [m] |",
              "|---|---|---|---|---|---|---|"]
     for e in table:
-        note = " (the modified wave law: not trained for this loop)" if e.get("fallback") else ""
+        note = f" (not trained for this loop: {e.get('fallback_to', 'the modified wave law')})" if e.get("fallback") else ""
         lines.append(f"| {e['condition']} | {e['channel']}{note} | {_interval(e['position'])} | "
                      f"{_interval(e['force'])} | {100 * e['share_passive']:.1f} % | {100 * e['share_diverged']:.1f} % | "
                      f"{e['position_rms_m']:.4g} |")
