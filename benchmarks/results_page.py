@@ -224,6 +224,29 @@ def _packet_loss(d):
     return out
 
 
+def _leaderboard(d):
+    """Per condition, the deployment's paired ratios to the modified wave channel beside the best
+    analytic channel's; then the full verify's wall time."""
+    out = []
+    for r in d.get("rows", []):
+        dep, best = r.get("deployed"), r["best_analytic"]
+        if dep is None:
+            continue
+        iv = lambda x: f"×{x['ratio']:.3f} [{x['low']:.3f}, {x['high']:.3f}]"     # noqa: E731
+        fallback = f" (fallback: {r['fallback']})" if r.get("fallback") else ""
+        force = r.get("best_analytic_force", best)
+        out.append((f"{r['condition']} ({dep['rollouts']} rollouts)",
+                    f"deployed position {iv(dep['position'])}, force {iv(dep['force'])}, passive "
+                    f"{100 * dep['share_passive']:.0f} %{fallback}; best analytic position: {best['channel']} "
+                    f"×{best['position']['ratio']:.3f}; force: {force['channel']} ×{force['force']['ratio']:.3f}"))
+    if d.get("note"):
+        out.insert(0, ("the run", d["note"]))
+    if d.get("verify_s") is not None:
+        out.append(("full verify, wall time", f"{num(d['verify_s'] / 60, 3)} min (target "
+                                              f"{num(d['verify_target_s'] / 60)} min)"))
+    return out
+
+
 BENCHMARKS = (
     Benchmark("Simulator throughput", "simulator.py", "python benchmarks/simulator.py", "simulator.json", _simulator,
               "the paper's disturbed scenario, every signal recorded, float32, dt = 1 ms, 2 000 steps; best of 3"),
@@ -256,6 +279,9 @@ BENCHMARKS = (
               "python benchmarks/tracking_drift.py --data DATA.h5 --run RUN ...", "tracking_drift.json",
               _tracking_drift, "needs trained runs"),
     Benchmark("Packet loss", "packet_loss.py", "python benchmarks/packet_loss.py", "packet_loss.json", _packet_loss),
+    Benchmark("Deployed channel: the leaderboard", "leaderboard.py", "python benchmarks/leaderboard.py --run RUN",
+              "leaderboard.json", _leaderboard, "a paper-preset run with its deployment, full `verify`; ratios to "
+              "the modified wave channel on the same rollouts, paired 95 % intervals"),
 )
 
 

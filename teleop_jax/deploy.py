@@ -246,18 +246,17 @@ class Envelope:
 
     def line_reason(self, drive) -> str | None:
         """Why the line of `drive` has another nominal delay or is another kind of line than the
-        training's, or None. The nominal delay of a rollout is the median of its delay table, each way."""
-        if self.packets is not None and _per_rollout(np.full(drive.force.shape[0], drive.packets is not None),
-                                                     "on packets") != self.packets:
+        training's, or None. The nominal delay is the median of the batch's delay tables, each way,
+        pooled over its rollouts: held jitter gives one rollout only a few independent draws (ten in
+        20 s at the paper's 2 s), too few to tell its own nominal delay by a jitter deviation."""
+        if self.packets is not None and (drive.packets is not None) != self.packets:
             return ("a packet network (trained on interpolated lines)" if not self.packets
                     else "interpolated lines (trained on a packet network)")
         if self.delay is None:
             return None
-        nominal = np.stack([np.median(np.asarray(h.values).reshape(h.values.shape[0], -1), axis=1)
-                            for h in (drive.delay_forward, drive.delay_backward)], axis=1)
-        tolerance = self.delay_tolerance
-        off = _per_rollout(np.any(np.abs(nominal - self.delay) > tolerance, axis=1), "at another nominal delay")
-        return (f"nominal delay {np.median(nominal):.4g} s (trained {self.delay:.4g} s ± {tolerance:.2g} s)"
+        nominal = [float(np.median(np.asarray(h.values))) for h in (drive.delay_forward, drive.delay_backward)]
+        off = [d for d in nominal if abs(d - self.delay) > self.delay_tolerance]
+        return (f"nominal delay {off[0]:.4g} s (trained {self.delay:.4g} s ± {self.delay_tolerance:.2g} s)"
                 if off else None)
 
     @property
@@ -527,7 +526,7 @@ def describe(record: dict) -> str:
 
 def markdown(report: dict) -> str:
     sel = report["selection"]
-    rank = sel.get("rank", "mean")          # records before the setting ranked by the mean
+    rank = {"worst": "worst-condition", "mean": "mean"}[sel.get("rank", "mean")]   # records before it: the mean
     lines = ["# Deployment", "", f"Deployed: {describe(report)}.", "",
              f"Chosen on {sel['rollouts']} held-out rollouts × {sel['duration_s']:g} s (seed offset {sel['seed']}, "
              "not verify's) per condition. A candidate is admissible when, in every condition, it diverges no more "

@@ -47,7 +47,7 @@ REGISTRY: dict[str, Callable[..., Any]] = {
     "observed-wave": lambda noise_sample_time=0.1, **_: observed_wave(sample_time=noise_sample_time),
     "learned": _learned,
     # the run's deployment (`teleop_jax.deploy`): its selected residual behind the observer inside the
-    # controller, and its analytic part on loops it was not trained for
+    # controller; off the loops and lines it was trained for, the modified wave law or its analytic part
     "deployed": _deployed,
 }
 BUILTIN = tuple(LAWS)   # the analytic laws, needing no context

@@ -147,9 +147,12 @@ def test_a_deployment_falls_back_on_lines_it_was_not_trained_for():
                                 (packets, deployed.analytic, "a packet network")):
         with pytest.warns(deploy.FallbackWarning, match=what):
             assert deployed.for_loop(paper_params(), build_drive(force, [cond], setup)) is channel
-    for pair in ((own, clean), (own, later)):
-        with pytest.raises(UserError, match="mixes 2 rollout"):
-            deployed.for_loop(paper_params(), build_drive(force, list(pair), setup))
+    with pytest.raises(UserError, match="mixes 2 rollout"):
+        deployed.for_loop(paper_params(), build_drive(force, [own, clean], setup))
+    # the nominal delay is the batch's: one rollout whose few held jitter draws sit high does not move it
+    nine = build_drive(20.0 * jax.random.normal(jax.random.PRNGKey(3), (9, setup.n_steps)), [own], setup)
+    high = nine.delay_forward.replace(values=nine.delay_forward.values.at[0].add(0.2))
+    assert envelope.line_reason(nine.replace(delay_forward=high)) is None
     with pytest.warns(deploy.FallbackWarning):
         rows = evaluate({"d": deployed}, [own, clean, later], force, paper_params(), setup)
     assert "fallback" not in rows[0]
@@ -236,3 +239,25 @@ def test_the_leaderboards_intervals_come_from_paired_rollouts():
     table = leaderboard.entries(rows, ["free"])
     assert [e["channel"] for e in table] == ["modified-wave", "x"] and table[1]["position"]["ratio"] == 1.0
     assert "| free | x | 1.000 [1.000, 1.000]" in "\n".join(leaderboard.markdown(table))
+
+
+@pytest.mark.filterwarnings("ignore::teleop_jax.deploy.FallbackWarning")
+def test_verify_runs_the_bare_fit_at_the_extra_size_beside_a_deployment(tmp_path):
+    """With a deployment, what runs at the main size is the deployment; the bare fit takes the
+    extra size in the main conditions too, its leaderboard ratio paired on its own rollouts."""
+    from teleop_jax.recipes import suite
+
+    channel = _overfit_channel().scaled_residuals(0.05, 0.05)
+    record = {"base": "fitted", "factors": {"master": 1.0, "slave": 1.0}, "pass_time": 0.1, "noise_sample_time": 0.1,
+              "envelope": deploy.Envelope.of(paper_params()).as_dict()}
+    cfg = preset("small")
+    loop = suite.run_closed_loop(cfg, channel, {"main": (3, 0.2), "extra": (2, 0.2)}, False, 0, lambda m: None, tmp_path,
+                                 deployed=deploy.deployment(channel, record), networks=())
+    main = "training disturbance"
+    sizes = {(r["channel"], r["condition"]): r["n"] for r in loop["rows"]}
+    assert sizes[("learned", main)] == 2 and sizes[("deployed", main)] == 3 and sizes[("modified-wave", main)] == 3
+    assert ("modified-wave", main) in sizes and sum(1 for k in sizes if k == ("modified-wave", main)) == 1
+    board = {(e["channel"], e["condition"]): e for e in loop["leaderboard"]}
+    assert board[("learned", main)]["rollouts"] == 2 and np.isfinite(board[("learned", main)]["position"]["ratio"])
+    assert "learned" in loop["notes"] and "2 × 0.2 s" in loop["notes"]["learned"]
+    assert all((tmp_path / name).is_file() for name in loop["plots"])
