@@ -127,3 +127,21 @@ def test_a_terminated_trial_is_marked_failed_not_left_running(tmp_path):
     with pytest.raises(Terminated):
         study.optimize(objective, n_trials=1)
     assert [t.state for t in _trials(url, "killed")] == [optuna.trial.TrialState.FAIL]
+
+
+@pytest.mark.parametrize("learner", ["cnn_lstm", "lstm_kmeans_rf", "prophet_lstm"])
+def test_a_new_causal_study_starts_from_the_presets_own_settings(learner):
+    """`tune`'s first trial of a new causal study is the preset untuned: the trial parameters of
+    `preset_trial`, fed to `suggest`, give back the preset's configuration; a preset outside the
+    search space (tiny's window of 8) has none."""
+    import dataclasses
+
+    from teleop_jax.learned import config, tune
+    from teleop_jax.models.presets import apply_overrides
+
+    base = config.preset("small")
+    params = tune.preset_trial(learner, base)
+    again = apply_overrides(base, tune.suggest(optuna.trial.FixedTrial(params), learner), "causal")
+    assert dataclasses.asdict(again) == dataclasses.asdict(base)
+    assert tune.preset_trial(learner, config.preset("tiny")) is None
+    assert tune.preset_trial(learner, dataclasses.replace(base, window=48)) is None

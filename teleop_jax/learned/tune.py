@@ -44,6 +44,30 @@ def suggest(trial, learner: str) -> dict:
     raise UserError(f"unknown causal member {learner!r}; choose from {', '.join(MEMBERS)}")
 
 
+# each tuned member's search space beyond `suggest`'s common keys: trial parameter -> config field
+SPACE = {"cnn_lstm": {"units": "cnn_units", "filters": "cnn_filters", "kernel": "cnn_kernel"},
+         "lstm_kmeans_rf": {"units": "lstm_units", "n_clusters": "n_clusters", "n_estimators": "n_estimators",
+                            "max_depth": "max_depth"},
+         "prophet_lstm": {"units": "prophet_lstm_units"}}
+CHOICES = {"window": (16, 32, 64), "chunk": (128, 256, 512), "kernel": (3, 5, 7)}   # `suggest`'s categorical ones
+RANGES = {"learning_rate": (3e-4, 1e-2), "units": (8, 64), "filters": (4, 32), "n_clusters": (2, 8),
+          "n_estimators": (10, 60), "max_depth": (4, 14), "changepoint_prior_scale": (1e-3, 0.5)}
+
+
+def preset_trial(learner: str, base: CausalConfig) -> dict | None:
+    """The trial parameters of the preset `base` itself, for a study's first trial (so that its best
+    is never worse on the objective than training with the preset untuned), or None where a value
+    lies outside `suggest`'s space (the `tiny` preset's window of 8, say)."""
+    if learner not in SPACE:
+        raise UserError(f"unknown causal member {learner!r}; choose from {', '.join(MEMBERS)}")
+    params = {"window": base.window, "learning_rate": base.train.learning_rate, "chunk": base.train.chunk}
+    params |= {name: getattr(base, field) for name, field in SPACE[learner].items()}
+    if learner == "prophet_lstm":
+        params["changepoint_prior_scale"] = base.prophet.changepoint_prior_scale
+    inside = all(v in CHOICES[k] if k in CHOICES else RANGES[k][0] <= v <= RANGES[k][1] for k, v in params.items())
+    return params if inside else None
+
+
 def make_objective(learner: str, base: CausalConfig, ds, prep, progress=None):
     """The Optuna objective of one member; `progress(text)` hears every epoch of every trial (a
     trial takes minutes: a bar of complete trials alone would stay still that long)."""

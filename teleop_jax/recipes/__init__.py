@@ -27,6 +27,7 @@ class Recipe:
     predictions: Callable      # (run_dir, data_path) -> test targets, stack, members, wave (N), ...
     objective: Callable        # (learner, preset, ds, prep, progress=None) -> Optuna objective
     best_params: Callable      # (learner, trial params, preset) -> the `train --params` tables
+    first_trial: Callable      # (learner, preset) -> a new study's first trial parameters (the preset's own), or None
     times: Callable            # (stored metrics) -> (training times by learner and total, inference times)
     summary: Callable          # (train's result) -> one line: the test R² of the run and its baselines
     verify_markdown: Callable  # (verify's result, figure_names) -> verify.md

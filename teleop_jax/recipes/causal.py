@@ -142,6 +142,10 @@ def best_params(learner: str, trial_params: dict, preset: str) -> dict:
     return {"causal": overrides_from_params(learner, trial_params)}
 
 
+def first_trial(learner: str, preset: str) -> dict | None:
+    return causal_tune.preset_trial(learner, causal_config.preset(preset))
+
+
 def times(stored: dict) -> tuple[dict, dict]:
     """Per member, the training time summed over both sides, and the total; the streaming channel's
     test inference time."""
@@ -163,7 +167,8 @@ def summary(result: dict) -> str:
 
 def _recipe():
     return Recipe(name="causal", train=train, verify=verify, predictions=predictions, objective=objective,
-                  best_params=best_params, times=times, summary=summary, channel=causal_channel,
+                  best_params=best_params, first_trial=first_trial, times=times, summary=summary,
+                  channel=causal_channel,
                   verify_markdown=report_markdown, study_prefix="teleop-jax-causal-", learner_labels=CAUSAL_LABELS,
                   description="network-causal recipe",
                   stack_title="The network-causal channel's outputs on the test set (its streaming function)",

@@ -312,7 +312,8 @@ def summary(result: dict) -> str:
 
 def _recipe():
     return Recipe(name="paper", train=train, verify=verify, predictions=predictions, objective=objective,
-                  best_params=best_params, times=times, summary=summary, channel=channel,
+                  best_params=best_params, first_trial=lambda learner, preset: None, times=times, summary=summary,
+                  channel=channel,
                   verify_markdown=markdown, study_prefix="teleop-jax-", learner_labels=LEARNER_LABELS,
                   description="paper recipe, not network-causal: it reads the remote port current sample",
                   stack_title="Meta-learner's final predictions on the test set", residual=False,

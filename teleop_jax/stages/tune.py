@@ -52,6 +52,11 @@ def tune(data, out, *, learner: str = "cnn_lstm", trials: int, recipe: str = "ca
     handle = tuning.open_storage(url, heartbeat)
     the_study = tuning.load_or_create(handle, name, seed)
     before = tuning.n_complete(the_study)
+    first = the_recipe.first_trial(learner, preset)
+    if first is not None and not the_study.trials:
+        # a new study starts from the preset's own settings: its best is never worse on the
+        # objective than the untuned preset (a demo's two trials once returned a worse one)
+        the_study.enqueue_trial(first)
     missing = trials - before
     printer(quiet)(f"study {name!r} in {tuning.safe_url(url)}: {before} complete trial(s), target {trials}")
     if missing > 0:
