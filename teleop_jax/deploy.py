@@ -13,16 +13,18 @@ learned residual per side. `deploy` turns a run into the channel that goes into 
    is *admissible* only if, in every selection condition, it diverges no more often and tracks
    position no worse than the analytic part does on the same rollouts, beyond the paired standard
    error (and force no worse where the operator's impedance makes force depend on the channel,
-   beyond its standard error or `Selection.force_tolerance`, 0.1 %, whichever is larger). Of the admissible ones the
-   lowest worst-condition position RMS relative to the analytic part wins (`Selection.rank`), so where the residual does not help the
-   deployment *is* its analytic part.
-3. **Guard** the loops it was trained for: the dataset's gains, an environment and operator no
-   stiffer or more damped than the training and the fine-tuning saw, and a line with noise on it
-   where the training line had noise (`Envelope`). On any
-   other loop the deployment runs the law it replaces, the modified wave channel, inside the
-   controller (the observer's settings and the playout buffers are as much the training loop's as
-   the residual), with a warning that says so (`Deployed.for_loop`, which `sim.simulate` and
-   `evaluate` call).
+   beyond its standard error or `Selection.force_tolerance`, 0.1 %, whichever is larger). Of the
+   admissible ones the lowest worst-condition position RMS relative to the analytic part wins
+   (`Selection.rank`), so where the residual does not help the deployment *is* its analytic part.
+3. **Guard** the loops and lines it was trained for (`Envelope`): the dataset's gains, an
+   environment and operator no stiffer or more damped than the training and the fine-tuning saw;
+   a line with noise where the training line had noise, the training's nominal delay, the same
+   kind of line. On another loop, or a clean line, the deployment runs the law it replaces, the
+   modified wave channel, as the reference runs it (the observer's settings and the playout
+   buffers are as much the training loop's as the residual); at another nominal delay or on
+   another kind of line, its analytic part behind the observer inside the controller; each with a
+   warning that says so
+   (`Deployed.for_loop`, which `sim.simulate` and `evaluate` call).
 
 The record goes into the run's manifest (``deployment``), the fine-tuned parameters into
 ``deployed.{side}.params.npz`` / ``.nets.msgpack`` (the run's fitted files stay as they were, so
@@ -60,7 +62,7 @@ from .learned.finetune import FinetuneConfig
 from .learned.load import causal_channel
 from .learned.run import test_predictions
 from .models.metrics import per_output
-from .sim import DelayLineChannel, PARAM_NAMES, PassivityControlled, modified_wave, params_from_dict
+from .sim import DelayLineChannel, PARAM_NAMES, modified_wave, params_from_dict
 from .sim.observer import in_the_loop
 from .verify.leaderboard import paired_ratio
 
@@ -261,7 +263,7 @@ class Envelope:
 
     @property
     def delay_tolerance(self) -> float:
-        """s: how far a rollout's nominal delay may be from the training's (one jitter standard
+        """s: how far a batch's nominal delay may be from the training's (one jitter standard
         deviation, at least a tenth of the delay)."""
         return max(self.jitter_std, 0.1 * self.delay)
 
@@ -280,7 +282,7 @@ class Envelope:
 
 LAW = "the modified wave law"           # what runs instead (`Deployed.fallback_of`), as rows name it
 ANALYTIC_PART = "its analytic part"
-PLACED = {LAW: "inside the passivity controller",
+PLACED = {LAW: "itself, as the reference channel runs it",
           ANALYTIC_PART: "(no learned residual) behind the observer, inside the passivity controller"}
 
 
@@ -288,8 +290,8 @@ PLACED = {LAW: "inside the passivity controller",
 class Deployed:
     """A deployment: the channel for the loops and lines of `envelope`. On a loop it was not
     trained for (other gains, a stiffer plant) or a line without the noise its observer models it
-    runs the law it replaces, the modified wave channel (inside the controller): there the observer
-    and the playout buffers are as untested as the residual. On a line with another nominal delay,
+    runs the law it replaces, the modified wave channel, as the reference runs it: there the
+    observer and the playout buffers are as untested as the residual. On a line with another nominal delay,
     or another kind of line, it runs its analytic part behind the observer (`analytic`): the
     residual extrapolates there (paper run, 128 x 20 s: at twice the delay the deployment tracked
     at 0.532 of the modified wave channel's error, its analytic part at 0.504; on 10 ms packets with
@@ -338,10 +340,12 @@ def deployment(channel, record: dict) -> Deployed:
     f = record["factors"]
     scaled = channel.scaled_residuals(f["master"], f["slave"])
     # Off its loop the observer's settings and the playout buffers are as untested as the residual:
-    # there it is the law it replaces, inside the controller. On the designed gains in stiff contact
-    # (128 x 20 s, paper data) the analytic part behind the observer tracked at 1.78x the modified
-    # wave channel's position error and without it at 1.02x; the law itself at 1.00x.
-    fallback = PassivityControlled.around(DelayLineChannel(modified_wave))
+    # there it is the law it replaces, bare as the reference runs it. On the designed gains in stiff
+    # contact (128 x 20 s, paper data) the analytic part behind the observer tracked at 1.78x the
+    # modified wave channel's position error and without it at 1.02x; the law inside the controller
+    # at 1.00x, but at 1.025x its force error. The law is passive by construction (in every rollout
+    # of every verify condition, bare).
+    fallback = DelayLineChannel(modified_wave)
     place = lambda c: in_the_loop(c, pass_time=record["pass_time"], sample_time=float(record["noise_sample_time"]))  # noqa: E731
     return Deployed(place(scaled), fallback, Envelope.from_dict(record["envelope"]), record,
                     analytic=place(zero_residual_channel(channel.nominal)))
@@ -552,8 +556,8 @@ def markdown(report: dict) -> str:
         + "; plant up to " + ", ".join(f"{k} {v:g}" for k, v in report["envelope"]["plant_max"].items())
         + "; " + line_of(report["envelope"])
         + ". On another loop, or a line without noise where it was trained with noise, the deployment runs the "
-        "modified wave law inside the controller; on another nominal delay or kind of line, its analytic part "
-        "behind the observer inside the controller.", ""]
+        "modified wave law itself; on another nominal delay or kind of line, its analytic part behind the "
+        "observer inside the controller.", ""]
     return "\n".join(lines)
 
 

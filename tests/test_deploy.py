@@ -106,8 +106,10 @@ def test_a_run_deployed_on_other_gains_falls_back_with_a_message():
     with pytest.warns(deploy.FallbackWarning):
         own, moved = evaluate({"d": deployed}, [Condition(**noisy, name="own"), gains], force, paper_params(), setup)
     assert "fallback" not in own and "c1_p" in moved["fallback"]
-    fallback, = evaluate({"f": deployed.fallback}, [gains], force, paper_params(), setup)
-    assert fallback["position_rms_m"] == moved["position_rms_m"]
+    from teleop_jax.sim import DelayLineChannel, modified_wave
+
+    law, = evaluate({"f": DelayLineChannel(modified_wave)}, [gains], force, paper_params(), setup)   # the reference itself
+    assert (law["position_rms_m"], law["force_rms_N"]) == (moved["position_rms_m"], moved["force_rms_N"])
     # fine-tuning in contact and under the operator's impedance widens what it was trained for
     from teleop_jax.learned.finetune import FinetuneConfig
 
