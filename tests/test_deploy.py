@@ -263,3 +263,23 @@ def test_verify_runs_the_bare_fit_at_the_extra_size_beside_a_deployment(tmp_path
     assert board[("learned", main)]["rollouts"] == 2 and np.isfinite(board[("learned", main)]["position"]["ratio"])
     assert "learned" in loop["notes"] and "2 × 0.2 s" in loop["notes"]["learned"]
     assert all((tmp_path / name).is_file() for name in loop["plots"])
+
+
+def test_a_diverged_channels_leaderboard_reads_back_from_json(tmp_path):
+    """verify.json stores a NaN ratio (a channel diverged in every rollout) as null; `paper` renders
+    the leaderboard again from it, table and figure, with "–" in that cell."""
+    import json
+
+    from teleop_jax.io.jsonfile import dumps, to_jsonable
+    from teleop_jax.plotting.leaderboard import plot_leaderboard
+
+    nan = {"ratio": float("nan"), "low": float("nan"), "high": float("nan"), "se": float("nan"), "rollouts": 0}
+    one = {"ratio": 1.0, "low": 1.0, "high": 1.0, "se": 0.0, "rollouts": 4}
+    row = lambda ch, x, rms: {"condition": "stiff", "channel": ch, "rollouts": 4, "position": x, "force": x,  # noqa: E731
+                              "share_passive": 0.0, "share_diverged": 1.0, "position_rms_m": rms, "force_rms_N": rms}
+    board = json.loads(dumps(to_jsonable([row("modified-wave", one, 1.0), row("learned", nan, float("nan"))])))
+    assert board[1]["position"]["ratio"] is None
+    lines = leaderboard.markdown(board)
+    assert "| stiff | learned | – | – | 0.0 % | 100.0 % | – |" in lines
+    plot_leaderboard(board, tmp_path / "board.png")
+    assert (tmp_path / "board.png").stat().st_size > 0

@@ -25,7 +25,8 @@ def plot_leaderboard(table: list[dict], path, reference: str = "modified-wave", 
     by = {(e["channel"], e["condition"]): e for e in table}
     # force tracking the same for every channel (a rigid operator in free space or soft contact:
     # F_h = F* whatever the channel) needs no panel of its own
-    forces = np.array([e["force"]["ratio"] for e in table], np.float64)
+    ratio_of = lambda x: np.nan if x["ratio"] is None else x["ratio"]     # noqa: E731  (None: NaN read back from JSON)
+    forces = np.array([ratio_of(e["force"]) for e in table], np.float64)
     panels = [("position", "position tracking RMS")]
     if not np.allclose(forces[np.isfinite(forces)], 1.0, rtol=0, atol=5e-3):
         panels.append(("force", "force tracking RMS"))
@@ -38,8 +39,8 @@ def plot_leaderboard(table: list[dict], path, reference: str = "modified-wave", 
                              squeeze=False)
     norm = TwoSlopeNorm(vmin=-np.log2(SPAN), vcenter=0.0, vmax=np.log2(SPAN))
     for ax, (key, what) in zip(axes[:, 0], panels):
-        ratio = np.array([[by[(ch, c)][key]["ratio"] if (ch, c) in by else np.nan for c in conditions]
-                          for ch in channels])
+        ratio = np.array([[ratio_of(by[(ch, c)][key]) if (ch, c) in by else np.nan for c in conditions]
+                          for ch in channels], np.float64)
         with np.errstate(divide="ignore", invalid="ignore"):
             image = ax.imshow(np.log2(ratio), cmap="RdBu_r", norm=norm, aspect="auto")
         for i, ch in enumerate(channels):
@@ -48,13 +49,16 @@ def plot_leaderboard(table: list[dict], path, reference: str = "modified-wave", 
                 if e is None:
                     continue
                 x = e[key]
-                text = "–" if not np.isfinite(x["ratio"]) else f"{x['ratio']:.2f}\n[{x['low']:.2f}, {x['high']:.2f}]"
+                text = "–" if not np.isfinite(ratio_of(x)) else f"{x['ratio']:.2f}\n[{x['low']:.2f}, {x['high']:.2f}]"
                 extra = f"\n{100 * e['share_passive']:.0f} % passive" if key == "position" else ""
+                ref = by.get((reference, c))
+                if key == "position" and ref is not None and e["rollouts"] != ref["rollouts"]:
+                    extra += f"\n({e['rollouts']} rollouts)"     # a channel run at another size (verify's bare fit)
                 if e["share_diverged"] > 0:
                     extra += f"\n{100 * e['share_diverged']:.0f} % diverged"
                 if e.get("fallback"):
                     extra += f"\nfallback:\n{e.get('fallback_to', 'the modified wave law')}"
-                strong = np.isfinite(x["ratio"]) and abs(np.log2(max(x["ratio"], 1e-9))) > 0.6 * np.log2(SPAN)
+                strong = np.isfinite(ratio_of(x)) and abs(np.log2(max(x["ratio"], 1e-9))) > 0.6 * np.log2(SPAN)
                 ax.text(j, i, text + extra, ha="center", va="center", fontsize=6.5,
                         color="white" if strong else "black")
         ax.set_xticks(range(len(conditions)), [textwrap.fill(c, 16) for c in conditions], fontsize=7)

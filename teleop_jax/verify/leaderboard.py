@@ -71,8 +71,12 @@ def entries(rows: list[dict], condition_names: list[str], reference: str = REFER
     return out
 
 
+def _number(v) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:.4g}"
+
+
 def _interval(x: dict) -> str:
-    if not np.isfinite(x["ratio"]):
+    if x["ratio"] is None or not np.isfinite(x["ratio"]):      # None: a NaN read back from verify.json
         return "–"
     return f"{x['ratio']:.3f} [{x['low']:.3f}, {x['high']:.3f}]"
 
@@ -90,5 +94,5 @@ def markdown(table: list[dict], reference: str = REFERENCE) -> list[str]:
         note = f" (not trained for this loop: {e.get('fallback_to', 'the modified wave law')})" if e.get("fallback") else ""
         lines.append(f"| {e['condition']} | {e['channel']}{note} | {_interval(e['position'])} | "
                      f"{_interval(e['force'])} | {100 * e['share_passive']:.1f} % | {100 * e['share_diverged']:.1f} % | "
-                     f"{e['position_rms_m']:.4g} |")
+                     f"{_number(e['position_rms_m'])} |")
     return lines + [""]
