@@ -319,11 +319,6 @@ class Deployed:
             return (self.fallback, LAW, reason) if self.analytic is None else (self.analytic, ANALYTIC_PART, reason)
         return None
 
-    def fallback_reason(self, params, drive=None) -> str | None:
-        """Why the loop of `params` (driven by `drive`) is not one this deployment was trained for, or None."""
-        chosen = self.fallback_of(params, drive)
-        return None if chosen is None else chosen[2]
-
     def for_loop(self, params, drive=None):
         chosen = self.fallback_of(params, drive)
         if chosen is None:

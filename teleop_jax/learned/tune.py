@@ -23,43 +23,47 @@ from ..sim.received import SIDES
 from .fit import fit_side
 
 
-def suggest(trial, learner: str) -> dict:
-    """Nested overrides of a `CausalConfig` for one trial (the `train --params` "causal" table)."""
-    common = {"window": trial.suggest_categorical("window", [16, 32, 64]),
-              "train": {"learning_rate": trial.suggest_float("learning_rate", 3e-4, 1e-2, log=True),
-                        "chunk": trial.suggest_categorical("chunk", [128, 256, 512])}}
-    if learner == "cnn_lstm":
-        return dict(common, cnn_units=trial.suggest_int("units", 8, 64, log=True),
-                    cnn_filters=trial.suggest_int("filters", 4, 32, log=True),
-                    cnn_kernel=trial.suggest_categorical("kernel", [3, 5, 7]))
-    if learner == "lstm_kmeans_rf":
-        return dict(common, lstm_units=trial.suggest_int("units", 8, 64, log=True),
-                    n_clusters=trial.suggest_int("n_clusters", 2, 8),
-                    n_estimators=trial.suggest_int("n_estimators", 10, 60, log=True),
-                    max_depth=trial.suggest_int("max_depth", 4, 14))
-    if learner == "prophet_lstm":
-        return dict(common, prophet_lstm_units=trial.suggest_int("units", 8, 64, log=True),
-                    prophet={"changepoint_prior_scale": trial.suggest_float("changepoint_prior_scale", 1e-3, 0.5,
-                                                                            log=True)})
-    raise UserError(f"unknown causal member {learner!r}; choose from {', '.join(MEMBERS)}")
-
-
-# each tuned member's search space beyond `suggest`'s common keys: trial parameter -> config field
+# The search space, once: each tuned member's own parameters (trial parameter -> config field,
+# beyond the common window, learning rate and chunk), the categorical choices, the numeric ranges
+# and which of those are sampled on a log scale.
 SPACE = {"cnn_lstm": {"units": "cnn_units", "filters": "cnn_filters", "kernel": "cnn_kernel"},
          "lstm_kmeans_rf": {"units": "lstm_units", "n_clusters": "n_clusters", "n_estimators": "n_estimators",
                             "max_depth": "max_depth"},
          "prophet_lstm": {"units": "prophet_lstm_units"}}
-CHOICES = {"window": (16, 32, 64), "chunk": (128, 256, 512), "kernel": (3, 5, 7)}   # `suggest`'s categorical ones
+CHOICES = {"window": (16, 32, 64), "chunk": (128, 256, 512), "kernel": (3, 5, 7)}
 RANGES = {"learning_rate": (3e-4, 1e-2), "units": (8, 64), "filters": (4, 32), "n_clusters": (2, 8),
           "n_estimators": (10, 60), "max_depth": (4, 14), "changepoint_prior_scale": (1e-3, 0.5)}
+LOG = {"learning_rate", "units", "filters", "n_estimators", "changepoint_prior_scale"}
+
+
+def _check_member(learner: str) -> None:
+    if learner not in SPACE:
+        raise UserError(f"unknown causal member {learner!r}; choose from {', '.join(MEMBERS)}")
+
+
+def suggest(trial, learner: str) -> dict:
+    """Nested overrides of a `CausalConfig` for one trial (the `train --params` "causal" table)."""
+    _check_member(learner)
+
+    def pick(name):
+        if name in CHOICES:
+            return trial.suggest_categorical(name, list(CHOICES[name]))
+        low, high = RANGES[name]
+        draw = trial.suggest_float if isinstance(low, float) else trial.suggest_int
+        return draw(name, low, high, log=name in LOG)
+
+    out = {"window": pick("window"), "train": {"learning_rate": pick("learning_rate"), "chunk": pick("chunk")}}
+    out |= {field: pick(name) for name, field in SPACE[learner].items()}
+    if learner == "prophet_lstm":
+        out["prophet"] = {"changepoint_prior_scale": pick("changepoint_prior_scale")}
+    return out
 
 
 def preset_trial(learner: str, base: CausalConfig) -> dict | None:
     """The trial parameters of the preset `base` itself, for a study's first trial (so that its best
     is never worse on the objective than training with the preset untuned), or None where a value
     lies outside `suggest`'s space (the `tiny` preset's window of 8, say)."""
-    if learner not in SPACE:
-        raise UserError(f"unknown causal member {learner!r}; choose from {', '.join(MEMBERS)}")
+    _check_member(learner)
     params = {"window": base.window, "learning_rate": base.train.learning_rate, "chunk": base.train.chunk}
     params |= {name: getattr(base, field) for name, field in SPACE[learner].items()}
     if learner == "prophet_lstm":

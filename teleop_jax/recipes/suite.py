@@ -133,7 +133,7 @@ def run_closed_loop(cfg, learned, sizes: dict, quick: bool, seed: int, say, out:
         if group == "main" and apart:
             small, small_force = closed_loop.held_out_rollouts(cfg, *sizes["extra"], seed)
             bare = {k: channels[k] for k in (*apart, leaderboard.REFERENCE)}
-            add(closed_loop.run(bare, conditions, small_force, params, small, learned=apart[0], progress=say),
+            add(closed_loop.run(bare, conditions, small_force, params, small, learned=None, progress=say),
                 sizes["extra"][1], only=apart)
         for w in part["worst"]:
             name = f"verify_worst_rollout_{len(loop['plots'])}.png"

@@ -127,9 +127,10 @@ def _by_worst_rollout(candidates: dict, key: str, data_config, params, rollouts,
     return best[key], rows
 
 
-def run(channels: dict, conditions, force, params, setup: Setup, *, learned: str = "learned", progress=None) -> dict:
+def run(channels: dict, conditions, force, params, setup: Setup, *, learned: str | None = "learned",
+        progress=None) -> dict:
     """Closed-loop rows of every channel under every condition, the controller's effect, and the
-    records of the worst `learned` rollout per condition (all channels on its drive)."""
+    records of the worst `learned` rollout per condition (all channels on its drive; None: none)."""
     start = time.perf_counter()
     rows = evaluate(channels, conditions, force, params, setup, progress=progress)
     by = {(r["channel"], j % len(conditions)): r for j, r in enumerate(rows)}   # channel-major, as evaluated
@@ -146,7 +147,7 @@ def run(channels: dict, conditions, force, params, setup: Setup, *, learned: str
                                position_rms_cost=b["position_rms_m"] - a["position_rms_m"],
                                force_rms_cost=b["force_rms_N"] - a["force_rms_N"]))
     worst = []
-    for i, c in enumerate(conditions):
+    for i, c in enumerate(conditions if learned is not None else ()):
         index = worst_rollout(by[(learned, i)])
         recs = records_of(channels, c, force, params, setup, [index])
         worst.append(dict(condition=c, index=index, min_energy=float(by[(learned, i)]["_min_energy"][index]),
